@@ -1,0 +1,8 @@
+"""tdcr.calib: the robot model and its calibration (numpy, scipy only).
+
+Knows nothing of cameras (tdcr.tracking) or of rigs and sessions (tdcr.control).
+"""
+
+from .exceptions import FileFormatError, InputError
+from .robot import (BUILTIN_ROBOTS, Actuators, Marker, Robot, Segment, builtin_robot,
+                    load_robot, robot_from_dict, robot_to_dict, save_robot)

@@ -1,0 +1,359 @@
+"""Robot descriptions: frozen dataclasses and their TOML form.
+
+A robot file says what the robot is *nominally* (what its builder measured):
+segment lengths, tendon offset and angles, actuator limits and the coloured
+markers the camera tracks. Everything downstream (model, rig, tracker, fit)
+takes a :class:`Robot`; calibrated corrections live in the fit's parameters, not
+here. SI units throughout; angles in the file are in degrees (people write them)
+and radians in code.
+
+File layout (``robots/mosqueda2018.toml`` is a complete example)::
+
+    name = "mosqueda2018"
+    [actuators]
+    stroke_m = 0.150
+    speed_m_s = 0.0057
+    [[segments]]
+    length_m = 0.22
+    n_sections = 7            # omit or 0 for continuous tendon routing
+    tendon_offset_m = 0.032
+    tendon_angles_deg = [90, 210, 330]
+    disk_diameter_m = 0.08
+    [[markers]]
+    name = "tip"
+    s_m = 0.22                # arc length from the base disk
+    offset_m = [0, -0.04, 0]  # in the local backbone frame at s
+    hsv_ranges = [[0, 120, 80, 8, 255, 255], [172, 120, 80, 180, 255, 255]]
+    diameter_m = 0.012
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import tomli_w
+
+from .exceptions import FileFormatError, InputError
+
+__all__ = ["Segment", "Actuators", "Marker", "Robot", "load_robot", "save_robot",
+           "robot_from_dict", "robot_to_dict", "builtin_robot", "BUILTIN_ROBOTS"]
+
+_ROBOT_DIR = Path(__file__).with_name("robots")
+
+
+@dataclass(frozen=True)
+class Segment:
+    """One constant-curvature segment.
+
+    Attributes
+    ----------
+    length : float
+        Backbone arc length ell (m) when no tendon is displaced.
+    tendon_offset : float
+        Distance d of this segment's tendons from the backbone (m).
+    tendon_angles : tuple of float
+        Angles sigma_i (rad) of this segment's tendons about z from x.
+    n_sections : int or None
+        Number of spacer sections the tendons run through as straight chords;
+        None for continuous routing.
+    disk_diameter : float or None
+        Spacer disk diameter (m), for rendering and collision of markers.
+    """
+
+    length: float
+    tendon_offset: float
+    tendon_angles: tuple[float, ...]
+    n_sections: int | None = None
+    disk_diameter: float | None = None
+
+    def __post_init__(self):
+        if not (math.isfinite(self.length) and self.length > 0):
+            raise InputError(f"segment length must be > 0 m, got {self.length!r}")
+        if not (math.isfinite(self.tendon_offset) and self.tendon_offset > 0):
+            raise InputError(f"tendon offset d must be > 0 m, got {self.tendon_offset!r}")
+        if len(self.tendon_angles) < 3:
+            raise InputError(f"a segment needs >= 3 tendons, got {len(self.tendon_angles)}")
+        if self.n_sections is not None and self.n_sections < 1:
+            raise InputError(f"n_sections must be >= 1 or None, got {self.n_sections!r}")
+        object.__setattr__(self, "tendon_angles", tuple(float(a) for a in self.tendon_angles))
+
+    @property
+    def n_tendons(self) -> int:
+        return len(self.tendon_angles)
+
+
+@dataclass(frozen=True)
+class Actuators:
+    """Linear tendon actuators: stroke (m) and speed limit (m/s)."""
+
+    stroke: float = 0.150
+    speed: float = 0.0057
+
+    def __post_init__(self):
+        if not self.stroke > 0 or not self.speed > 0:
+            raise InputError(f"actuator stroke and speed must be > 0, got {self.stroke}, {self.speed}")
+
+
+@dataclass(frozen=True)
+class Marker:
+    """A coloured marker fixed to the body.
+
+    Attributes
+    ----------
+    name : str
+    s : float
+        Arc length from the base disk (m) of the backbone point it is fixed to.
+    offset : tuple of 3 floats
+        Position in the local backbone frame at ``s`` (m): a marker on the rim
+        of a disk facing the camera sits ``disk radius`` off the backbone.
+    hsv_ranges : tuple of (h_lo, s_lo, v_lo, h_hi, s_hi, v_hi)
+        OpenCV HSV ranges (H in 0..180); red needs two because its hue wraps.
+    diameter : float
+        Physical diameter of the (disc or ball) marker (m).
+    """
+
+    name: str
+    s: float
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    hsv_ranges: tuple[tuple[int, int, int, int, int, int], ...] = ()
+    diameter: float = 0.01
+
+    def __post_init__(self):
+        object.__setattr__(self, "offset", tuple(float(v) for v in self.offset))
+        object.__setattr__(self, "hsv_ranges", tuple(tuple(int(v) for v in r) for r in self.hsv_ranges))
+        if len(self.offset) != 3:
+            raise InputError(f"marker {self.name!r}: offset must have 3 components, got {len(self.offset)}")
+        for r in self.hsv_ranges:
+            if len(r) != 6:
+                raise InputError(f"marker {self.name!r}: an HSV range is 6 integers "
+                                 f"(h_lo, s_lo, v_lo, h_hi, s_hi, v_hi), got {r}")
+        if not self.s >= 0:
+            raise InputError(f"marker {self.name!r}: s must be >= 0 m, got {self.s}")
+
+    @property
+    def hsv_center(self) -> tuple[float, float, float]:
+        """A representative HSV colour (for rendering), hue wrap handled."""
+        if not self.hsv_ranges:
+            return (0.0, 0.0, 255.0)
+        if len(self.hsv_ranges) > 1 and any(r[0] == 0 for r in self.hsv_ranges):
+            h = 0.0  # red: the ranges straddle the wrap
+        else:
+            r = self.hsv_ranges[0]
+            h = (r[0] + r[3]) / 2
+        r = self.hsv_ranges[0]
+        return (h, (r[1] + r[4]) / 2, (r[2] + r[5]) / 2)
+
+
+@dataclass(frozen=True)
+class Robot:
+    """A tendon-driven continuum robot: segments base to tip, actuators, markers.
+
+    Tendons are numbered base segment first: segment 1's tendons, then segment
+    2's, ... (the order of displacement vectors everywhere in tdcr).
+    """
+
+    name: str
+    segments: tuple[Segment, ...]
+    actuators: Actuators = field(default_factory=Actuators)
+    markers: tuple[Marker, ...] = ()
+
+    def __post_init__(self):
+        object.__setattr__(self, "segments", tuple(self.segments))
+        object.__setattr__(self, "markers", tuple(self.markers))
+        if not self.segments:
+            raise InputError("a robot needs at least one segment")
+        names = [m.name for m in self.markers]
+        if len(set(names)) != len(names):
+            raise InputError(f"marker names must be unique, got {names}")
+        for m in self.markers:
+            if m.s > self.length + 1e-12:
+                raise InputError(f"marker {m.name!r} at s = {m.s} m is beyond the robot's length {self.length} m")
+
+    @property
+    def length(self) -> float:
+        return float(sum(s.length for s in self.segments))
+
+    @property
+    def n_tendons(self) -> int:
+        return sum(s.n_tendons for s in self.segments)
+
+    @property
+    def tendon_segment(self) -> np.ndarray:
+        """Index of the segment each tendon ends in, shape (n_tendons,)."""
+        return np.concatenate([np.full(s.n_tendons, k) for k, s in enumerate(self.segments)])
+
+    @property
+    def rest_lengths(self) -> np.ndarray:
+        """Tendon path lengths of the straight robot, shape (n_tendons,).
+
+        With chord routing a straight robot's chords add up to the arc length,
+        so these are the cumulative segment lengths in both routings.
+        """
+        cum = np.cumsum([s.length for s in self.segments])
+        return cum[self.tendon_segment]
+
+    def marker(self, name: str) -> Marker:
+        for m in self.markers:
+            if m.name == name:
+                return m
+        raise KeyError(f"robot {self.name!r} has no marker {name!r}; it has {[m.name for m in self.markers]}")
+
+    @property
+    def tip_marker(self) -> Marker | None:
+        """The marker named ``tip``, else the most distal one."""
+        if not self.markers:
+            return None
+        for m in self.markers:
+            if m.name == "tip":
+                return m
+        return max(self.markers, key=lambda m: m.s)
+
+
+# --------------------------------------------------------------------- TOML io
+
+_SEGMENT_KEYS = {"length_m", "tendon_offset_m", "tendon_angles_deg", "n_sections", "disk_diameter_m"}
+_MARKER_KEYS = {"name", "s_m", "offset_m", "hsv_ranges", "diameter_m"}
+_ACTUATOR_KEYS = {"stroke_m", "speed_m_s"}
+_TOP_KEYS = {"name", "segments", "actuators", "markers", "description"}
+
+
+def _check_keys(table, allowed, where, path):
+    if not isinstance(table, dict):
+        raise FileFormatError(path, where, f"expected a table, got {type(table).__name__}")
+    unknown = set(table) - allowed
+    if unknown:
+        raise FileFormatError(path, where, f"unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
+
+
+def _number(table, key, where, path, *, required=True, default=None, positive=False):
+    if key not in table:
+        if required:
+            raise FileFormatError(path, f"{where}.{key}" if where else key, "missing (expected a number)")
+        return default
+    v = table[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        raise FileFormatError(path, f"{where}.{key}" if where else key, f"expected a finite number, got {v!r}")
+    if positive and not v > 0:
+        raise FileFormatError(path, f"{where}.{key}" if where else key, f"expected a number > 0, got {v!r}")
+    return float(v)
+
+
+def robot_from_dict(data: dict, path=None) -> Robot:
+    """Build a :class:`Robot` from the parsed TOML table (see module docstring)."""
+    _check_keys(data, _TOP_KEYS, "", path)
+    name = data.get("name", Path(path).stem if path else "robot")
+    if not isinstance(name, str):
+        raise FileFormatError(path, "name", f"expected a string, got {name!r}")
+    segs_raw = data.get("segments")
+    if not isinstance(segs_raw, list) or not segs_raw:
+        raise FileFormatError(path, "segments", "expected at least one [[segments]] table")
+    segments = []
+    for k, s in enumerate(segs_raw):
+        where = f"segments[{k}]"
+        _check_keys(s, _SEGMENT_KEYS, where, path)
+        angles = s.get("tendon_angles_deg", [90.0, 210.0, 330.0])
+        if (not isinstance(angles, list) or len(angles) < 3
+                or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in angles)):
+            raise FileFormatError(path, f"{where}.tendon_angles_deg", f"expected >= 3 angles in degrees, got {angles!r}")
+        n = s.get("n_sections", 0)
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise FileFormatError(path, f"{where}.n_sections", f"expected an integer >= 0 (0 = continuous), got {n!r}")
+        segments.append(Segment(
+            length=_number(s, "length_m", where, path, positive=True),
+            tendon_offset=_number(s, "tendon_offset_m", where, path, positive=True),
+            tendon_angles=tuple(math.radians(a) for a in angles),
+            n_sections=n or None,
+            disk_diameter=_number(s, "disk_diameter_m", where, path, required=False, positive=True),
+        ))
+    act = data.get("actuators", {})
+    _check_keys(act, _ACTUATOR_KEYS, "actuators", path)
+    actuators = Actuators(
+        stroke=_number(act, "stroke_m", "actuators", path, required=False, default=0.150, positive=True),
+        speed=_number(act, "speed_m_s", "actuators", path, required=False, default=0.0057, positive=True),
+    )
+    markers = []
+    for k, m in enumerate(data.get("markers", [])):
+        where = f"markers[{k}]"
+        _check_keys(m, _MARKER_KEYS, where, path)
+        if not isinstance(m.get("name"), str):
+            raise FileFormatError(path, f"{where}.name", f"expected a string, got {m.get('name')!r}")
+        offset = m.get("offset_m", [0.0, 0.0, 0.0])
+        if (not isinstance(offset, list) or len(offset) != 3
+                or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in offset)):
+            raise FileFormatError(path, f"{where}.offset_m", f"expected 3 numbers (m), got {offset!r}")
+        ranges = m.get("hsv_ranges", [])
+        if not isinstance(ranges, list) or not all(
+                isinstance(r, list) and len(r) == 6 and all(isinstance(v, int) and not isinstance(v, bool) for v in r)
+                for r in ranges):
+            raise FileFormatError(path, f"{where}.hsv_ranges",
+                                  f"expected a list of [h_lo, s_lo, v_lo, h_hi, s_hi, v_hi] integer lists, got {ranges!r}")
+        for r in ranges:
+            if not (0 <= r[0] <= r[3] <= 180 and 0 <= r[1] <= r[4] <= 255 and 0 <= r[2] <= r[5] <= 255):
+                raise FileFormatError(path, f"{where}.hsv_ranges",
+                                      f"expected 0 <= lo <= hi with H <= 180 and S, V <= 255, got {r}")
+        try:
+            markers.append(Marker(
+                name=m["name"], s=_number(m, "s_m", where, path), offset=tuple(offset),
+                hsv_ranges=tuple(tuple(r) for r in ranges),
+                diameter=_number(m, "diameter_m", where, path, required=False, default=0.01, positive=True),
+            ))
+        except InputError as e:
+            raise FileFormatError(path, where, str(e)) from None
+    try:
+        return Robot(name=name, segments=tuple(segments), actuators=actuators, markers=tuple(markers))
+    except InputError as e:
+        raise FileFormatError(path, None, str(e)) from None
+
+
+def robot_to_dict(robot: Robot) -> dict:
+    """The TOML table of a robot; ``robot_from_dict(robot_to_dict(r)) == r``."""
+    out: dict = {"name": robot.name,
+                 "actuators": {"stroke_m": robot.actuators.stroke, "speed_m_s": robot.actuators.speed},
+                 "segments": []}
+    for s in robot.segments:
+        seg = {"length_m": s.length, "tendon_offset_m": s.tendon_offset,
+               "tendon_angles_deg": [math.degrees(a) for a in s.tendon_angles],
+               "n_sections": s.n_sections or 0}
+        if s.disk_diameter is not None:
+            seg["disk_diameter_m"] = s.disk_diameter
+        out["segments"].append(seg)
+    out["markers"] = [{"name": m.name, "s_m": m.s, "offset_m": list(m.offset),
+                       "hsv_ranges": [list(r) for r in m.hsv_ranges], "diameter_m": m.diameter}
+                      for m in robot.markers]
+    return out
+
+
+def load_robot(path) -> Robot:
+    """Read a robot TOML file, or a built-in robot by name (e.g. ``mosqueda2018``)."""
+    p = Path(path)
+    if not p.exists() and str(path) in BUILTIN_ROBOTS:
+        p = _ROBOT_DIR / f"{path}.toml"
+    if not p.is_file():
+        raise FileFormatError(p, None, f"no such robot file (built-in robots: {', '.join(BUILTIN_ROBOTS)})")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise FileFormatError(p, None, f"not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise FileFormatError(p, None, f"not a UTF-8 text file: {e}") from None
+    return robot_from_dict(data, p)
+
+
+def save_robot(robot: Robot, path) -> None:
+    """Write a robot TOML file atomically."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(tomli_w.dumps(robot_to_dict(robot)), encoding="utf-8")
+    tmp.replace(p)
+
+
+BUILTIN_ROBOTS = tuple(sorted(f.stem for f in _ROBOT_DIR.glob("*.toml")))
+
+
+def builtin_robot(name: str = "mosqueda2018") -> Robot:
+    """A robot shipped with tdcr (the seed paper's prototype by default)."""
+    return load_robot(_ROBOT_DIR / f"{name}.toml")

@@ -1,0 +1,28 @@
+"""Exceptions of tdcr.tracking; user errors derive from ``ValueError``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+class InputError(ValueError):
+    """An argument with the wrong shape, range or value."""
+
+
+class FileFormatError(InputError):
+    """A camera file or video that cannot be read as what it claims to be.
+
+    The message names the file, the field and what was expected.
+    """
+
+    def __init__(self, path, field: str | None, problem: str, line: int | None = None):
+        self.path = Path(path) if path is not None else None
+        self.field = field
+        self.problem = problem
+        self.line = line
+        where = str(self.path) if self.path is not None else "<input>"
+        if line is not None:
+            where += f":{line}"
+        if field:
+            where += f": {field}"
+        super().__init__(f"{where}: {problem}")
