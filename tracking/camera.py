@@ -1,0 +1,619 @@
+"""Camera models: projection, pixel -> metric, calibration, camera files.
+
+Sits between the image (pixels from :mod:`tdcr.tracking.markers`) and the
+base frame {B} (metres, what the filter and the fit work in). A :class:`Camera`
+is OpenCV's pinhole model with distortion plus the extrinsics ``base2camera``
+(maps points in {B} to the OpenCV camera frame: x right, y down, z forward).
+
+One camera gives metric positions only on a known surface: the ray through the
+undistorted pixel is intersected with the bending plane
+(:func:`plane_from_pixels`). Two or more cameras give 3D by triangulation
+(:func:`triangulate`).
+
+Camera files are OpenCV FileStorage YAML with the keys OpenCV's own calibration
+tools write (``camera_matrix``, ``distortion_coefficients``, ``image_width``,
+``image_height``) plus ``base2camera`` (4x4) when the extrinsics are known.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .exceptions import FileFormatError, InputError
+
+__all__ = ["Camera", "Chessboard", "BoardTarget", "CalibrationReport", "load_camera", "save_camera",
+           "project", "undistort_pixels", "rays_from_pixels", "plane_from_pixels", "triangulate",
+           "calibrate_intrinsics", "detect_board", "extrinsics_from_target", "default_camera",
+           "camera_center", "look_at", "default_target"]
+
+
+def _readonly(a, shape=None, name="array"):
+    a = np.array(a, dtype=np.float64)
+    if shape is not None and a.shape != shape:
+        raise InputError(f"{name} must have shape {shape}, got {a.shape}")
+    a.setflags(write=False)
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class Camera:
+    """A pinhole camera with OpenCV distortion and optional extrinsics.
+
+    Attributes
+    ----------
+    camera_matrix : ndarray, shape (3, 3)
+        Intrinsics K (px).
+    dist_coeffs : ndarray, shape (k,)
+        OpenCV distortion coefficients (k1, k2, p1, p2[, k3[, k4, k5, k6]]).
+    width, height : int
+        Image size (px).
+    base2camera : ndarray, shape (4, 4) or None
+        Maps points in the base frame {B} to the camera frame (m).
+    """
+
+    camera_matrix: np.ndarray
+    dist_coeffs: np.ndarray
+    width: int
+    height: int
+    base2camera: np.ndarray | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "camera_matrix", _readonly(self.camera_matrix, (3, 3), "camera_matrix"))
+        d = _readonly(self.dist_coeffs, None, "dist_coeffs").reshape(-1)
+        if d.size not in (4, 5, 8, 12, 14):
+            raise InputError(f"dist_coeffs must have 4, 5, 8, 12 or 14 entries, got {d.size}")
+        d.setflags(write=False)
+        object.__setattr__(self, "dist_coeffs", d)
+        if not (int(self.width) > 0 and int(self.height) > 0):
+            raise InputError(f"image size must be > 0 px, got {self.width}x{self.height}")
+        object.__setattr__(self, "width", int(self.width))
+        object.__setattr__(self, "height", int(self.height))
+        if self.base2camera is not None:
+            T = _readonly(self.base2camera, (4, 4), "base2camera")
+            R = T[:3, :3]
+            if not (np.allclose(R @ R.T, np.eye(3), atol=1e-6) and np.linalg.det(R) > 0
+                    and np.allclose(T[3], [0, 0, 0, 1])):
+                raise InputError("base2camera must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
+            object.__setattr__(self, "base2camera", T)
+
+    @property
+    def focal_px(self) -> float:
+        """Mean focal length (fx + fy) / 2 in px."""
+        return float((self.camera_matrix[0, 0] + self.camera_matrix[1, 1]) / 2)
+
+    @property
+    def size(self) -> tuple[int, int]:
+        """(width, height) in px, the order OpenCV wants."""
+        return (self.width, self.height)
+
+    def with_extrinsics(self, base2camera) -> "Camera":
+        return Camera(self.camera_matrix, self.dist_coeffs, self.width, self.height, base2camera)
+
+    def same_as(self, other: "Camera") -> bool:
+        """Exact equality of all fields (arrays compared element-wise)."""
+        if (self.base2camera is None) != (other.base2camera is None):
+            return False
+        return (np.array_equal(self.camera_matrix, other.camera_matrix)
+                and np.array_equal(self.dist_coeffs, other.dist_coeffs)
+                and self.size == other.size
+                and (self.base2camera is None or np.array_equal(self.base2camera, other.base2camera)))
+
+
+def _need_extrinsics(camera: Camera) -> np.ndarray:
+    if camera.base2camera is None:
+        raise InputError("this camera has no base2camera extrinsics; run extrinsics_from_target first")
+    return camera.base2camera
+
+
+def camera_center(camera: Camera) -> np.ndarray:
+    """Camera centre in the base frame, shape (3,) (m)."""
+    T = _need_extrinsics(camera)
+    return -T[:3, :3].T @ T[:3, 3]
+
+
+# ------------------------------------------------------------------ files
+
+def save_camera(camera: Camera, path) -> None:
+    """Write an OpenCV FileStorage YAML camera file (standard keys + base2camera)."""
+    p = Path(path)
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
+    if not fs.isOpened():
+        raise FileFormatError(p, None, "cannot open for writing")
+    fs.write("image_width", camera.width)
+    fs.write("image_height", camera.height)
+    fs.write("camera_matrix", np.ascontiguousarray(camera.camera_matrix))
+    fs.write("distortion_coefficients", np.ascontiguousarray(camera.dist_coeffs.reshape(1, -1)))
+    if camera.base2camera is not None:
+        fs.write("base2camera", np.ascontiguousarray(camera.base2camera))
+    fs.release()
+
+
+def load_camera(path) -> Camera:
+    """Read a camera file written by OpenCV's calibration tools or :func:`save_camera`.
+
+    Raises
+    ------
+    FileFormatError
+        Missing file, not FileStorage, or a key missing or of the wrong shape.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileFormatError(p, None, "no such camera file")
+    try:
+        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    except cv2.error as e:
+        raise FileFormatError(p, None, f"not an OpenCV FileStorage file: {e.msg.strip() if hasattr(e, 'msg') else e}") from None
+    if not fs.isOpened():
+        raise FileFormatError(p, None, "not an OpenCV FileStorage file")
+    try:
+        def mat(key, required=True):
+            node = fs.getNode(key)
+            if node.empty() or node.isNone():
+                if required:
+                    raise FileFormatError(p, key, "missing (expected an opencv-matrix)")
+                return None
+            m = node.mat()
+            if m is None:
+                raise FileFormatError(p, key, "expected an opencv-matrix")
+            return np.asarray(m, dtype=np.float64)
+
+        def integer(key):
+            node = fs.getNode(key)
+            if node.empty() or not node.isInt():
+                raise FileFormatError(p, key, "missing or not an integer (px)")
+            return int(node.real())
+
+        K = mat("camera_matrix")
+        if K.shape != (3, 3):
+            raise FileFormatError(p, "camera_matrix", f"expected 3x3, got {K.shape}")
+        d = mat("distortion_coefficients").reshape(-1)
+        T = mat("base2camera", required=False)
+        if T is not None and T.shape != (4, 4):
+            raise FileFormatError(p, "base2camera", f"expected 4x4, got {T.shape}")
+        w, h = integer("image_width"), integer("image_height")
+    finally:
+        fs.release()
+    try:
+        return Camera(K, d, w, h, T)
+    except InputError as e:
+        raise FileFormatError(p, None, str(e)) from None
+
+
+# ------------------------------------------------------------ projection
+
+def _check_points(a, last, name):
+    a = np.asarray(a, dtype=np.float64)
+    if a.ndim < 1 or a.shape[-1] != last:
+        raise InputError(f"{name} must have shape (..., {last}), got {a.shape}")
+    return a
+
+
+def project(camera: Camera, points_base) -> np.ndarray:
+    """Project points in the base frame to pixels, distortion included.
+
+    Parameters
+    ----------
+    points_base : array_like, shape (..., 3)
+        Points in {B} (m).
+
+    Returns
+    -------
+    uv : ndarray, shape (..., 2)
+        Pixel coordinates (px), OpenCV convention (pixel centres at integers).
+    """
+    P = _check_points(points_base, 3, "points_base")
+    T = _need_extrinsics(camera)
+    pts = P.reshape(-1, 3)
+    if pts.shape[0] == 0:
+        return np.zeros(P.shape[:-1] + (2,))
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    uv, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, T[:3, 3].copy(), camera.camera_matrix,
+                              camera.dist_coeffs)
+    return uv.reshape(P.shape[:-1] + (2,))
+
+
+def _distort_normalized(camera: Camera, xy):
+    """Apply OpenCV's distortion to normalised coordinates, shape (n, 2) -> (n, 2)."""
+    d = np.zeros(14)
+    d[:camera.dist_coeffs.size] = camera.dist_coeffs
+    k1, k2, p1, p2, k3, k4, k5, k6 = d[:8]
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + d[8] * r2 + d[9] * r2 * r2
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + d[10] * r2 + d[11] * r2 * r2
+    return np.stack([xd, yd], axis=-1)
+
+
+def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray:
+    """Remove lens distortion from pixel coordinates.
+
+    cv2.undistortPoints iterates a fixed 5 times (errors of ~1e-4 px at the
+    image corners); three Newton steps on the distortion model follow, so that
+    project -> undistort round trips reach ~1e-12.
+
+    Parameters
+    ----------
+    uv : array_like, shape (..., 2)
+        Distorted pixel coordinates (px).
+    normalized : bool
+        Return normalised image coordinates (x/z, y/z) instead of pixels.
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+    """
+    uv = _check_points(uv, 2, "uv")
+    flat = uv.reshape(-1, 2)
+    K = camera.camera_matrix
+    if flat.shape[0] == 0:
+        return np.zeros_like(uv)
+    xy = cv2.undistortPoints(flat.reshape(-1, 1, 2), K, camera.dist_coeffs).reshape(-1, 2)
+    # target in normalised *distorted* coordinates
+    xd = (flat[:, 0] - K[0, 2] - K[0, 1] * ((flat[:, 1] - K[1, 2]) / K[1, 1])) / K[0, 0]
+    yd = (flat[:, 1] - K[1, 2]) / K[1, 1]
+    target = np.stack([xd, yd], axis=-1)
+    h = 1e-7
+    for _ in range(3):
+        f0 = _distort_normalized(camera, xy) - target
+        jx = (_distort_normalized(camera, xy + [h, 0]) - _distort_normalized(camera, xy - [h, 0])) / (2 * h)
+        jy = (_distort_normalized(camera, xy + [0, h]) - _distort_normalized(camera, xy - [0, h])) / (2 * h)
+        J = np.stack([jx, jy], axis=-1)  # (n, 2, 2): d(distorted)/d(x, y)
+        xy = xy - np.linalg.solve(J, f0[..., None])[..., 0]
+    if normalized:
+        return xy.reshape(uv.shape)
+    out = np.empty_like(xy)
+    out[:, 0] = K[0, 0] * xy[:, 0] + K[0, 1] * xy[:, 1] + K[0, 2]
+    out[:, 1] = K[1, 1] * xy[:, 1] + K[1, 2]
+    return out.reshape(uv.shape)
+
+
+def rays_from_pixels(camera: Camera, uv) -> tuple[np.ndarray, np.ndarray]:
+    """Rays through pixels in the base frame.
+
+    Returns
+    -------
+    origin : ndarray, shape (3,)
+        Camera centre in {B} (m).
+    directions : ndarray, shape (..., 3)
+        Unit ray directions in {B}.
+    """
+    T = _need_extrinsics(camera)
+    xy = undistort_pixels(camera, uv, normalized=True)
+    d_cam = np.concatenate([xy, np.ones(xy.shape[:-1] + (1,))], axis=-1)
+    d = d_cam @ T[:3, :3]  # R^T d for each row
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    return camera_center(camera), d
+
+
+def plane_from_pixels(camera: Camera, uv, plane_point_base, plane_normal_base) -> np.ndarray:
+    """Metric points where the rays through pixels meet a plane in {B}.
+
+    The single-camera (planar) case: markers of a robot bending in a plane
+    lie on a known plane, e.g. y = -0.041 m for the seed robot's rim markers.
+
+    Parameters
+    ----------
+    uv : array_like, shape (..., 2)
+        Distorted pixel coordinates (px).
+    plane_point_base, plane_normal_base : array_like, shape (3,)
+        A point on the plane and its normal, in {B} (m).
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+        Points in {B} (m); NaN where the ray is parallel to or points away from the plane.
+    """
+    p0 = _check_points(plane_point_base, 3, "plane_point_base").reshape(3)
+    n = _check_points(plane_normal_base, 3, "plane_normal_base").reshape(3)
+    if not np.linalg.norm(n) > 0:
+        raise InputError("plane_normal_base must be non-zero")
+    o, d = rays_from_pixels(camera, uv)
+    denom = d @ n
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = ((p0 - o) @ n) / denom
+    t = np.where((np.abs(denom) > 1e-12) & (t > 0), t, np.nan)
+    return o + t[..., None] * d
+
+
+def triangulate(cameras, uvs) -> np.ndarray:
+    """3D points in {B} from pixels in two or more cameras.
+
+    Linear DLT on undistorted normalised coordinates, then Gauss-Newton on the
+    normalised reprojection error (3 steps; DLT minimises an algebraic error,
+    which weights cameras by depth).
+
+    Parameters
+    ----------
+    cameras : sequence of Camera, length m >= 2
+    uvs : array_like, shape (m, ..., 2)
+        Distorted pixels of the same points in each camera (px).
+
+    Returns
+    -------
+    ndarray, shape (..., 3)
+    """
+    cameras = list(cameras)
+    uvs = _check_points(uvs, 2, "uvs")
+    if len(cameras) < 2 or uvs.shape[0] != len(cameras):
+        raise InputError(f"triangulate needs >= 2 cameras and uvs of shape (m, ..., 2); "
+                         f"got {len(cameras)} cameras and uvs {uvs.shape}")
+    lead = uvs.shape[1:-1]
+    xs = np.stack([undistort_pixels(c, uvs[i].reshape(-1, 2), normalized=True) for i, c in enumerate(cameras)])
+    Ps = np.stack([_need_extrinsics(c)[:3] for c in cameras])  # (m, 3, 4)
+    npts = xs.shape[1]
+    A = np.empty((npts, 2 * len(cameras), 4))
+    for i in range(len(cameras)):
+        A[:, 2 * i] = xs[i, :, :1] * Ps[i, 2] - Ps[i, 0]
+        A[:, 2 * i + 1] = xs[i, :, 1:2] * Ps[i, 2] - Ps[i, 1]
+    _, _, vt = np.linalg.svd(A)
+    X = vt[:, -1, :3] / vt[:, -1, 3:4]
+    for _ in range(3):
+        Jrows, rrows = [], []
+        for i in range(len(cameras)):
+            pc = X @ Ps[i, :, :3].T + Ps[i, :, 3]  # (n, 3)
+            z = pc[:, 2:3]
+            rrows.append(pc[:, :2] / z - xs[i])
+            # d(x/z)/dX = (R_row0 - x R_row2)/z
+            Jrows.append((Ps[i, None, :2, :3] - (pc[:, :2] / z)[:, :, None] * Ps[i, None, 2:3, :3]) / z[:, :, None])
+        J = np.concatenate(Jrows, axis=1)  # (n, 2m, 3)
+        r = np.concatenate(rrows, axis=1)  # (n, 2m)
+        JtJ = np.einsum("nki,nkj->nij", J, J)
+        Jtr = np.einsum("nki,nk->ni", J, r)
+        X = X - np.linalg.solve(JtJ, Jtr[..., None])[..., 0]
+    return X.reshape(lead + (3,))
+
+
+# ----------------------------------------------------------- calibration
+
+@dataclass(frozen=True)
+class Chessboard:
+    """A chessboard calibration target.
+
+    Attributes
+    ----------
+    cols, rows : int
+        Inner corners along x and y of the board (OpenCV's ``patternSize``).
+    square : float
+        Side of one square (m).
+    """
+
+    cols: int = 9
+    rows: int = 6
+    square: float = 0.025
+
+    @property
+    def pattern_size(self) -> tuple[int, int]:
+        return (self.cols, self.rows)
+
+    def object_points(self) -> np.ndarray:
+        """Inner corners in the board frame (z = 0), row-major as OpenCV orders them, shape (n, 3) (m)."""
+        j, i = np.mgrid[0:self.rows, 0:self.cols]
+        return np.stack([i.ravel() * self.square, j.ravel() * self.square, np.zeros(i.size)], axis=-1)
+
+
+@dataclass(frozen=True, eq=False)
+class BoardTarget:
+    """A chessboard fixed to the robot's base, for the extrinsics.
+
+    Attributes
+    ----------
+    board : Chessboard
+    target2base : ndarray, shape (4, 4)
+        Maps points in the board frame (origin at the first inner corner,
+        z = 0 on the board) to {B} (m).
+    """
+
+    board: Chessboard
+    target2base: np.ndarray
+
+    def __post_init__(self):
+        object.__setattr__(self, "target2base", _readonly(self.target2base, (4, 4), "target2base"))
+
+
+@dataclass(frozen=True)
+class CalibrationReport:
+    """What :func:`calibrate_intrinsics` did.
+
+    Attributes
+    ----------
+    rms_px : float
+        RMS reprojection error over the views kept (px).
+    per_view_rms_px : tuple of float
+        RMS per input view (px); NaN where the board was not found.
+    used : tuple of int
+        Indices of the views the final calibration used.
+    rejected : tuple of int
+        Views rejected for a reprojection error far above the others.
+    not_found : tuple of int
+        Views in which the board was not detected.
+    """
+
+    rms_px: float
+    per_view_rms_px: tuple[float, ...]
+    used: tuple[int, ...]
+    rejected: tuple[int, ...]
+    not_found: tuple[int, ...]
+
+
+def _gray(image):
+    image = np.asarray(image)
+    if image.ndim == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim != 2:
+        raise InputError(f"image must be (h, w) or (h, w, 3), got {image.shape}")
+    return image
+
+
+def detect_board(image, board: Chessboard) -> np.ndarray | None:
+    """Inner chessboard corners, shape (n, 2) (px), or None when not found.
+
+    findChessboardCornersSB (the sector-based detector) is used because it is
+    more accurate than findChessboardCorners + cornerSubPix on sharp images.
+    """
+    gray = _gray(image)
+    ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size,
+                                              flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok or corners is None:
+        return None
+    return np.asarray(corners, dtype=np.float64).reshape(-1, 2)  # OpenCV 5 may return (n, 2) or (n, 1, 2)
+
+
+def _view_rms(obj, img, rvec, tvec, K, d):
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, d)
+    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+
+
+def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0, reject_min_px: float = 0.5,
+                         flags: int = 0) -> tuple[Camera, CalibrationReport]:
+    """Intrinsic calibration from chessboard views.
+
+    Calibrates on all views where the board is found, then rejects views whose
+    RMS reprojection error exceeds ``max(reject_factor * median, reject_min_px)``
+    and calibrates again on the rest.
+
+    Parameters
+    ----------
+    views : sequence of ndarray (h, w[, 3])
+        Images, all of the same size.
+    board : Chessboard
+
+    Returns
+    -------
+    camera : Camera
+        Without extrinsics.
+    report : CalibrationReport
+    """
+    views = list(views)
+    if not views:
+        raise InputError("calibrate_intrinsics needs at least one view")
+    h, w = np.asarray(views[0]).shape[:2]
+    obj = board.object_points().astype(np.float32)
+    found, not_found = {}, []
+    for i, im in enumerate(views):
+        if np.asarray(im).shape[:2] != (h, w):
+            raise InputError(f"view {i} is {np.asarray(im).shape[:2]}, expected {(h, w)}")
+        c = detect_board(im, board)
+        if c is None:
+            not_found.append(i)
+        else:
+            found[i] = c.astype(np.float32)
+    if len(found) < 3:
+        raise InputError(f"the board was found in {len(found)} of {len(views)} views; calibration needs >= 3")
+
+    def run(idx):
+        _, K, d, rv, tv = cv2.calibrateCamera([obj] * len(idx), [found[i] for i in idx], (w, h), None, None,
+                                              flags=flags)
+        errs = [_view_rms(obj, found[i], rv[k], tv[k], K, d) for k, i in enumerate(idx)]
+        return K, d, errs
+
+    idx = sorted(found)
+    K, d, errs = run(idx)
+    med = float(np.median(errs))
+    limit = max(reject_factor * med, reject_min_px)
+    rejected = [i for i, e in zip(idx, errs) if e > limit]
+    if rejected and len(idx) - len(rejected) >= 3:
+        idx = [i for i in idx if i not in rejected]
+        K, d, errs = run(idx)
+    else:
+        rejected = []
+    per_view = [float("nan")] * len(views)
+    for i, e in zip(idx, errs):
+        per_view[i] = e
+    # per-view errors of rejected views under the final model, for the report
+    for i in rejected:
+        ok, rv, tv = cv2.solvePnP(obj, found[i], K, d)
+        per_view[i] = _view_rms(obj, found[i], rv, tv, K, d) if ok else float("nan")
+    all_res = np.concatenate([[e] * len(obj) for e in errs])
+    rms = float(np.sqrt(np.mean(all_res ** 2)))
+    cam = Camera(K, np.asarray(d).reshape(-1), w, h, None)
+    return cam, CalibrationReport(rms, tuple(per_view), tuple(idx), tuple(rejected), tuple(not_found))
+
+
+def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.ndarray:
+    """``base2camera`` from one image of a base-fixed chessboard.
+
+    solvePnP with IPPE (exact for planar targets, no initial guess needed),
+    then Levenberg-Marquardt refinement of the reprojection error.
+
+    Returns
+    -------
+    base2camera : ndarray, shape (4, 4)
+
+    Raises
+    ------
+    InputError
+        When the board is not found.
+    """
+    corners = detect_board(image, target.board)
+    if corners is None:
+        raise InputError("the base-fixed target was not found in the image")
+    obj = target.board.object_points()
+    ok, rvec, tvec = cv2.solvePnP(obj, corners, camera.camera_matrix, camera.dist_coeffs, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        raise InputError("solvePnP failed on the base-fixed target")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, corners, camera.camera_matrix, camera.dist_coeffs, rvec, tvec)
+    target2camera = np.eye(4)
+    target2camera[:3, :3] = cv2.Rodrigues(rvec)[0]
+    target2camera[:3, 3] = tvec.reshape(3)
+    base2target = np.linalg.inv(target.target2base)
+    return target2camera @ base2target
+
+
+# ----------------------------------------------------------- defaults
+
+def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """``base2camera`` of a camera at ``eye`` looking at ``target`` (OpenCV axes, y down)."""
+    eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
+    z = target - eye
+    z /= np.linalg.norm(z)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z])
+    T[:3, 3] = -T[:3, :3] @ eye
+    return T
+
+
+def default_camera(robot_length: float = 0.22, *, azimuth_deg: float = 0.0, distance: float = 0.6,
+                   focal_px: float = 1050.0, width: int = 1280, height: int = 720,
+                   dist_coeffs=(-0.05, 0.02, 0.0, 0.0, 0.0)) -> Camera:
+    """The virtual rig's camera: 1280x720, f = 1050 px, facing the bending plane.
+
+    At ``azimuth_deg = 0`` the camera sits at y = -``distance`` in front of the
+    x-z bending plane, looking along +y at mid-height of the robot, so the
+    seed robot (0.22 m, bending to about 90 degrees toward +x and -x: tip
+    within |x| <= 0.14 m, 0 <= z <= 0.22 m) and the base target below it are in
+    view (the view spans about 0.65 m x 0.37 m at the plane). Other azimuths
+    rotate the camera about the base z axis: a second camera for 3D.
+
+    Parameters
+    ----------
+    robot_length : float or Robot
+        Length of the robot (m); a Robot-like object with ``.length`` is accepted.
+    """
+    length = float(getattr(robot_length, "length", robot_length))
+    mid = np.array([0.0, 0.0, 0.45 * length])
+    a = np.radians(azimuth_deg)
+    eye = mid + distance * np.array([np.sin(a), -np.cos(a), 0.0])
+    K = np.array([[focal_px, 0.0, (width - 1) / 2], [0.0, focal_px, (height - 1) / 2], [0.0, 0.0, 1.0]])
+    return Camera(K, np.asarray(dist_coeffs, dtype=np.float64), width, height, look_at(eye, mid))
+
+
+def default_target(robot_length: float = 0.22, plane_y: float = -0.041) -> BoardTarget:
+    """A 9x6-square chessboard (10 mm) fixed below the base, in the markers' plane, facing the camera.
+
+    Board x along base +x, board y along base -z (so its z axis points along
+    +y, away from the camera, and OpenCV sees its front).
+    """
+    board = Chessboard(cols=8, rows=5, square=0.010)
+    T = np.eye(4)
+    # columns of R are board axes in {B}: x_b -> +x, y_b -> -z, z_b -> +y
+    T[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+    T[:3, 3] = [-0.5 * (board.cols - 1) * board.square, plane_y, -0.02]
+    return BoardTarget(board, T)

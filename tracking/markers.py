@@ -1,0 +1,366 @@
+"""Colour-marker detection: frames in, sub-pixel marker centroids out.
+
+First stage of the tracking data flow (image -> :mod:`markers` -> pixels ->
+:mod:`camera` -> metres -> :mod:`filter`). Each marker is found by its HSV
+colour inside a search window around the filter's prediction (the whole frame
+when there is no prediction: start-up or reacquisition), cleaned up by
+morphology and split into connected components. The centroid is weighted by
+a smooth colour-fraction map (how much of each pixel is the marker's colour
+against the local background), not the binary mask: binary-mask moments
+quantise the edge and give ~0.08 px error, the fraction-weighted centroid
+~0.01 px on lossless frames.
+
+Several markers may share a colour: identity comes from the prediction when
+there is one (nearest candidate in the window) and otherwise from the order
+along the body (the assignment that makes the chain base -> tip shortest).
+
+Only windows are converted to HSV when predictions exist; that keeps tracking
+well under a quarter of the cost of decoding the frame.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from .exceptions import InputError
+
+__all__ = ["MarkerSpec", "Detection", "MarkerTracker", "propose_hsv_range", "hsv_mask"]
+
+
+@dataclass(frozen=True)
+class MarkerSpec:
+    """What the tracker looks for.
+
+    Attributes
+    ----------
+    name : str
+    hsv_ranges : tuple of (h_lo, s_lo, v_lo, h_hi, s_hi, v_hi)
+        OpenCV HSV ranges (H in 0..180); red needs two (its hue wraps at 180).
+    diameter_px : float or None
+        Expected image diameter (px), for the quality and size checks.
+    order : int
+        Position along the body, base first (for identity of same-coloured markers).
+    """
+
+    name: str
+    hsv_ranges: tuple[tuple[int, int, int, int, int, int], ...]
+    diameter_px: float | None = None
+    order: int = 0
+
+    def __post_init__(self):
+        object.__setattr__(self, "hsv_ranges", tuple(tuple(int(v) for v in r) for r in self.hsv_ranges))
+        if not self.hsv_ranges or any(len(r) != 6 for r in self.hsv_ranges):
+            raise InputError(f"marker {self.name!r}: needs >= 1 HSV range of 6 integers, got {self.hsv_ranges}")
+
+
+@dataclass(frozen=True)
+class Detection:
+    """One marker in one frame.
+
+    Attributes
+    ----------
+    name : str
+    u, v : float
+        Sub-pixel centroid (px; pixel centres at integers, OpenCV's convention). NaN when not found.
+    area : float
+        Colour-weighted area (px^2), 0 when not found.
+    quality : float
+        In [0, 1]: size against the expected size, roundness and contrast;
+        low for partly occluded or blurred markers.
+    ok : bool
+        Found with quality >= the tracker's ``min_quality``.
+    """
+
+    name: str
+    u: float
+    v: float
+    area: float
+    quality: float
+    ok: bool
+
+    @property
+    def uv(self) -> np.ndarray:
+        return np.array([self.u, self.v])
+
+
+def _missing(name):
+    return Detection(name, float("nan"), float("nan"), 0.0, 0.0, False)
+
+
+def hsv_mask(hsv, ranges) -> np.ndarray:
+    """Binary mask (uint8 0/255) of pixels inside any of the HSV ranges."""
+    m = None
+    for r in ranges:
+        mi = cv2.inRange(hsv, r[:3], r[3:])
+        m = mi if m is None else cv2.bitwise_or(m, mi)
+    return m
+
+
+_K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
+_K5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
+
+
+class MarkerTracker:
+    """Finds coloured markers in BGR frames.
+
+    Parameters
+    ----------
+    specs : sequence of MarkerSpec
+    window_px : float or None
+        Half-size of the search window around a prediction (px). Default:
+        1.5 x the expected diameter + 12 px (or 40 px without one).
+    min_area_px : float
+        Smallest component kept (px^2).
+    min_quality : float
+        Detections below this quality are returned with ``ok = False``.
+    chain_start_px : (u, v) or None
+        Image position of the body's base, the start of the chain used to
+        order same-coloured markers when there is no prediction.
+    """
+
+    def __init__(self, specs, *, window_px: float | None = None, min_area_px: float = 6.0,
+                 min_quality: float = 0.3, chain_start_px=None):
+        self.specs = tuple(sorted(specs, key=lambda s: s.order))
+        if not self.specs:
+            raise InputError("MarkerTracker needs at least one MarkerSpec")
+        names = [s.name for s in self.specs]
+        if len(set(names)) != len(names):
+            raise InputError(f"marker names must be unique, got {names}")
+        self.window_px = window_px
+        self.min_area_px = float(min_area_px)
+        self.min_quality = float(min_quality)
+        self.chain_start_px = None if chain_start_px is None else np.asarray(chain_start_px, dtype=np.float64)
+        groups: dict[tuple, list[MarkerSpec]] = {}
+        for s in self.specs:
+            groups.setdefault(s.hsv_ranges, []).append(s)
+        self._groups = groups
+
+    def _half_window(self, spec):
+        if self.window_px is not None:
+            return float(self.window_px)
+        return 1.5 * spec.diameter_px + 12.0 if spec.diameter_px else 40.0
+
+    # -------------------------------------------------------------- detect
+    def detect(self, image_bgr, predictions_px: dict | None = None) -> dict[str, Detection]:
+        """Detect all markers in one frame.
+
+        Parameters
+        ----------
+        image_bgr : ndarray, shape (h, w, 3), uint8
+        predictions_px : dict name -> (u, v) or None
+            Where each marker is expected (px). Markers without a prediction
+            (or a None / NaN one) are searched in the full frame.
+
+        Returns
+        -------
+        dict name -> Detection
+            One entry per spec, in order along the body.
+        """
+        img = np.asarray(image_bgr)
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise InputError(f"image_bgr must be (h, w, 3) uint8, got {img.shape} {img.dtype}")
+        predictions_px = predictions_px or {}
+        preds = {}
+        for s in self.specs:
+            p = predictions_px.get(s.name)
+            if p is not None and np.all(np.isfinite(p)):
+                preds[s.name] = np.asarray(p, dtype=np.float64).reshape(2)
+        h, w = img.shape[:2]
+        out: dict[str, Detection] = {}
+        hsv_full = None
+        free: list[tuple[MarkerSpec, list]] = []  # specs to place by chain order, with their candidates
+        for ranges, specs in self._groups.items():
+            if all(s.name in preds for s in specs):
+                cands = {}
+                for s in specs:
+                    hw = self._half_window(s)
+                    u, v = preds[s.name]
+                    x0, y0 = max(int(u - hw), 0), max(int(v - hw), 0)
+                    x1, y1 = min(int(u + hw) + 2, w), min(int(v + hw) + 2, h)
+                    if x1 - x0 < 3 or y1 - y0 < 3:
+                        cands[s.name] = []
+                        continue
+                    crop = img[y0:y1, x0:x1]
+                    hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
+                    cands[s.name] = self._candidates(crop, hsv, ranges, x0, y0, s.diameter_px)
+                self._assign_predicted(specs, cands, preds, out)
+            else:
+                if hsv_full is None:
+                    hsv_full = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+                d = specs[0].diameter_px
+                cands = self._candidates(img, hsv_full, ranges, 0, 0, d)
+                # markers with a prediction keep the candidate nearest to it; the rest go by chain order
+                pred_specs = [s for s in specs if s.name in preds]
+                if pred_specs:
+                    per = {s.name: [c for c in cands if np.hypot(c[0] - preds[s.name][0], c[1] - preds[s.name][1])
+                                    <= self._half_window(s)] for s in pred_specs}
+                    self._assign_predicted(pred_specs, per, preds, out)
+                    taken = {(out[s.name].u, out[s.name].v) for s in pred_specs if out[s.name].ok}
+                    cands = [c for c in cands if (c[0], c[1]) not in taken]
+                free.append(([s for s in specs if s.name not in preds], cands))
+        if free:
+            self._assign_by_chain(free, out)
+        return {s.name: out.get(s.name, _missing(s.name)) for s in self.specs}
+
+    def _make(self, name, c):
+        u, v, area, q = c
+        return Detection(name, float(u), float(v), float(area), float(q), bool(q >= self.min_quality))
+
+    def _assign_predicted(self, specs, cands, preds, out):
+        # greedy by distance to the prediction: small groups (2-3 markers), far apart
+        pairs = []
+        for s in specs:
+            for c in cands.get(s.name, []):
+                pairs.append((np.hypot(c[0] - preds[s.name][0], c[1] - preds[s.name][1]), s.name, c))
+        pairs.sort(key=lambda t: t[0])
+        used_specs, used_c = set(), set()
+        for _, name, c in pairs:
+            key = (round(c[0], 6), round(c[1], 6))
+            if name in used_specs or key in used_c:
+                continue
+            out[name] = self._make(name, c)
+            used_specs.add(name)
+            used_c.add(key)
+        for s in specs:
+            if s.name not in out:
+                out[s.name] = _missing(s.name)
+
+    def _assign_by_chain(self, free, out):
+        """Place unpredicted markers so the chain base -> tip through all markers is shortest."""
+        options = []
+        for specs, cands in free:
+            cands = sorted(cands, key=lambda c: -c[3])[: len(specs) + 3]  # best few by quality
+            k = min(len(specs), len(cands))
+            opts = []
+            for chosen in itertools.permutations(range(len(cands)), k):
+                for slots in itertools.combinations(range(len(specs)), k):
+                    opts.append({specs[sl].name: cands[ci] for sl, ci in zip(slots, chosen)})
+            options.append(opts or [{}])
+        n_combo = int(np.prod([len(o) for o in options]))
+        fixed = {n: (d.u, d.v) for n, d in out.items() if d.ok}
+        best, best_cost = None, np.inf
+        if n_combo > 20000:  # pathological clutter: take each group's first option rather than hang
+            combos = [tuple(o[0] for o in options)]
+        else:
+            combos = itertools.product(*options)
+        for combo in combos:
+            pos = dict(fixed)
+            for part in combo:
+                pos.update({n: (c[0], c[1]) for n, c in part.items()})
+            pts = [pos[s.name] for s in self.specs if s.name in pos]
+            if self.chain_start_px is not None:
+                pts = [tuple(self.chain_start_px)] + pts
+            cost = float(np.sum(np.hypot(*np.diff(np.asarray(pts), axis=0).T))) if len(pts) > 1 else 0.0
+            if cost < best_cost:
+                best, best_cost = combo, cost
+        for (specs, _), part in zip(free, best):
+            for s in specs:
+                out[s.name] = self._make(s.name, part[s.name]) if s.name in part else _missing(s.name)
+
+    # ---------------------------------------------------------- candidates
+    def _candidates(self, bgr, hsv, ranges, x0, y0, diameter_px):
+        """Components of one colour in an image region: list of (u, v, area, quality)."""
+        mask = hsv_mask(hsv, ranges)
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _K3)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        out = []
+        H, W = mask.shape
+        for i in range(1, n):
+            x, y, bw, bh, area = stats[i]
+            if area < self.min_area_px:
+                continue
+            if diameter_px and area > 4.0 * np.pi * diameter_px ** 2 / 4:
+                continue  # far too big to be this marker (a coloured object in the scene)
+            pad = 3
+            ax, ay = max(x - pad, 0), max(y - pad, 0)
+            bx, by = min(x + bw + pad, W), min(y + bh + pad, H)
+            comp = (labels[ay:by, ax:bx] == i).astype(np.uint8)
+            c = self._centroid(bgr[ay:by, ax:bx], comp, diameter_px)
+            if c is None:
+                continue
+            cu, cv_, wsum, q = c
+            out.append((cu + ax + x0, cv_ + ay + y0, wsum, q))
+        return out
+
+    @staticmethod
+    def _centroid(patch, comp, diameter_px):
+        """Colour-fraction-weighted centroid in a patch around one component.
+
+        alpha = (p - c_b).(c_m - c_b) / |c_m - c_b|^2 is linear in the pixel's
+        mix of marker colour c_m and background c_b, so an anti-aliased edge
+        pixel weighs exactly its covered fraction; the weights are limited to
+        the component dilated by 2 px so the unrelated background does not count.
+        """
+        p = patch.astype(np.float32)
+        core = cv2.erode(comp, _K3)
+        if not core.any():
+            core = comp
+        near = cv2.dilate(comp, _K5)
+        ring = cv2.dilate(near, _K3) - near
+        if not ring.any():
+            return None
+        c_m = np.median(p[core.astype(bool)], axis=0)
+        c_b = np.median(p[ring.astype(bool)], axis=0)
+        dc = c_m - c_b
+        dd = float(dc @ dc)
+        if dd < 1.0:
+            return None
+        alpha = ((p - c_b) @ (dc / dd))
+        np.clip(alpha, 0.0, 1.0, out=alpha)
+        alpha *= near
+        wsum = float(alpha.sum())
+        if wsum <= 0:
+            return None
+        ys, xs = np.indices(alpha.shape, dtype=np.float64)
+        u = float((alpha * xs).sum() / wsum)
+        v = float((alpha * ys).sum() / wsum)
+        # quality: roundness from the weighted second moments, size, contrast
+        du, dv = xs - u, ys - v
+        cuu, cvv, cuv = (alpha * du * du).sum() / wsum, (alpha * dv * dv).sum() / wsum, (alpha * du * dv).sum() / wsum
+        tr, det = cuu + cvv, cuu * cvv - cuv * cuv
+        disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
+        lmax, lmin = tr / 2 + disc, max(tr / 2 - disc, 0.0)
+        round_q = float(np.sqrt(lmin / lmax)) if lmax > 0 else 0.0
+        if diameter_px:
+            ratio = wsum / (np.pi * diameter_px ** 2 / 4)
+            size_q = float(min(ratio, 1.0 / ratio)) if ratio > 0 else 0.0
+        else:
+            size_q = 1.0
+        contrast_q = float(min(np.sqrt(dd) / 60.0, 1.0))
+        q = round_q ** 2 * size_q * contrast_q
+        return u, v, wsum, float(np.clip(q, 0.0, 1.0))
+
+
+def propose_hsv_range(image_bgr, u: float, v: float, *, radius: int = 3, hue_margin: int = 8,
+                      ) -> tuple[tuple[int, int, int, int, int, int], ...]:
+    """Propose OpenCV HSV range(s) for the marker under pixel (u, v).
+
+    Takes the median colour of a (2 radius + 1)^2 patch, widens hue by
+    ``hue_margin`` and accepts saturation and value down to 60 % / 45 % of the
+    median (lighting drifts). A hue range crossing 0/180 is split in two.
+
+    Returns
+    -------
+    tuple of (h_lo, s_lo, v_lo, h_hi, s_hi, v_hi)
+    """
+    img = np.asarray(image_bgr)
+    h, w = img.shape[:2]
+    iu, iv = int(round(u)), int(round(v))
+    if not (0 <= iu < w and 0 <= iv < h):
+        raise InputError(f"pixel ({u}, {v}) is outside the {w}x{h} image")
+    patch = img[max(iv - radius, 0):iv + radius + 1, max(iu - radius, 0):iu + radius + 1]
+    hsv = cv2.cvtColor(np.ascontiguousarray(patch), cv2.COLOR_BGR2HSV).reshape(-1, 3).astype(np.float64)
+    ang = hsv[:, 0] * (2 * np.pi / 180.0)
+    hue = (np.degrees(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean())) / 2.0) % 180.0  # circular mean
+    s_med, v_med = np.median(hsv[:, 1]), np.median(hsv[:, 2])
+    s_lo, v_lo = int(max(30, 0.6 * s_med)), int(max(30, 0.45 * v_med))
+    lo, hi = int(np.floor(hue - hue_margin)), int(np.ceil(hue + hue_margin))
+    if lo < 0:
+        return ((0, s_lo, v_lo, hi, 255, 255), (180 + lo, s_lo, v_lo, 180, 255, 255))
+    if hi > 180:
+        return ((0, s_lo, v_lo, hi - 180, 255, 255), (lo, s_lo, v_lo, 180, 255, 255))
+    return ((lo, s_lo, v_lo, hi, 255, 255),)
