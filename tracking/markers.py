@@ -290,12 +290,12 @@ class MarkerTracker:
     def _centroid(patch, comp, diameter_px):
         """Colour-fraction-weighted centroid in a patch around one component.
 
-        alpha = (p - c_b).(c_m - c_b) / |c_m - c_b|^2 is linear in the pixel's
-        mix of marker colour c_m and background c_b, so an anti-aliased edge
-        pixel weighs exactly its covered fraction; the weights are limited to
-        the component dilated by 2 px so the unrelated background does not count.
+        alpha = (p - c_b).dc / |dc|^2, dc = the part of (c_m - c_b) orthogonal to
+        the background's brightness axis, is linear in the pixel's mix of
+        marker colour c_m and any shade of the background c_b, so an
+        anti-aliased edge pixel weighs its covered fraction; the weights are
+        limited to the component dilated by 2 px so unrelated background does not count.
         """
-        p = patch.astype(np.float32)
         core = cv2.erode(comp, _K3)
         if not core.any():
             core = comp
@@ -303,24 +303,36 @@ class MarkerTracker:
         ring = cv2.dilate(near, _K3) - near
         if not ring.any():
             return None
-        c_m = np.median(p[core.astype(bool)], axis=0)
-        c_b = np.median(p[ring.astype(bool)], axis=0)
+        c_m = np.array(cv2.mean(patch, core)[:3])
+        c_b = np.array(cv2.mean(patch, ring)[:3])
+        # remove the brightness axis of the local background: shadows, dark
+        # disk edges and texture change brightness, not hue, so with it
+        # projected out a mix of marker and *any* shade of the background
+        # stays linear in the covered fraction
+        nb = float(np.linalg.norm(c_b))
+        g = c_b / nb if nb > 20 else np.full(3, 3 ** -0.5)
         dc = c_m - c_b
+        dc = dc - (dc @ g) * g
         dd = float(dc @ dc)
         if dd < 1.0:
             return None
-        alpha = ((p - c_b) @ (dc / dd))
+        # alpha = (p - c_b).dc / |dc|^2 (the g part of p - c_b drops out, dc is orthogonal to g),
+        # then a small dead zone: a neighbour of a slightly different tint (tube
+        # vs wall) or noise would otherwise add weight on one side only; the
+        # ramp is symmetric about the marker's centre, so the centroid stays unbiased
+        wv = dc / dd
+        M = np.append(wv, -(c_b @ wv) - 0.08)[None, :] / 0.84
+        alpha = cv2.transform(patch.astype(np.float32), M)
+        alpha = alpha.reshape(patch.shape[:2])
         np.clip(alpha, 0.0, 1.0, out=alpha)
         alpha *= near
-        wsum = float(alpha.sum())
+        mo = cv2.moments(alpha)
+        wsum = mo["m00"]
         if wsum <= 0:
             return None
-        ys, xs = np.indices(alpha.shape, dtype=np.float64)
-        u = float((alpha * xs).sum() / wsum)
-        v = float((alpha * ys).sum() / wsum)
+        u, v = mo["m10"] / wsum, mo["m01"] / wsum
         # quality: roundness from the weighted second moments, size, contrast
-        du, dv = xs - u, ys - v
-        cuu, cvv, cuv = (alpha * du * du).sum() / wsum, (alpha * dv * dv).sum() / wsum, (alpha * du * dv).sum() / wsum
+        cuu, cvv, cuv = mo["mu20"] / wsum, mo["mu02"] / wsum, mo["mu11"] / wsum
         tr, det = cuu + cvv, cuu * cvv - cuv * cuv
         disc = np.sqrt(max(tr * tr / 4 - det, 0.0))
         lmax, lmin = tr / 2 + disc, max(tr / 2 - disc, 0.0)

@@ -1,0 +1,181 @@
+"""Video in and out: frames with timestamps, and the writer recordings use.
+
+Reads anything OpenCV's FFMPEG backend reads. Timestamps come from a
+``frames.csv`` (``frame,t_s``, written beside every recording) when one is
+given, else from the container (CAP_PROP_POS_MSEC), else from index / fps.
+
+Codecs the pip OpenCV wheel can write (measured in benchmarks/bench_vision.py
+on rendered 1280x720 rig frames; see :data:`CODECS`):
+
+========  ==========  =====================================================
+name      container   notes
+========  ==========  =====================================================
+FFV1      .mkv        lossless; ~1.3 MB/frame on noisy frames, slow to decode
+MJPG      .avi        intra-frame JPEG (FFMPEG encoder, its default quality)
+MJPG-HQ   .avi        OpenCV's own MJPEG encoder at quality 95
+mp4v      .mp4        MPEG-4 part 2, inter-frame; smallest, least accurate
+VP9       .mp4        rerun-compatible, but ~0.5 s/frame to encode
+========  ==========  =====================================================
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .exceptions import FileFormatError, InputError
+
+__all__ = ["VideoReader", "VideoWriter", "CODECS", "DEFAULT_CODEC", "read_frames_csv"]
+
+# name -> (fourcc, extension, backend, quality or None)
+CODECS: dict[str, tuple[str, str, int, int | None]] = {
+    "FFV1": ("FFV1", ".mkv", cv2.CAP_FFMPEG, None),
+    "MJPG": ("MJPG", ".avi", cv2.CAP_FFMPEG, None),
+    "MJPG-HQ": ("MJPG", ".avi", cv2.CAP_OPENCV_MJPEG, 95),
+    "mp4v": ("mp4v", ".mp4", cv2.CAP_FFMPEG, None),
+    "VP9": ("vp09", ".mp4", cv2.CAP_FFMPEG, None),
+}
+
+#: Chosen by measurement (benchmarks/bench_vision.py codec rows): see the module docstring and the report.
+DEFAULT_CODEC = "MJPG"
+
+
+def read_frames_csv(path) -> np.ndarray:
+    """Timestamps (s) from a ``frames.csv`` with columns ``frame,t_s``, indexed by frame."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileFormatError(p, None, "no such frames.csv")
+    frames, ts = [], []
+    with p.open(newline="", encoding="utf-8") as f:
+        reader = csv.DictReader(f)
+        if reader.fieldnames is None or not {"frame", "t_s"} <= set(reader.fieldnames):
+            raise FileFormatError(p, "header", f"expected columns frame,t_s; got {reader.fieldnames}")
+        for line, row in enumerate(reader, start=2):
+            try:
+                frames.append(int(row["frame"]))
+                ts.append(float(row["t_s"]))
+            except (TypeError, ValueError):
+                raise FileFormatError(p, "frame/t_s", f"not a number: {row}", line=line) from None
+    out = np.full(max(frames) + 1 if frames else 0, np.nan)
+    out[frames] = ts
+    return out
+
+
+class VideoReader:
+    """Iterate over ``(index, t_s, frame_bgr)`` of a video file.
+
+    Parameters
+    ----------
+    path : str or Path
+    frames_csv : str or Path or None
+        Per-frame timestamps; without it they come from the container.
+
+    Raises
+    ------
+    FileFormatError
+        The file is missing, cannot be opened or has no decodable frame.
+    """
+
+    def __init__(self, path, frames_csv=None):
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileFormatError(self.path, None, "no such video file")
+        self._cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        if not self._cap.isOpened():
+            raise FileFormatError(self.path, None, "OpenCV cannot open this as a video")
+        ok, first = self._cap.read()
+        if not ok or first is None:
+            self._cap.release()
+            raise FileFormatError(self.path, None, "no decodable frame (corrupt or empty video)")
+        self._first = first
+        self.fps = float(self._cap.get(cv2.CAP_PROP_FPS)) or 30.0
+        self.width, self.height = first.shape[1], first.shape[0]
+        n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.frame_count = n if n > 0 else None
+        self._times = read_frames_csv(frames_csv) if frames_csv is not None else None
+        self._started = False
+
+    def __len__(self):
+        return self.frame_count or 0
+
+    def _t(self, i, pos_ms):
+        if self._times is not None and i < len(self._times) and np.isfinite(self._times[i]):
+            return float(self._times[i])
+        if pos_ms is not None and pos_ms >= 0 and (i == 0 or pos_ms > 0):
+            return pos_ms / 1000.0
+        return i / self.fps
+
+    def __iter__(self):
+        if self._started:
+            raise InputError("a VideoReader can be iterated once; open a new one")
+        self._started = True
+        i, frame = 0, self._first
+        cap = self._cap
+        try:
+            while frame is not None:
+                # POS_MSEC after a read is the timestamp of the frame just read
+                yield i, self._t(i, cap.get(cv2.CAP_PROP_POS_MSEC)), frame
+                ok, frame = cap.read()
+                if not ok:
+                    break
+                i += 1
+        finally:
+            cap.release()
+
+    def close(self):
+        self._cap.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+class VideoWriter:
+    """Write BGR frames with one of :data:`CODECS`.
+
+    Parameters
+    ----------
+    path : str or Path
+        The extension should match the codec's container (see :data:`CODECS`).
+    fps : float
+    size : (width, height)
+    codec : str
+        A key of :data:`CODECS`.
+    """
+
+    def __init__(self, path, fps: float, size, codec: str = DEFAULT_CODEC):
+        if codec not in CODECS:
+            raise InputError(f"unknown codec {codec!r}; choose one of {sorted(CODECS)}")
+        fourcc, ext, backend, quality = CODECS[codec]
+        self.path = Path(path)
+        if self.path.suffix.lower() != ext:
+            raise InputError(f"codec {codec} writes {ext} files, got {self.path.name}")
+        self.size = (int(size[0]), int(size[1]))
+        self.codec = codec
+        self._w = cv2.VideoWriter(str(self.path), backend, cv2.VideoWriter_fourcc(*fourcc), float(fps), self.size)
+        if not self._w.isOpened():
+            raise FileFormatError(self.path, None, f"OpenCV cannot write {codec} here")
+        if quality is not None:
+            self._w.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)
+        self.frames = 0
+
+    def write(self, frame_bgr) -> None:
+        f = np.asarray(frame_bgr)
+        if f.shape != (self.size[1], self.size[0], 3) or f.dtype != np.uint8:
+            raise InputError(f"frame must be ({self.size[1]}, {self.size[0]}, 3) uint8, got {f.shape} {f.dtype}")
+        self._w.write(f)
+        self.frames += 1
+
+    def close(self) -> None:
+        self._w.release()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
