@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from tdcr.control.exceptions import InputError as _ControlInputError
 from tdcr.tracking.exceptions import InputError as _TrackingInputError
@@ -35,6 +36,39 @@ def _model(p: argparse.ArgumentParser):
     def run(args):
         from tdcr.control.model_cmd import run_model
         return run_model(args.robot, args.q_mm)
+    return run
+
+
+@command("replay", "track the markers of a video or recording folder: DIR/track.csv and DIR/replay.rrd")
+def _replay(p: argparse.ArgumentParser):
+    p.add_argument("source", metavar="VIDEO", help="a video file, or a recording folder (with recording.json)")
+    p.add_argument("--camera", metavar="CAMERA.yaml", help="OpenCV FileStorage camera file with base2camera "
+                   "(plain videos only)")
+    p.add_argument("--robot", metavar="ROBOT.toml", help="robot file or built-in name, for marker colours "
+                   "(plain videos only)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: the recording folder, or VIDEO_replay)")
+    p.add_argument("--frames-csv", metavar="CSV", help="per-frame timestamps (frame,t_s) for a plain video")
+    p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
+    p.add_argument("--image-every", type=int, default=10, metavar="N",
+                   help="log every N-th camera frame to the .rrd (0: none; default 10)")
+    p.add_argument("--no-rrd", action="store_true", help="do not write the rerun file")
+    p.add_argument("--sigma-px", type=float, default=0.05, help="centroid noise of a clean detection (px)")
+
+    def run(args):
+        from tdcr.control.replay import replay_source
+        src = Path(args.source)
+        if src.is_dir() and (args.camera or args.robot or args.frames_csv):
+            print("tdcr replay: a recording folder brings its own camera, robot and timestamps; "
+                  "--camera/--robot/--frames-csv are ignored", file=sys.stderr)
+        kw = dict(rrd=not args.no_rrd, image_every=args.image_every, max_frames=args.max_frames,
+                  sigma_px=args.sigma_px)
+        if not src.is_dir():
+            kw["frames_csv"] = args.frames_csv
+        r = replay_source(args.source, camera=args.camera, robot=args.robot, out=args.out, **kw)
+        print(f"{r.n_frames} frames in {r.seconds:.1f} s ({r.n_frames / max(r.seconds, 1e-9):.0f} frames/s): "
+              f"tip accepted in {r.n_accepted}, coasting in {r.n_coasting}, lost in {r.n_lost}")
+        print(f"wrote {r.track_csv}" + (f" and {r.rrd}" if r.rrd else ""))
+        return 0
     return run
 
 

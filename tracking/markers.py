@@ -140,6 +140,8 @@ class MarkerTracker:
         self._groups = groups
 
     def _half_window(self, spec):
+        if spec.name in getattr(self, "_win", {}):
+            return self._win[spec.name]
         if self.window_px is not None:
             return float(self.window_px)
         return 1.5 * spec.diameter_px + 12.0 if spec.diameter_px else 40.0
@@ -151,9 +153,10 @@ class MarkerTracker:
         Parameters
         ----------
         image_bgr : ndarray, shape (h, w, 3), uint8
-        predictions_px : dict name -> (u, v) or None
-            Where each marker is expected (px). Markers without a prediction
-            (or a None / NaN one) are searched in the full frame.
+        predictions_px : dict name -> (u, v) or (u, v, half_window) or None
+            Where each marker is expected (px), optionally with the half-size
+            of its search window (px). Markers without a prediction (or a
+            None / NaN one) are searched in the full frame.
 
         Returns
         -------
@@ -164,11 +167,17 @@ class MarkerTracker:
         if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
             raise InputError(f"image_bgr must be (h, w, 3) uint8, got {img.shape} {img.dtype}")
         predictions_px = predictions_px or {}
-        preds = {}
+        preds, self._win = {}, {}
         for s in self.specs:
             p = predictions_px.get(s.name)
-            if p is not None and np.all(np.isfinite(p)):
-                preds[s.name] = np.asarray(p, dtype=np.float64).reshape(2)
+            if p is None:
+                continue
+            p = np.asarray(p, dtype=np.float64).reshape(-1)
+            if p.size not in (2, 3) or not np.all(np.isfinite(p)):
+                continue
+            preds[s.name] = p[:2]
+            if p.size == 3:  # (u, v, half window): the caller knows its prediction's uncertainty
+                self._win[s.name] = float(p[2])
         h, w = img.shape[:2]
         out: dict[str, Detection] = {}
         hsv_full = None

@@ -1,0 +1,345 @@
+"""``tdcr replay``: track a video (or a recording folder) into track.csv and a .rrd.
+
+Composes the robot description (tdcr.calib: marker colours, sizes and where
+they sit) with tdcr.tracking (detector, camera, filter). The per-frame pipeline
+is :class:`FrameTracker` (also what a live or virtual rig runs); :func:`replay_video`
+adds the video, the progress bar, the RTS smoothing pass, the CSV and rerun.
+
+Single camera: each marker's metric position is its pixel's ray intersected
+with the plane the marker moves in. For a planar bend (phi = 0, bending about
+the base y axis) a marker at local offset (ox, oy, oz) stays in the plane
+y = oy of {B}; the robot file's offsets define the plane (the x-z plane
+itself for oy = 0).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from tdcr.calib.robot import Robot, load_robot, robot_from_dict
+from tdcr.tracking.camera import Camera, load_camera, plane_from_pixels, project
+from tdcr.tracking.exceptions import FileFormatError, InputError
+from tdcr.tracking.filter import StepFlags, TipFilter, process_noise_from_speed
+from tdcr.tracking.markers import Detection, MarkerSpec, MarkerTracker
+from tdcr.tracking.video import VideoReader
+
+__all__ = ["FrameTracker", "FrameResult", "marker_specs", "replay_video", "replay_recording", "replay_source",
+           "tip_speed_bound"]
+
+_NORMAL = np.array([0.0, 1.0, 0.0])
+
+
+def tip_speed_bound(robot: Robot) -> float:
+    """An upper bound on the tip speed (m/s) from the actuator speed.
+
+    theta = (2 / (N d)) sum Delta_i cos sigma_i, so one tendon at speed v turns
+    the tip by 2 v / (N d) rad/s and antagonistic tendons at most double it;
+    the tip moves at most ell * theta_dot.
+    """
+    seg = robot.segments[0]
+    return 2 * 2 * robot.actuators.speed / (seg.n_tendons * seg.tendon_offset) * robot.length
+
+
+def _straight_marker_positions(robot: Robot) -> dict[str, np.ndarray]:
+    return {m.name: np.array([m.offset[0], m.offset[1], m.s + m.offset[2]]) for m in robot.markers}
+
+
+def marker_specs(robot: Robot, camera: Camera) -> list[MarkerSpec]:
+    """Tracker specs from the robot's markers; expected size from the straight pose's depth."""
+    pos = _straight_marker_positions(robot)
+    T = camera.base2camera
+    specs = []
+    for k, m in enumerate(robot.markers):
+        d_px = None
+        if T is not None:
+            depth = float(T[2, :3] @ pos[m.name] + T[2, 3])
+            d_px = camera.focal_px * m.diameter / depth if depth > 0 else None
+        specs.append(MarkerSpec(m.name, m.hsv_ranges, d_px, k))
+    return specs
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """One tracked frame.
+
+    Attributes
+    ----------
+    detections : dict name -> Detection
+    markers_base : ndarray, shape (n_markers, 3)
+        Metric marker positions in {B} (m), NaN where not detected.
+    tip : ndarray, shape (3,)
+        Filtered tip (m), NaN before the first detection.
+    tip_std : ndarray, shape (3,)
+        Its standard deviation (m).
+    flags : StepFlags
+    """
+
+    detections: dict
+    markers_base: np.ndarray
+    tip: np.ndarray
+    tip_std: np.ndarray
+    flags: StepFlags
+
+
+class FrameTracker:
+    """Detector + plane intersection + tip filter for one camera.
+
+    Parameters
+    ----------
+    camera : Camera
+        With extrinsics.
+    robot : Robot
+        Markers with HSV ranges; the ``tip`` marker (else the most distal) is filtered.
+    sigma_px : float
+        Centroid noise of a perfect detection (px); lower quality inflates it
+        as sigma_px (1 + ((1 - quality) / 0.1)^2) (a partly covered marker's
+        centroid moves toward the visible part by up to about a radius times
+        the covered fraction; the gate then rejects it).
+    q : float or None
+        Filter process noise density (m^2/s^3); default from :func:`tip_speed_bound`.
+    max_marker_misses : int
+        Frames a non-tip marker is searched around its last position before a full-frame search.
+    """
+
+    def __init__(self, camera: Camera, robot: Robot, *, sigma_px: float = 0.05, q: float | None = None,
+                 max_marker_misses: int = 5, max_coast: int = 30):
+        if camera.base2camera is None:
+            raise InputError("replay needs a camera file with base2camera (run the extrinsics calibration)")
+        if not robot.markers:
+            raise InputError(f"robot {robot.name!r} has no markers to track")
+        for m in robot.markers:
+            if not m.hsv_ranges:
+                raise InputError(f"marker {m.name!r} has no hsv_ranges in the robot file")
+        self.camera, self.robot = camera, robot
+        self.specs = marker_specs(robot, camera)
+        self.names = [s.name for s in self.specs]
+        tip = robot.tip_marker
+        self.tip_name = tip.name
+        self.tip_index = self.names.index(tip.name)
+        self.planes = {m.name: np.array([0.0, m.offset[1], 0.0]) for m in robot.markers}
+        base_px = project(camera, np.array([0.0, robot.markers[0].offset[1], 0.0]))
+        self.tracker = MarkerTracker(self.specs, chain_start_px=base_px)
+        self.sigma_px = float(sigma_px)
+        q = q if q is not None else process_noise_from_speed(tip_speed_bound(robot), 1.0)
+        self.filter = TipFilter(q, max_coast=max_coast)
+        self.max_marker_misses = int(max_marker_misses)
+        self._last = {n: None for n in self.names}
+        self._misses = {n: 0 for n in self.names}
+        self._t = None
+        self._radius_px = {s.name: (s.diameter_px or 10.0) / 2 for s in self.specs}
+
+    def _tip_prediction(self):
+        f = self.filter
+        if f.lost:
+            return None
+        p = f.position
+        uv = project(self.camera, np.stack([p, p + f.position_std * [1, 0, 0], p + f.position_std * [0, 0, 1]]))
+        spread = float(np.max(np.abs(uv[1:] - uv[0])))  # 1 sigma in px along the plane's axes
+        hw = 1.5 * 2 * self._radius_px[self.tip_name] + 12 + 3 * spread
+        if hw > 0.25 * self.camera.width:
+            return None  # so uncertain that a full-frame search is as good
+        return (uv[0, 0], uv[0, 1], hw)
+
+    def measurement(self, name: str, det: Detection):
+        """Metric position (3,) and covariance (3, 3) of one detection on its plane."""
+        # clean detections have quality ~0.97-0.99; below ~0.9 part of the marker
+        # is missing and its centroid is biased by up to r x the missing fraction
+        sig = self.sigma_px * (1.0 + ((1.0 - det.quality) / 0.1) ** 2)
+        h = 0.5
+        uv = np.array([[det.u, det.v], [det.u + h, det.v], [det.u, det.v + h]])
+        P = plane_from_pixels(self.camera, uv, self.planes[name], _NORMAL)
+        J = (P[1:] - P[0]).T / h  # (3, 2) metres per px
+        R = sig ** 2 * J @ J.T + (1e-4) ** 2 * np.outer(_NORMAL, _NORMAL)  # 0.1 mm out of the plane
+        return P[0], R
+
+    def step(self, image_bgr, t_s: float) -> FrameResult:
+        dt = 0.0 if self._t is None else max(float(t_s) - self._t, 0.0)
+        self._t = float(t_s)
+        f = self.filter
+        f.predict(dt)
+        preds = {}
+        for n in self.names:
+            if n == self.tip_name:
+                preds[n] = self._tip_prediction()
+            elif self._last[n] is not None and self._misses[n] <= self.max_marker_misses:
+                preds[n] = self._last[n]
+        dets = self.tracker.detect(image_bgr, preds)
+        markers = np.full((len(self.names), 3), np.nan)
+        for k, n in enumerate(self.names):
+            d = dets[n]
+            if d.ok:
+                self._last[n] = (d.u, d.v)
+                self._misses[n] = 0
+                if n != self.tip_name:
+                    markers[k] = plane_from_pixels(self.camera, d.uv, self.planes[n], _NORMAL)
+            else:
+                self._misses[n] += 1
+        d = dets[self.tip_name]
+        if d.ok:
+            z, R = self.measurement(self.tip_name, d)
+            markers[self.tip_index] = z
+            f.update(z, R)
+        else:
+            f.miss()
+        return FrameResult(dets, markers, f.position, f.position_std, f.last)
+
+
+def _header(names):
+    cols = ["frame", "t_s"]
+    for n in names:
+        cols += [f"{n}_u_px", f"{n}_v_px", f"{n}_quality", f"{n}_x_m", f"{n}_y_m", f"{n}_z_m"]
+    cols += ["tip_filt_x_m", "tip_filt_y_m", "tip_filt_z_m", "tip_filt_sx_m", "tip_filt_sy_m", "tip_filt_sz_m",
+             "tip_smooth_x_m", "tip_smooth_y_m", "tip_smooth_z_m",
+             "detected", "accepted", "gated", "coasting", "lost", "reacquired", "nis"]
+    return cols
+
+
+@dataclass(frozen=True)
+class ReplayResult:
+    track_csv: Path
+    rrd: Path | None
+    n_frames: int
+    n_accepted: int
+    n_coasting: int
+    n_lost: int
+    seconds: float
+
+
+def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=None, rrd: bool = True,
+                 image_every: int = 10, max_frames: int | None = None, progress: bool | None = None,
+                 sigma_px: float = 0.05) -> ReplayResult:
+    """Track a video; write ``out_dir/track.csv`` and ``out_dir/replay.rrd``.
+
+    Parameters
+    ----------
+    video : path
+    camera, robot : Camera, Robot
+    out_dir : path
+        Created if missing.
+    frames_csv : path or None
+        Frame timestamps (``frame,t_s``); else from the container.
+    rrd : bool
+        Write the rerun file.
+    image_every : int
+        Log every n-th frame's image to rerun (0: none).
+    max_frames : int or None
+        Stop after this many frames.
+    progress : bool or None
+        Show a progress bar; default: when stderr is a terminal.
+    """
+    from tqdm import tqdm
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    reader = VideoReader(video, frames_csv)
+    ft = FrameTracker(camera, robot, sigma_px=sigma_px)
+    if (reader.width, reader.height) != camera.size:
+        raise InputError(f"the video is {reader.width}x{reader.height} px but the camera file says "
+                         f"{camera.width}x{camera.height}")
+    viz = None
+    if rrd:
+        from tdcr.control.viz import ReplayViz
+        viz = ReplayViz(out / "replay.rrd", ft.names, image_every=image_every)
+    show = sys.stderr.isatty() if progress is None else progress
+    total = len(reader) or None
+    if max_frames is not None and total:
+        total = min(total, max_frames)
+    rows = []
+    t0 = time.perf_counter()
+    bar = tqdm(total=total, disable=not show, unit="frame", desc="replay")
+    try:
+        for i, t_s, frame in reader:
+            if max_frames is not None and i >= max_frames:
+                break
+            r = ft.step(frame, t_s)
+            uv = np.array([[r.detections[n].u, r.detections[n].v] for n in ft.names])
+            row = [i, t_s]
+            for k, n in enumerate(ft.names):
+                d = r.detections[n]
+                row += [d.u, d.v, d.quality, *r.markers_base[k]]
+            fl = r.flags
+            row += [*r.tip, *r.tip_std, np.nan, np.nan, np.nan,
+                    int(r.detections[ft.tip_name].ok), int(fl.accepted), int(fl.gated), int(fl.coasting),
+                    int(fl.lost), int(fl.reacquired), fl.nis]
+            rows.append(row)
+            if viz is not None:
+                viz.log_frame(i, t_s, frame, uv, r.markers_base, r.tip, r.tip_std,
+                              {"coasting": fl.coasting, "lost": fl.lost})
+            bar.update(1)
+    finally:
+        bar.close()
+        reader.close()
+        if viz is not None:
+            viz.close()
+    seconds = time.perf_counter() - t0
+    if rows:
+        xs, _ = ft.filter.smoothed()
+        col = _header(ft.names).index("tip_smooth_x_m")
+        for row, x in zip(rows, xs):
+            row[col:col + 3] = list(x[:3])
+    path = out / "track.csv"
+    with path.open("w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f)
+        w.writerow(_header(ft.names))
+        for row in rows:
+            w.writerow([f"{v:.9g}" if isinstance(v, float) else v for v in row])
+    flags = np.array([[r[-6], r[-4], r[-3]] for r in rows]) if rows else np.zeros((0, 3))
+    return ReplayResult(path, out / "replay.rrd" if rrd else None, len(rows), int(flags[:, 0].sum()),
+                        int(flags[:, 1].sum()), int(flags[:, 2].sum()), seconds)
+
+
+def camera_from_dict(d: dict, path=None) -> Camera:
+    """A Camera from recording.json's ``camera`` table (camera_matrix, dist_coeffs, width, height, base2camera)."""
+    try:
+        return Camera(np.asarray(d["camera_matrix"], float), np.asarray(d["dist_coeffs"], float),
+                      int(d["width"]), int(d["height"]),
+                      None if d.get("base2camera") is None else np.asarray(d["base2camera"], float))
+    except KeyError as e:
+        raise FileFormatError(path, f"camera.{e.args[0]}", "missing") from None
+    except (TypeError, ValueError) as e:
+        raise FileFormatError(path, "camera", str(e)) from None
+
+
+def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
+    """Replay a recording folder: camera and robot from ``recording.json``, times from ``frames.csv``.
+
+    The lead engineer completes this when the recording format lands; the
+    keys read here are ``camera`` and ``robot`` (a robot TOML table).
+    """
+    folder = Path(folder)
+    meta_path = folder / "recording.json"
+    try:
+        meta = json.loads(meta_path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise FileFormatError(meta_path, None, f"not valid JSON: {e}") from None
+    for key in ("camera", "robot"):
+        if key not in meta:
+            raise FileFormatError(meta_path, key, "missing")
+    camera = camera_from_dict(meta["camera"], meta_path)
+    robot = robot_from_dict(meta["robot"], meta_path)
+    videos = sorted(p for p in folder.glob("video.*"))
+    if not videos:
+        raise FileFormatError(folder, "video.*", "no video file in the recording folder")
+    frames_csv = folder / "frames.csv"
+    return replay_video(videos[0], camera, robot, out_dir or folder,
+                        frames_csv=frames_csv if frames_csv.is_file() else None, **kw)
+
+
+def replay_source(source, *, camera=None, robot=None, out=None, **kw) -> ReplayResult:
+    """The CLI's entry: a recording folder, or a plain video with camera and robot files."""
+    src = Path(source)
+    if src.is_dir():
+        if not (src / "recording.json").is_file():
+            raise FileFormatError(src, "recording.json", "a folder to replay must be a recording (no recording.json)")
+        return replay_recording(src, out, **kw)
+    if camera is None or robot is None:
+        raise InputError("a plain video needs --camera CAMERA.yaml and --robot ROBOT.toml")
+    out = out if out is not None else src.with_name(src.stem + "_replay")
+    return replay_video(src, load_camera(camera), load_robot(robot), out, **kw)
