@@ -145,8 +145,11 @@ def load_camera(path) -> Camera:
         raise FileFormatError(p, None, "no such camera file")
     try:
         fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    except cv2.error as e:
-        raise FileFormatError(p, None, f"not an OpenCV FileStorage file: {e.msg.strip() if hasattr(e, 'msg') else e}") from None
+    except (cv2.error, SystemError) as e:
+        # OpenCV 5's binding re-raises a parse error as SystemError with the cv2.error as its cause
+        cause = e.__cause__ if isinstance(e, SystemError) and e.__cause__ is not None else e
+        msg = getattr(cause, "msg", str(cause)).strip().splitlines()[-1]
+        raise FileFormatError(p, None, f"not an OpenCV FileStorage file: {msg}") from None
     if not fs.isOpened():
         raise FileFormatError(p, None, "not an OpenCV FileStorage file")
     try:
@@ -460,7 +463,14 @@ def detect_board(image, board: Chessboard) -> np.ndarray | None:
                                               flags=cv2.CALIB_CB_ACCURACY | cv2.CALIB_CB_NORMALIZE_IMAGE)
     if not ok or corners is None:
         return None
-    return np.asarray(corners, dtype=np.float64).reshape(-1, 2)  # OpenCV 5 may return (n, 2) or (n, 1, 2)
+    c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)  # OpenCV 5 may return (n, 2) or (n, 1, 2)
+    spacing = float(np.median(np.linalg.norm(np.diff(c.reshape(-1, 2), axis=0), axis=1)))
+    if spacing < 25:
+        # on small squares the sector detector's corners scatter (~0.4 px RMS
+        # measured at 17 px squares); the saddle-point refinement gets ~0.1 px
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+        c = cv2.cornerSubPix(gray, c, (5, 5), (-1, -1), crit)
+    return np.asarray(c, dtype=np.float64).reshape(-1, 2)
 
 
 def _view_rms(obj, img, rvec, tvec, K, d):
@@ -537,6 +547,9 @@ def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0
 def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.ndarray:
     """``base2camera`` from one image of a base-fixed chessboard.
 
+    The target must be seen upright (its x axis toward the image's right), the
+    only way to tell a chessboard from itself turned by 180 degrees.
+
     solvePnP with IPPE (exact for planar targets, no initial guess needed),
     then Levenberg-Marquardt refinement of the reprojection error.
 
@@ -552,6 +565,11 @@ def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.nda
     corners = detect_board(image, target.board)
     if corners is None:
         raise InputError("the base-fixed target was not found in the image")
+    # a chessboard looks the same turned by 180 degrees, so the detector may
+    # start from either end; the target is mounted upright, board x to the
+    # image's right: put the first corner on the left
+    if corners[target.board.cols - 1, 0] < corners[0, 0]:
+        corners = corners[::-1].copy()
     obj = target.board.object_points()
     ok, rvec, tvec = cv2.solvePnP(obj, corners, camera.camera_matrix, camera.dist_coeffs, flags=cv2.SOLVEPNP_IPPE)
     if not ok:
