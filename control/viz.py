@@ -41,6 +41,7 @@ class ReplayViz:
         self.rec = rr.RecordingStream(application_id)
         self.rec.save(str(self.path))  # before any log call, or early data goes nowhere
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._series: list[tuple] = []
 
     def log_frame(self, frame: int, t_s: float, image_bgr, uv_px, markers_base, tip, tip_std, flags: dict):
         """Log one frame.
@@ -69,11 +70,18 @@ class ReplayViz:
         rec.log("world/markers", rr.Points3D(markers_base[okm], radii=0.003))
         if np.all(np.isfinite(tip)):
             rec.log("world/tip", rr.Points3D(tip[None], radii=float(max(np.max(tip_std), 5e-4))))
-            for axis, v, sd in zip("xyz", tip, tip_std):
-                rec.log(f"tip/{axis}_mm", rr.Scalars(v * 1e3))
-                rec.log(f"tip_std/{axis}_mm", rr.Scalars(sd * 1e3))
-        rec.log("flags/coasting", rr.Scalars(float(flags.get("coasting", False))))
+        # time series go out in one batch at close (one chunk instead of one per frame)
+        self._series.append((int(frame), float(t_s), *tip, *tip_std, float(flags.get("coasting", False))))
 
     def close(self):
+        if self._series:
+            a = np.array(self._series)
+            idx = [rr.TimeColumn("frame", sequence=a[:, 0].astype(np.int64)), rr.TimeColumn("time", duration=a[:, 1])]
+            for k, axis in enumerate("xyz"):
+                self.rec.send_columns(f"tip/{axis}_mm", indexes=idx, columns=rr.Scalars.columns(scalars=a[:, 2 + k] * 1e3))
+                self.rec.send_columns(f"tip_std/{axis}_mm", indexes=idx,
+                                      columns=rr.Scalars.columns(scalars=a[:, 5 + k] * 1e3))
+            self.rec.send_columns("flags/coasting", indexes=idx, columns=rr.Scalars.columns(scalars=a[:, 8]))
+            self._series = []
         self.rec.flush()
         rr.disconnect(self.rec)

@@ -1,0 +1,148 @@
+"""tdcr replay end to end: rendered video with known truth -> track.csv + .rrd; occlusion robustness."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from tdcr.calib.robot import builtin_robot, robot_to_dict
+from tdcr.control.cli import main
+from tdcr.control.render import SceneRenderer, planar_cc_pose
+from tdcr.control.replay import FrameTracker
+from tdcr.tracking.camera import default_camera, save_camera
+from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoWriter
+
+
+def kappa_of(t):
+    # tip speed up to ~0.04 m/s, the bound the actuators (5.7 mm/s) allow
+    return 6.0 * np.sin(2 * np.pi * t / 24.0) + 1.0
+
+
+@pytest.fixture(scope="module")
+def robot():
+    return builtin_robot()
+
+
+@pytest.fixture(scope="module")
+def rendered(tmp_path_factory, robot):
+    """60 frames of the default rig camera written with the default (recording) codec."""
+    d = tmp_path_factory.mktemp("replay")
+    cam = default_camera(robot)
+    r = SceneRenderer(cam, robot, seed=11, occlusion_rate=0.0)
+    video = d / ("video" + CODECS[DEFAULT_CODEC][1])
+    truth = []
+    with VideoWriter(video, 30, cam.size, DEFAULT_CODEC) as w:
+        for i in range(60):
+            mk, fr = planar_cc_pose(robot, kappa_of(i / 30))
+            img, _, _ = r.render(mk, fr, i / 30)
+            w.write(img)
+            truth.append(mk["tip"])
+    save_camera(cam, d / "cam.yaml")
+    with (d / "frames.csv").open("w") as f:
+        f.write("frame,t_s\n" + "".join(f"{i},{i / 30 + 100:.6f}\n" for i in range(60)))
+    return d, video, np.array(truth), cam
+
+
+def _read(path):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return rows, (lambda key: np.array([float(r[key]) for r in rows]))
+
+
+def test_replay_plain_video_writes_track_and_rrd(rendered, robot):
+    """Acceptance 1 (tip part) on the recording codec, and the .rrd read back."""
+    d, video, truth, cam = rendered
+    out = d / "out"
+    assert main(["replay", str(video), "--camera", str(d / "cam.yaml"), "--robot", "mosqueda2018",
+                 "--out", str(out), "--image-every", "20"]) == 0
+    rows, col = _read(out / "track.csv")
+    assert len(rows) == 60
+    for key in ("frame", "t_s", "disk1_u_px", "disk1_v_px", "tip_x_m", "tip_y_m", "tip_z_m", "tip_filt_x_m",
+                "tip_filt_sx_m", "tip_smooth_x_m", "coasting", "gated", "lost"):
+        assert key in rows[0]
+    tip = np.stack([col("tip_filt_x_m"), col("tip_filt_y_m"), col("tip_filt_z_m")], 1)
+    sm = np.stack([col("tip_smooth_x_m"), col("tip_smooth_y_m"), col("tip_smooth_z_m")], 1)
+    err = np.linalg.norm(tip - truth, axis=1)[10:]
+    rms, rms_s = np.sqrt(np.mean(err ** 2)), np.sqrt(np.mean(np.linalg.norm(sm - truth, axis=1)[10:] ** 2))
+    print(f"{DEFAULT_CODEC}: filtered tip RMS {rms * 1e3:.4f} mm, smoothed {rms_s * 1e3:.4f} mm")
+    assert rms <= 1e-4
+    assert col("coasting").sum() == 0
+    # the rerun file holds the same filtered tip
+    chunks = [c for c in rr.chunk.RrdReader(out / "replay.rrd").store().stream() if str(c.entity_path) == "/tip/x_mm"]
+    batch = chunks[0].to_record_batch()
+    names = batch.schema.names
+    frames = np.array(batch.column(names.index("frame")).to_pylist())
+    vals = np.array([v[0] for v in batch.column(names.index("Scalars:scalars")).to_pylist()])
+    np.testing.assert_array_equal(frames, np.arange(60))
+    np.testing.assert_allclose(vals, col("tip_filt_x_m") * 1e3, rtol=1e-6, atol=1e-9)
+    images = [c for c in rr.chunk.RrdReader(out / "replay.rrd").store().stream() if str(c.entity_path) == "/video/frame"]
+    assert sum(c.num_rows for c in images) == 3  # --image-every 20 reached the logger
+
+
+def test_replay_flags_reach_the_code(rendered):
+    d, video, _, _ = rendered
+    out = d / "out2"
+    assert main(["replay", str(video), "--camera", str(d / "cam.yaml"), "--robot", "mosqueda2018",
+                 "--out", str(out), "--max-frames", "7", "--no-rrd", "--frames-csv", str(d / "frames.csv")]) == 0
+    rows, col = _read(out / "track.csv")
+    assert len(rows) == 7 and not (out / "replay.rrd").exists()
+    np.testing.assert_allclose(col("t_s"), 100 + np.arange(7) / 30, atol=1e-6)
+
+
+def test_replay_recording_folder_needs_no_other_argument(rendered, robot):
+    d, video, _, cam = rendered
+    rec = d / "rec"
+    rec.mkdir()
+    (rec / video.name).symlink_to(video)
+    (rec / "frames.csv").write_text((d / "frames.csv").read_text())
+    (rec / "recording.json").write_text(json.dumps({
+        "camera": {"camera_matrix": cam.camera_matrix.tolist(), "dist_coeffs": cam.dist_coeffs.tolist(),
+                   "width": cam.width, "height": cam.height, "base2camera": cam.base2camera.tolist()},
+        "robot": robot_to_dict(robot)}))
+    assert main(["replay", str(rec), "--max-frames", "5", "--no-rrd"]) == 0
+    rows, col = _read(rec / "track.csv")
+    assert len(rows) == 5 and col("t_s")[0] == 100.0
+
+
+def test_replay_user_errors_exit_2(rendered, tmp_path, capsys):
+    d, video, _, _ = rendered
+    assert main(["replay", str(video), "--robot", "mosqueda2018"]) == 2
+    assert "--camera" in capsys.readouterr().err
+    assert main(["replay", str(tmp_path / "nope.avi"), "--camera", str(d / "cam.yaml"), "--robot",
+                 "mosqueda2018"]) == 2
+    assert "no such video" in capsys.readouterr().err
+
+
+def test_occlusions_no_false_lock_on_and_3_sigma_or_flagged(robot):
+    """Acceptance 2: 10 % random occluded frames and two runs of 15 lost frames."""
+    cam = default_camera(robot)
+    r = SceneRenderer(cam, robot, seed=12, occlusion_rate=0.0)
+    ft = FrameTracker(cam, robot)
+    rng = np.random.default_rng(12)
+    n = 240
+    occluded = set(rng.choice(np.arange(20, n), n // 10, replace=False).tolist())
+    occluded |= set(range(80, 95)) | set(range(170, 185))
+    bad, coast_inside, coast_n, lock_on = [], 0, 0, 0
+    for i in range(n):
+        t = i / 30
+        mk, fr = planar_cc_pose(robot, kappa_of(t))
+        img, truth_px, occ = r.render(mk, fr, t, occlude=["tip"] if i in occluded else ())
+        res = ft.step(img, t)
+        det = res.detections["tip"]
+        if i in occluded and det.ok:
+            lock_on += 1
+        if i == 0:
+            continue
+        inside = np.all(np.abs(res.tip - mk["tip"]) <= 3 * res.tip_std)
+        if res.flags.coasting or res.flags.lost:
+            coast_n += 1
+            coast_inside += inside
+        elif not inside:
+            bad.append(i)
+    print(f"occluded frames {len(occluded)}, false lock-ons {lock_on}, unflagged outside 3 sigma {len(bad)}, "
+          f"coasting frames inside 3 sigma {coast_inside}/{coast_n}")
+    assert lock_on == 0
+    assert not bad
+    assert coast_n >= len(occluded)
