@@ -105,7 +105,8 @@ class SceneRenderer:
         Everything random (texture, noise, occlusions) derives from it.
     occlusion_rate : float
         Probability per frame that an occlusion event starts (a grey object
-        partly or wholly covering one marker for 2-12 frames). 0 disables.
+        partly or wholly covering one marker for 2-12 frames, 7 on average:
+        the default 0.004 covers part of some marker in ~3 % of frames). 0 disables.
     noise : float
         Sensor noise standard deviation (DN of 255).
     lighting_drift : float
@@ -114,7 +115,7 @@ class SceneRenderer:
         Diameter of the drawn tube (m).
     """
 
-    def __init__(self, camera: Camera, robot, seed: int = 0, *, occlusion_rate: float = 0.01,
+    def __init__(self, camera: Camera, robot, seed: int = 0, *, occlusion_rate: float = 0.004,
                  noise: float = 2.0, lighting_drift: float = 0.06, body_diameter: float = 0.022,
                  n_noise_frames: int = 4):
         if camera.base2camera is None:
