@@ -142,24 +142,31 @@ class FrameTracker:
         p = f.position
         uv = project(self.camera, np.stack([p, p + f.position_std * [1, 0, 0], p + f.position_std * [0, 0, 1]]))
         spread = float(np.max(np.abs(uv[1:] - uv[0])))  # 1 sigma in px along the plane's axes
-        hw = 1.5 * 2 * self._radius_px[self.tip_name] + 12 + 3 * spread
+        hw = 0.75 * 2 * self._radius_px[self.tip_name] + 8 + 3 * spread
         if hw > 0.25 * self.camera.width:
             return None  # so uncertain that a full-frame search is as good
         return (uv[0, 0], uv[0, 1], hw)
 
     def measurement(self, name: str, det: Detection):
         """Metric position (3,) and covariance (3, 3) of one detection on its plane."""
+        P = plane_from_pixels(self.camera, self._jacobian_pixels(det), self.planes[name], _NORMAL)
+        return P[0], self._covariance(det, P)
+
+    _H_PX = 0.5
+
+    def _jacobian_pixels(self, det):
+        h = self._H_PX
+        return np.array([[det.u, det.v], [det.u + h, det.v], [det.u, det.v + h]])
+
+    def _covariance(self, det, P):
         # clean detections have quality ~0.97-0.99; below ~0.9 part of the marker
         # is missing and its centroid is biased by up to r x the missing fraction
         sig = self.sigma_px * (1.0 + ((1.0 - det.quality) / 0.1) ** 2)
-        h = 0.5
-        uv = np.array([[det.u, det.v], [det.u + h, det.v], [det.u, det.v + h]])
-        P = plane_from_pixels(self.camera, uv, self.planes[name], _NORMAL)
-        J = (P[1:] - P[0]).T / h  # (3, 2) metres per px
-        R = sig ** 2 * J @ J.T + (1e-4) ** 2 * np.outer(_NORMAL, _NORMAL)  # 0.1 mm out of the plane
-        return P[0], R
+        J = (P[1:] - P[0]).T / self._H_PX  # (3, 2) metres per px
+        return sig ** 2 * J @ J.T + (1e-4) ** 2 * np.outer(_NORMAL, _NORMAL)  # 0.1 mm out of the plane
 
     def step(self, image_bgr, t_s: float) -> FrameResult:
+        """Track one frame taken at time ``t_s`` (s)."""
         dt = 0.0 if self._t is None else max(float(t_s) - self._t, 0.0)
         self._t = float(t_s)
         f = self.filter
@@ -172,20 +179,30 @@ class FrameTracker:
                 preds[n] = self._last[n]
         dets = self.tracker.detect(image_bgr, preds)
         markers = np.full((len(self.names), 3), np.nan)
-        for k, n in enumerate(self.names):
+        for n in self.names:
             d = dets[n]
             if d.ok:
                 self._last[n] = (d.u, d.v)
                 self._misses[n] = 0
-                if n != self.tip_name:
-                    markers[k] = plane_from_pixels(self.camera, d.uv, self.planes[n], _NORMAL)
             else:
                 self._misses[n] += 1
-        d = dets[self.tip_name]
-        if d.ok:
-            z, R = self.measurement(self.tip_name, d)
-            markers[self.tip_index] = z
-            f.update(z, R)
+        # one ray-plane call per plane for all markers (and the tip's two Jacobian pixels)
+        tip = dets[self.tip_name]
+        tip_P = None
+        for plane in {tuple(p) for p in self.planes.values()}:
+            ks = [k for k, n in enumerate(self.names) if dets[n].ok and tuple(self.planes[n]) == plane]
+            if not ks:
+                continue
+            uv = [[dets[self.names[k]].u, dets[self.names[k]].v] for k in ks]
+            with_tip = self.tip_index in ks
+            if with_tip:
+                uv += list(self._jacobian_pixels(tip)[1:])
+            P = plane_from_pixels(self.camera, np.array(uv), np.array(plane), _NORMAL)
+            markers[ks] = P[:len(ks)]
+            if with_tip:
+                tip_P = np.concatenate([markers[self.tip_index][None], P[len(ks):]])
+        if tip_P is not None and np.all(np.isfinite(tip_P)):
+            f.update(tip_P[0], self._covariance(tip, tip_P))
         else:
             f.miss()
         return FrameResult(dets, markers, f.position, f.position_std, f.last)

@@ -236,7 +236,7 @@ def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray
     """Remove lens distortion from pixel coordinates.
 
     cv2.undistortPoints iterates a fixed 5 times (errors of ~1e-4 px at the
-    image corners); three Newton steps on the distortion model follow, so that
+    image corners); two Newton steps on the distortion model follow, so that
     project -> undistort round trips reach ~1e-12.
 
     Parameters
@@ -260,13 +260,20 @@ def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray
     xd = (flat[:, 0] - K[0, 2] - K[0, 1] * ((flat[:, 1] - K[1, 2]) / K[1, 1])) / K[0, 0]
     yd = (flat[:, 1] - K[1, 2]) / K[1, 1]
     target = np.stack([xd, yd], axis=-1)
-    h = 1e-7
-    for _ in range(3):
-        f0 = _distort_normalized(camera, xy) - target
-        jx = (_distort_normalized(camera, xy + [h, 0]) - _distort_normalized(camera, xy - [h, 0])) / (2 * h)
-        jy = (_distort_normalized(camera, xy + [0, h]) - _distort_normalized(camera, xy - [0, h])) / (2 * h)
-        J = np.stack([jx, jy], axis=-1)  # (n, 2, 2): d(distorted)/d(x, y)
-        xy = xy - np.linalg.solve(J, f0[..., None])[..., 0]
+    if np.any(camera.dist_coeffs != 0):
+        # Newton on distort(xy) = target; cv2's answer is ~1e-4 off at the corners,
+        # so two steps reach ~1e-13. Central differences, all five points in one call.
+        h = 1e-6
+        n = xy.shape[0]
+        steps = np.array([[0, 0], [h, 0], [-h, 0], [0, h], [0, -h]])
+        for _ in range(2):
+            f = _distort_normalized(camera, (xy[None] + steps[:, None]).reshape(-1, 2)).reshape(5, n, 2)
+            J = np.stack([(f[1] - f[2]) / (2 * h), (f[3] - f[4]) / (2 * h)], axis=-1)  # (n, 2, 2)
+            r = f[0] - target
+            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+            dx = (J[:, 1, 1] * r[:, 0] - J[:, 0, 1] * r[:, 1]) / det
+            dy = (J[:, 0, 0] * r[:, 1] - J[:, 1, 0] * r[:, 0]) / det
+            xy = xy - np.stack([dx, dy], axis=-1)
     if normalized:
         return xy.reshape(uv.shape)
     out = np.empty_like(xy)

@@ -112,7 +112,7 @@ class MarkerTracker:
     specs : sequence of MarkerSpec
     window_px : float or None
         Half-size of the search window around a prediction (px). Default:
-        1.5 x the expected diameter + 12 px (or 40 px without one).
+        0.75 x the expected diameter + 8 px (or 30 px without one).
     min_area_px : float
         Smallest component kept (px^2).
     min_quality : float
@@ -144,7 +144,9 @@ class MarkerTracker:
             return self._win[spec.name]
         if self.window_px is not None:
             return float(self.window_px)
-        return 1.5 * spec.diameter_px + 12.0 if spec.diameter_px else 40.0
+        # a marker moves a few px per frame at most (5.7 mm/s actuators, ~0.5 mm/px):
+        # a window of about twice its size holds it and none of its neighbours
+        return 0.75 * spec.diameter_px + 8.0 if spec.diameter_px else 30.0
 
     # -------------------------------------------------------------- detect
     def detect(self, image_bgr, predictions_px: dict | None = None) -> dict[str, Detection]:
@@ -193,9 +195,7 @@ class MarkerTracker:
                     if x1 - x0 < 3 or y1 - y0 < 3:
                         cands[s.name] = []
                         continue
-                    crop = img[y0:y1, x0:x1]
-                    hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
-                    cands[s.name] = self._candidates(crop, hsv, ranges, x0, y0, s.diameter_px)
+                    cands[s.name] = self._window_candidates(img[y0:y1, x0:x1], ranges, x0, y0, s.diameter_px)
                 self._assign_predicted(specs, cands, preds, out)
             else:
                 if hsv_full is None:
@@ -271,6 +271,33 @@ class MarkerTracker:
                 out[s.name] = self._make(s.name, part[s.name]) if s.name in part else _missing(s.name)
 
     # ---------------------------------------------------------- candidates
+    def _window_candidates(self, crop, ranges, x0, y0, diameter_px):
+        """Candidates in a small search window: the fast path of tracking.
+
+        A window is sized to hold one marker, so when the cleaned-up mask is
+        about one marker's size it is taken as that marker without labelling
+        components; anything else (clutter, two blobs) goes through the
+        general path.
+        """
+        hsv = cv2.cvtColor(crop, cv2.COLOR_BGR2HSV)
+        mask = cv2.morphologyEx(hsv_mask(hsv, ranges), cv2.MORPH_OPEN, _K3)
+        n = cv2.countNonZero(mask)
+        if n < self.min_area_px:
+            return []
+        expected = np.pi * diameter_px ** 2 / 4 if diameter_px else None
+        if expected is None or n > 1.6 * expected:
+            return self._candidates(crop, hsv, ranges, x0, y0, diameter_px)
+        x, y, bw, bh = cv2.boundingRect(mask)
+        if diameter_px and max(bw, bh) > 1.5 * diameter_px + 2:
+            return self._candidates(crop, hsv, ranges, x0, y0, diameter_px)  # not one compact blob
+        H, W = mask.shape
+        ax, ay = max(x - 3, 0), max(y - 3, 0)
+        bx, by = min(x + bw + 3, W), min(y + bh + 3, H)
+        c = self._centroid(crop[ay:by, ax:bx], mask[ay:by, ax:bx] // 255, diameter_px)
+        if c is None:
+            return []
+        return [(c[0] + ax + x0, c[1] + ay + y0, c[2], c[3])]
+
     def _candidates(self, bgr, hsv, ranges, x0, y0, diameter_px):
         """Components of one colour in an image region: list of (u, v, area, quality)."""
         mask = hsv_mask(hsv, ranges)
@@ -305,15 +332,12 @@ class MarkerTracker:
         anti-aliased edge pixel weighs its covered fraction; the weights are
         limited to the component dilated by 2 px so unrelated background does not count.
         """
-        core = cv2.erode(comp, _K3)
-        if not core.any():
-            core = comp
         near = cv2.dilate(comp, _K5)
         ring = cv2.dilate(near, _K3) - near
-        if not ring.any():
-            return None
-        c_m = np.array(cv2.mean(patch, core)[:3])
+        c_m = np.array(cv2.mean(patch, comp)[:3])
         c_b = np.array(cv2.mean(patch, ring)[:3])
+        if not c_b.any():
+            return None  # no background ring: the patch is all marker (or empty)
         # remove the brightness axis of the local background: shadows, dark
         # disk edges and texture change brightness, not hue, so with it
         # projected out a mix of marker and *any* shade of the background

@@ -1,0 +1,132 @@
+"""Vision benchmarks: render/encode cost, codec accuracy and size, replay throughput.
+
+``rows(quick)`` returns dicts with keys figure, value, unit, baseline, ratio
+(ratio = value / baseline). Run ``python benchmarks/bench_vision.py [--full]``
+to print them. Everything runs in one process on the same rendered frames,
+so the throughput ratios compare like with like.
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from tdcr.calib.robot import builtin_robot
+from tdcr.control.render import SceneRenderer, planar_cc_pose
+from tdcr.control.replay import FrameTracker, marker_specs
+from tdcr.tracking.camera import default_camera
+from tdcr.tracking.markers import MarkerTracker, hsv_mask
+from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoReader, VideoWriter
+
+FPS = 30.0
+
+
+def _row(figure, value, unit, baseline=None):
+    ratio = None if baseline in (None, 0) else value / baseline
+    return {"figure": figure, "value": float(value), "unit": unit,
+            "baseline": None if baseline is None else float(baseline), "ratio": ratio}
+
+
+def _kappa(t):
+    return 6.0 * np.sin(2 * np.pi * t / 24.0) + 1.0
+
+
+def _baseline_full_frame(frame, specs):
+    """Full-frame HSV threshold and binary moments per colour: the naive tracker."""
+    hsv = cv2.cvtColor(frame, cv2.COLOR_BGR2HSV)
+    out = {}
+    for s in specs:
+        m = cv2.moments(hsv_mask(hsv, s.hsv_ranges), binaryImage=True)
+        out[s.name] = (m["m10"] / m["m00"], m["m01"] / m["m00"]) if m["m00"] else None
+    return out
+
+
+def rows(quick: bool = True) -> list[dict]:
+    n = 40 if quick else 300
+    robot = builtin_robot()
+    cam = default_camera(robot)
+    r = SceneRenderer(cam, robot, seed=0, occlusion_rate=0.0)
+    poses = [planar_cc_pose(robot, _kappa(i / FPS)) for i in range(n)]
+    r.render(*poses[0], 0.0)  # warm-up
+    t0 = time.perf_counter()
+    rendered = [r.render(mk, fr, i / FPS) for i, (mk, fr) in enumerate(poses)]
+    render_ms = (time.perf_counter() - t0) / n * 1e3
+    budget_ms = 1e3 / FPS / 5  # the whole rig at 5x real time
+    out = [_row("render 1280x720 frame", render_ms, "ms/frame", budget_ms)]
+    frames = [f for f, _, _ in rendered]
+    truths = [t for _, t, _ in rendered]
+    tips = [mk["tip"] for mk, _ in poses]
+    specs = marker_specs(robot, cam)
+    tracker = MarkerTracker(specs)
+    tmp = Path(tempfile.mkdtemp(prefix="bench_vision_"))
+    lossless_bytes = None
+    videos = {}
+    for codec in ("FFV1", "MJPG", "MJPG-HQ", "mp4v", "VP9"):
+        m = n if codec != "VP9" else min(n, 8)  # VP9 encodes at ~0.5 s/frame
+        p = tmp / ("v_" + codec + CODECS[codec][1])
+        t0 = time.perf_counter()
+        with VideoWriter(p, FPS, cam.size, codec) as w:
+            for f in frames[:m]:
+                w.write(f)
+        enc_ms = (time.perf_counter() - t0) / m * 1e3
+        size = p.stat().st_size / m
+        errs = []
+        for (i, _, f), truth in zip(VideoReader(p), truths[:m]):
+            det = tracker.detect(f, {k: truth[k] for k in truth})
+            errs += [np.hypot(*(det[k].uv - truth[k])) if det[k].ok else np.nan for k in truth]
+        errs = np.array(errs)
+        rms = float(np.sqrt(np.nanmean(errs ** 2)))
+        if codec == "FFV1":
+            lossless_bytes = size
+        out.append(_row(f"encode {codec}", enc_ms, "ms/frame", budget_ms))
+        out.append(_row(f"codec {codec} centroid RMS", rms, "px", 0.05))
+        out.append(_row(f"codec {codec} size", size, "bytes/frame", lossless_bytes))
+        out.append(_row(f"codec {codec} missed detections", float(np.mean(~np.isfinite(errs))), "fraction"))
+        videos[codec] = p
+    # throughput on the recording codec's video: decode only, replay (decode + track + filter), naive baseline
+    p = videos[DEFAULT_CODEC]
+
+    def timed(fn):
+        t0 = time.perf_counter()
+        k = 0
+        for i, t_s, f in VideoReader(p):
+            fn(f, t_s)
+            k += 1
+        return k / (time.perf_counter() - t0)
+
+    decode_fps = timed(lambda f, t: None)
+    ft = FrameTracker(cam, robot)
+    tip_err = []
+
+    def track(f, t):
+        res = ft.step(f, t)
+        tip_err.append(res.tip - tips[len(tip_err)])
+
+    replay_fps = timed(track)
+    base_fps = timed(lambda f, t: _baseline_full_frame(f, specs))
+    decode_fps2 = timed(lambda f, t: None)  # again: the machine is shared, bracket the measurement
+    dec = 0.5 * (decode_fps + decode_fps2)
+    out.append(_row(f"decode only ({DEFAULT_CODEC} 1280x720)", dec, "frames/s"))
+    out.append(_row("replay throughput (decode + track + filter)", replay_fps, "frames/s", dec))
+    out.append(_row("full-frame threshold+moments baseline (decode + track)", base_fps, "frames/s", dec))
+    out.append(_row("replay throughput vs full-frame baseline", replay_fps, "frames/s", base_fps))
+    track_ms = 1e3 / replay_fps - 1e3 / dec
+    out.append(_row("tracking + filter cost", track_ms, "ms/frame", 1e3 / dec))
+    e = np.linalg.norm(np.array(tip_err)[10:], axis=1)
+    out.append(_row(f"filtered tip RMS error ({DEFAULT_CODEC})", float(np.sqrt(np.mean(e ** 2))) * 1e3, "mm", 0.1))
+    for f in tmp.iterdir():
+        f.unlink()
+    tmp.rmdir()
+    return out
+
+
+if __name__ == "__main__":
+    for row in rows(quick="--full" not in sys.argv):
+        ratio = "" if row["ratio"] is None else f"  ratio {row['ratio']:.3f}"
+        base = "" if row["baseline"] is None else f"  (baseline {row['baseline']:.4g})"
+        print(f"{row['figure']:<58} {row['value']:>12.4f} {row['unit']:<12}{base}{ratio}")
