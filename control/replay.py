@@ -142,7 +142,7 @@ class FrameTracker:
         p = f.position
         uv = project(self.camera, np.stack([p, p + f.position_std * [1, 0, 0], p + f.position_std * [0, 0, 1]]))
         spread = float(np.max(np.abs(uv[1:] - uv[0])))  # 1 sigma in px along the plane's axes
-        hw = 0.75 * 2 * self._radius_px[self.tip_name] + 8 + 3 * spread
+        hw = 0.5 * 2 * self._radius_px[self.tip_name] + 6 + 3 * spread
         if hw > 0.25 * self.camera.width:
             return None  # so uncertain that a full-frame search is as good
         return (uv[0, 0], uv[0, 1], hw)

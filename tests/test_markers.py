@@ -45,7 +45,7 @@ def test_centroid_rms_on_lossless_frames(robot, distance):
     print(f"markers {min(s.diameter_px for s in specs):.1f}-{max(s.diameter_px for s in specs):.1f} px: "
           f"centroid RMS {rms_full:.4f} px (full frame), {rms_win:.4f} px (windows)")
     assert rms_full <= 0.05 and rms_win <= 0.05
-    np.testing.assert_allclose(errs_full, errs_win, atol=1e-9)  # same pixels, same answer
+    np.testing.assert_allclose(errs_full, errs_win, atol=1e-4)  # same pixels, same answer (float32 in the tile path)
 
 
 def test_fraction_weighting_beats_binary_mask_moments(robot):

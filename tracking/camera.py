@@ -79,6 +79,7 @@ class Camera:
                     and np.allclose(T[3], [0, 0, 0, 1])):
                 raise InputError("base2camera must be a rigid transform (orthonormal rotation, last row 0 0 0 1)")
             object.__setattr__(self, "base2camera", T)
+            object.__setattr__(self, "_rvec", cv2.Rodrigues(T[:3, :3])[0])  # projectPoints wants it every call
 
     @property
     def focal_px(self) -> float:
@@ -213,8 +214,7 @@ def project(camera: Camera, points_base) -> np.ndarray:
     pts = P.reshape(-1, 3)
     if pts.shape[0] == 0:
         return np.zeros(P.shape[:-1] + (2,))
-    rvec, _ = cv2.Rodrigues(T[:3, :3])
-    uv, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), rvec, T[:3, 3].copy(), camera.camera_matrix,
+    uv, _ = cv2.projectPoints(pts.reshape(-1, 1, 3), camera._rvec, T[:3, 3].copy(), camera.camera_matrix,
                               camera.dist_coeffs)
     return uv.reshape(P.shape[:-1] + (2,))
 
@@ -227,9 +227,10 @@ def _distort_normalized(camera: Camera, xy):
     x, y = xy[:, 0], xy[:, 1]
     r2 = x * x + y * y
     radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + d[8] * r2 + d[9] * r2 * r2
-    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + d[10] * r2 + d[11] * r2 * r2
-    return np.stack([xd, yd], axis=-1)
+    out = np.empty_like(xy)
+    out[:, 0] = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + d[8] * r2 + d[9] * r2 * r2
+    out[:, 1] = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + d[10] * r2 + d[11] * r2 * r2
+    return out
 
 
 def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray:
@@ -259,21 +260,25 @@ def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray
     # target in normalised *distorted* coordinates
     xd = (flat[:, 0] - K[0, 2] - K[0, 1] * ((flat[:, 1] - K[1, 2]) / K[1, 1])) / K[0, 0]
     yd = (flat[:, 1] - K[1, 2]) / K[1, 1]
-    target = np.stack([xd, yd], axis=-1)
+    target = np.column_stack([xd, yd])
     if np.any(camera.dist_coeffs != 0):
         # Newton on distort(xy) = target; cv2's answer is ~1e-4 off at the corners,
         # so two steps reach ~1e-13. Central differences, all five points in one call.
         h = 1e-6
         n = xy.shape[0]
-        steps = np.array([[0, 0], [h, 0], [-h, 0], [0, h], [0, -h]])
+        pts = np.empty((5, n, 2))
         for _ in range(2):
-            f = _distort_normalized(camera, (xy[None] + steps[:, None]).reshape(-1, 2)).reshape(5, n, 2)
-            J = np.stack([(f[1] - f[2]) / (2 * h), (f[3] - f[4]) / (2 * h)], axis=-1)  # (n, 2, 2)
+            pts[:] = xy
+            pts[1, :, 0] += h
+            pts[2, :, 0] -= h
+            pts[3, :, 1] += h
+            pts[4, :, 1] -= h
+            f = _distort_normalized(camera, pts.reshape(-1, 2)).reshape(5, n, 2)
+            a, c = (f[1] - f[2]) / (2 * h), (f[3] - f[4]) / (2 * h)  # columns of J = d(distorted)/d(x, y)
             r = f[0] - target
-            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
-            dx = (J[:, 1, 1] * r[:, 0] - J[:, 0, 1] * r[:, 1]) / det
-            dy = (J[:, 0, 0] * r[:, 1] - J[:, 1, 0] * r[:, 0]) / det
-            xy = xy - np.stack([dx, dy], axis=-1)
+            det = a[:, 0] * c[:, 1] - c[:, 0] * a[:, 1]
+            xy = xy - np.column_stack([(c[:, 1] * r[:, 0] - c[:, 0] * r[:, 1]) / det,
+                                       (a[:, 0] * r[:, 1] - a[:, 1] * r[:, 0]) / det])
     if normalized:
         return xy.reshape(uv.shape)
     out = np.empty_like(xy)

@@ -151,12 +151,14 @@ class TipFilter:
 
     @property
     def position(self) -> np.ndarray:
-        return self.x[:3]
+        """Position estimate, shape (3,) (m)."""
+        return self._kf.x[:3, 0].copy() if self.initialized else np.full(3, np.nan)
 
     @property
     def position_std(self) -> np.ndarray:
         """Standard deviations of the position, shape (3,) (m)."""
-        return np.sqrt(np.diag(self.P)[:3])
+        P = self._kf.P
+        return np.sqrt([P[0, 0], P[1, 1], P[2, 2]]) if self.initialized else np.full(3, np.nan)
 
     @property
     def lost(self) -> bool:
@@ -247,8 +249,12 @@ class TipFilter:
         self._pending = None
         self._Fs.append(F)
         self._Qs.append(Q)
-        self._xs.append(self.x)
-        self._Ps.append(self.P)
+        if self.initialized:
+            self._xs.append(self._kf.x[:, 0].copy())
+            self._Ps.append(self._kf.P.copy())
+        else:
+            self._xs.append(np.full(6, np.nan))
+            self._Ps.append(np.full((6, 6), np.nan))
         self._seg.append(self._segment if self.initialized else -1)
 
     # ------------------------------------------------------------ offline

@@ -112,7 +112,7 @@ class MarkerTracker:
     specs : sequence of MarkerSpec
     window_px : float or None
         Half-size of the search window around a prediction (px). Default:
-        0.75 x the expected diameter + 8 px (or 30 px without one).
+        0.5 x the expected diameter + 6 px (or 24 px without one).
     min_area_px : float
         Smallest component kept (px^2).
     min_quality : float
@@ -146,7 +146,7 @@ class MarkerTracker:
             return float(self.window_px)
         # a marker moves a few px per frame at most (5.7 mm/s actuators, ~0.5 mm/px):
         # a window of about twice its size holds it and none of its neighbours
-        return 0.75 * spec.diameter_px + 8.0 if spec.diameter_px else 30.0
+        return 0.5 * spec.diameter_px + 6.0 if spec.diameter_px else 24.0
 
     # -------------------------------------------------------------- detect
     def detect(self, image_bgr, predictions_px: dict | None = None) -> dict[str, Detection]:
@@ -184,10 +184,20 @@ class MarkerTracker:
         out: dict[str, Detection] = {}
         hsv_full = None
         free: list[tuple[MarkerSpec, list]] = []  # specs to place by chain order, with their candidates
+        # markers of fully predicted colour groups with a normal-sized window go
+        # through the batched tile path: one HSV conversion and vectorised
+        # centroids for all of them (per-marker Python overhead dominates otherwise)
+        tiled = [s for specs in self._groups.values() if all(x.name in preds for x in specs) for s in specs
+                 if self._half_window(s) <= self._max_tile_half(s) and w > 2 * self._max_tile_half(s) + 1
+                 and h > 2 * self._max_tile_half(s) + 1]
+        tile_cands = self._tile_candidates(img, tiled, preds) if tiled else {}
         for ranges, specs in self._groups.items():
             if all(s.name in preds for s in specs):
                 cands = {}
                 for s in specs:
+                    if s.name in tile_cands:
+                        cands[s.name] = tile_cands[s.name]
+                        continue
                     hw = self._half_window(s)
                     u, v = preds[s.name]
                     x0, y0 = max(int(u - hw), 0), max(int(v - hw), 0)
@@ -271,6 +281,113 @@ class MarkerTracker:
                 out[s.name] = self._make(s.name, part[s.name]) if s.name in part else _missing(s.name)
 
     # ---------------------------------------------------------- candidates
+    def _max_tile_half(self, spec):
+        base = 0.5 * spec.diameter_px + 6.0 if spec.diameter_px else 24.0
+        return max(base, self.window_px or 0.0) + 6.0
+
+    def _tile_candidates(self, img, specs, preds):
+        """Windows of several markers at once: name -> list of candidates (0 or 1, or the general path's).
+
+        All windows become tiles of one size in a stack; HSV conversion,
+        thresholds, morphology and dilations run once on the stacked mosaic;
+        colour models, the colour-fraction weights and moments are vectorised
+        over tiles. Same weights as :meth:`_centroid`.
+        """
+        h, w = img.shape[:2]
+        R = int(np.ceil(max(self._half_window(s) for s in specs)))
+        T = 2 * R + 1
+        k = len(specs)
+        org = np.empty((k, 2), np.int64)
+        tiles = np.empty((k, T, T, 3), np.uint8)
+        for i, s in enumerate(specs):
+            u, v = preds[s.name]
+            x0 = min(max(int(round(u)) - R, 0), w - T)
+            y0 = min(max(int(round(v)) - R, 0), h - T)
+            org[i] = (x0, y0)
+            tiles[i] = img[y0:y0 + T, x0:x0 + T]
+        mosaic = tiles.reshape(k * T, T, 3)
+        hsv = cv2.cvtColor(mosaic, cv2.COLOR_BGR2HSV).reshape(k, T, T, 3)
+        masks = np.empty((k, T, T), np.uint8)
+        by_colour: dict[tuple, list[int]] = {}
+        for i, s in enumerate(specs):
+            by_colour.setdefault(s.hsv_ranges, []).append(i)
+        for ranges, idx in by_colour.items():
+            if len(idx) == k:
+                masks[:] = hsv_mask(hsv.reshape(k * T, T, 3), ranges).reshape(k, T, T)
+            else:
+                masks[idx] = hsv_mask(np.ascontiguousarray(hsv[idx]).reshape(-1, T, 3), ranges).reshape(-1, T, T)
+        flat = cv2.morphologyEx(masks.reshape(k * T, T), cv2.MORPH_OPEN, _K3)
+        near_f = cv2.dilate(flat, _K5)
+        ring_f = cv2.dilate(near_f, _K3) - near_f
+        m01 = (flat.reshape(k, T, T) > 0).astype(np.float32)
+        near = (near_f.reshape(k, T, T) > 0).astype(np.float32)
+        ring = (ring_f.reshape(k, T, T) > 0).astype(np.float32)
+        counts = m01.sum(axis=(1, 2))
+        out: dict[str, list] = {}
+        general = []
+        rows_any, cols_any = m01.any(axis=2), m01.any(axis=1)
+        ext_r = T - rows_any[:, ::-1].argmax(1) - rows_any.argmax(1)
+        ext_c = T - cols_any[:, ::-1].argmax(1) - cols_any.argmax(1)
+        keep = np.zeros(k, bool)
+        for i, s in enumerate(specs):
+            if counts[i] < self.min_area_px:
+                out[s.name] = []
+            elif (not s.diameter_px or counts[i] > 1.6 * np.pi * s.diameter_px ** 2 / 4
+                  or max(ext_r[i], ext_c[i]) > 1.5 * s.diameter_px + 2 or ring[i].sum() == 0):
+                general.append(i)  # clutter or more than one blob: label components
+            else:
+                keep[i] = True
+        for i in general:
+            x0, y0 = org[i]
+            s = specs[i]
+            crop = tiles[i]
+            out[s.name] = self._candidates(crop, hsv[i], s.hsv_ranges, x0, y0, s.diameter_px)
+        ki = np.flatnonzero(keep)
+        if ki.size:
+            kk = ki.size
+            P = tiles[ki].astype(np.float32).reshape(kk, T * T, 3)
+            m, nr, rg = m01[ki].reshape(kk, 1, T * T), near[ki], ring[ki].reshape(kk, 1, T * T)
+            # batched matmuls, not einsum: ~10x faster on these small float32 stacks
+            c_m = (m @ P)[:, 0, :].astype(np.float64) / m.sum(axis=2)
+            c_b = (rg @ P)[:, 0, :].astype(np.float64) / rg.sum(axis=2)
+            nb = np.linalg.norm(c_b, axis=1, keepdims=True)
+            g = np.where(nb > 20, c_b / np.maximum(nb, 1e-6), 3 ** -0.5)
+            dc = c_m - c_b
+            dc -= np.sum(dc * g, axis=1, keepdims=True) * g
+            dd = np.sum(dc * dc, axis=1)
+            ok = dd >= 1.0
+            wv = dc / np.maximum(dd, 1.0)[:, None]
+            alpha = (P @ wv.astype(np.float32)[:, :, None]).reshape(kk, T, T)
+            alpha -= (np.sum(c_b * wv, axis=1) + 0.08)[:, None, None].astype(np.float32)
+            alpha *= np.float32(1 / 0.84)
+            np.clip(alpha, 0.0, 1.0, out=alpha)
+            alpha *= nr
+            a = alpha.astype(np.float64)
+            xs = np.arange(T, dtype=np.float64)
+            ax_, ay_ = a.sum(axis=1), a.sum(axis=2)  # (k, T): column sums over rows, row sums
+            m00 = ax_.sum(1)
+            ok &= m00 > 0
+            m00s = np.where(m00 > 0, m00, 1.0)
+            u = (ax_ @ xs) / m00s
+            v = (ay_ @ xs) / m00s
+            cuu = (ax_ @ (xs * xs)) / m00s - u * u
+            cvv = (ay_ @ (xs * xs)) / m00s - v * v
+            cuv = ((a @ xs) @ xs) / m00s - u * v
+            tr, det = cuu + cvv, cuu * cvv - cuv * cuv
+            disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
+            lmax, lmin = tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
+            round_q = np.sqrt(np.where(lmax > 0, lmin / np.where(lmax > 0, lmax, 1.0), 0.0))
+            for j, i in enumerate(ki):
+                s = specs[i]
+                if not ok[j]:
+                    out[s.name] = []
+                    continue
+                ratio = m00[j] / (np.pi * s.diameter_px ** 2 / 4)
+                size_q = min(ratio, 1.0 / ratio)
+                q = round_q[j] ** 2 * size_q * min(np.sqrt(dd[j]) / 60.0, 1.0)
+                out[s.name] = [(u[j] + org[i, 0], v[j] + org[i, 1], float(m00[j]), float(np.clip(q, 0.0, 1.0)))]
+        return out
+
     def _window_candidates(self, crop, ranges, x0, y0, diameter_px):
         """Candidates in a small search window: the fast path of tracking.
 
