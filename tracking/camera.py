@@ -219,26 +219,15 @@ def project(camera: Camera, points_base) -> np.ndarray:
     return uv.reshape(P.shape[:-1] + (2,))
 
 
-def _distort_normalized(camera: Camera, xy):
-    """Apply OpenCV's distortion to normalised coordinates, shape (n, 2) -> (n, 2)."""
-    d = np.zeros(14)
-    d[:camera.dist_coeffs.size] = camera.dist_coeffs
-    k1, k2, p1, p2, k3, k4, k5, k6 = d[:8]
-    x, y = xy[:, 0], xy[:, 1]
-    r2 = x * x + y * y
-    radial = (1 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1 + r2 * (k4 + r2 * (k5 + r2 * k6)))
-    out = np.empty_like(xy)
-    out[:, 0] = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x) + d[8] * r2 + d[9] * r2 * r2
-    out[:, 1] = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y + d[10] * r2 + d[11] * r2 * r2
-    return out
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-15)
 
 
 def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray:
     """Remove lens distortion from pixel coordinates.
 
-    cv2.undistortPoints iterates a fixed 5 times (errors of ~1e-4 px at the
-    image corners); two Newton steps on the distortion model follow, so that
-    project -> undistort round trips reach ~1e-12.
+    cv2.undistortPoints with a convergence criterion (its default is a fixed 5
+    iterations, ~1e-4 px off at the image corners), so that project ->
+    undistort round trips reach ~1e-12 px.
 
     Parameters
     ----------
@@ -256,29 +245,9 @@ def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray
     K = camera.camera_matrix
     if flat.shape[0] == 0:
         return np.zeros_like(uv)
-    xy = cv2.undistortPoints(flat.reshape(-1, 1, 2), K, camera.dist_coeffs).reshape(-1, 2)
-    # target in normalised *distorted* coordinates
-    xd = (flat[:, 0] - K[0, 2] - K[0, 1] * ((flat[:, 1] - K[1, 2]) / K[1, 1])) / K[0, 0]
-    yd = (flat[:, 1] - K[1, 2]) / K[1, 1]
-    target = np.column_stack([xd, yd])
-    if np.any(camera.dist_coeffs != 0):
-        # Newton on distort(xy) = target; cv2's answer is ~1e-4 off at the corners,
-        # so two steps reach ~1e-13. Central differences, all five points in one call.
-        h = 1e-6
-        n = xy.shape[0]
-        pts = np.empty((5, n, 2))
-        for _ in range(2):
-            pts[:] = xy
-            pts[1, :, 0] += h
-            pts[2, :, 0] -= h
-            pts[3, :, 1] += h
-            pts[4, :, 1] -= h
-            f = _distort_normalized(camera, pts.reshape(-1, 2)).reshape(5, n, 2)
-            a, c = (f[1] - f[2]) / (2 * h), (f[3] - f[4]) / (2 * h)  # columns of J = d(distorted)/d(x, y)
-            r = f[0] - target
-            det = a[:, 0] * c[:, 1] - c[:, 0] * a[:, 1]
-            xy = xy - np.column_stack([(c[:, 1] * r[:, 0] - c[:, 0] * r[:, 1]) / det,
-                                       (a[:, 0] * r[:, 1] - a[:, 1] * r[:, 0]) / det])
+    # OpenCV's default stops after 5 fixed-point iterations (~1e-4 px off at
+    # the corners); with a criterion it converges to ~1e-13 px in <= 20
+    xy = cv2.undistortPoints(flat.reshape(-1, 1, 2), K, camera.dist_coeffs, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
     if normalized:
         return xy.reshape(uv.shape)
     out = np.empty_like(xy)
