@@ -208,10 +208,18 @@ class MarkerTracker:
                     cands[s.name] = self._window_candidates(img[y0:y1, x0:x1], ranges, x0, y0, s.diameter_px)
                 self._assign_predicted(specs, cands, preds, out)
             else:
-                if hsv_full is None:
-                    hsv_full = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
                 d = specs[0].diameter_px
-                cands = self._candidates(img, hsv_full, ranges, 0, 0, d)
+                if d and d >= 10:
+                    if hsv_full is None:
+                        # reacquisition at half resolution: 4x fewer pixels to
+                        # convert and label; each coarse find is then measured in a
+                        # full-resolution window
+                        small = cv2.resize(img, (w // 2, h // 2), interpolation=cv2.INTER_AREA)
+                        hsv_full = cv2.cvtColor(small, cv2.COLOR_BGR2HSV)
+                    cands = self._coarse_candidates(img, hsv_full, ranges, d)
+                else:
+                    hsv_img = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+                    cands = self._candidates(img, hsv_img, ranges, 0, 0, d)
                 # markers with a prediction keep the candidate nearest to it; the rest go by chain order
                 pred_specs = [s for s in specs if s.name in preds]
                 if pred_specs:
@@ -281,6 +289,25 @@ class MarkerTracker:
                 out[s.name] = self._make(s.name, part[s.name]) if s.name in part else _missing(s.name)
 
     # ---------------------------------------------------------- candidates
+    def _coarse_candidates(self, img, hsv_half, ranges, diameter_px):
+        """Full-frame search on a half-resolution HSV image, refined at full resolution."""
+        mask = cv2.morphologyEx(hsv_mask(hsv_half, ranges), cv2.MORPH_OPEN, _K3)
+        n, _, stats, cents = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        h, w = img.shape[:2]
+        hw = int(np.ceil(0.5 * diameter_px + 6.0))
+        out = []
+        for i in range(1, n):
+            area = stats[i, cv2.CC_STAT_AREA] * 4
+            if area < self.min_area_px or area > 4.0 * np.pi * diameter_px ** 2 / 4:
+                continue
+            u, v = 2 * cents[i, 0] + 0.5, 2 * cents[i, 1] + 0.5  # half-res pixel centres to full-res
+            x0, y0 = max(int(u) - hw, 0), max(int(v) - hw, 0)
+            x1, y1 = min(int(u) + hw + 2, w), min(int(v) + hw + 2, h)
+            for c in self._window_candidates(img[y0:y1, x0:x1], ranges, x0, y0, diameter_px):
+                if all(np.hypot(c[0] - o[0], c[1] - o[1]) > 1.0 for o in out):  # one blob split at half res
+                    out.append(c)
+        return out
+
     def _max_tile_half(self, spec):
         base = 0.5 * spec.diameter_px + 6.0 if spec.diameter_px else 24.0
         return max(base, self.window_px or 0.0) + 6.0
