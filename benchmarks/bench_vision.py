@@ -91,10 +91,10 @@ def rows(quick: bool = True) -> list[dict]:
     # throughput on the recording codec's video: decode only, replay (decode + track + filter), naive baseline
     p = videos[DEFAULT_CODEC]
 
-    def timed(fn):
+    def timed(fn, prefetch=0):
         t0 = time.perf_counter()
         k = 0
-        for i, t_s, f in VideoReader(p):
+        for i, t_s, f in VideoReader(p, prefetch=prefetch):
             fn(f, t_s)
             k += 1
         return k / (time.perf_counter() - t0)
@@ -107,15 +107,19 @@ def rows(quick: bool = True) -> list[dict]:
         res = ft.step(f, t)
         tip_err.append(res.tip - tips[len(tip_err)])
 
-    replay_fps = timed(track)
+    replay_serial_fps = timed(track)
+    ft = FrameTracker(cam, robot)
+    tip_err = []
+    replay_fps = timed(track, prefetch=4)  # as tdcr replay runs: decoding overlaps tracking
     base_fps = timed(lambda f, t: _baseline_full_frame(f, specs))
     decode_fps2 = timed(lambda f, t: None)  # again: the machine is shared, bracket the measurement
     dec = 0.5 * (decode_fps + decode_fps2)
     out.append(_row(f"decode only ({DEFAULT_CODEC} 1280x720)", dec, "frames/s"))
-    out.append(_row("replay throughput (decode + track + filter)", replay_fps, "frames/s", dec))
+    out.append(_row("replay throughput (decode thread + track + filter)", replay_fps, "frames/s", dec))
+    out.append(_row("replay throughput, serial (decode; track; filter)", replay_serial_fps, "frames/s", dec))
     out.append(_row("full-frame threshold+moments baseline (decode + track)", base_fps, "frames/s", dec))
     out.append(_row("replay throughput vs full-frame baseline", replay_fps, "frames/s", base_fps))
-    track_ms = 1e3 / replay_fps - 1e3 / dec
+    track_ms = 1e3 / replay_serial_fps - 1e3 / dec
     out.append(_row("tracking + filter cost", track_ms, "ms/frame", 1e3 / dec))
     e = np.linalg.norm(np.array(tip_err)[10:], axis=1)
     out.append(_row(f"filtered tip RMS error ({DEFAULT_CODEC})", float(np.sqrt(np.mean(e ** 2))) * 1e3, "mm", 0.1))

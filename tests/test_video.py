@@ -80,3 +80,18 @@ def test_recording_codec_centroid_error(tmp_path):
     rms = float(np.sqrt(np.mean(np.square(errs))))
     print(f"{DEFAULT_CODEC}: centroid RMS {rms:.4f} px, {p.stat().st_size / 6 / 1e3:.0f} kB/frame")
     assert rms < 0.1
+
+
+def test_prefetch_thread_yields_the_same_frames_and_stops_early(tmp_path):
+    frames = _noise_frames(6, seed=3)
+    p = tmp_path / "v.mkv"
+    with VideoWriter(p, 30, (160, 96), "FFV1") as w:
+        for f in frames:
+            w.write(f)
+    got = list(VideoReader(p, prefetch=2))
+    assert len(got) == 6
+    for (_, _, g), f in zip(got, frames):
+        np.testing.assert_array_equal(g, f)
+    for i, _, _ in VideoReader(p, prefetch=2):  # leaving early must not hang
+        if i == 1:
+            break

@@ -21,6 +21,8 @@ VP9       .mp4        rerun-compatible, but ~0.5 s/frame to encode
 from __future__ import annotations
 
 import csv
+import queue
+import threading
 from pathlib import Path
 
 import cv2
@@ -72,6 +74,8 @@ class VideoReader:
     path : str or Path
     frames_csv : str or Path or None
         Per-frame timestamps; without it they come from the container.
+    prefetch : int
+        Frames decoded ahead in a background thread (0: decode in the caller).
 
     Raises
     ------
@@ -79,7 +83,8 @@ class VideoReader:
         The file is missing, cannot be opened or has no decodable frame.
     """
 
-    def __init__(self, path, frames_csv=None):
+    def __init__(self, path, frames_csv=None, *, prefetch: int = 0):
+        self.prefetch = int(prefetch)
         self.path = Path(path)
         if not self.path.is_file():
             raise FileFormatError(self.path, None, "no such video file")
@@ -108,10 +113,7 @@ class VideoReader:
             return pos_ms / 1000.0
         return i / self.fps
 
-    def __iter__(self):
-        if self._started:
-            raise InputError("a VideoReader can be iterated once; open a new one")
-        self._started = True
+    def _frames(self):
         i, frame = 0, self._first
         cap = self._cap
         try:
@@ -124,6 +126,46 @@ class VideoReader:
                 i += 1
         finally:
             cap.release()
+
+    def __iter__(self):
+        if self._started:
+            raise InputError("a VideoReader can be iterated once; open a new one")
+        self._started = True
+        if self.prefetch <= 0:
+            yield from self._frames()
+            return
+        # decode in a thread (OpenCV releases the GIL while decoding), so
+        # decoding the next frame overlaps with tracking this one
+        q: queue.Queue = queue.Queue(maxsize=self.prefetch)
+        stop = threading.Event()
+        end = object()
+
+        def work():
+            try:
+                for item in self._frames():
+                    while not stop.is_set():
+                        try:
+                            q.put(item, timeout=0.1)
+                            break
+                        except queue.Full:
+                            continue
+                    if stop.is_set():
+                        return
+            finally:
+                q.put(end)
+
+        th = threading.Thread(target=work, name="VideoReader", daemon=True)
+        th.start()
+        try:
+            while (item := q.get()) is not end:
+                yield item
+        finally:
+            stop.set()
+            while th.is_alive():
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    th.join(0.05)
 
     def close(self):
         self._cap.release()
