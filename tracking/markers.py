@@ -246,7 +246,7 @@ class MarkerTracker:
         pairs.sort(key=lambda t: t[0])
         used_specs, used_c = set(), set()
         for _, name, c in pairs:
-            key = (round(c[0], 6), round(c[1], 6))
+            key = (int(c[0] * 1e3), int(c[1] * 1e3))  # one blob seen through two overlapping windows
             if name in used_specs or key in used_c:
                 continue
             out[name] = self._make(name, c)
@@ -328,21 +328,18 @@ class MarkerTracker:
         tiles = np.empty((k, T, T, 3), np.uint8)
         for i, s in enumerate(specs):
             u, v = preds[s.name]
-            x0 = min(max(int(round(u)) - R, 0), w - T)
-            y0 = min(max(int(round(v)) - R, 0), h - T)
+            x0 = min(max(int(u + 0.5) - R, 0), w - T)
+            y0 = min(max(int(v + 0.5) - R, 0), h - T)
             org[i] = (x0, y0)
             tiles[i] = img[y0:y0 + T, x0:x0 + T]
         mosaic = tiles.reshape(k * T, T, 3)
         hsv = cv2.cvtColor(mosaic, cv2.COLOR_BGR2HSV).reshape(k, T, T, 3)
         masks = np.empty((k, T, T), np.uint8)
-        by_colour: dict[tuple, list[int]] = {}
         for i, s in enumerate(specs):
-            by_colour.setdefault(s.hsv_ranges, []).append(i)
-        for ranges, idx in by_colour.items():
-            if len(idx) == k:
-                masks[:] = hsv_mask(hsv.reshape(k * T, T, 3), ranges).reshape(k, T, T)
-            else:
-                masks[idx] = hsv_mask(np.ascontiguousarray(hsv[idx]).reshape(-1, T, 3), ranges).reshape(-1, T, T)
+            r0 = s.hsv_ranges[0]
+            cv2.inRange(hsv[i], r0[:3], r0[3:], dst=masks[i])
+            for r in s.hsv_ranges[1:]:
+                masks[i] |= cv2.inRange(hsv[i], r[:3], r[3:])
         flat = cv2.morphologyEx(masks.reshape(k * T, T), cv2.MORPH_OPEN, _K3)
         near_f = cv2.dilate(flat, _K5)
         ring_f = cv2.dilate(near_f, _K3) - near_f
@@ -350,6 +347,7 @@ class MarkerTracker:
         near = (near_f.reshape(k, T, T) > 0).astype(np.float32)
         ring = (ring_f.reshape(k, T, T) > 0).astype(np.float32)
         counts = m01.sum(axis=(1, 2))
+        ring_n = ring.sum(axis=(1, 2))
         out: dict[str, list] = {}
         general = []
         rows_any, cols_any = m01.any(axis=2), m01.any(axis=1)
@@ -360,7 +358,7 @@ class MarkerTracker:
             if counts[i] < self.min_area_px:
                 out[s.name] = []
             elif (not s.diameter_px or counts[i] > 1.6 * np.pi * s.diameter_px ** 2 / 4
-                  or max(ext_r[i], ext_c[i]) > 1.5 * s.diameter_px + 2 or ring[i].sum() == 0):
+                  or max(ext_r[i], ext_c[i]) > 1.5 * s.diameter_px + 2 or ring_n[i] == 0):
                 general.append(i)  # clutter or more than one blob: label components
             else:
                 keep[i] = True
@@ -412,7 +410,8 @@ class MarkerTracker:
                 ratio = m00[j] / (np.pi * s.diameter_px ** 2 / 4)
                 size_q = min(ratio, 1.0 / ratio)
                 q = round_q[j] ** 2 * size_q * min(np.sqrt(dd[j]) / 60.0, 1.0)
-                out[s.name] = [(u[j] + org[i, 0], v[j] + org[i, 1], float(m00[j]), float(np.clip(q, 0.0, 1.0)))]
+                out[s.name] = [(float(u[j] + org[i, 0]), float(v[j] + org[i, 1]), float(m00[j]),
+                                float(min(max(q, 0.0), 1.0)))]
         return out
 
     def _window_candidates(self, crop, ranges, x0, y0, diameter_px):
