@@ -303,6 +303,11 @@ def robot_from_dict(data: dict, path=None) -> Robot:
             ))
         except InputError as e:
             raise FileFormatError(path, where, str(e)) from None
+    total = sum(seg.length for seg in segments)
+    for k, m in enumerate(markers):
+        if m.s > total + 1e-12:
+            raise FileFormatError(path, f"markers[{k}].s_m",
+                                  f"marker {m.name!r} at {m.s} m is beyond the robot's length {total} m")
     try:
         return Robot(name=name, segments=tuple(segments), actuators=actuators, markers=tuple(markers))
     except InputError as e:
