@@ -91,3 +91,31 @@ def test_needs_extrinsics(robot):
     cam = default_camera(robot)
     with pytest.raises(InputError, match="base2camera"):
         SceneRenderer(Camera(cam.camera_matrix, cam.dist_coeffs, 1280, 720), robot)
+
+
+def test_planar_pose_agrees_with_the_kinematics_module(robot):
+    from tdcr.calib.kinematics import transform_from_arc
+
+    for kappa in (-6.0, 0.0, 4.0):
+        mk, fr = planar_cc_pose(robot, kappa, n_points=8)
+        s = np.linspace(0, robot.length, 8)
+        T = np.asarray(transform_from_arc(np.full(8, kappa), np.zeros(8), s))
+        np.testing.assert_allclose(fr, T, atol=1e-12)
+
+
+def test_second_camera_gives_3d_by_triangulation(robot):
+    from tdcr.control.replay import marker_specs
+    from tdcr.tracking.camera import triangulate
+    from tdcr.tracking.markers import MarkerTracker
+
+    cams = [default_camera(robot), default_camera(robot, azimuth_deg=40.0)]
+    mk, fr = planar_cc_pose(robot, 5.0)
+    uvs = []
+    for k, cam in enumerate(cams):
+        img, truth, _ = SceneRenderer(cam, robot, seed=30 + k, occlusion_rate=0.0).render(mk, fr, 0.0)
+        det = MarkerTracker(marker_specs(robot, cam)).detect(img, {n: truth[n] for n in truth})
+        uvs.append([det[n].uv for n in mk])
+    X = triangulate(cams, np.array(uvs))
+    err = np.linalg.norm(X - np.array(list(mk.values())), axis=1)
+    print(f"two-camera 3D marker error: RMS {np.sqrt(np.mean(err ** 2)) * 1e3:.4f} mm")
+    assert np.sqrt(np.mean(err ** 2)) < 1e-4
