@@ -134,6 +134,7 @@ class TipFilter:
         self.n_missed = 0
         self.last = StepFlags(coasting=True, lost=True)
         self._pending = None  # (F, Q) of the last predict, for the smoother
+        self._model_dt, self._model = None, None
         # history for the RTS smoother: one entry per finished frame
         self._xs, self._Ps, self._Fs, self._Qs, self._seg = [], [], [], [], []
         self._segment = -1
@@ -178,7 +179,11 @@ class TipFilter:
         """Propagate the state by dt seconds (x = F x, P = F P F' + Q)."""
         if not dt >= 0:
             raise InputError(f"dt must be >= 0 s, got {dt}")
-        F, Q = cv_model(float(dt), self.q)
+        dt = float(dt)
+        if self._model_dt != dt:  # frames usually come at one rate: build F and Q once
+            self._model = cv_model(dt, self.q)
+            self._model_dt = dt
+        F, Q = self._model
         self._pending = (F, Q)
         if self.initialized:
             self._kf.predict(F=F, Q=Q)

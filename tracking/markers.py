@@ -21,6 +21,7 @@ well under a quarter of the cost of decoding the frame.
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -138,6 +139,7 @@ class MarkerTracker:
         for s in self.specs:
             groups.setdefault(s.hsv_ranges, []).append(s)
         self._groups = groups
+        self._tile_half = {s.name: self._max_tile_half(s) for s in self.specs}
 
     def _half_window(self, spec):
         if spec.name in getattr(self, "_win", {}):
@@ -174,12 +176,12 @@ class MarkerTracker:
             p = predictions_px.get(s.name)
             if p is None:
                 continue
-            p = np.asarray(p, dtype=np.float64).reshape(-1)
-            if p.size not in (2, 3) or not np.all(np.isfinite(p)):
+            p = [float(x) for x in np.ravel(p)]
+            if len(p) not in (2, 3) or not all(math.isfinite(x) for x in p):
                 continue
             preds[s.name] = p[:2]
-            if p.size == 3:  # (u, v, half window): the caller knows its prediction's uncertainty
-                self._win[s.name] = float(p[2])
+            if len(p) == 3:  # (u, v, half window): the caller knows its prediction's uncertainty
+                self._win[s.name] = p[2]
         h, w = img.shape[:2]
         out: dict[str, Detection] = {}
         hsv_full = None
@@ -188,8 +190,7 @@ class MarkerTracker:
         # through the batched tile path: one HSV conversion and vectorised
         # centroids for all of them (per-marker Python overhead dominates otherwise)
         tiled = [s for specs in self._groups.values() if all(x.name in preds for x in specs) for s in specs
-                 if self._half_window(s) <= self._max_tile_half(s) and w > 2 * self._max_tile_half(s) + 1
-                 and h > 2 * self._max_tile_half(s) + 1]
+                 if self._half_window(s) <= self._tile_half[s.name] and min(w, h) > 2 * self._tile_half[s.name] + 1]
         tile_cands = self._tile_candidates(img, tiled, preds) if tiled else {}
         for ranges, specs in self._groups.items():
             if all(s.name in preds for s in specs):
