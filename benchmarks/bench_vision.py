@@ -53,9 +53,12 @@ def rows(quick: bool = True) -> list[dict]:
     r = SceneRenderer(cam, robot, seed=0, occlusion_rate=0.0)
     poses = [planar_cc_pose(robot, _kappa(i / FPS)) for i in range(n)]
     r.render(*poses[0], 0.0)  # warm-up
-    t0 = time.perf_counter()
-    rendered = [r.render(mk, fr, i / FPS) for i, (mk, fr) in enumerate(poses)]
-    render_ms = (time.perf_counter() - t0) / n * 1e3
+    render_ms = np.inf
+    for _ in range(2):  # best of 2: the machine is shared
+        r = SceneRenderer(cam, robot, seed=0, occlusion_rate=0.0)
+        t0 = time.perf_counter()
+        rendered = [r.render(mk, fr, i / FPS) for i, (mk, fr) in enumerate(poses)]
+        render_ms = min(render_ms, (time.perf_counter() - t0) / n * 1e3)
     budget_ms = 1e3 / FPS / 5  # the whole rig at 5x real time
     out = [_row("render 1280x720 frame", render_ms, "ms/frame", budget_ms)]
     frames = [f for f, _, _ in rendered]
@@ -99,21 +102,25 @@ def rows(quick: bool = True) -> list[dict]:
             k += 1
         return k / (time.perf_counter() - t0)
 
-    decode_fps = timed(lambda f, t: None)
-    ft = FrameTracker(cam, robot)
+    # the machine is shared: interleave the measurements and keep each one's best of 3 rounds
     tip_err = []
 
-    def track(f, t):
-        res = ft.step(f, t)
-        tip_err.append(res.tip - tips[len(tip_err)])
+    def replay_once(prefetch):
+        ft = FrameTracker(cam, robot)
+        tip_err.clear()
 
-    replay_serial_fps = timed(track)
-    ft = FrameTracker(cam, robot)
-    tip_err = []
-    replay_fps = timed(track, prefetch=4)  # as tdcr replay runs: decoding overlaps tracking
-    base_fps = timed(lambda f, t: _baseline_full_frame(f, specs))
-    decode_fps2 = timed(lambda f, t: None)  # again: the machine is shared, bracket the measurement
-    dec = 0.5 * (decode_fps + decode_fps2)
+        def track(f, t):
+            res = ft.step(f, t)
+            tip_err.append(res.tip - tips[len(tip_err)])
+        return timed(track, prefetch)
+
+    best = {"decode": 0.0, "serial": 0.0, "threaded": 0.0, "baseline": 0.0}
+    for _ in range(3):
+        best["decode"] = max(best["decode"], timed(lambda f, t: None))
+        best["serial"] = max(best["serial"], replay_once(0))
+        best["threaded"] = max(best["threaded"], replay_once(4))  # as tdcr replay runs: decoding overlaps tracking
+        best["baseline"] = max(best["baseline"], timed(lambda f, t: _baseline_full_frame(f, specs)))
+    dec, replay_serial_fps, replay_fps, base_fps = best["decode"], best["serial"], best["threaded"], best["baseline"]
     out.append(_row(f"decode only ({DEFAULT_CODEC} 1280x720)", dec, "frames/s"))
     out.append(_row("replay throughput (decode thread + track + filter)", replay_fps, "frames/s", dec))
     out.append(_row("replay throughput, serial (decode; track; filter)", replay_serial_fps, "frames/s", dec))
@@ -121,6 +128,23 @@ def rows(quick: bool = True) -> list[dict]:
     out.append(_row("replay throughput vs full-frame baseline", replay_fps, "frames/s", base_fps))
     track_ms = 1e3 / replay_serial_fps - 1e3 / dec
     out.append(_row("tracking + filter cost", track_ms, "ms/frame", 1e3 / dec))
+    # CPU time (all threads of this process), less sensitive to other load on the machine than wall time
+    cpu_dec, cpu_track = np.inf, np.inf
+    decoded = [f for _, _, f in VideoReader(p)]
+    for _ in range(3):
+        c0 = time.process_time()
+        for _ in VideoReader(p):
+            pass
+        cpu_dec = min(cpu_dec, (time.process_time() - c0) / len(decoded) * 1e3)
+        ft = FrameTracker(cam, robot)
+        c0 = time.process_time()
+        for i, f in enumerate(decoded):
+            ft.step(f, i / FPS)
+        cpu_track = min(cpu_track, (time.process_time() - c0) / len(decoded) * 1e3)
+    out.append(_row(f"decode CPU time ({DEFAULT_CODEC})", cpu_dec, "ms/frame"))
+    out.append(_row("tracking + filter CPU time", cpu_track, "ms/frame", cpu_dec))
+    out.append(_row("replay throughput from CPU times (decode / (decode + track))",
+                    cpu_dec / (cpu_dec + cpu_track), "ratio", 0.8))
     e = np.linalg.norm(np.array(tip_err)[10:], axis=1)
     out.append(_row(f"filtered tip RMS error ({DEFAULT_CODEC})", float(np.sqrt(np.mean(e ** 2))) * 1e3, "mm", 0.1))
     for f in tmp.iterdir():
