@@ -139,11 +139,13 @@ class MarkerTracker:
         for s in self.specs:
             groups.setdefault(s.hsv_ranges, []).append(s)
         self._groups = groups
+        self._win: dict[str, float] = {}
         self._tile_half = {s.name: self._max_tile_half(s) for s in self.specs}
 
     def _half_window(self, spec):
-        if spec.name in getattr(self, "_win", {}):
-            return self._win[spec.name]
+        w = self._win.get(spec.name)
+        if w is not None:
+            return w
         if self.window_px is not None:
             return float(self.window_px)
         # a marker moves a few px per frame at most (5.7 mm/s actuators, ~0.5 mm/px):
@@ -176,7 +178,7 @@ class MarkerTracker:
             p = predictions_px.get(s.name)
             if p is None:
                 continue
-            p = [float(x) for x in np.ravel(p)]
+            p = [float(x) for x in (p if isinstance(p, (tuple, list)) else np.ravel(p))]
             if len(p) not in (2, 3) or not all(math.isfinite(x) for x in p):
                 continue
             preds[s.name] = p[:2]
@@ -239,6 +241,14 @@ class MarkerTracker:
         return Detection(name, float(u), float(v), float(area), float(q), bool(q >= self.min_quality))
 
     def _assign_predicted(self, specs, cands, preds, out):
+        # the usual case in tracking: one candidate per window, all different
+        if all(len(cands.get(s.name, ())) <= 1 for s in specs):
+            keys = [(int(c[0] * 1e3), int(c[1] * 1e3)) for s in specs for c in cands.get(s.name, ())]
+            if len(set(keys)) == len(keys):
+                for s in specs:
+                    c = cands.get(s.name)
+                    out[s.name] = self._make(s.name, c[0]) if c else _missing(s.name)
+                return
         # greedy by distance to the prediction: small groups (2-3 markers), far apart
         pairs = []
         for s in specs:
