@@ -91,6 +91,17 @@ def rows(quick: bool = True) -> list[dict]:
         out.append(_row(f"codec {codec} size", size, "bytes/frame", lossless_bytes))
         out.append(_row(f"codec {codec} missed detections", float(np.mean(~np.isfinite(errs))), "fraction"))
         videos[codec] = p
+    # the rig's camera loop: render and write with the recording codec, encoding in the writer's thread
+    p_rig = tmp / ("rig" + CODECS[DEFAULT_CODEC][1])
+    rig_ms = np.inf
+    for _ in range(2):
+        r = SceneRenderer(cam, robot, seed=0, occlusion_rate=0.0)
+        t0 = time.perf_counter()
+        with VideoWriter(p_rig, FPS, cam.size, DEFAULT_CODEC, threaded=True) as w:
+            for i, (mk, fr) in enumerate(poses):
+                w.write(r.render(mk, fr, i / FPS)[0])
+        rig_ms = min(rig_ms, (time.perf_counter() - t0) / n * 1e3)
+    out.append(_row(f"render + encode {DEFAULT_CODEC} (encoder thread)", rig_ms, "ms/frame", budget_ms))
     # throughput on the recording codec's video: decode only, replay (decode + track + filter), naive baseline
     p = videos[DEFAULT_CODEC]
 
@@ -118,7 +129,7 @@ def rows(quick: bool = True) -> list[dict]:
     for _ in range(3):
         best["decode"] = max(best["decode"], timed(lambda f, t: None))
         best["serial"] = max(best["serial"], replay_once(0))
-        best["threaded"] = max(best["threaded"], replay_once(4))  # as tdcr replay runs: decoding overlaps tracking
+        best["threaded"] = max(best["threaded"], replay_once(4))  # decoding in a thread, overlapping tracking
         best["baseline"] = max(best["baseline"], timed(lambda f, t: _baseline_full_frame(f, specs)))
     dec, replay_serial_fps, replay_fps, base_fps = best["decode"], best["serial"], best["threaded"], best["baseline"]
     out.append(_row(f"decode only ({DEFAULT_CODEC} 1280x720)", dec, "frames/s"))

@@ -95,3 +95,16 @@ def test_prefetch_thread_yields_the_same_frames_and_stops_early(tmp_path):
     for i, _, _ in VideoReader(p, prefetch=2):  # leaving early must not hang
         if i == 1:
             break
+
+
+def test_threaded_writer_writes_the_same_video(tmp_path):
+    frames = _noise_frames(5, seed=9)
+    for threaded in (False, True):
+        p = tmp_path / f"v{int(threaded)}.mkv"
+        with VideoWriter(p, 30, (160, 96), "FFV1", threaded=threaded) as w:
+            for f in frames:
+                w.write(f)
+        got = [g for _, _, g in VideoReader(p)]
+        assert len(got) == 5
+        for g, f in zip(got, frames):
+            np.testing.assert_array_equal(g, f)

@@ -188,9 +188,12 @@ class VideoWriter:
     size : (width, height)
     codec : str
         A key of :data:`CODECS`.
+    threaded : bool
+        Encode in a background thread; frames must not be modified after ``write``.
     """
 
-    def __init__(self, path, fps: float, size, codec: str = DEFAULT_CODEC):
+    def __init__(self, path, fps: float, size, codec: str = DEFAULT_CODEC, *, threaded: bool = False,
+                 queue_size: int = 8):
         if codec not in CODECS:
             raise InputError(f"unknown codec {codec!r}; choose one of {sorted(CODECS)}")
         fourcc, ext, backend, quality = CODECS[codec]
@@ -205,16 +208,43 @@ class VideoWriter:
         if quality is not None:
             self._w.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)
         self.frames = 0
+        self._q = None
+        self._error: BaseException | None = None
+        if threaded:
+            # encode in a thread (OpenCV releases the GIL while encoding): the
+            # caller renders or simulates the next frame meanwhile
+            self._q = queue.Queue(maxsize=queue_size)
+            self._thread = threading.Thread(target=self._work, name="VideoWriter", daemon=True)
+            self._thread.start()
+
+    def _work(self):
+        while (f := self._q.get()) is not None:
+            try:
+                self._w.write(f)
+            except BaseException as e:  # reported to the caller on its next write or close
+                self._error = e
 
     def write(self, frame_bgr) -> None:
+        """Append one (height, width, 3) uint8 BGR frame (the writer keeps a reference until encoded)."""
         f = np.asarray(frame_bgr)
         if f.shape != (self.size[1], self.size[0], 3) or f.dtype != np.uint8:
             raise InputError(f"frame must be ({self.size[1]}, {self.size[0]}, 3) uint8, got {f.shape} {f.dtype}")
-        self._w.write(f)
+        if self._error is not None:
+            raise self._error
+        if self._q is not None:
+            self._q.put(f)
+        else:
+            self._w.write(f)
         self.frames += 1
 
     def close(self) -> None:
+        if self._q is not None:
+            self._q.put(None)
+            self._thread.join()
+            self._q = None
         self._w.release()
+        if self._error is not None:
+            raise self._error
 
     def __enter__(self):
         return self
