@@ -146,3 +146,15 @@ def test_occlusions_no_false_lock_on_and_3_sigma_or_flagged(robot):
     assert lock_on == 0
     assert not bad
     assert coast_n >= len(occluded)
+
+
+def test_sigma_px_flag_reaches_the_filter(rendered):
+    d, video, _, _ = rendered
+    stds = []
+    for sigma in ("0.05", "0.5"):
+        out = d / f"sig{sigma}"
+        assert main(["replay", str(video), "--camera", str(d / "cam.yaml"), "--robot", "mosqueda2018",
+                     "--out", str(out), "--max-frames", "10", "--no-rrd", "--sigma-px", sigma]) == 0
+        _, col = _read(out / "track.csv")
+        stds.append(col("tip_filt_sx_m")[-1])
+    assert stds[1] > 3 * stds[0]

@@ -17,7 +17,7 @@ tools write (``camera_matrix``, ``distortion_coefficients``, ``image_width``,
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
