@@ -24,13 +24,13 @@ from pathlib import Path
 import numpy as np
 
 from tdcr.calib.robot import Robot, load_robot, robot_from_dict
-from tdcr.tracking.camera import Camera, load_camera, plane_from_pixels, project
+from tdcr.tracking.camera import Camera, load_camera, plane_from_pixels, project, triangulate
 from tdcr.tracking.exceptions import FileFormatError, InputError
 from tdcr.tracking.filter import StepFlags, TipFilter, process_noise_from_speed
 from tdcr.tracking.markers import Detection, MarkerSpec, MarkerTracker
 from tdcr.tracking.video import VideoReader
 
-__all__ = ["FrameTracker", "FrameResult", "marker_specs", "replay_video", "replay_recording", "replay_source",
+__all__ = ["FrameTracker", "MultiCameraTracker", "FrameResult", "marker_specs", "replay_video", "replay_recording", "replay_source",
            "tip_speed_bound"]
 
 _NORMAL = np.array([0.0, 1.0, 0.0])
@@ -206,6 +206,81 @@ class FrameTracker:
         else:
             f.miss()
         return FrameResult(dets, markers, f.position, f.position_std, f.last)
+
+
+class MultiCameraTracker:
+    """Detector per camera + triangulation + tip filter: 3D without the plane assumption.
+
+    Parameters
+    ----------
+    cameras : sequence of Camera (>= 2), with extrinsics in the same base frame
+    robot : Robot
+    sigma_px, q, max_marker_misses, max_coast
+        As for :class:`FrameTracker`.
+    """
+
+    def __init__(self, cameras, robot: Robot, *, sigma_px: float = 0.05, q: float | None = None,
+                 max_marker_misses: int = 5, max_coast: int = 30):
+        self.cameras = list(cameras)
+        if len(self.cameras) < 2:
+            raise InputError("MultiCameraTracker needs >= 2 cameras; use FrameTracker for one")
+        # one FrameTracker per camera for detection and its per-camera bookkeeping; the filter is shared
+        self.views = [FrameTracker(c, robot, sigma_px=sigma_px, q=q, max_marker_misses=max_marker_misses,
+                                   max_coast=max_coast) for c in self.cameras]
+        self.names = self.views[0].names
+        self.tip_name, self.tip_index = self.views[0].tip_name, self.views[0].tip_index
+        self.filter = self.views[0].filter
+        self.sigma_px = float(sigma_px)
+        self._t = None
+
+    def step(self, images_bgr, t_s: float) -> FrameResult:
+        """Track one synchronised set of frames (one per camera) taken at ``t_s`` (s)."""
+        if len(images_bgr) != len(self.cameras):
+            raise InputError(f"expected {len(self.cameras)} images, got {len(images_bgr)}")
+        dt = 0.0 if self._t is None else max(float(t_s) - self._t, 0.0)
+        self._t = float(t_s)
+        f = self.filter
+        f.predict(dt)
+        dets = []
+        for view in self.views:
+            preds = {}
+            for n in self.names:
+                if n == self.tip_name:
+                    preds[n] = view._tip_prediction()
+                elif view._last[n] is not None and view._misses[n] <= view.max_marker_misses:
+                    preds[n] = view._last[n]
+            d = view.tracker.detect(np.asarray(images_bgr[len(dets)]), preds)
+            for n in self.names:
+                if d[n].ok:
+                    view._last[n] = (d[n].u, d[n].v)
+                    view._misses[n] = 0
+                else:
+                    view._misses[n] += 1
+            dets.append(d)
+        m = len(self.cameras)
+        markers = np.full((len(self.names), 3), np.nan)
+        both = [k for k, n in enumerate(self.names) if all(d[n].ok for d in dets)]
+        if both:
+            uv = np.array([[[d[self.names[k]].u, d[self.names[k]].v] for k in both] for d in dets])  # (m, K, 2)
+            markers[both] = triangulate(self.cameras, uv)
+        tip = [d[self.tip_name] for d in dets]
+        if all(t.ok for t in tip):
+            # Jacobian of the triangulated tip w.r.t. each camera's pixel, all perturbations in one call
+            h = 0.5
+            base = np.array([[t.u, t.v] for t in tip])  # (m, 2)
+            uv = np.repeat(base[:, None, :], 1 + 2 * m, axis=1)
+            for c in range(m):
+                uv[c, 1 + 2 * c, 0] += h
+                uv[c, 2 + 2 * c, 1] += h
+            X = triangulate(self.cameras, uv)  # (1 + 2m, 3)
+            J = (X[1:] - X[0]).T / h  # (3, 2m)
+            sig = np.repeat([self.sigma_px * (1.0 + ((1.0 - t.quality) / 0.1) ** 2) for t in tip], 2)
+            R = (J * sig ** 2) @ J.T + 1e-14 * np.eye(3)  # a floor keeps R invertible
+            f.update(X[0], R)
+        else:
+            f.miss()
+        merged = {n: max((d[n] for d in dets), key=lambda x: x.quality) for n in self.names}
+        return FrameResult(merged, markers, f.position, f.position_std, f.last)
 
 
 def _header(names):

@@ -158,3 +158,22 @@ def test_sigma_px_flag_reaches_the_filter(rendered):
         _, col = _read(out / "track.csv")
         stds.append(col("tip_filt_sx_m")[-1])
     assert stds[1] > 3 * stds[0]
+
+
+def test_two_cameras_track_the_tip_in_3d(robot):
+    from tdcr.control.replay import MultiCameraTracker
+
+    cams = [default_camera(robot), default_camera(robot, azimuth_deg=40.0)]
+    rs = [SceneRenderer(c, robot, seed=40 + k, occlusion_rate=0.0) for k, c in enumerate(cams)]
+    mt = MultiCameraTracker(cams, robot)
+    errs = []
+    for i in range(25):
+        t = i / 30
+        mk, fr = planar_cc_pose(robot, kappa_of(t))
+        res = mt.step([r.render(mk, fr, t)[0] for r in rs], t)
+        assert res.flags.accepted
+        errs.append(res.tip - mk["tip"])
+        assert np.nanmax(np.abs(res.markers_base - np.array([mk[n] for n in mt.names]))) < 2e-4
+    e = np.linalg.norm(np.array(errs)[10:], axis=1)
+    print(f"two cameras: filtered 3D tip RMS {np.sqrt(np.mean(e ** 2)) * 1e3:.4f} mm")
+    assert np.sqrt(np.mean(e ** 2)) < 1e-4
