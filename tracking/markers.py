@@ -101,6 +101,20 @@ def hsv_mask(hsv, ranges) -> np.ndarray:
     return m
 
 
+_BASES: dict[int, np.ndarray] = {}
+
+
+def _moment_basis(T: int) -> np.ndarray:
+    """(T*T, 6) float32 columns 1, x, y, x^2, y^2, x y of a T x T tile, centred on it (cached)."""
+    b = _BASES.get(T)
+    if b is None:
+        y, x = np.mgrid[0:T, 0:T].astype(np.float64) - (T - 1) / 2
+        x, y = x.ravel(), y.ravel()
+        b = np.stack([np.ones_like(x), x, y, x * x, y * y, x * y], axis=1).astype(np.float32)
+        _BASES[T] = b
+    return b
+
+
 _K3 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (3, 3))
 _K5 = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5))
 
@@ -398,17 +412,17 @@ class MarkerTracker:
             alpha *= np.float32(1 / 0.84)
             np.clip(alpha, 0.0, 1.0, out=alpha)
             alpha *= nr
-            a = alpha.astype(np.float64)
-            xs = np.arange(T, dtype=np.float64)
-            ax_, ay_ = a.sum(axis=1), a.sum(axis=2)  # (k, T): column sums over rows, row sums
-            m00 = ax_.sum(1)
+            # all six moments in one batched matmul against (1, x, y, x^2, y^2, xy), coordinates
+            # centred on the tile (small numbers, so float32 sums lose nothing that matters)
+            mom = (alpha.reshape(kk, 1, T * T) @ _moment_basis(T))[:, 0, :].astype(np.float64)
+            m00 = mom[:, 0]
             ok &= m00 > 0
             m00s = np.where(m00 > 0, m00, 1.0)
-            u = (ax_ @ xs) / m00s
-            v = (ay_ @ xs) / m00s
-            cuu = (ax_ @ (xs * xs)) / m00s - u * u
-            cvv = (ay_ @ (xs * xs)) / m00s - v * v
-            cuv = ((a @ xs) @ xs) / m00s - u * v
+            du, dv = mom[:, 1] / m00s, mom[:, 2] / m00s
+            u, v = du + R, dv + R
+            cuu = mom[:, 3] / m00s - du * du
+            cvv = mom[:, 4] / m00s - dv * dv
+            cuv = mom[:, 5] / m00s - du * dv
             tr, det = cuu + cvv, cuu * cvv - cuv * cuv
             disc = np.sqrt(np.maximum(tr * tr / 4 - det, 0.0))
             lmax, lmin = tr / 2 + disc, np.maximum(tr / 2 - disc, 0.0)
