@@ -8,8 +8,16 @@ and field and exit with code 2; ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
+
+# Our matrices are small (3x3 to a few thousand x 3): a multi-threaded BLAS only
+# spins on the second core, which the video decoder thread of `tdcr replay`
+# needs (measured: replay 0.97 of decode-only throughput with one BLAS thread,
+# 0.67 with the default). Must be set before numpy loads OpenBLAS.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from tdcr.control.exceptions import InputError as _ControlInputError
 from tdcr.tracking.exceptions import InputError as _TrackingInputError

@@ -330,7 +330,7 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    reader = VideoReader(video, frames_csv)
+    reader = VideoReader(video, frames_csv, prefetch=4)  # decoding overlaps tracking (one core each)
     ft = FrameTracker(camera, robot, sigma_px=sigma_px)
     if (reader.width, reader.height) != camera.size:
         raise InputError(f"the video is {reader.width}x{reader.height} px but the camera file says "
