@@ -1,0 +1,681 @@
+r"""The virtual rig's plant: quasi-static mechanics of a tendon-driven robot.
+
+Sits under :mod:`tdcr.control.virtual_rig`: true tendon displacements from the
+actuators go in, the true backbone (disk frames, tip, marker positions) comes
+out. It is deliberately *not* the constant-curvature (CC) model of
+:mod:`tdcr.calib.kinematics`, so that calibration and closed loop have
+something real to correct; with gravity, friction, compliance and parameter
+mismatches switched off it reduces to the CC model with chord routing exactly
+(tests/test_plant.py checks both statements).
+
+Model
+-----
+The backbone is a chain of ``n`` sections, each between two rigid spacer disks.
+Section k is a 2-DOF elastic joint with bending vector
+``beta_k = theta_k (cos phi_k, sin phi_k)`` (no torsion, no extension): disk k+1
+sits on an arc of fixed length h_k bent by theta_k in direction phi_k from disk
+k, so its frame relative to disk k is
+
+    R = exp([w]),  w = (-beta_y, beta_x, 0),
+    p = h (A(theta) beta_x, A(theta) beta_y, C(theta)),
+
+with C = sin(t)/t, A = (1 - cos t)/t^2. (A polygon of straight rigid links
+instead would differ from CC by about h theta^2 / 24 per section, 0.07 mm at the
+seed's bend, and could not meet the CC-agreement check.) Tendon i runs in
+straight chords between its holes (offset d_i, angle sigma_i in each disk's
+frame); because the chord over section k depends on beta_k only,
+
+    path_i = sum_k S(theta_k) (h_k - d_i u_i . beta_k),   S(t) = sinc(t / 2),
+
+u_i = (cos sigma_i, sin sigma_i), the chord-routing CC formula section by
+section. Equilibrium minimises, per step, the incremental potential
+
+    Phi(beta) = sum_k k_k |beta_k|^2 / 2                 joint springs
+              - sum_k m_k g_base . o_(k+1)(beta)         gravity, masses at disks
+              + sum_i K_c max(0, path_i - L_i)^2 / 2     one-sided stiff tendons
+              + sum_k huber_k(beta_k - z_k)              joint friction
+
+where L_i = rest_i - q_i - zero_offset_i is the free tendon length the
+actuator sets, tension t_i = K_c max(0, path_i - L_i) (zero when slack) and the
+Huber term is the exact incremental form of a Coulomb joint friction element
+(pre-sliding stiffness k_f in series with a slider of strength M_f; its state z_k
+is a play operator updated after each step). The gradient of Phi is the joint
+moment balance (elastic = tendon + gravity + friction moments); the solver is a
+Newton method on the 2n unknowns with the exact Hessian of every term except
+gravity (small next to the springs: m g r ~ 0.2 N m/rad against k ~ 5 N m/rad),
+an Armijo line search and a warm start from the previous step.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, replace
+
+import numpy as np
+
+from tdcr.calib.robot import Robot
+
+from .exceptions import InputError
+
+__all__ = ["PlantParams", "PlantState", "Plant", "draw_true_params", "DEFAULT_RANGES",
+           "nominal_params", "rotation_from_tilt"]
+
+# Perturbation half-ranges of the true robot around the nominal one (the issue's list).
+DEFAULT_RANGES = {
+    "tendon_offset_rel": 0.10,      # d_true = d (1 + U(-0.1, 0.1))
+    "length_rel": 0.05,             # ell_true = ell (1 + U(-0.05, 0.05))
+    "zero_offset_m": 0.002,         # per tendon, U(-2, 2) mm
+    "pattern_rotation_rad": math.radians(5.0),
+    "base_tilt_rad": math.radians(1.0),   # about base x and y each
+}
+
+# Continuous-routing robots have no disks; the plant still needs sections.
+_SECTIONS_IF_CONTINUOUS = 10
+
+
+# ------------------------------------------------------------------ smooth functions of x = theta^2
+# Power series in x, evaluated together by one Vandermonde product (the plant's
+# step cost is dominated by numpy call overhead on 7-element arrays). With 16
+# terms they are exact to double precision for theta < 3 rad (last term
+# 9^15 / 31! < 1e-19); per-section bends beyond that are not physical (tendon
+# holes would cross), and one Newton step is capped well below it.
+
+_NTERMS = 16
+
+
+def _coeffs(term):
+    return np.array([term(n) for n in range(_NTERMS)])
+
+
+def _der(c):
+    return np.append(c[1:] * np.arange(1, len(c)), 0.0)
+
+
+_C_COEF = _coeffs(lambda n: (-1) ** n / math.factorial(2 * n + 1))            # sin t / t
+_A_COEF = _coeffs(lambda n: (-1) ** n / math.factorial(2 * n + 2))            # (1 - cos t) / t^2
+_B_COEF = _coeffs(lambda n: (-1) ** n / math.factorial(2 * n + 3))            # (t - sin t) / t^3
+_S_COEF = _coeffs(lambda n: (-1) ** n / (4.0 ** n * math.factorial(2 * n + 1)))  # sinc(t / 2)
+# columns: C, A, B, S, dC/dx, dA/dx, dS/dx, d2S/dx2
+_COEF = np.stack([_C_COEF, _A_COEF, _B_COEF, _S_COEF, _der(_C_COEF), _der(_A_COEF), _der(_S_COEF),
+                  _der(_der(_S_COEF))], -1)
+_POW = np.arange(_NTERMS)
+
+
+def _series(x):
+    """The smooth functions at x = theta^2, shape (len(x), 8): C, A, B, S, C', A', S', S''."""
+    return np.power(x[:, None], _POW) @ _COEF
+
+
+def _cross(a, b):
+    """a x b over the last axis (np.cross is 10x slower on small arrays)."""
+    out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[..., 0] = a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1]
+    out[..., 1] = a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2]
+    out[..., 2] = a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return out
+
+
+_I2, _I3 = np.eye(2), np.eye(3)
+
+
+def _skew(w):
+    """[w]x of (..., 3) vectors, (..., 3, 3)."""
+    K = np.zeros(w.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2], K[..., 1, 2] = -w[..., 2], w[..., 1], -w[..., 0]
+    K[..., 1, 0], K[..., 2, 0], K[..., 2, 1] = w[..., 2], -w[..., 1], w[..., 0]
+    return K
+
+
+def rotation_from_tilt(tilt):
+    """Rotation ``exp([tx, ty, 0]x)`` of a base tilted by angles (tx, ty) rad about x and y, (3, 3)."""
+    tx, ty = (float(v) for v in tilt)
+    w = np.array([tx, ty, 0.0])
+    f = _series(np.array([w @ w]))[0]
+    K = _skew(w)
+    return np.eye(3) + f[0] * K + f[1] * (K @ K)
+
+
+# ------------------------------------------------------------------ parameters
+
+@dataclass(frozen=True)
+class PlantParams:
+    """True physical parameters of the virtual robot.
+
+    Sections are numbered base first over all segments; tendons in the robot's
+    order (segment 1's first). Tuples so that the dataclass stays frozen and
+    hashable; array views are properties.
+
+    Attributes
+    ----------
+    segment_lengths : tuple of float, (n_segments,)
+        True bending length of each segment (m).
+    sections_per_segment : tuple of int, (n_segments,)
+    tendon_offsets : tuple of float, (n_tendons,)
+        True distance d_i of each tendon's holes from the backbone (m).
+    tendon_angles : tuple of float, (n_tendons,)
+        True hole angles sigma_i about the disk z axis from x (rad), pattern rotation included.
+    tendon_segment : tuple of int, (n_tendons,)
+        Segment each tendon ends in (it runs through all disks up to that segment's last).
+    zero_offsets : tuple of float, (n_tendons,)
+        Extra pull of each tendon at actuator displacement 0 (m): L_i = rest_i - q_i - zero_offset_i.
+    pattern_rotation : tuple of float, (n_segments,)
+        Rotation of each segment's tendon pattern against the nominal (rad); for the record.
+    base_tilt : tuple of float, (2,)
+        Tilt of the base about world x and y (rad); ``base2world = exp([tx, ty, 0]x)``.
+    bending_stiffness : tuple of float, (n_segments,)
+        Backbone flexural rigidity EI (N m^2); joint stiffness k = EI / h (N m / rad).
+    section_masses : tuple of float, (n_segments,)
+        Mass of one section (disk + backbone piece) of each segment (kg), lumped at its distal disk.
+    gravity : tuple of float, (3,)
+        Gravitational acceleration in the world frame (m/s^2); default base down, z up.
+    tendon_stiffness : float
+        Series stiffness K_c of a tendon path: cable plus actuator mount (N/m).
+    friction_moment : float
+        Coulomb friction moment M_f of each joint (N m).
+    friction_stiffness : float
+        Pre-sliding stiffness k_f of the friction element (N m / rad).
+    gravity_on, friction_on : bool
+    """
+
+    segment_lengths: tuple
+    sections_per_segment: tuple
+    tendon_offsets: tuple
+    tendon_angles: tuple
+    tendon_segment: tuple
+    zero_offsets: tuple
+    pattern_rotation: tuple
+    base_tilt: tuple = (0.0, 0.0)
+    bending_stiffness: tuple = (0.16,)
+    section_masses: tuple = (0.025,)
+    gravity: tuple = (0.0, 0.0, -9.81)
+    tendon_stiffness: float = 5.0e4
+    friction_moment: float = 0.1
+    friction_stiffness: float = 50.0
+    gravity_on: bool = True
+    friction_on: bool = True
+
+    def __post_init__(self):
+        for name in ("segment_lengths", "sections_per_segment", "tendon_offsets", "tendon_angles",
+                     "tendon_segment", "zero_offsets", "pattern_rotation", "base_tilt",
+                     "bending_stiffness", "section_masses", "gravity"):
+            object.__setattr__(self, name, tuple(getattr(self, name)))
+        m = len(self.segment_lengths)
+        nt = len(self.tendon_offsets)
+        if m < 1 or len(self.sections_per_segment) != m or len(self.pattern_rotation) != m:
+            raise InputError("segment_lengths, sections_per_segment and pattern_rotation need one entry per segment")
+        if len(self.bending_stiffness) == 1 and m > 1:
+            object.__setattr__(self, "bending_stiffness", self.bending_stiffness * m)
+        if len(self.section_masses) == 1 and m > 1:
+            object.__setattr__(self, "section_masses", self.section_masses * m)
+        if len(self.bending_stiffness) != m or len(self.section_masses) != m:
+            raise InputError(f"bending_stiffness and section_masses need 1 or {m} entries")
+        if not (len(self.tendon_angles) == len(self.tendon_segment) == len(self.zero_offsets) == nt) or nt < 3:
+            raise InputError("tendon_offsets, tendon_angles, tendon_segment and zero_offsets need one entry per tendon")
+        if len(self.gravity) != 3 or len(self.base_tilt) != 2:
+            raise InputError(f"gravity needs 3 and base_tilt 2 components, got {self.gravity}, {self.base_tilt}")
+        if any(not (h > 0) for h in self.segment_lengths) or any(int(n) < 1 for n in self.sections_per_segment):
+            raise InputError(f"segment lengths must be > 0 and section counts >= 1, got "
+                             f"{self.segment_lengths}, {self.sections_per_segment}")
+        if any(not (v > 0) for v in self.tendon_offsets + self.bending_stiffness):
+            raise InputError("tendon offsets and bending stiffness must be > 0")
+        if any(v < 0 for v in self.section_masses) or not self.tendon_stiffness > 0:
+            raise InputError("section masses must be >= 0 and tendon_stiffness > 0")
+        if self.friction_moment < 0 or not self.friction_stiffness > 0:
+            raise InputError("friction_moment must be >= 0 and friction_stiffness > 0")
+        if any(not (0 <= s < m) for s in self.tendon_segment):
+            raise InputError(f"tendon_segment entries must be segment indices < {m}")
+
+    # derived per-section / per-tendon arrays ------------------------------------
+    @property
+    def n_sections(self) -> int:
+        return int(sum(self.sections_per_segment))
+
+    @property
+    def section_lengths(self) -> np.ndarray:
+        """h_k (m), shape (n_sections,)."""
+        return np.concatenate([np.full(int(n), L / n) for L, n in zip(self.segment_lengths, self.sections_per_segment)])
+
+    @property
+    def section_segment(self) -> np.ndarray:
+        return np.concatenate([np.full(int(n), j) for j, n in enumerate(self.sections_per_segment)])
+
+    @property
+    def tendon_sections(self) -> np.ndarray:
+        """Number of sections (from the base) each tendon runs through, (n_tendons,)."""
+        ends = np.cumsum(self.sections_per_segment)
+        return ends[np.array(self.tendon_segment)]
+
+    @property
+    def rest_lengths(self) -> np.ndarray:
+        """True straight path length of each tendon (m), (n_tendons,)."""
+        ends = np.cumsum(self.segment_lengths)
+        return ends[np.array(self.tendon_segment)]
+
+    @property
+    def base2world(self) -> np.ndarray:
+        return rotation_from_tilt(self.base_tilt)
+
+    def to_dict(self) -> dict:
+        """Plain JSON-able dict (SI units, radians), for recording.json."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    def ideal(self) -> "PlantParams":
+        """The same geometry with gravity and friction off and near-inextensible tendons (CC conditions)."""
+        return replace(self, gravity_on=False, friction_on=False, tendon_stiffness=1.0e9)
+
+
+def nominal_params(robot: Robot, **overrides) -> PlantParams:
+    """Plant parameters with the robot's nominal geometry (no perturbation).
+
+    ``overrides`` replace any :class:`PlantParams` field (e.g. ``gravity_on=False``).
+    """
+    segs = robot.segments
+    kw = dict(
+        segment_lengths=tuple(s.length for s in segs),
+        sections_per_segment=tuple(s.n_sections or _SECTIONS_IF_CONTINUOUS for s in segs),
+        tendon_offsets=tuple(s.tendon_offset for s in segs for _ in s.tendon_angles),
+        tendon_angles=tuple(a for s in segs for a in s.tendon_angles),
+        tendon_segment=tuple(int(j) for j in robot.tendon_segment),
+        zero_offsets=(0.0,) * robot.n_tendons,
+        pattern_rotation=(0.0,) * len(segs),
+    )
+    kw.update(overrides)
+    return PlantParams(**kw)
+
+
+def draw_true_params(robot: Robot, rng: np.random.Generator, ranges: dict | None = None, **overrides) -> PlantParams:
+    """Seeded true parameters: the nominal robot perturbed by uniform draws.
+
+    Parameters
+    ----------
+    robot : Robot
+        The nominal robot.
+    rng : numpy.random.Generator
+        Source of the draws (``np.random.default_rng(seed)``); the draw order is
+        fixed, so a seed always gives the same robot.
+    ranges : dict, optional
+        Half-ranges, keys as :data:`DEFAULT_RANGES` (missing keys take the default).
+    overrides
+        Any other :class:`PlantParams` field.
+
+    Returns
+    -------
+    PlantParams
+    """
+    r = dict(DEFAULT_RANGES)
+    if ranges:
+        unknown = set(ranges) - set(DEFAULT_RANGES)
+        if unknown:
+            raise InputError(f"unknown perturbation range(s) {sorted(unknown)}; known: {sorted(DEFAULT_RANGES)}")
+        r.update(ranges)
+    segs = robot.segments
+    m, nt = len(segs), robot.n_tendons
+    d_rel = rng.uniform(-1, 1, m) * r["tendon_offset_rel"]
+    len_rel = rng.uniform(-1, 1, m) * r["length_rel"]
+    zero = rng.uniform(-1, 1, nt) * r["zero_offset_m"]
+    rot = rng.uniform(-1, 1, m) * r["pattern_rotation_rad"]
+    tilt = rng.uniform(-1, 1, 2) * r["base_tilt_rad"]
+    seg_of = robot.tendon_segment
+    nominal = nominal_params(robot)
+    kw = dict(
+        segment_lengths=tuple(float(s.length * (1 + e)) for s, e in zip(segs, len_rel)),
+        tendon_offsets=tuple(float(d * (1 + d_rel[j])) for d, j in zip(nominal.tendon_offsets, seg_of)),
+        tendon_angles=tuple(float(a + rot[j]) for a, j in zip(nominal.tendon_angles, seg_of)),
+        zero_offsets=tuple(float(v) for v in zero),
+        pattern_rotation=tuple(float(v) for v in rot),
+        base_tilt=tuple(float(v) for v in tilt),
+    )
+    kw.update(overrides)
+    return replace(nominal, **kw)
+
+
+# ------------------------------------------------------------------ the plant
+
+@dataclass(frozen=True)
+class PlantState:
+    """One solved equilibrium.
+
+    Attributes
+    ----------
+    beta : ndarray, (n_sections, 2)
+        Joint bending vectors theta_k (cos phi_k, sin phi_k) (rad).
+    tensions : ndarray, (n_tendons,)
+        Tendon tensions (N), 0 for slack tendons.
+    path_lengths, free_lengths : ndarray, (n_tendons,)
+        Chord path length and free cable length L_i (m).
+    residual : float
+        Largest joint moment imbalance at the solution, max |dPhi/dbeta| (N m).
+    iterations : int
+    converged : bool
+    """
+
+    beta: np.ndarray
+    tensions: np.ndarray
+    path_lengths: np.ndarray
+    free_lengths: np.ndarray
+    residual: float
+    iterations: int
+    converged: bool
+
+
+class Plant:
+    """Quasi-static tendon-driven robot with gravity, friction and one-sided tendons.
+
+    Parameters
+    ----------
+    robot : Robot
+        Nominal robot (markers and tendon count come from it).
+    params : PlantParams, optional
+        True parameters; default the nominal geometry (:func:`nominal_params`).
+    gtol : float
+        Convergence tolerance on the joint moment balance (N m).
+    max_iter : int
+
+    Examples
+    --------
+    >>> plant = Plant(builtin_robot(), draw_true_params(builtin_robot(), np.random.default_rng(0)))
+    >>> state = plant.step([0.02, 0.0, 0.0])
+    >>> plant.tip()            # (3,) in the base frame, m
+    """
+
+    def __init__(self, robot: Robot, params: PlantParams | None = None, *, gtol: float = 1e-8, max_iter: int = 60):
+        self.robot = robot
+        self.params = params if params is not None else nominal_params(robot)
+        p = self.params
+        if len(p.tendon_offsets) != robot.n_tendons:
+            raise InputError(f"params have {len(p.tendon_offsets)} tendons, robot {robot.name!r} has {robot.n_tendons}")
+        self.gtol = float(gtol)
+        self.max_iter = int(max_iter)
+        n = p.n_sections
+        self.n = n
+        self._h = p.section_lengths
+        seg = p.section_segment
+        self._k = np.array(p.bending_stiffness)[seg] / self._h
+        self._m = np.array(p.section_masses)[seg] if p.gravity_on else np.zeros(n)
+        g_world = np.array(p.gravity, float)
+        # world2base = base2world^T: gravity as the plant sees it.
+        self._g = p.base2world.T @ g_world if p.gravity_on else np.zeros(3)
+        self._d = np.array(p.tendon_offsets)
+        sig = np.array(p.tendon_angles)
+        self._u = np.stack([np.cos(sig), np.sin(sig)], -1)                # (m, 2)
+        self._mask = (np.arange(n)[None, :] < p.tendon_sections[:, None]).astype(float)  # (m, n)
+        self._rest = p.rest_lengths
+        self._zero = np.array(p.zero_offsets)
+        self._Kc = float(p.tendon_stiffness)
+        # Tension K_c (path - L) cancels digits of path ~ 0.2 m: the moment balance
+        # cannot be checked below ~100 eps K_c path d, so the tolerance floors there.
+        self._tol = max(self.gtol, 100 * np.finfo(float).eps * self._Kc * float(np.max(self._rest)) * float(np.max(self._d)))
+        self._fric = p.friction_on and p.friction_moment > 0
+        self._grav = p.gravity_on and bool(np.any(self._m > 0)) and bool(np.any(self._g != 0))
+        self._Mdist = np.cumsum(self._m[::-1])[::-1]
+        self._du = self._d[:, None] * self._u
+        self._Mf = float(p.friction_moment)
+        self._kf = float(p.friction_stiffness)
+        self.beta = np.zeros((n, 2))          # warm start
+        self._Hg = np.zeros((2 * n, 2 * n))  # gravity Hessian, refreshed when the shape has moved
+        self._Hg_at = None
+        self.hessian_refresh = 0.02           # rad
+        self.z = np.zeros((n, 2))             # friction sliders (play operator state)
+        self.state: PlantState | None = None
+        self._marker_where = self._locate_markers()
+        self.step(np.zeros(robot.n_tendons))
+
+    # -- energy -----------------------------------------------------------------
+    def _joint(self, beta, f, deriv=False, h=None):
+        """Joint transforms (R, p) (n,3,3), (n,3) and, with deriv, twists (w_a, v_a) (n,2,3) each.
+
+        ``f`` is :func:`_series` of |beta|^2; (w_a, v_a) is the twist (angular,
+        linear velocity of the section's base point) of the distal disk per unit
+        beta_a, in the section's base frame.
+        """
+        n = beta.shape[0]
+        h = self._h if h is None else h
+        C, A = f[:, 0], f[:, 1]
+        w = np.zeros((n, 3))
+        w[:, 0], w[:, 1] = -beta[:, 1], beta[:, 0]
+        K = _skew(w)
+        K2 = K @ K
+        R = _I3 + C[:, None, None] * K + A[:, None, None] * K2
+        p = np.empty((n, 3))
+        p[:, :2] = (h * A)[:, None] * beta
+        p[:, 2] = h * C
+        if not deriv:
+            return R, p, None, None
+        B = f[:, 2]
+        Jl = _I3 + A[:, None, None] * K + B[:, None, None] * K2      # left Jacobian of SO(3)
+        # dw/dbeta_x = e_y, dw/dbeta_y = -e_x
+        wa = np.stack([Jl[:, :, 1], -Jl[:, :, 0]], 1)                       # (n, 2, 3)
+        dp = np.zeros((n, 2, 3))
+        dp[:, 0, 0] = dp[:, 1, 1] = A
+        dp[:, :, :2] += (2 * f[:, 5])[:, None, None] * beta[:, :, None] * beta[:, None, :]
+        dp[:, :, 2] = (2 * f[:, 4])[:, None] * beta
+        dp *= h[:, None, None]
+        va = dp - _cross(wa, p[:, None, :])
+        return R, p, wa, va
+
+    def _frames(self, R, p):
+        """Disk frames in the base frame: rotations (n+1,3,3), origins (n+1,3)."""
+        Rs = np.empty((self.n + 1, 3, 3))
+        os_ = np.empty((self.n + 1, 3))
+        Rs[0], os_[0] = np.eye(3), 0.0
+        for k in range(self.n):
+            os_[k + 1] = os_[k] + Rs[k] @ p[k]
+            Rs[k + 1] = Rs[k] @ R[k]
+        return Rs, os_
+
+    def _gravity(self, beta, f, grad):
+        """Gravity potential -sum m_k g . o_(k+1) (J) and, with ``grad``, its gradient (n, 2) (N m)."""
+        R, p, wa, va = self._joint(beta, f, deriv=grad)
+        Rs, os_ = self._frames(R, p)
+        energy = -float(self._m @ (os_[1:] @ self._g))
+        if not grad:
+            return energy, None
+        # distal mass M_k and first moment about disk k's origin of what joint k carries
+        M = self._Mdist
+        first = np.cumsum((self._m[:, None] * os_[1:])[::-1], axis=0)[::-1] - M[:, None] * os_[:-1]
+        Mo = _cross(first, self._g)                                      # moment of that gravity about o_k
+        # generalised force = F . (R_k v_a) + Mo . (R_k w_a) = (R_k^T F) . v_a + (R_k^T Mo) . w_a
+        Fl = np.einsum("kji,j->ki", Rs[:-1], self._g) * M[:, None]
+        Ml = np.einsum("kji,kj->ki", Rs[:-1], Mo)
+        return energy, -(np.einsum("kai,ki->ka", va, Fl) + np.einsum("kai,ki->ka", wa, Ml))
+
+    def _gravity_hessian(self, beta, eps=1e-6):
+        """Central-difference Hessian of the gravity potential (2n, 2n), symmetrised."""
+        n2 = 2 * self.n
+        H = np.empty((n2, n2))
+        for j in range(n2):
+            b = beta.ravel().copy()
+            b[j] += eps
+            bp = b.reshape(-1, 2)
+            gp = self._gravity(bp, _series(np.einsum("ij,ij->i", bp, bp)), True)[1]
+            b[j] -= 2 * eps
+            gm = self._gravity(bp, _series(np.einsum("ij,ij->i", bp, bp)), True)[1]
+            H[:, j] = (gp - gm).ravel() / (2 * eps)
+        return 0.5 * (H + H.T)
+
+    def _phi(self, beta, L, hess):
+        """Incremental potential Phi, and with ``hess`` its gradient (2n,) and Hessian (2n, 2n).
+
+        Returns (phi, grad, H, path, tensions).
+        """
+        n = self.n
+        x = np.einsum("ij,ij->i", beta, beta)
+        f = _series(x)
+        # springs
+        phi = 0.5 * float(self._k @ x)
+        # tendons: path_i = sum_k S_k (h_k - d_i u_i . beta_k)
+        S, Sd = f[:, 3], f[:, 6]
+        g = self._h - self._du @ beta.T                                    # (m, n)
+        path = (self._mask * g) @ S
+        stretch = np.maximum(path - L, 0.0)
+        t = self._Kc * stretch
+        phi += 0.5 * self._Kc * float(stretch @ stretch)
+        # friction (Huber form of the Coulomb element)
+        if self._fric:
+            e = beta - self.z
+            ne = np.sqrt(np.einsum("ij,ij->i", e, e))
+            r = self._Mf / self._kf
+            inside = ne <= r
+            phi += float(np.sum(np.where(inside, 0.5 * self._kf * ne ** 2, self._Mf * (ne - r) + 0.5 * self._kf * r * r)))
+        if self._grav:
+            eg, gg = self._gravity(beta, f, hess)
+            phi += eg
+        if not hess:
+            return phi, None, None, path, t
+        # dpath_i/dbeta_k = 2 S'_k g_ik beta_k - S_k d_i u_i
+        mg = self._mask * g
+        G = (2 * Sd)[None, :, None] * mg[:, :, None] * beta[None] - (self._mask * S)[:, :, None] * self._du[:, None, :]
+        grad = self._k[:, None] * beta + np.einsum("i,ika->ka", t, G)
+        # Hessian blocks of the tendon paths, weighted by the tensions
+        Sdd = f[:, 7]
+        tg = t @ mg                                                        # (n,) sum_i t_i g_ik
+        tdu = (t[:, None] * self._mask).T @ self._du                      # (n, 2) sum_i t_i d_i u_i
+        bb = beta[:, :, None] * beta[:, None, :]
+        bu = beta[:, :, None] * tdu[:, None, :]
+        blk = (self._k + 2 * Sd * tg)[:, None, None] * _I2 + (4 * Sdd * tg)[:, None, None] * bb \
+            - (2 * Sd)[:, None, None] * (bu + bu.swapaxes(1, 2))
+        if self._fric:
+            safe = np.where(inside, 1.0, ne)
+            grad += np.where(inside[:, None], self._kf * e, self._Mf * e / safe[:, None])
+            eh = e / safe[:, None]
+            out = (self._Mf / safe)[:, None, None] * (_I2 - eh[:, :, None] * eh[:, None, :])
+            blk += np.where(inside[:, None, None], self._kf * _I2, out)
+        if self._grav:
+            grad += gg
+        H = np.zeros((2 * n, 2 * n))
+        idx = np.arange(n)
+        H.reshape(n, 2, n, 2)[idx, :, idx, :] = blk
+        taut = t > 0
+        if np.any(taut):
+            Gt = G[taut].reshape(-1, 2 * n)
+            H += self._Kc * (Gt.T @ Gt)
+        return phi, grad.ravel(), H, path, t
+
+    # -- public -----------------------------------------------------------------
+    def free_lengths(self, q) -> np.ndarray:
+        """Free cable lengths L_i = rest_i - q_i - zero_offset_i (m) for true displacements q (m)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.robot.n_tendons,) or not np.all(np.isfinite(q)):
+            raise InputError(f"tendon displacements must be {self.robot.n_tendons} finite numbers (m), got {q!r}")
+        return self._rest - q - self._zero
+
+    def solve(self, L, beta0=None) -> PlantState:
+        """Equilibrium for free tendon lengths L (m), from ``beta0`` (default: the warm start); no state update."""
+        beta = (self.beta if beta0 is None else np.asarray(beta0, float)).copy()
+        if self._grav and (self._Hg_at is None or np.max(np.abs(beta - self._Hg_at)) > self.hessian_refresh):
+            # Gravity's Hessian changes slowly with the shape: refresh it (2n gradient
+            # evaluations) only after the shape moved, and reuse it in between, which
+            # turns the Newton method's linear rate (~0.03 per iteration without it)
+            # back into a near-quadratic one.
+            self._Hg = self._gravity_hessian(beta)
+            self._Hg_at = beta.copy()
+        phi, g, H, path, t = self._phi(beta, L, True)
+        it, converged, backtracked = 0, False, False
+        for it in range(1, self.max_iter + 1):
+            if np.max(np.abs(g)) < self._tol:
+                converged = True
+                it -= 1
+                break
+            try:
+                step = -np.linalg.solve(H + self._Hg, g)
+            except np.linalg.LinAlgError:
+                step = -g
+            slope = float(g @ step)
+            if slope >= 0:                         # not a descent direction: fall back to steepest descent
+                step, slope = -g, -float(g @ g)
+            big = np.max(np.abs(step))
+            if big > 0.3:                          # keep one step inside the series' and the physics' range
+                step *= 0.3 / big
+                slope *= 0.3 / big
+            alpha = 1.0
+            if big < 1e-3 and not backtracked:
+                # A small Newton step from near the solution: take it unchecked (saves an
+                # evaluation); if it made things worse the next iteration searches.
+                beta = beta + step.reshape(-1, 2)
+                g_old = np.max(np.abs(g))
+                phi, g, H, path, t = self._phi(beta, L, True)
+                backtracked = np.max(np.abs(g)) > g_old
+                continue
+            while True:
+                trial = beta + alpha * step.reshape(-1, 2)
+                phi_t = self._phi(trial, L, False)[0]
+                # tolerance for rounding: near the solution Phi changes below its own eps
+                if phi_t <= phi + 1e-4 * alpha * slope + 1e-15 * (1 + abs(phi)) or alpha < 1e-6:
+                    break
+                alpha *= 0.5
+            beta = trial
+            phi, g, H, path, t = self._phi(beta, L, True)
+        else:
+            converged = bool(np.max(np.abs(g)) < self._tol)
+        return PlantState(beta=beta, tensions=t, path_lengths=path, free_lengths=np.asarray(L, float).copy(),
+                          residual=float(np.max(np.abs(g))), iterations=it, converged=converged)
+
+    def step(self, q) -> PlantState:
+        """Move to equilibrium for true tendon displacements q (m, positive = pulled), shape (n_tendons,).
+
+        Warm-started from the previous equilibrium; updates the friction state.
+        """
+        L = self.free_lengths(q)
+        state = self.solve(L)
+        self.beta = state.beta
+        if self._fric:
+            # play operator: each slider stays within M_f / k_f of its joint's bend
+            e = self.beta - self.z
+            ne = np.linalg.norm(e, axis=1)
+            r = self._Mf / self._kf
+            over = ne > r
+            self.z[over] = self.beta[over] - (r / ne[over])[:, None] * e[over]
+        self.state = state
+        return state
+
+    def moments(self, beta=None, L=None):
+        """Joint moment balance dPhi/dbeta (N m), shape (n_sections, 2), at ``beta`` (default: current)."""
+        beta = self.beta if beta is None else np.asarray(beta, float)
+        L = self.state.free_lengths if L is None else L
+        return self._phi(beta, L, True)[1].reshape(-1, 2)
+
+    def backbone(self) -> np.ndarray:
+        """Disk frames disk2base, shape (n_sections + 1, 4, 4); [0] is the base disk (identity)."""
+        R, p, _, _ = self._joint(self.beta, _series(np.einsum("ij,ij->i", self.beta, self.beta)))
+        Rs, os_ = self._frames(R, p)
+        T = np.zeros((self.n + 1, 4, 4))
+        T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = Rs, os_, 1.0
+        return T
+
+    def tip(self) -> np.ndarray:
+        """Centre of the last disk in the base frame (m), shape (3,)."""
+        return self.backbone()[-1, :3, 3].copy()
+
+    def _locate_markers(self):
+        """(section, fraction) for each marker: a marker keeps its nominal disk when lengths are perturbed."""
+        nominal_edges = np.concatenate([[0.0], np.cumsum([s.length for s in self.robot.segments])])
+        out = []
+        for mk in self.robot.markers:
+            j = min(int(np.searchsorted(nominal_edges, mk.s, side="right") - 1), len(self.robot.segments) - 1)
+            u = (mk.s - nominal_edges[j]) / self.robot.segments[j].length     # fraction of segment j
+            nj = self.params.sections_per_segment[j]
+            pos = u * nj
+            if abs(pos - round(pos)) < 1e-4:      # on a disk (the file rounds s to 6 digits)
+                pos = float(round(pos))
+            k = int(sum(self.params.sections_per_segment[:j]) + min(math.floor(pos), nj))
+            frac = pos - math.floor(pos) if math.floor(pos) < nj else 0.0
+            if k >= self.n:
+                k, frac = self.n, 0.0
+            out.append((mk.name, k, frac, np.array(mk.offset)))
+        return out
+
+    def marker_positions(self) -> dict[str, np.ndarray]:
+        """Marker name -> position (3,) in the base frame (m), offset in the local frame at the marker's disk."""
+        T = self.backbone()
+        out = {}
+        for name, k, frac, off in self._marker_where:
+            F = T[k]
+            if frac > 0:
+                # the part of section k below the marker is a sub-arc with the same curvature
+                b = self.beta[k:k + 1] * frac
+                R, p, _, _ = self._joint(b, _series(np.sum(b * b, 1)), h=self._h[k:k + 1] * frac)
+                local = np.eye(4)
+                local[:3, :3], local[:3, 3] = R[0], p[0]
+                F = F @ local
+            out[name] = F[:3, :3] @ off + F[:3, 3]
+        return out
