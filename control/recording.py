@@ -1,0 +1,283 @@
+"""Recordings: one folder per run, written incrementally, read back tolerantly.
+
+Format (DESIGN.md "Recording format", ``format_version`` 1)::
+
+    recording.json   format_version, complete, rig kind, robot (nominal), camera,
+                     markers, fps, trajectory, mode, seed, software version,
+                     true parameters (virtual rig)
+    frames.csv       frame, t_s
+    actuators.csv    t_s, q_cmd_0.., q_enc_0..     tendon displacements (m)
+    targets.csv      t_s, x, y, z                  desired tip (m, base frame)
+    truth.csv        t_s, tip_x, tip_y, tip_z, marker_<name>_x, marker_<name>_y, marker_<name>_z, ...
+                     (virtual rig only, m, base frame)
+    video.*          frames, through an injected video writer (tdcr.tracking.video)
+
+The CSV files are line-buffered and every row is one write ending in a
+newline, so a run killed at any point leaves every row but possibly the last
+one complete; the reader drops a truncated last row. ``recording.json`` is
+replaced atomically at the start (``complete: false``) and at :meth:`close`
+(``complete: true``). Numbers are written as ``repr(float)``, the shortest
+string that reads back to the same double, so equal runs give equal bytes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .exceptions import FileFormatError, InputError
+
+__all__ = ["FORMAT_VERSION", "RecordingWriter", "Recording", "read_recording", "software_version"]
+
+FORMAT_VERSION = 1
+
+
+def software_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("tdcr")
+    except Exception:  # not installed (run from a checkout)
+        return "unknown"
+
+
+def _num(v) -> str:
+    v = float(v)
+    if not math.isfinite(v):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    return repr(v)
+
+
+def _write_json_atomic(path: Path, data: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False, allow_nan=False) + "\n", encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def _jsonable(v):
+    """numpy scalars and arrays -> plain Python for json."""
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+class RecordingWriter:
+    """Writes one run's folder as it happens.
+
+    Parameters
+    ----------
+    folder : path
+        Created if missing; existing recording files in it are overwritten.
+    meta : dict
+        recording.json content besides ``format_version`` and ``complete``:
+        at least ``rig`` (kind), ``robot`` (dict), ``fps``; see the module docstring.
+    n_tendons : int
+    marker_names : sequence of str
+        Column order of truth.csv.
+    truth : bool
+        Write truth.csv (virtual rig).
+    video_writer : object, optional
+        Anything with ``write(image)`` and ``close()`` (e.g. tdcr.tracking.video's);
+        None makes :meth:`add_frame` a no-op.
+    """
+
+    def __init__(self, folder, meta: dict, n_tendons: int, marker_names=(), *, truth: bool = False,
+                 video_writer=None):
+        self.folder = Path(folder)
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self.n_tendons = int(n_tendons)
+        self.marker_names = tuple(marker_names)
+        self.video_writer = video_writer
+        self.meta = {"format_version": FORMAT_VERSION, "complete": False, **_jsonable(meta)}
+        self.meta.setdefault("software_version", software_version())
+        self._json = self.folder / "recording.json"
+        _write_json_atomic(self._json, self.meta)
+        self._files = {}
+        n = self.n_tendons
+        self._open("frames", ["frame", "t_s"])
+        self._open("actuators", ["t_s"] + [f"q_cmd_{i}" for i in range(n)] + [f"q_enc_{i}" for i in range(n)])
+        self._open("targets", ["t_s", "x", "y", "z"])
+        if truth:
+            cols = ["t_s", "tip_x", "tip_y", "tip_z"]
+            # prefixed: a marker is usually called "tip" too
+            for m in self.marker_names:
+                cols += [f"marker_{m}_x", f"marker_{m}_y", f"marker_{m}_z"]
+            self._open("truth", cols)
+        self.n_frames = 0
+        self.closed = False
+
+    def _open(self, name, header):
+        # buffering=1: line-buffered, every complete row reaches the OS at once
+        f = open(self.folder / f"{name}.csv", "w", buffering=1, encoding="utf-8", newline="")
+        f.write(",".join(header) + "\n")
+        self._files[name] = f
+
+    def _row(self, name, values):
+        self._files[name].write(",".join(values) + "\n")
+
+    def add_frame(self, image) -> None:
+        """Hand a camera image to the video writer (no-op without one)."""
+        if self.video_writer is not None and image is not None:
+            self.video_writer.write(image)
+
+    def write_actuators(self, t_s, q_cmd, q_enc) -> None:
+        q_cmd, q_enc = np.asarray(q_cmd, float), np.asarray(q_enc, float)
+        if q_cmd.shape != (self.n_tendons,) or q_enc.shape != (self.n_tendons,):
+            raise InputError(f"q_cmd and q_enc must have shape ({self.n_tendons},), got {q_cmd.shape}, {q_enc.shape}")
+        self._row("actuators", [_num(t_s)] + [_num(v) for v in q_cmd] + [_num(v) for v in q_enc])
+
+    def write_target(self, t_s, tip) -> None:
+        tip = np.asarray(tip, float)
+        if tip.shape != (3,):
+            raise InputError(f"target tip must have shape (3,), got {tip.shape}")
+        self._row("targets", [_num(t_s)] + [_num(v) for v in tip])
+
+    def write_truth(self, t_s, tip, markers: dict) -> None:
+        if "truth" not in self._files:
+            raise InputError("this recording was opened without truth.csv (truth=False)")
+        vals = [_num(t_s)] + [_num(v) for v in np.asarray(tip, float)]
+        for m in self.marker_names:
+            vals += [_num(v) for v in np.asarray(markers[m], float)]
+        self._row("truth", vals)
+
+    def write_sample(self, sample, target=None) -> None:
+        """Write one :class:`tdcr.control.rig.RigSample` (and its desired tip, if given) to every file."""
+        self._row("frames", [str(self.n_frames), _num(sample.t_s)])
+        self.n_frames += 1
+        self.add_frame(sample.frame)
+        self.write_actuators(sample.t_s, sample.q_cmd, sample.q_enc)
+        if target is not None:
+            self.write_target(sample.t_s, target)
+        if sample.truth is not None and "truth" in self._files:
+            self.write_truth(sample.t_s, sample.truth["tip"], sample.truth["markers"])
+
+    def update_meta(self, **fields) -> None:
+        """Add fields to recording.json (rewritten atomically)."""
+        self.meta.update(_jsonable(fields))
+        _write_json_atomic(self._json, self.meta)
+
+    def close(self, complete: bool = True, **fields) -> None:
+        """Close the files and mark recording.json complete (plus any summary ``fields``)."""
+        if self.closed:
+            return
+        for f in self._files.values():
+            f.close()
+        if self.video_writer is not None:
+            self.video_writer.close()
+        self.meta.update(_jsonable(fields))
+        self.meta["complete"] = bool(complete)
+        self.meta["n_frames"] = self.n_frames
+        _write_json_atomic(self._json, self.meta)
+        self.closed = True
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        self.close(complete=exc_type is None)
+        return False
+
+
+# ------------------------------------------------------------------ reading
+
+@dataclass(frozen=True)
+class Recording:
+    """A recording read back.
+
+    Attributes
+    ----------
+    folder : Path
+    meta : dict
+        recording.json.
+    tables : dict
+        name -> (columns: list of str, data: ndarray (rows, columns)) for each CSV present.
+    truncated : dict
+        name -> True where a partial last row was dropped.
+    """
+
+    folder: Path
+    meta: dict
+    tables: dict
+    truncated: dict
+
+    def column(self, table: str, name: str) -> np.ndarray:
+        cols, data = self.tables[table]
+        if name not in cols:
+            raise KeyError(f"{table}.csv has no column {name!r}; it has {cols}")
+        return data[:, cols.index(name)]
+
+    @property
+    def complete(self) -> bool:
+        return bool(self.meta.get("complete", False))
+
+
+def _read_csv(path: Path):
+    text = path.read_text(encoding="utf-8")
+    lines = text.split("\n")
+    if not lines or not lines[0]:
+        raise FileFormatError(path, "header", "empty file (expected a header row)")
+    cols = lines[0].split(",")
+    body = lines[1:]
+    truncated = False
+    if body and body[-1] == "":
+        body = body[:-1]                 # the file ends with a newline: all rows complete
+    elif body:
+        body = body[:-1]                 # no final newline: the writer was killed mid-row
+        truncated = True
+    rows = []
+    for k, line in enumerate(body):
+        parts = line.split(",")
+        if len(parts) != len(cols):
+            raise FileFormatError(path, None, f"expected {len(cols)} fields, got {len(parts)}", line=k + 2)
+        try:
+            rows.append([float(p) for p in parts])
+        except ValueError:
+            raise FileFormatError(path, None, f"non-numeric field in {line!r}", line=k + 2) from None
+    data = np.array(rows, dtype=float).reshape(len(rows), len(cols))
+    return cols, data, truncated
+
+
+def read_recording(folder) -> Recording:
+    """Read a recording folder; a run killed halfway reads up to its last complete rows.
+
+    Raises
+    ------
+    FileFormatError
+        recording.json missing, not JSON, or with a missing or newer ``format_version``.
+    """
+    folder = Path(folder)
+    jpath = folder / "recording.json"
+    if not jpath.is_file():
+        raise FileFormatError(jpath, None, "no recording.json: not a recording folder")
+    try:
+        meta = json.loads(jpath.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise FileFormatError(jpath, None, f"not valid JSON: {e}") from None
+    if not isinstance(meta, dict):
+        raise FileFormatError(jpath, None, "expected a JSON object")
+    v = meta.get("format_version")
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise FileFormatError(jpath, "format_version", f"expected an integer, got {v!r}")
+    if v > FORMAT_VERSION:
+        raise FileFormatError(jpath, "format_version",
+                              f"version {v} is newer than this tdcr reads ({FORMAT_VERSION}); upgrade tdcr")
+    if v < 1:
+        raise FileFormatError(jpath, "format_version", f"expected >= 1, got {v}")
+    tables, truncated = {}, {}
+    for name in ("frames", "actuators", "targets", "truth"):
+        p = folder / f"{name}.csv"
+        if p.is_file():
+            cols, data, trunc = _read_csv(p)
+            tables[name] = (cols, data)
+            truncated[name] = trunc
+    return Recording(folder=folder, meta=meta, tables=tables, truncated=truncated)

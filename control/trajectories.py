@@ -1,0 +1,100 @@
+"""Test trajectories for sessions: desired tip positions and nominal tendon displacements.
+
+The seed's test (Mosqueda et al. 2018): a planar bend (phi = 0) from straight
+to kappa = 1/0.14 1/m and back, 82 samples over 2.7 minutes (162 s, one every
+2 s) on the 0.22 m robot. Desired tips and displacements come from the CC model
+of the *nominal* robot (:mod:`tdcr.calib.kinematics`): that is what an
+uncalibrated open loop would command.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from tdcr.calib import kinematics
+from tdcr.calib.robot import Robot
+
+from .exceptions import InputError
+
+__all__ = ["Trajectory", "seed_bend", "TRAJECTORIES", "trajectory"]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """Samples of a desired motion.
+
+    Attributes
+    ----------
+    name : str
+    t_s : ndarray, (K,)
+        Sample times (s), increasing from 0.
+    kappa, phi, ell : ndarray, (K, n_segments)
+        Arc parameters of each sample (1/m, rad, m).
+    tip : ndarray, (K, 3)
+        Desired tip positions in the base frame (m), nominal CC model.
+    q : ndarray, (K, n_tendons)
+        Nominal tendon displacements (m, positive = pulled).
+    """
+
+    name: str
+    t_s: np.ndarray
+    kappa: np.ndarray
+    phi: np.ndarray
+    ell: np.ndarray
+    tip: np.ndarray
+    q: np.ndarray
+
+    @property
+    def duration(self) -> float:
+        return float(self.t_s[-1])
+
+    def at(self, t_s):
+        """Linearly interpolated (desired tip (3,), nominal q (n,)) at time ``t_s`` (s), held beyond the ends.
+
+        Interpolating q between samples is what a position-controlled rig does
+        between set-points; the tip is interpolated in the same way (not on the
+        arc), it is the target the samples define.
+        """
+        t = float(t_s)
+        tip = np.array([np.interp(t, self.t_s, self.tip[:, j]) for j in range(3)])
+        q = np.array([np.interp(t, self.t_s, self.q[:, j]) for j in range(self.q.shape[1])])
+        return tip, q
+
+
+def _from_arcs(name, robot, t_s, kappa, phi, ell):
+    tip = kinematics.tip_from_displacements(kinematics.displacements_from_arcs(kappa, phi, ell, robot), robot)
+    q = kinematics.displacements_from_arcs(kappa, phi, ell, robot)
+    return Trajectory(name=name, t_s=t_s, kappa=kappa, phi=phi, ell=ell, tip=tip, q=q)
+
+
+def seed_bend(robot: Robot, kappa_max: float = 1 / 0.14, n_samples: int = 82, duration: float = 162.0) -> Trajectory:
+    """The seed's test: phi = 0, kappa ramps 0 -> kappa_max -> 0 in ``n_samples`` samples over ``duration`` s.
+
+    The ramp up and the ramp down have n_samples / 2 samples each, so the peak
+    is held for one sample interval (samples 40 and 41 of 82), as in an
+    experiment that ramps up, stops and ramps down. Every segment gets the
+    same arc (a 1-segment robot is the seed's case).
+    """
+    if n_samples < 4 or n_samples % 2 or not duration > 0 or not kappa_max >= 0:
+        raise InputError(f"need an even n_samples >= 4, duration > 0 and kappa_max >= 0, got "
+                         f"{n_samples}, {duration}, {kappa_max}")
+    half = n_samples // 2
+    up = np.linspace(0.0, kappa_max, half)
+    kap = np.concatenate([up, up[::-1]])
+    t = np.linspace(0.0, duration, n_samples)
+    m = len(robot.segments)
+    kappa = np.repeat(kap[:, None], m, 1)
+    ell = np.tile([s.length for s in robot.segments], (n_samples, 1))
+    return _from_arcs("seed_bend", robot, t, kappa, np.zeros_like(kappa), ell)
+
+
+TRAJECTORIES = {"seed_bend": seed_bend}
+
+
+def trajectory(name: str, robot: Robot) -> Trajectory:
+    """A named trajectory for a robot."""
+    if name not in TRAJECTORIES:
+        raise InputError(f"unknown trajectory {name!r}; known: {sorted(TRAJECTORIES)}")
+    return TRAJECTORIES[name](robot)

@@ -1,0 +1,161 @@
+"""The virtual rig: plant + actuators (+ an injected camera renderer), in simulated time.
+
+The embedded default rig (DESIGN.md "The virtual rig"). Each :meth:`VirtualRig.read`
+advances simulated time to the next frame (frame i at t = i / fps), steps the
+actuators to that time, solves the plant's equilibrium for the true tendon
+displacements and, if a renderer was given, draws the camera image. Physics runs
+at the frame rate: the plant is quasi-static (no dynamics to resolve) and the
+actuators move at most 5.7 mm/s, 0.19 mm a frame at 30 fps, so the warm-started
+Newton solve needs 2-3 iterations; the actuator loop is integrated exactly
+between frames, so its own rate does not depend on the frame rate.
+
+Deterministic: everything random is drawn from ``np.random.default_rng(seed)``
+at construction (true parameters); the physics has no randomness.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+from tdcr.calib.robot import Robot
+
+from .actuators import ActuatorParams, Actuators
+from .exceptions import InputError
+from .plant import Plant, PlantParams, draw_true_params
+from .rig import Rig, RigSample
+
+__all__ = ["VirtualRig", "Renderer", "run_open_loop"]
+
+# render(marker_positions_base, backbone_base (n+1, 4, 4), t_s) -> BGR image
+Renderer = Callable[[dict, np.ndarray, float], np.ndarray]
+
+
+class VirtualRig(Rig):
+    """Simulated rig.
+
+    Parameters
+    ----------
+    robot : Robot
+        The nominal robot.
+    seed : int
+        Seed of the true parameters' draw.
+    fps : float
+        Frame (and physics) rate (Hz).
+    plant_params : PlantParams, optional
+        True parameters; default ``draw_true_params(robot, default_rng(seed))``.
+    actuator_params : ActuatorParams, optional
+        Default ``ActuatorParams.from_robot(robot)``.
+    renderer : callable, optional
+        ``render(marker_positions_base, backbone_base, t_s) -> image``; None: no images.
+    camera : object, optional
+        The camera model the renderer uses (exposed as :attr:`camera`).
+    """
+
+    kind = "virtual"
+
+    def __init__(self, robot: Robot, seed: int = 0, fps: float = 30.0, *, plant_params: PlantParams | None = None,
+                 actuator_params: ActuatorParams | None = None, renderer: Renderer | None = None, camera=None):
+        if not (math.isfinite(fps) and fps > 0):
+            raise InputError(f"fps must be > 0, got {fps!r}")
+        self.robot = robot
+        self.seed = int(seed)
+        self.fps = float(fps)
+        self.params = plant_params if plant_params is not None else draw_true_params(robot, np.random.default_rng(seed))
+        self.actuator_params = actuator_params if actuator_params is not None else ActuatorParams.from_robot(robot)
+        self.renderer = renderer
+        self.camera = camera
+        self.plant = Plant(robot, self.params)
+        self.actuators = Actuators(self.actuator_params, robot.n_tendons)
+        self._q_cmd = np.zeros(robot.n_tendons)
+        self._q_enc = self.actuators.encoder_q()
+        self._frame = 0
+        self.t = 0.0
+        self.started = False
+        self.closed = False
+
+    def start(self) -> None:
+        if self.closed:
+            raise InputError("the rig is closed")
+        self.started = True
+
+    def command(self, t_s: float, q) -> None:
+        """Command displacements q (m); acts at ``t_s`` clipped into [time of the last read, time of the next].
+
+        The virtual clock is simulated, so a command cannot act in the past (before
+        the last read) or skip frames.
+        """
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.robot.n_tendons,) or not np.all(np.isfinite(q)):
+            raise InputError(f"q must be {self.robot.n_tendons} finite displacements (m), got {q!r}")
+        t_next = self._frame / self.fps
+        t = min(max(float(t_s), self.actuators.t), t_next)
+        self._q_cmd = q.copy()
+        self.actuators.step(t, q)
+
+    def read(self) -> RigSample:
+        """Advance to the next frame time and return its sample (truth included)."""
+        if not self.started:
+            raise InputError("call start() before read()")
+        t = self._frame / self.fps
+        q_true, q_enc = self.actuators.step(t, None)
+        state = self.plant.step(q_true)
+        backbone = self.plant.backbone()
+        markers = self.plant.marker_positions()
+        frame = self.renderer(markers, backbone, t) if self.renderer is not None else None
+        self.t = t
+        self._frame += 1
+        truth = {"tip": backbone[-1, :3, 3].copy(), "markers": markers, "q_true": q_true,
+                 "tensions": state.tensions.copy(), "backbone": backbone, "converged": state.converged}
+        return RigSample(t_s=t, frame=frame, q_cmd=self._q_cmd.copy(), q_enc=q_enc, truth=truth)
+
+    def stop(self) -> None:
+        """Hold: command the current encoder position (no further motion beyond the deadband)."""
+        if self.started and not self.closed:
+            self.actuators.step(self.actuators.t, self.actuators.encoder_q())
+            self._q_cmd = self.actuators.encoder_q()
+
+    def close(self) -> None:
+        if not self.closed:
+            self.stop()
+            self.closed = True
+
+    def meta(self) -> dict:
+        """recording.json fields this rig knows (kind, robot, fps, seed, true parameters, actuators)."""
+        from tdcr.calib.robot import robot_to_dict
+        return {"rig": self.kind, "robot": robot_to_dict(self.robot), "camera": None,
+                "markers": [m.name for m in self.robot.markers], "fps": self.fps, "seed": self.seed,
+                "true_params": self.params.to_dict(), "actuator_params": self.actuator_params.to_dict()}
+
+
+def run_open_loop(rig: Rig, traj, writer=None, duration: float | None = None):
+    """Drive a trajectory's nominal displacements open-loop, one command per frame (the seed's experiment).
+
+    Parameters
+    ----------
+    rig : Rig
+    traj : tdcr.control.trajectories.Trajectory
+    writer : RecordingWriter, optional
+        Gets every sample and its desired tip.
+    duration : float, optional
+        Stop after this many seconds (default the trajectory's duration).
+
+    Returns
+    -------
+    samples : list of RigSample
+    """
+    duration = traj.duration if duration is None else float(duration)
+    n = int(math.floor(duration * rig.fps + 1e-9)) + 1
+    samples = []
+    rig.start()
+    for i in range(n):
+        t = i / rig.fps
+        target, q = traj.at(t)
+        rig.command(t, q)
+        s = rig.read()
+        if writer is not None:
+            writer.write_sample(s, target)
+        samples.append(s)
+    return samples
