@@ -1,0 +1,318 @@
+"""The virtual rig's plant: it reduces to CC exactly when it should, departs from
+it when gravity is on, is in static equilibrium, shows friction hysteresis and
+is deterministic.
+
+Independent formulations used here (not the plant's code): the DESIGN.md CC
+transform and chord-length formula written out with sin/cos, scipy's rotation
+vectors for the joint frames, and a Newton-Euler force sum with
+finite-difference virtual displacements for the statics check.
+"""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from tdcr.calib import kinematics as K
+from tdcr.calib.robot import builtin_robot
+from tdcr.control.exceptions import InputError
+from tdcr.control.plant import DEFAULT_RANGES, Plant, draw_true_params, nominal_params
+
+ROBOT = builtin_robot()
+KAPPA_SEED = 1 / 0.14     # the seed's test bend (1/m)
+
+
+# ----------------------------------------------------------------- independent CC (DESIGN.md)
+
+def cc_transform(kappa, phi, s):
+    """DESIGN.md's T(kappa, phi, s) matrix, written out (kappa > 0)."""
+    c, sn = math.cos(phi), math.sin(phi)
+    C, S = math.cos(kappa * s), math.sin(kappa * s)
+    return np.array([
+        [c * c * (C - 1) + 1, sn * c * (C - 1), c * S, c * (1 - C) / kappa],
+        [sn * c * (C - 1), c * c * (1 - C) + C, sn * S, sn * (1 - C) / kappa],
+        [-c * S, -sn * S, C, S / kappa],
+        [0, 0, 0, 1]])
+
+
+def chord_lengths(kappa, phi, ell, d, sigma, n):
+    """l_i = 2 n sin(kappa ell / 2n) (1/kappa - d cos(sigma_i - phi)) (DESIGN.md)."""
+    return 2 * n * math.sin(kappa * ell / (2 * n)) * (1 / kappa - np.asarray(d) * np.cos(np.asarray(sigma) - phi))
+
+
+def ramp(plant, q_end, steps=30):
+    """Move the plant from its current displacement to q_end in small steps (as actuators would)."""
+    q0 = plant._rest - plant.state.free_lengths - plant._zero
+    for u in np.linspace(0, 1, steps + 1)[1:]:
+        plant.step(q0 + u * (np.asarray(q_end) - q0))
+
+
+def q_for_bend(kappa, phi=0.0, robot=ROBOT):
+    return K.displacements_from_arcs(np.array([kappa]), np.array([phi]), np.array([robot.length]), robot)
+
+
+def best_arc_residual(points):
+    """RMS distance (m) of disk centres (n+1, 3) from the best CC arc through the base, tangent to z."""
+    u = np.linspace(0, 1, len(points))
+
+    def res(x):
+        kappa, phi, ell = x
+        T = K.transform_from_arc(np.full(len(u), kappa), np.full(len(u), phi), ell * u)
+        return (T[:, :3, 3] - points).ravel()
+    sol = least_squares(res, [KAPPA_SEED, 0.0, ROBOT.length], x_scale=[1.0, 0.1, 0.01])
+    return math.sqrt(np.mean(np.sum(sol.fun.reshape(-1, 3) ** 2, 1)))
+
+
+# ----------------------------------------------------------------- acceptance 1: CC when it should be
+
+@pytest.mark.parametrize("geometry", ["nominal", "perturbed"])
+def test_ideal_plant_is_the_chord_cc_model(geometry):
+    """Gravity, friction and cable compliance off: every disk frame is the CC arc's, to < 0.05 mm.
+
+    'perturbed' uses the seed's true geometry (d, length, pattern rotation, zero
+    offsets): the CC model *of that geometry* must still match, which checks the
+    plant's geometry handling, not just the nominal numbers.
+    """
+    p = nominal_params(ROBOT) if geometry == "nominal" else draw_true_params(ROBOT, np.random.default_rng(0))
+    p = p.ideal()
+    plant = Plant(ROBOT, p)
+    n, ell = p.n_sections, p.segment_lengths[0]
+    d, sigma = np.array(p.tendon_offsets), np.array(p.tendon_angles)
+    worst = 0.0
+    for kappa, phi in [(KAPPA_SEED, 0.0), (KAPPA_SEED / 2, 0.0), (5.0, 2.0), (9.0, -2.5), (3.0, 1.0)]:
+        L = chord_lengths(kappa, phi, ell, d, sigma, n)
+        q = p.rest_lengths - L - np.array(p.zero_offsets)
+        ramp(plant, q)
+        assert plant.state.converged
+        T = plant.backbone()
+        for k in range(n + 1):
+            ref = cc_transform(kappa, phi, ell * k / n)
+            worst = max(worst, np.linalg.norm(T[k, :3, 3] - ref[:3, 3]))
+            np.testing.assert_allclose(T[k, :3, :3], ref[:3, :3], atol=2e-6)
+    print(f"\nideal plant vs CC ({geometry}): worst disk position error {worst * 1e3:.2e} mm")
+    assert worst < 0.05e-3
+
+
+def test_ideal_plant_matches_calib_kinematics_at_the_seed_bend():
+    """The same check against tdcr.calib.kinematics (a third formulation), tip and markers."""
+    plant = Plant(ROBOT, nominal_params(ROBOT).ideal())
+    q = q_for_bend(KAPPA_SEED)
+    ramp(plant, q)
+    err_tip = np.linalg.norm(plant.tip() - K.tip_from_displacements(q, ROBOT))
+    kappa, phi, ell = K.arcs_from_displacements(q, ROBOT)
+    ref = K.marker_positions(kappa, phi, ell, ROBOT)
+    got = plant.marker_positions()
+    err_m = max(np.linalg.norm(got[m.name] - ref[i]) for i, m in enumerate(ROBOT.markers))
+    print(f"\nideal plant vs calib.kinematics: tip {err_tip * 1e3:.2e} mm, markers {err_m * 1e3:.2e} mm")
+    assert err_tip < 0.05e-3 and err_m < 0.05e-3
+
+
+def test_straight_robot_is_exact():
+    plant = Plant(ROBOT, nominal_params(ROBOT).ideal())
+    np.testing.assert_allclose(plant.tip(), [0, 0, ROBOT.length], atol=1e-12)
+
+
+def test_gravity_makes_the_plant_not_cc():
+    """At the seed's bend the best-fit CC arc leaves >= 0.3 mm RMS with gravity on; ~0 with it off."""
+    out = {}
+    for name, p in [("gravity only", nominal_params(ROBOT, friction_on=False)),
+                    ("seed 0 true robot", draw_true_params(ROBOT, np.random.default_rng(0))),
+                    ("no gravity", nominal_params(ROBOT, friction_on=False, gravity_on=False))]:
+        plant = Plant(ROBOT, p)
+        ramp(plant, q_for_bend(KAPPA_SEED), steps=40)
+        out[name] = best_arc_residual(plant.backbone()[:, :3, 3])
+    print("\nbest-fit CC arc residual (RMS over disks): "
+          + ", ".join(f"{k} {v * 1e3:.3e} mm" for k, v in out.items()))
+    assert out["gravity only"] >= 0.3e-3
+    assert out["seed 0 true robot"] >= 0.3e-3
+    assert out["no gravity"] < 0.02e-3
+
+
+# ----------------------------------------------------------------- acceptance 4: statics
+
+def _independent_frames(beta, h):
+    """Disk frames from scipy rotation vectors and the arc's closed-form chord (no plant code)."""
+    T = [np.eye(4)]
+    for (bx, by), hk in zip(beta, h):
+        th = math.hypot(bx, by)
+        J = np.eye(4)
+        J[:3, :3] = Rotation.from_rotvec([-by, bx, 0.0]).as_matrix()
+        if th < 1e-12:
+            J[:3, 3] = [0, 0, hk]
+        else:
+            r = hk / th
+            J[:3, 3] = [r * (1 - math.cos(th)) * bx / th, r * (1 - math.cos(th)) * by / th, r * math.sin(th)]
+        T.append(T[-1] @ J)
+    return np.array(T)
+
+
+def _holes(T, p):
+    """Hole positions, (n_tendons, n+1, 3), in the base frame."""
+    d, s = np.array(p.tendon_offsets), np.array(p.tendon_angles)
+    local = np.stack([d * np.cos(s), d * np.sin(s), np.zeros_like(d)], -1)
+    return np.einsum("kij,tj->tki", T[:, :3, :3], local) + T[None, :, :3, 3]
+
+
+@pytest.mark.parametrize("seed", [0, 3])
+def test_statics_joint_moments_balance_tendon_and_gravity(seed):
+    """Newton-Euler: tendon forces along the chords at the holes plus gravity at the disks, mapped
+    through finite-difference virtual displacements, equal the joint spring and friction moments."""
+    p = draw_true_params(ROBOT, np.random.default_rng(seed))
+    plant = Plant(ROBOT, p)
+    ramp(plant, q_for_bend(KAPPA_SEED * 0.7, 0.4), steps=25)
+    st = plant.state
+    beta, h = plant.beta.copy(), p.section_lengths
+    n = p.n_sections
+    T = _independent_frames(beta, h)
+    holes = _holes(T, p)
+    ends = p.tendon_sections
+    g = p.base2world.T @ np.array(p.gravity)
+    m = np.array(p.section_masses)[p.section_segment]
+    # forces on each disk j = 1..n: gravity, and each tendon pulling its hole toward its neighbours
+    force_pts = []                      # (disk, kind, tendon, force)
+    for j in range(1, n + 1):
+        force_pts.append((j, "centre", None, m[j - 1] * g))
+        for i in range(len(ends)):
+            if j > ends[i]:
+                continue
+            f = st.tensions[i] * (holes[i, j - 1] - holes[i, j]) / np.linalg.norm(holes[i, j - 1] - holes[i, j])
+            if j < ends[i]:
+                f = f + st.tensions[i] * (holes[i, j + 1] - holes[i, j]) / np.linalg.norm(holes[i, j + 1] - holes[i, j])
+            force_pts.append((j, "hole", i, f))
+
+    def points(b):
+        Tb = _independent_frames(b, h)
+        hb = _holes(Tb, p)
+        return [Tb[j, :3, 3] if kind == "centre" else hb[i, j] for j, kind, i, _ in force_pts]
+
+    eps = 1e-7
+    Q = np.zeros((n, 2))
+    for k in range(n):
+        for a in range(2):
+            bp, bm = beta.copy(), beta.copy()
+            bp[k, a] += eps
+            bm[k, a] -= eps
+            for (_, _, _, f), xp, xm in zip(force_pts, points(bp), points(bm)):
+                Q[k, a] += f @ (xp - xm) / (2 * eps)
+    spring = (np.array(p.bending_stiffness)[p.section_segment] / h)[:, None] * beta
+    friction = p.friction_stiffness * (beta - plant.z)      # the Jenkins element's moment, |.| <= M_f
+    assert np.all(np.linalg.norm(friction, axis=1) <= p.friction_moment * (1 + 1e-9))
+    residual = np.max(np.abs(spring + friction - Q))
+    scale = np.max(np.abs(spring))
+    print(f"\nstatics (seed {seed}): max |joint moment - tendon - gravity| = {residual:.2e} N m "
+          f"(joint moments up to {scale:.3f} N m; solver residual {st.residual:.1e} N m)")
+    assert st.converged and st.residual <= 1e-8
+    assert residual < 1e-6
+    assert np.any(st.tensions > 1.0)        # the check is not vacuous: tendons carry load
+
+
+# ----------------------------------------------------------------- acceptance 2: hysteresis
+
+@pytest.mark.parametrize("friction_on", [True, False])
+def test_hysteresis_between_loading_and_unloading(friction_on):
+    p = draw_true_params(ROBOT, np.random.default_rng(0), friction_on=friction_on)
+    plant = Plant(ROBOT, p)
+    q_mid, q_max = q_for_bend(KAPPA_SEED / 2), q_for_bend(KAPPA_SEED)
+    ramp(plant, q_mid, steps=30)
+    loading = plant.tip()
+    ramp(plant, q_max, steps=30)
+    ramp(plant, q_mid, steps=30)
+    unloading = plant.tip()
+    gap = np.linalg.norm(loading - unloading)
+    print(f"\nhysteresis at kappa = 1/0.28 (friction {"on" if friction_on else "off"}): {gap * 1e3:.3e} mm")
+    if friction_on:
+        assert gap >= 0.5e-3
+    else:
+        assert gap < 0.01e-3
+
+
+def test_tip_moves_monotonically_with_the_pull():
+    plant = Plant(ROBOT, draw_true_params(ROBOT, np.random.default_rng(0)))
+    xs = []
+    for kappa in np.linspace(0, KAPPA_SEED, 25):
+        plant.step(q_for_bend(kappa))
+        xs.append(plant.tip()[0])
+    assert np.all(np.diff(xs) > 0)
+
+
+# ----------------------------------------------------------------- tendons, gravity, warm start
+
+def test_released_tendons_are_slack_and_gravity_alone_bends_a_tilted_base():
+    p = draw_true_params(ROBOT, np.random.default_rng(0), friction_on=False)
+    plant = Plant(ROBOT, p)
+    ramp(plant, np.full(3, -0.005), steps=5)
+    assert np.all(plant.state.tensions == 0)
+    assert np.all(plant.state.path_lengths < plant.state.free_lengths)
+    # with no tendon load the tip droops along the gravity component in the base plane
+    g_base = p.base2world.T @ np.array(p.gravity)
+    tip = plant.tip()
+    assert tip[:2] @ g_base[:2] > 0
+    # and the same robot upright (no tilt) stays exactly straight
+    upright = Plant(ROBOT, nominal_params(ROBOT, friction_on=False))
+    ramp(upright, np.full(3, -0.005), steps=5)
+    np.testing.assert_allclose(upright.tip(), [0, 0, ROBOT.length], atol=1e-12)
+
+
+def test_taut_tendons_have_tension_only_when_stretched():
+    plant = Plant(ROBOT, draw_true_params(ROBOT, np.random.default_rng(1)))
+    ramp(plant, q_for_bend(5.0, 1.0))
+    st = plant.state
+    taut = st.tensions > 0
+    assert np.any(taut) and not np.all(taut)
+    np.testing.assert_allclose(st.tensions[taut], plant.params.tendon_stiffness
+                               * (st.path_lengths - st.free_lengths)[taut], rtol=1e-9)
+    assert np.all(st.path_lengths[~taut] <= st.free_lengths[~taut])
+
+
+def test_warm_start_reaches_the_cold_start_equilibrium():
+    """Without friction the equilibrium is path-independent: warm and cold solves agree."""
+    p = draw_true_params(ROBOT, np.random.default_rng(2), friction_on=False)
+    warm = Plant(ROBOT, p)
+    ramp(warm, q_for_bend(KAPPA_SEED * 0.8, 0.3), steps=20)
+    cold = warm.solve(warm.state.free_lengths, beta0=np.zeros_like(warm.beta))
+    assert cold.converged and cold.iterations > warm.state.iterations
+    np.testing.assert_allclose(cold.beta, warm.beta, atol=1e-9)
+
+
+def test_friction_off_is_exactly_off():
+    """friction_on=False and friction_moment=0 give bit-identical shapes."""
+    a = Plant(ROBOT, draw_true_params(ROBOT, np.random.default_rng(0), friction_on=False))
+    b = Plant(ROBOT, draw_true_params(ROBOT, np.random.default_rng(0), friction_moment=0.0))
+    for kappa in (2.0, 6.0, 3.0):
+        a.step(q_for_bend(kappa))
+        b.step(q_for_bend(kappa))
+    assert np.array_equal(a.backbone(), b.backbone())
+
+
+# ----------------------------------------------------------------- true parameters
+
+def test_true_parameters_are_seeded_and_within_their_ranges():
+    r = DEFAULT_RANGES
+    seg = ROBOT.segments[0]
+    seen_d = []
+    for seed in range(40):
+        p = draw_true_params(ROBOT, np.random.default_rng(seed))
+        assert p == draw_true_params(ROBOT, np.random.default_rng(seed))
+        d = p.tendon_offsets[0]
+        seen_d.append(d)
+        assert abs(d / seg.tendon_offset - 1) <= r["tendon_offset_rel"]
+        assert abs(p.segment_lengths[0] / seg.length - 1) <= r["length_rel"]
+        assert max(abs(z) for z in p.zero_offsets) <= r["zero_offset_m"]
+        rot = np.array(p.tendon_angles) - np.array(seg.tendon_angles)
+        np.testing.assert_allclose(rot, p.pattern_rotation[0])
+        assert abs(p.pattern_rotation[0]) <= r["pattern_rotation_rad"]
+        assert max(abs(t) for t in p.base_tilt) <= r["base_tilt_rad"]
+    # the draws spread over the range rather than sitting at the nominal value
+    assert np.ptp(seen_d) > 1.2 * r["tendon_offset_rel"] * seg.tendon_offset
+
+
+def test_bad_input_raises_input_error():
+    plant = Plant(ROBOT)
+    with pytest.raises(InputError, match="3 finite"):
+        plant.step([0.0, 0.0])
+    with pytest.raises(InputError, match="unknown perturbation"):
+        draw_true_params(ROBOT, np.random.default_rng(0), ranges={"tendon_offset": 0.1})
+    with pytest.raises(InputError):
+        nominal_params(ROBOT, friction_moment=-1.0)
