@@ -221,7 +221,7 @@ def test_hysteresis_between_loading_and_unloading(friction_on):
     ramp(plant, q_mid, steps=30)
     unloading = plant.tip()
     gap = np.linalg.norm(loading - unloading)
-    print(f"\nhysteresis at kappa = 1/0.28 (friction {"on" if friction_on else "off"}): {gap * 1e3:.3e} mm")
+    print(f"\nhysteresis at kappa = 1/0.28 (friction {'on' if friction_on else 'off'}): {gap * 1e3:.3e} mm")
     if friction_on:
         assert gap >= 0.5e-3
     else:
