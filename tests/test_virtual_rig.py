@@ -1,0 +1,129 @@
+"""The virtual rig end to end: open-loop error in the seed's range, byte-identical
+truth for a seed, the injected renderer, clamps reported through the rig."""
+
+import hashlib
+import logging
+
+import cv2
+import numpy as np
+import pytest
+
+from tdcr.calib.robot import builtin_robot
+from tdcr.control.exceptions import InputError
+from tdcr.control.recording import RecordingWriter
+from tdcr.control.rig import Rig, RigSample
+from tdcr.control.trajectories import seed_bend
+from tdcr.control.virtual_rig import VirtualRig, run_open_loop
+
+ROBOT = builtin_robot()
+TRAJ = seed_bend(ROBOT)
+
+
+def test_seed_trajectory_matches_the_paper():
+    assert len(TRAJ.t_s) == 82 and TRAJ.duration == 162.0
+    assert TRAJ.kappa.max() == pytest.approx(1 / 0.14) and TRAJ.kappa[0, 0] == TRAJ.kappa[-1, 0] == 0
+    assert np.all(TRAJ.phi == 0)
+    # the pulled tendon is the one on the +x side (sigma = 330 deg)
+    assert np.argmax(TRAJ.q[40]) == 2
+
+
+def test_nominal_open_loop_error_is_in_the_seeds_range():
+    """True tip against the nominal CC model's desired tip, default seed, at the 82 samples.
+
+    Run at 5 fps to keep the test short (the physics is quasi-static, the
+    actuators are integrated exactly; the benchmark runs 30 fps).
+    """
+    rig = VirtualRig(ROBOT, seed=0, fps=5.0)
+    samples = run_open_loop(rig, TRAJ)
+    idx = np.rint(TRAJ.t_s * rig.fps).astype(int)
+    tips = np.array([samples[i].truth["tip"] for i in idx])
+    err = np.linalg.norm(tips - TRAJ.tip, axis=1)
+    rmse = float(np.sqrt(np.mean(err ** 2)))
+    print(f"\nnominal open-loop RMSE, seed 0, 82 samples: {rmse * 1e3:.2f} mm (max {err.max() * 1e3:.2f} mm)")
+    assert 5e-3 <= rmse <= 35e-3          # the seed paper's tests spanned 1.6 to 35 mm
+    assert all(s.truth["converged"] for s in samples)
+    assert rig.actuators.clamp_counts == {"stroke": 0, "speed": 0}
+
+
+def _truth_hash(tmp_path, seed, name):
+    rig = VirtualRig(ROBOT, seed=seed, fps=10.0)
+    w = RecordingWriter(tmp_path / name, rig.meta(), ROBOT.n_tendons, [m.name for m in ROBOT.markers], truth=True)
+    run_open_loop(rig, TRAJ, w, duration=20.0)
+    w.close()
+    return hashlib.sha256((tmp_path / name / "truth.csv").read_bytes()).hexdigest()
+
+
+def test_same_seed_gives_byte_identical_truth(tmp_path):
+    a = _truth_hash(tmp_path, 7, "a")
+    b = _truth_hash(tmp_path, 7, "b")
+    c = _truth_hash(tmp_path, 8, "c")
+    print(f"\ntruth.csv sha256 seed 7: {a[:16]} / {b[:16]}, seed 8: {c[:16]}")
+    assert a == b
+    assert a != c
+
+
+def test_renderer_is_injected_and_gets_the_truth():
+    calls = []
+
+    def render(markers, backbone, t_s):
+        """Orthographic view of the x-z plane, 1 px = 1 mm, one dot per marker."""
+        img = np.zeros((260, 200, 3), np.uint8)
+        for p in markers.values():
+            cv2.circle(img, (int(100 + p[0] * 1e3), int(250 - p[2] * 1e3)), 3, (0, 0, 255), -1)
+        calls.append((t_s, backbone.shape, sorted(markers)))
+        return img
+
+    rig = VirtualRig(ROBOT, seed=0, fps=10.0, renderer=render)
+    with rig:
+        rig.start()
+        for i in range(5):
+            rig.command(i / 10, TRAJ.q[10])
+            s = rig.read()
+            assert isinstance(s, RigSample) and s.frame.shape == (260, 200, 3)
+            assert s.t_s == pytest.approx(i / 10)
+            # the tip marker is drawn where the truth says it is
+            tip = s.truth["markers"]["tip"]
+            assert s.frame[int(250 - tip[2] * 1e3), int(100 + tip[0] * 1e3), 2] == 255
+    assert [c[0] for c in calls] == [s_ / 10 for s_ in range(5)]
+    assert calls[0][1] == (8, 4, 4) and calls[0][2] == sorted(m.name for m in ROBOT.markers)
+    assert isinstance(rig, Rig) and rig.closed
+
+
+def test_rig_without_renderer_has_no_frames_and_follows_commands():
+    rig = VirtualRig(ROBOT, seed=1, fps=10.0)
+    rig.start()
+    q = TRAJ.q[20]
+    for i in range(80):                      # 8 s: enough for the largest 22 mm move at 5.7 mm/s
+        rig.command(i / 10, q)
+        s = rig.read()
+    assert s.frame is None
+    np.testing.assert_allclose(s.q_enc, q, atol=rig.actuator_params.deadband + rig.actuator_params.encoder_resolution)
+    np.testing.assert_array_equal(s.truth["tip"], rig.plant.tip())
+
+
+def test_out_of_stroke_command_is_clamped_and_reported(caplog):
+    rig = VirtualRig(ROBOT, seed=0, fps=10.0)
+    rig.start()
+    with caplog.at_level(logging.WARNING, logger="tdcr.control.actuators"):
+        for i in range(3):
+            rig.command(i / 10, [0.0, 0.0, 0.2])
+            rig.read()
+    assert rig.actuators.clamp_counts["stroke"] == 3
+    assert any("stroke-clamped" in r.message for r in caplog.records)
+
+
+def test_read_before_start_and_bad_commands_raise():
+    rig = VirtualRig(ROBOT)
+    with pytest.raises(InputError, match="start"):
+        rig.read()
+    rig.start()
+    with pytest.raises(InputError):
+        rig.command(0.0, [0.0, 0.0])
+
+
+def test_meta_records_the_true_parameters():
+    rig = VirtualRig(ROBOT, seed=3)
+    m = rig.meta()
+    assert m["rig"] == "virtual" and m["seed"] == 3 and m["fps"] == 30.0
+    assert m["true_params"] == rig.params.to_dict()
+    assert m["true_params"]["zero_offsets"] != [0.0, 0.0, 0.0]
