@@ -412,6 +412,8 @@ class Plant:
         self._Mf = float(p.friction_moment)
         self._kf = float(p.friction_stiffness)
         self.beta = np.zeros((n, 2))          # warm start
+        self._beta_prev = self.beta
+        self.extrapolate = True
         self._Hg = np.zeros((2 * n, 2 * n))  # gravity Hessian, refreshed when the shape has moved
         self._Hg_at = None
         self.hessian_refresh = 0.02           # rad
@@ -616,7 +618,12 @@ class Plant:
         Warm-started from the previous equilibrium; updates the friction state.
         """
         L = self.free_lengths(q)
-        state = self.solve(L)
+        # Predictor: extrapolate the last move (the commanded motion is smooth), which
+        # cuts the starting imbalance several-fold (stiff tendons turn 20 um of
+        # tendon travel into ~0.03 N m); the solve corrects it.
+        guess = self.beta + (self.beta - self._beta_prev) if self.extrapolate else self.beta
+        state = self.solve(L, beta0=guess)
+        self._beta_prev = self.beta
         self.beta = state.beta
         if self._fric:
             # play operator: each slider stays within M_f / k_f of its joint's bend
