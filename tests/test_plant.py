@@ -316,3 +316,22 @@ def test_bad_input_raises_input_error():
         draw_true_params(ROBOT, np.random.default_rng(0), ranges={"tendon_offset": 0.1})
     with pytest.raises(InputError):
         nominal_params(ROBOT, friction_moment=-1.0)
+
+
+def test_two_segment_ideal_plant_matches_cc():
+    """Multi-segment: segment 2's tendons run through segment 1's disks; CC per segment (Jones & Walker)."""
+    from tdcr.calib.robot import Marker, Robot, Segment
+    robot = Robot("two", (Segment(0.12, 0.03, tuple(np.radians([90, 210, 330])), n_sections=6),
+                          Segment(0.10, 0.025, tuple(np.radians([30, 150, 270])), n_sections=5)),
+                  markers=(Marker("mid", 0.06), Marker("tip", 0.22, (0.0, -0.04, 0.0))))
+    plant = Plant(robot, nominal_params(robot).ideal())
+    kappa, phi, ell = np.array([6.0, 9.0]), np.array([0.3, 2.0]), np.array([0.12, 0.10])
+    q = K.displacements_from_arcs(kappa, phi, ell, robot)
+    ramp(plant, q, steps=30)
+    assert plant.state.converged and np.sum(plant.state.tensions > 0) >= 4
+    ref = K.marker_positions(kappa, phi, ell, robot)
+    got = plant.marker_positions()
+    err = max(np.linalg.norm(got[m.name] - ref[i]) for i, m in enumerate(robot.markers))
+    err = max(err, np.linalg.norm(plant.tip() - K.tip_from_displacements(q, robot)))
+    print(f"\ntwo-segment ideal plant vs CC: {err * 1e3:.2e} mm")
+    assert err < 0.05e-3
