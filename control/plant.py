@@ -41,9 +41,22 @@ Huber term is the exact incremental form of a Coulomb joint friction element
 (pre-sliding stiffness k_f in series with a slider of strength M_f; its state z_k
 is a play operator updated after each step). The gradient of Phi is the joint
 moment balance (elastic = tendon + gravity + friction moments); the solver is a
-Newton method on the 2n unknowns with the exact Hessian of every term except
-gravity (small next to the springs: m g r ~ 0.2 N m/rad against k ~ 5 N m/rad),
-an Armijo line search and a warm start from the previous step.
+Newton method on the 2n unknowns with the analytic Hessian of springs, tendons
+and friction, a finite-difference gravity Hessian refreshed only when the shape
+has moved (gravity is small next to the springs, m g r ~ 0.2 N m/rad against
+k ~ 5 N m/rad, and changes slowly), an Armijo line search, and a warm start
+extrapolated from the last two steps: one Newton iteration per 30 fps frame.
+
+Default physical numbers (mosqueda2018, chosen by the checks in
+tests/test_plant.py): EI = 0.16 N m^2 (k = EI / h = 5.1 N m/rad per joint: the
+seed's bend, kappa = 1/0.14, needs ~40 N on the pulled tendon), 25 g per
+section (a 0.08 m PVC disk 3-4 mm thick plus its piece of backbone), tendon
+path stiffness 5e4 N/m (0.5 mm steel cable over ~0.4 m plus the actuator
+mount: ~0.8 mm stretch at 40 N), joint friction 0.1 N m with pre-sliding
+stiffness 50 N m/rad. With these, gravity leaves 0.48 mm RMS between the
+backbone and its best-fit CC arc at the seed's bend, friction gives 0.66 mm
+tip hysteresis at half that bend, and the seed-0 robot's nominal open-loop
+RMSE on the seed's trajectory is 5.9 mm.
 """
 
 from __future__ import annotations
@@ -419,6 +432,7 @@ class Plant:
         self.hessian_refresh = 0.02           # rad
         self.z = np.zeros((n, 2))             # friction sliders (play operator state)
         self.state: PlantState | None = None
+        self.n_unconverged = 0                # steps that hit max_iter (a report states it)
         self._marker_where = self._locate_markers()
         self.step(np.zeros(robot.n_tendons))
 
@@ -633,6 +647,7 @@ class Plant:
             over = ne > r
             self.z[over] = self.beta[over] - (r / ne[over])[:, None] * e[over]
         self.state = state
+        self.n_unconverged += not state.converged
         return state
 
     def moments(self, beta=None, L=None):
