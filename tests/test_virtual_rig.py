@@ -127,3 +127,25 @@ def test_meta_records_the_true_parameters():
     assert m["rig"] == "virtual" and m["seed"] == 3 and m["fps"] == 30.0
     assert m["true_params"] == rig.params.to_dict()
     assert m["true_params"]["zero_offsets"] != [0.0, 0.0, 0.0]
+
+
+def test_recorded_rig_replays_what_the_virtual_rig_recorded(tmp_path, caplog):
+    from tdcr.control.recorded_rig import RecordedRig
+    rig = VirtualRig(ROBOT, seed=2, fps=10.0)
+    w = RecordingWriter(tmp_path, rig.meta(), ROBOT.n_tendons, [m.name for m in ROBOT.markers], truth=True)
+    live = run_open_loop(rig, TRAJ, w, duration=3.0)
+    w.close()
+    rec = RecordedRig(tmp_path)
+    assert rec.kind == "recorded" and rec.fps == 10.0 and len(rec) == len(live)
+    rec.start()
+    with caplog.at_level(logging.WARNING):
+        rec.command(0.0, [0.01, 0, 0])
+    assert any("ignored" in r.message for r in caplog.records)
+    for s in live:
+        r = rec.read()
+        assert r.t_s == s.t_s
+        assert np.array_equal(r.q_enc, s.q_enc) and np.array_equal(r.q_cmd, s.q_cmd)
+        assert np.array_equal(r.truth["tip"], s.truth["tip"])
+        assert np.array_equal(r.truth["markers"]["disk3"], s.truth["markers"]["disk3"])
+    with pytest.raises(EOFError):
+        rec.read()
