@@ -665,7 +665,11 @@ class Plant:
         return T
 
     def tip(self) -> np.ndarray:
-        """Centre of the last disk in the base frame (m), shape (3,)."""
+        """Centre of the last disk (the backbone's end) in the base frame (m), shape (3,).
+
+        "The tip" of RMSE figures is the tip *marker* (docs/conventions.md):
+        ``marker_positions()[robot.tip_marker.name]``.
+        """
         return self.backbone()[-1, :3, 3].copy()
 
     def _locate_markers(self):

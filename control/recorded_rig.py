@@ -92,7 +92,8 @@ class RecordedRig(Rig):
             row = data[i]
             names = [m.name for m in self.robot.markers]
             markers = {m: row[[cols.index(f"marker_{m}_{a}") for a in "xyz"]] for m in names}
-            truth = {"tip": row[1:4].copy(), "markers": markers}
+            truth = {"tip": row[1:4].copy(), "markers": markers,
+                     "end": row[[cols.index(f"end_{a}") for a in "xyz"]]}
         frame = self.frame_source.read() if self.frame_source is not None else None
         self._i += 1
         return RigSample(t_s=float(self._t[i]), frame=frame, q_cmd=self._q_cmd[i].copy(),

@@ -8,8 +8,10 @@ Format (DESIGN.md "Recording format", ``format_version`` 1)::
     frames.csv       frame, t_s
     actuators.csv    t_s, q_cmd_0.., q_enc_0..     tendon displacements (m)
     targets.csv      t_s, x, y, z                  desired tip (m, base frame)
-    truth.csv        t_s, tip_x, tip_y, tip_z, marker_<name>_x, marker_<name>_y, marker_<name>_z, ...
-                     (virtual rig only, m, base frame)
+    truth.csv        t_s, tip_x, tip_y, tip_z, marker_<name>_x, marker_<name>_y, marker_<name>_z, ...,
+                     end_x, end_y, end_z
+                     (virtual rig only, m, base frame; tip = the tip marker as in
+                     docs/conventions.md, end = the backbone's end, last disk centre)
     video.*          frames, through an injected video writer (tdcr.tracking.video)
 
 The CSV files are line-buffered and every row is one write ending in a
@@ -112,7 +114,7 @@ class RecordingWriter:
             # prefixed: a marker is usually called "tip" too
             for m in self.marker_names:
                 cols += [f"marker_{m}_x", f"marker_{m}_y", f"marker_{m}_z"]
-            self._open("truth", cols)
+            self._open("truth", cols + ["end_x", "end_y", "end_z"])
         self.n_frames = 0
         self.closed = False
 
@@ -142,12 +144,14 @@ class RecordingWriter:
             raise InputError(f"target tip must have shape (3,), got {tip.shape}")
         self._row("targets", [_num(t_s)] + [_num(v) for v in tip])
 
-    def write_truth(self, t_s, tip, markers: dict) -> None:
+    def write_truth(self, t_s, tip, markers: dict, end) -> None:
+        """One truth row: tip (3,) = tip marker, markers {name: (3,)}, end (3,) = backbone end (m)."""
         if "truth" not in self._files:
             raise InputError("this recording was opened without truth.csv (truth=False)")
         vals = [_num(t_s)] + [_num(v) for v in np.asarray(tip, float)]
         for m in self.marker_names:
             vals += [_num(v) for v in np.asarray(markers[m], float)]
+        vals += [_num(v) for v in np.asarray(end, float)]
         self._row("truth", vals)
 
     def write_sample(self, sample, target=None) -> None:
@@ -159,7 +163,7 @@ class RecordingWriter:
         if target is not None:
             self.write_target(sample.t_s, target)
         if sample.truth is not None and "truth" in self._files:
-            self.write_truth(sample.t_s, sample.truth["tip"], sample.truth["markers"])
+            self.write_truth(sample.t_s, sample.truth["tip"], sample.truth["markers"], sample.truth["end"])
 
     def update_meta(self, **fields) -> None:
         """Add fields to recording.json (rewritten atomically)."""

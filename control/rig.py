@@ -33,7 +33,8 @@ class RigSample:
     q_enc : ndarray, (n_tendons,)
         Encoder readings as tendon displacements (m).
     truth : dict or None
-        Virtual rig only: ``tip`` (3,) and ``markers`` {name: (3,)} in the base
+        Virtual rig only: ``tip`` (3,) the tip marker (docs/conventions.md),
+        ``end`` (3,) the backbone's end, ``markers`` {name: (3,)}, all in the base
         frame (m), ``q_true`` (n_tendons,) tendon displacements after backlash
         (m), ``tensions`` (n_tendons,) (N), ``backbone`` (n_sections + 1, 4, 4) disk2base.
     """

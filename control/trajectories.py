@@ -33,7 +33,8 @@ class Trajectory:
     kappa, phi, ell : ndarray, (K, n_segments)
         Arc parameters of each sample (1/m, rad, m).
     tip : ndarray, (K, 3)
-        Desired tip positions in the base frame (m), nominal CC model.
+        Desired tip positions in the base frame (m), nominal CC model: the
+        robot's tip marker (docs/conventions.md), or the backbone's end if it has none.
     q : ndarray, (K, n_tendons)
         Nominal tendon displacements (m, positive = pulled).
     """
@@ -50,13 +51,21 @@ class Trajectory:
     def duration(self) -> float:
         return float(self.t_s[-1])
 
-    def at(self, t_s):
-        """Linearly interpolated (desired tip (3,), nominal q (n,)) at time ``t_s`` (s), held beyond the ends.
+    def index(self, t_s) -> int:
+        """Index of the sample held at time ``t_s``: the last k with t_k <= t_s (0 before the start)."""
+        return max(int(np.searchsorted(self.t_s, float(t_s) + 1e-9, side="right")) - 1, 0)
 
-        Interpolating q between samples is what a position-controlled rig does
-        between set-points; the tip is interpolated in the same way (not on the
-        arc), it is the target the samples define.
+    def at(self, t_s, *, interpolate: bool = False):
+        """(desired tip (3,), nominal q (n,)) at time ``t_s`` (s).
+
+        By default sample k is held from t_k to t_(k+1) (the convention of
+        :mod:`tdcr.control.metrics`: errors are taken at the end of each hold);
+        ``interpolate=True`` interpolates linearly between samples instead.
+        Both are held beyond the ends.
         """
+        if not interpolate:
+            k = self.index(t_s)
+            return self.tip[k].copy(), self.q[k].copy()
         t = float(t_s)
         tip = np.array([np.interp(t, self.t_s, self.tip[:, j]) for j in range(3)])
         q = np.array([np.interp(t, self.t_s, self.q[:, j]) for j in range(self.q.shape[1])])
@@ -64,8 +73,13 @@ class Trajectory:
 
 
 def _from_arcs(name, robot, t_s, kappa, phi, ell):
-    tip = kinematics.tip_from_displacements(kinematics.displacements_from_arcs(kappa, phi, ell, robot), robot)
     q = kinematics.displacements_from_arcs(kappa, phi, ell, robot)
+    tm = robot.tip_marker
+    if tm is not None:
+        # "the tip" is the tip marker (docs/conventions.md): what the camera sees
+        tip = kinematics.marker_positions(kappa, phi, ell, robot, markers=(tm,))[..., 0, :]
+    else:
+        tip = kinematics.tip_from_displacements(q, robot)
     return Trajectory(name=name, t_s=t_s, kappa=kappa, phi=phi, ell=ell, tip=tip, q=q)
 
 

@@ -107,8 +107,11 @@ class VirtualRig(Rig):
         frame = self.renderer(markers, backbone, t) if self.renderer is not None else None
         self.t = t
         self._frame += 1
-        truth = {"tip": backbone[-1, :3, 3].copy(), "markers": markers, "q_true": q_true,
-                 "tensions": state.tensions.copy(), "backbone": backbone, "converged": state.converged}
+        end = backbone[-1, :3, 3].copy()
+        tm = self.robot.tip_marker
+        truth = {"tip": markers[tm.name].copy() if tm is not None else end, "end": end, "markers": markers,
+                 "q_true": q_true, "tensions": state.tensions.copy(), "backbone": backbone,
+                 "converged": state.converged}
         return RigSample(t_s=t, frame=frame, q_cmd=self._q_cmd.copy(), q_enc=q_enc, truth=truth)
 
     def stop(self) -> None:
@@ -130,8 +133,12 @@ class VirtualRig(Rig):
                 "true_params": self.params.to_dict(), "actuator_params": self.actuator_params.to_dict()}
 
 
-def run_open_loop(rig: Rig, traj, writer=None, duration: float | None = None):
+def run_open_loop(rig: Rig, traj, writer=None, duration: float | None = None, *, interpolate: bool = False):
     """Drive a trajectory's nominal displacements open-loop, one command per frame (the seed's experiment).
+
+    Samples are held (``Trajectory.at``), so each new sample is a step the
+    actuators take at their speed limit: the speed clamp counts and warns once
+    a sample (rate-limited); ``interpolate=True`` ramps between samples instead.
 
     Parameters
     ----------
@@ -140,19 +147,21 @@ def run_open_loop(rig: Rig, traj, writer=None, duration: float | None = None):
     writer : RecordingWriter, optional
         Gets every sample and its desired tip.
     duration : float, optional
-        Stop after this many seconds (default the trajectory's duration).
+        Stop after this many seconds (default: the trajectory's last sample plus one hold).
 
     Returns
     -------
     samples : list of RigSample
     """
-    duration = traj.duration if duration is None else float(duration)
+    if duration is None:
+        hold = float(np.median(np.diff(traj.t_s))) if len(traj.t_s) > 1 else 0.0
+        duration = traj.duration + hold
     n = int(math.floor(duration * rig.fps + 1e-9)) + 1
     samples = []
     rig.start()
     for i in range(n):
         t = i / rig.fps
-        target, q = traj.at(t)
+        target, q = traj.at(t, interpolate=interpolate)
         rig.command(t, q)
         s = rig.read()
         if writer is not None:
