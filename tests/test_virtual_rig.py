@@ -3,6 +3,8 @@ truth for a seed, the injected renderer, clamps reported through the rig."""
 
 import hashlib
 import logging
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -50,19 +52,41 @@ def test_nominal_open_loop_error_is_in_the_seeds_range():
     assert rig.actuators.clamp_counts["stroke"] == 0
 
 
-def _truth_hash(tmp_path, seed, name):
+_RECORD = """
+import sys
+from tdcr.calib.robot import builtin_robot
+from tdcr.control.recording import RecordingWriter
+from tdcr.control.trajectories import seed_bend
+from tdcr.control.virtual_rig import VirtualRig, run_open_loop
+robot = builtin_robot()
+rig = VirtualRig(robot, seed=int(sys.argv[1]), fps=10.0)
+w = RecordingWriter(sys.argv[2], rig.meta(), robot.n_tendons, [m.name for m in robot.markers], truth=True)
+run_open_loop(rig, seed_bend(robot), w, duration=20.0)
+w.close()
+"""
+
+
+def _record(seed, folder):
     rig = VirtualRig(ROBOT, seed=seed, fps=10.0)
-    w = RecordingWriter(tmp_path / name, rig.meta(), ROBOT.n_tendons, [m.name for m in ROBOT.markers], truth=True)
+    w = RecordingWriter(folder, rig.meta(), ROBOT.n_tendons, [m.name for m in ROBOT.markers], truth=True)
     run_open_loop(rig, TRAJ, w, duration=20.0)
     w.close()
-    return hashlib.sha256((tmp_path / name / "truth.csv").read_bytes()).hexdigest()
+
+
+def _truth_hash(folder, seed, subprocess_run=False):
+    if subprocess_run:          # a fresh interpreter: nothing shared but the seed
+        subprocess.run([sys.executable, "-c", _RECORD, str(seed), str(folder)], check=True)
+    else:
+        _record(seed, folder)
+    return hashlib.sha256((folder / "truth.csv").read_bytes()).hexdigest()
 
 
 def test_same_seed_gives_byte_identical_truth(tmp_path):
-    a = _truth_hash(tmp_path, 7, "a")
-    b = _truth_hash(tmp_path, 7, "b")
-    c = _truth_hash(tmp_path, 8, "c")
-    print(f"\ntruth.csv sha256 seed 7: {a[:16]} / {b[:16]}, seed 8: {c[:16]}")
+    """Same seed: same truth.csv bytes, in this process and in a fresh one; another seed differs."""
+    a = _truth_hash(tmp_path / "a", 7)
+    b = _truth_hash(tmp_path / "b", 7, subprocess_run=True)
+    c = _truth_hash(tmp_path / "c", 8)
+    print(f"\ntruth.csv sha256 seed 7: {a[:16]} (here) / {b[:16]} (subprocess), seed 8: {c[:16]}")
     assert a == b
     assert a != c
 
