@@ -12,7 +12,8 @@ the tendon. ``home`` is where the straight robot sits (mid-stroke by default),
 because bending releases the antagonist tendons (q < 0). Commands outside the
 stroke, or asking for more than the speed limit since the previous command,
 are clamped, counted (:attr:`Actuators.clamp_counts`) and logged as warnings
-(rate-limited in simulated time, never silent).
+(rate-limited in simulated time, never silent); so is a stall, when the tendon
+tension the plant reports reaches the actuator's stall force.
 """
 
 from __future__ import annotations
@@ -52,6 +53,9 @@ class ActuatorParams:
         Delay from a command to the loop acting on it (s).
     gain : float
         Proportional gain of the position loop (1/s); the speed saturates at ``speed``.
+    stall_force : float
+        Tendon tension at which the (non-back-drivable) actuator stalls (N): it
+        stops pulling further but holds; releasing still works.
     warn_interval : float
         At most one warning per kind of clamp per this many simulated seconds (s).
     """
@@ -64,11 +68,13 @@ class ActuatorParams:
     encoder_resolution: float = 2e-5
     latency: float = 0.05
     gain: float = 10.0
+    stall_force: float = 150.0
     warn_interval: float = 1.0
 
     def __post_init__(self):
-        if not (self.stroke > 0 and self.speed > 0 and self.gain > 0):
-            raise InputError(f"stroke, speed and gain must be > 0, got {self.stroke}, {self.speed}, {self.gain}")
+        if not (self.stroke > 0 and self.speed > 0 and self.gain > 0 and self.stall_force > 0):
+            raise InputError(f"stroke, speed, gain and stall_force must be > 0, got {self.stroke}, {self.speed}, "
+                             f"{self.gain}, {self.stall_force}")
         if not 0 <= self.home <= self.stroke:
             raise InputError(f"home must be within the stroke [0, {self.stroke}] m, got {self.home}")
         for name in ("deadband", "backlash", "latency", "warn_interval"):
@@ -128,7 +134,8 @@ class Actuators:
     Attributes
     ----------
     clamp_counts : dict
-        ``{"stroke": k, "speed": k}``: commands (per tendon) clamped so far.
+        ``{"stroke": k, "speed": k, "stall": k}``: commands (per tendon) clamped so
+        far, and steps (per tendon) an actuator was stalled while asked to pull.
     """
 
     def __init__(self, params: ActuatorParams, n: int, t0: float = 0.0):
@@ -142,9 +149,10 @@ class Actuators:
         self._queue: list[tuple[float, np.ndarray]] = []
         self._t = float(t0)
         self._t_cmd = float(t0)
-        self.clamp_counts = {"stroke": 0, "speed": 0}
-        self._last_warn = {"stroke": -math.inf, "speed": -math.inf}
-        self._since_warn = {"stroke": 0, "speed": 0}
+        self.clamp_counts = {"stroke": 0, "speed": 0, "stall": 0}
+        self._last_warn = {"stroke": -math.inf, "speed": -math.inf, "stall": -math.inf}
+        self._since_warn = {"stroke": 0, "speed": 0, "stall": 0}
+        self._stalled = np.zeros(self.n, bool)
 
     @property
     def t(self) -> float:
@@ -195,6 +203,8 @@ class Actuators:
                 t_next = self._queue[0][0]
             tau = t_next - self._t
             for i in range(self.n):
+                if self._stalled[i] and self._active[i] > self.motor[i]:
+                    continue                   # stalled: cannot pull further, holds position
                 self.motor[i] = _move(self.motor[i], self._active[i], tau, p)
             # play operator: the tendon end moves only when the motor pushes it at an edge
             half = p.backlash / 2
@@ -203,7 +213,7 @@ class Actuators:
         while self._queue and self._queue[0][0] <= self._t:
             self._active = self._queue.pop(0)[1]
 
-    def step(self, t_s: float, commanded) -> tuple[np.ndarray, np.ndarray]:
+    def step(self, t_s: float, commanded, load=None) -> tuple[np.ndarray, np.ndarray]:
         """Advance to ``t_s`` and issue ``commanded`` (tendon displacements, m), due after the latency.
 
         Parameters
@@ -212,6 +222,11 @@ class Actuators:
             Simulated time (s), not earlier than the previous call's.
         commanded : array_like, shape (n,)
             Commanded tendon displacements (m, positive = pulled); None keeps the last command.
+        load : array_like, shape (n,), optional
+            Tendon tensions (N) at the start of the interval (the plant's last
+            equilibrium); at ``stall_force`` an actuator stops pulling. Acting on
+            the last frame's tension, the stall lets the tension overshoot by
+            what one interval of travel adds.
 
         Returns
         -------
@@ -223,6 +238,14 @@ class Actuators:
         t_s = float(t_s)
         if not math.isfinite(t_s) or t_s < self._t - 1e-12:
             raise InputError(f"actuator time must be finite and not go backwards: {t_s} s after {self._t} s")
+        if load is not None:
+            load = np.asarray(load, dtype=float)
+            self._stalled = load >= self.params.stall_force
+            if np.any(self._stalled & (self._active > self.motor + self.params.deadband)):
+                self._warn("stall", t_s, int(self._stalled.sum()),
+                           f"tendon(s) {np.flatnonzero(self._stalled).tolist()} at "
+                           f"{np.array2string(load[self._stalled], precision=1)} N >= stall force "
+                           f"{self.params.stall_force:.0f} N: actuator holds instead of pulling")
         self._advance(t_s)
         if commanded is not None:
             q = np.asarray(commanded, dtype=float)

@@ -131,6 +131,29 @@ def _cross(a, b):
 _I2, _I3 = np.eye(2), np.eye(3)
 
 
+def _positive_definite(H):
+    """H, or H + lambda I with the smallest tried lambda that makes it positive definite.
+
+    Large tendon tensions compress the backbone and can make the potential
+    non-convex (a buckling-like loss of stability); a shifted Newton step still
+    descends there, where the plain one may climb or cycle.
+    """
+    try:
+        np.linalg.cholesky(H)
+        return H
+    except np.linalg.LinAlgError:
+        pass
+    scale = float(np.max(np.abs(np.diag(H)))) or 1.0
+    lam = 1e-6 * scale
+    eye = np.eye(len(H))
+    while True:
+        try:
+            np.linalg.cholesky(H + lam * eye)
+            return H + lam * eye
+        except np.linalg.LinAlgError:
+            lam *= 10.0
+
+
 def _skew(w):
     """[w]x of (..., 3) vectors, (..., 3, 3)."""
     K = np.zeros(w.shape[:-1] + (3, 3))
@@ -187,6 +210,12 @@ class PlantParams:
         Coulomb friction moment M_f of each joint (N m).
     friction_stiffness : float
         Pre-sliding stiffness k_f of the friction element (N m / rad).
+    joint_limit : float
+        Bend of one section at which neighbouring disks touch (rad); beyond it a
+        stiff contact spring ``limit_stiffness`` (N m / rad) resists. Without it a
+        tendon could be "shortened" by folding a section over (sinc(theta/2)
+        shrinks every path), which no robot can do.
+    limit_stiffness : float
     gravity_on, friction_on : bool
     """
 
@@ -204,6 +233,8 @@ class PlantParams:
     tendon_stiffness: float = 5.0e4
     friction_moment: float = 0.1
     friction_stiffness: float = 50.0
+    joint_limit: float = 0.8
+    limit_stiffness: float = 200.0
     gravity_on: bool = True
     friction_on: bool = True
 
@@ -233,6 +264,8 @@ class PlantParams:
             raise InputError("tendon offsets and bending stiffness must be > 0")
         if any(v < 0 for v in self.section_masses) or not self.tendon_stiffness > 0:
             raise InputError("section masses must be >= 0 and tendon_stiffness > 0")
+        if not (self.joint_limit > 0 and self.limit_stiffness > 0):
+            raise InputError(f"joint_limit and limit_stiffness must be > 0, got {self.joint_limit}, {self.limit_stiffness}")
         if self.friction_moment < 0 or not self.friction_stiffness > 0:
             raise InputError("friction_moment must be >= 0 and friction_stiffness > 0")
         if any(not (0 <= s < m) for s in self.tendon_segment):
@@ -292,6 +325,11 @@ def nominal_params(robot: Robot, **overrides) -> PlantParams:
         zero_offsets=(0.0,) * robot.n_tendons,
         pattern_rotation=(0.0,) * len(segs),
     )
+    # disks of diameter D spaced h along the arc touch at their rims near theta = 2 h / D
+    limits = [2 * s.length / (s.n_sections or _SECTIONS_IF_CONTINUOUS) / s.disk_diameter
+              for s in segs if s.disk_diameter]
+    if limits:
+        kw["joint_limit"] = float(min(limits))
     kw.update(overrides)
     return PlantParams(**kw)
 
@@ -423,6 +461,7 @@ class Plant:
         self._Mdist = np.cumsum(self._m[::-1])[::-1]
         self._du = self._d[:, None] * self._u
         self._Mf = float(p.friction_moment)
+        self._lim, self._klim = float(p.joint_limit), float(p.limit_stiffness)
         self._kf = float(p.friction_stiffness)
         self.beta = np.zeros((n, 2))          # warm start
         self._beta_prev = self.beta
@@ -536,6 +575,12 @@ class Plant:
         if self._grav:
             eg, gg = self._gravity(beta, f, hess)
             phi += eg
+        # disk contact beyond the joint limit
+        th = np.sqrt(x)
+        over = th - self._lim
+        hit = over > 0
+        if np.any(hit):
+            phi += 0.5 * self._klim * float(over[hit] @ over[hit])
         if not hess:
             return phi, None, None, path, t
         # dpath_i/dbeta_k = 2 S'_k g_ik beta_k - S_k d_i u_i
@@ -558,6 +603,11 @@ class Plant:
             blk += np.where(inside[:, None, None], self._kf * _I2, out)
         if self._grav:
             grad += gg
+        if np.any(hit):
+            bh = beta[hit] / th[hit, None]
+            grad[hit] += (self._klim * over[hit])[:, None] * bh
+            P = bh[:, :, None] * bh[:, None, :]
+            blk[hit] += self._klim * (P + (over[hit] / th[hit])[:, None, None] * (_I2 - P))
         H = np.zeros((2 * n, 2 * n))
         idx = np.arange(n)
         H.reshape(n, 2, n, 2)[idx, :, idx, :] = blk
@@ -592,10 +642,7 @@ class Plant:
                 converged = True
                 it -= 1
                 break
-            try:
-                step = -np.linalg.solve(H + self._Hg, g)
-            except np.linalg.LinAlgError:
-                step = -g
+            step = -np.linalg.solve(_positive_definite(H + self._Hg), g)
             slope = float(g @ step)
             if slope >= 0:                         # not a descent direction: fall back to steepest descent
                 step, slope = -g, -float(g @ g)

@@ -100,7 +100,8 @@ class VirtualRig(Rig):
         if not self.started:
             raise InputError("call start() before read()")
         t = self._frame / self.fps
-        q_true, q_enc = self.actuators.step(t, None)
+        # the tensions of the last equilibrium load the actuators (stall), one frame behind
+        q_true, q_enc = self.actuators.step(t, None, load=self.plant.state.tensions)
         state = self.plant.step(q_true)
         backbone = self.plant.backbone()
         markers = self.plant.marker_positions()

@@ -108,3 +108,19 @@ def test_bad_input():
         act.step(2.0, [0, np.nan, 0])
     with pytest.raises(InputError, match="home"):
         ActuatorParams(home=0.2)
+
+
+def test_stall_force_stops_pulling_but_not_releasing(caplog):
+    act = Actuators(P, 3)
+    act.step(0.0, [0.0, 0.0, 0.0])
+    with caplog.at_level(logging.WARNING, logger="tdcr.control.actuators"):
+        run(act, 1.0, [0.010, 0.0, 0.0])          # 10 mm: still on its way after 1 s
+        pos = act.motor[0]
+        assert pos > P.home                                  # it moved while unloaded
+        for t in np.arange(31, 61) / FPS:                    # now the tendon carries more than the stall force
+            act.step(t, [0.010, 0.0, 0.0], load=[P.stall_force + 1.0, 0.0, 0.0])
+    assert act.motor[0] == pos and act.clamp_counts["stall"] > 0
+    assert any("stall force" in r.message for r in caplog.records)
+    for t in np.arange(61, 121) / FPS:                       # releasing works under load
+        act.step(t, [0.0, 0.0, 0.0], load=[P.stall_force + 1.0, 0.0, 0.0])
+    assert act.motor[0] < pos

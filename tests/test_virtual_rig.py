@@ -180,3 +180,24 @@ def test_recorded_rig_replays_what_the_virtual_rig_recorded(tmp_path, caplog):
         assert np.array_equal(r.truth["end"], s.truth["end"])
     with pytest.raises(EOFError):
         rec.read()
+
+
+def test_overload_command_stalls_the_actuators_and_the_plant_stays_solved():
+    """Pulling every tendon 30 mm would crush the robot: the actuators stall at their force instead.
+
+    The stall acts on the last frame's tension, so the tension may overshoot it
+    by one frame of travel (0.19 mm at 30 fps, ~20 N with three taut tendons).
+    """
+    rig = VirtualRig(ROBOT, seed=0, fps=30.0)
+    rig.start()
+    tension = []
+    for i in range(300):
+        rig.command(i / 30, [0.03, 0.03, 0.03])
+        s = rig.read()
+        tension.append(s.truth["tensions"].max())
+        assert s.truth["converged"]
+    stall = rig.actuator_params.stall_force
+    print(f"\noverload: max tension {max(tension):.1f} N (stall force {stall:.0f} N), "
+          f"stall counts {rig.actuators.clamp_counts['stall']}")
+    assert rig.actuators.clamp_counts["stall"] > 0
+    assert stall <= max(tension) < 1.2 * stall
