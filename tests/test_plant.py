@@ -49,6 +49,28 @@ def ramp(plant, q_end, steps=30):
         plant.step(q0 + u * (np.asarray(q_end) - q0))
 
 
+def ramp_path(plant, q_of_u, steps=30):
+    """Step through q_of_u(u) for u in (0, 1].
+
+    For the ideal (inextensible) plant the path must stay consistent (all
+    tendons matching one bend): a straight line in q over-constrains the robot
+    in between (the chord terms are not linear), which with near-rigid tendons
+    means kilonewtons of tension and a buckling, non-convex potential.
+    """
+    for u in np.linspace(0, 1, steps + 1)[1:]:
+        plant.step(q_of_u(u))
+
+
+def bend_vector_path(a, b, q_of_bend):
+    """q along a straight line between bending vectors a, b = kappa (cos phi, sin phi)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+
+    def q(u):
+        v = a + u * (b - a)
+        return q_of_bend(float(np.hypot(v[0], v[1])), float(np.arctan2(v[1], v[0])))
+    return q
+
+
 def q_for_bend(kappa, phi=0.0, robot=ROBOT):
     return K.displacements_from_arcs(np.array([kappa]), np.array([phi]), np.array([robot.length]), robot)
 
@@ -81,10 +103,15 @@ def test_ideal_plant_is_the_chord_cc_model(geometry):
     n, ell = p.n_sections, p.segment_lengths[0]
     d, sigma = np.array(p.tendon_offsets), np.array(p.tendon_angles)
     worst = 0.0
+
+    def q_of_bend(kappa, phi):
+        kappa = max(kappa, 1e-9)          # the chord formula's 1/kappa; 1e-9 1/m is straight to 1e-20 m
+        return p.rest_lengths - chord_lengths(kappa, phi, ell, d, sigma, n) - np.array(p.zero_offsets)
+    prev = (0.0, 0.0)
     for kappa, phi in [(KAPPA_SEED, 0.0), (KAPPA_SEED / 2, 0.0), (5.0, 2.0), (9.0, -2.5), (3.0, 1.0)]:
-        L = chord_lengths(kappa, phi, ell, d, sigma, n)
-        q = p.rest_lengths - L - np.array(p.zero_offsets)
-        ramp(plant, q)
+        v = (kappa * math.cos(phi), kappa * math.sin(phi))
+        ramp_path(plant, bend_vector_path(prev, v, q_of_bend))
+        prev = v
         assert plant.state.converged
         T = plant.backbone()
         for k in range(n + 1):
@@ -93,13 +120,15 @@ def test_ideal_plant_is_the_chord_cc_model(geometry):
             np.testing.assert_allclose(T[k, :3, :3], ref[:3, :3], atol=2e-6)
     print(f"\nideal plant vs CC ({geometry}): worst disk position error {worst * 1e3:.2e} mm")
     assert worst < 0.05e-3
+    assert plant.n_unconverged == 0
 
 
 def test_ideal_plant_matches_calib_kinematics_at_the_seed_bend():
     """The same check against tdcr.calib.kinematics (a third formulation), tip and markers."""
     plant = Plant(ROBOT, nominal_params(ROBOT).ideal())
     q = q_for_bend(KAPPA_SEED)
-    ramp(plant, q)
+    ramp_path(plant, lambda u: q_for_bend(u * KAPPA_SEED))
+    assert plant.state.converged
     err_tip = np.linalg.norm(plant.tip() - K.tip_from_displacements(q, ROBOT))
     kappa, phi, ell = K.arcs_from_displacements(q, ROBOT)
     ref = K.marker_positions(kappa, phi, ell, ROBOT)
@@ -107,6 +136,7 @@ def test_ideal_plant_matches_calib_kinematics_at_the_seed_bend():
     err_m = max(np.linalg.norm(got[m.name] - ref[i]) for i, m in enumerate(ROBOT.markers))
     print(f"\nideal plant vs calib.kinematics: tip {err_tip * 1e3:.2e} mm, markers {err_m * 1e3:.2e} mm")
     assert err_tip < 0.05e-3 and err_m < 0.05e-3
+    assert plant.n_unconverged == 0
 
 
 def test_straight_robot_is_exact():
@@ -222,6 +252,7 @@ def test_hysteresis_between_loading_and_unloading(friction_on):
     unloading = plant.tip()
     gap = np.linalg.norm(loading - unloading)
     print(f"\nhysteresis at kappa = 1/0.28 (friction {'on' if friction_on else 'off'}): {gap * 1e3:.3e} mm")
+    assert plant.n_unconverged == 0
     if friction_on:
         assert gap >= 0.5e-3
     else:
@@ -327,7 +358,7 @@ def test_two_segment_ideal_plant_matches_cc():
     plant = Plant(robot, nominal_params(robot).ideal())
     kappa, phi, ell = np.array([6.0, 9.0]), np.array([0.3, 2.0]), np.array([0.12, 0.10])
     q = K.displacements_from_arcs(kappa, phi, ell, robot)
-    ramp(plant, q, steps=30)
+    ramp_path(plant, lambda u: K.displacements_from_arcs(u * kappa, phi, ell, robot))
     assert plant.state.converged and np.sum(plant.state.tensions > 0) >= 4
     ref = K.marker_positions(kappa, phi, ell, robot)
     got = plant.marker_positions()
@@ -335,3 +366,4 @@ def test_two_segment_ideal_plant_matches_cc():
     err = max(err, np.linalg.norm(plant.tip() - K.tip_from_displacements(q, robot)))
     print(f"\ntwo-segment ideal plant vs CC: {err * 1e3:.2e} mm")
     assert err < 0.05e-3
+    assert plant.n_unconverged == 0
