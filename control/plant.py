@@ -56,7 +56,12 @@ mount: ~0.8 mm stretch at 40 N), joint friction 0.1 N m with pre-sliding
 stiffness 50 N m/rad. With these, gravity leaves 0.48 mm RMS between the
 backbone and its best-fit CC arc at the seed's bend, friction gives 0.66 mm
 tip hysteresis at half that bend, and the seed-0 robot's nominal open-loop
-RMSE on the seed's trajectory is 5.9 mm.
+RMSE on the seed's trajectory is 6.1 mm (tip marker, settled at the end of each
+2 s hold; seeds 0-5 give 6.0 to 13.8 mm). Commands that would crush the robot
+are stopped by the actuators' stall force (tdcr.control.actuators); above ~700
+N of tendon tension the potential turns non-convex (the backbone buckles under
+the compression) and a step may end unconverged, which
+:attr:`Plant.n_unconverged` and ``PlantState.converged`` report.
 """
 
 from __future__ import annotations
