@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 
-
 from tdcr.calib.robot import robot_from_dict
 
 from .exceptions import FileFormatError
