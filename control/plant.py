@@ -708,13 +708,36 @@ class Plant:
         L = self.state.free_lengths if L is None else L
         return self._phi(beta, L, True)[1].reshape(-1, 2)
 
-    def backbone(self) -> np.ndarray:
-        """Disk frames disk2base, shape (n_sections + 1, 4, 4); [0] is the base disk (identity)."""
+    def backbone(self, samples_per_section: int = 1) -> np.ndarray:
+        """Backbone frames in the base frame, base to tip.
+
+        Parameters
+        ----------
+        samples_per_section : int
+            1 gives the disk frames disk2base; m > 1 adds m - 1 frames inside
+            each section (on its arc), e.g. for drawing a smooth tube.
+
+        Returns
+        -------
+        frames : ndarray, shape (n_sections * samples_per_section + 1, 4, 4)
+            ``[0]`` is the base disk (identity); every ``samples_per_section``-th is a disk.
+        """
         R, p, _, _ = self._joint(self.beta, _series(np.einsum("ij,ij->i", self.beta, self.beta)))
         Rs, os_ = self._frames(R, p)
         T = np.zeros((self.n + 1, 4, 4))
         T[:, :3, :3], T[:, :3, 3], T[:, 3, 3] = Rs, os_, 1.0
-        return T
+        m = int(samples_per_section)
+        if m <= 1:
+            return T
+        u = np.arange(1, m) / m                                           # fractions inside a section
+        b = (self.beta[:, None, :] * u[None, :, None]).reshape(-1, 2)
+        h = (self._h[:, None] * u[None, :]).ravel()
+        Rsub, psub, _, _ = self._joint(b, _series(np.einsum("ij,ij->i", b, b)), h=h)
+        sub = np.zeros((len(b), 4, 4))
+        sub[:, :3, :3], sub[:, :3, 3], sub[:, 3, 3] = Rsub, psub, 1.0
+        inner = (T[:-1, None] @ sub.reshape(self.n, m - 1, 4, 4))        # (n, m-1, 4, 4)
+        out = np.concatenate([T[:-1, None], inner], axis=1).reshape(-1, 4, 4)
+        return np.concatenate([out, T[-1:]], axis=0)
 
     def tip(self) -> np.ndarray:
         """Centre of the last disk (the backbone's end) in the base frame (m), shape (3,).

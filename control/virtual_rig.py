@@ -29,7 +29,7 @@ from .rig import Rig, RigSample
 
 __all__ = ["VirtualRig", "Renderer", "run_open_loop"]
 
-# render(marker_positions_base, backbone_base (n+1, 4, 4), t_s) -> BGR image
+# render(marker_positions_base, backbone_base (k, 4, 4), t_s) -> BGR image or (image, truth_px, occluded)
 Renderer = Callable[[dict, np.ndarray, float], np.ndarray]
 
 
@@ -49,7 +49,11 @@ class VirtualRig(Rig):
     actuator_params : ActuatorParams, optional
         Default ``ActuatorParams.from_robot(robot)``.
     renderer : callable, optional
-        ``render(marker_positions_base, backbone_base, t_s) -> image``; None: no images.
+        ``render(marker_positions_base, backbone_base, t_s) -> image`` or
+        ``-> (image, truth_px, occluded)`` (SceneRenderer.render; the two dicts go
+        into the sample's truth as ``pixels`` and ``occluded``); None: no images.
+        ``backbone_base`` has :attr:`render_samples` frames per section, disks
+        at every ``render_samples``-th (57 frames for 7 sections).
     camera : object, optional
         The camera model the renderer uses (exposed as :attr:`camera`).
     """
@@ -66,6 +70,7 @@ class VirtualRig(Rig):
         self.params = plant_params if plant_params is not None else draw_true_params(robot, np.random.default_rng(seed))
         self.actuator_params = actuator_params if actuator_params is not None else ActuatorParams.from_robot(robot)
         self.renderer = renderer
+        self.render_samples = 8      # backbone frames per section handed to the renderer (a smooth tube)
         self.camera = camera
         self.plant = Plant(robot, self.params)
         self.actuators = Actuators(self.actuator_params, robot.n_tendons)
@@ -105,14 +110,23 @@ class VirtualRig(Rig):
         state = self.plant.step(q_true)
         backbone = self.plant.backbone()
         markers = self.plant.marker_positions()
-        frame = self.renderer(markers, backbone, t) if self.renderer is not None else None
+        frame, extra = None, {}
+        if self.renderer is not None:
+            out = self.renderer(markers, self.plant.backbone(self.render_samples), t)
+            if isinstance(out, tuple):
+                # tdcr.control.render's SceneRenderer.render returns (image, truth_px, occluded)
+                frame = out[0]
+                if len(out) >= 3:
+                    extra = {"pixels": out[1], "occluded": out[2]}
+            else:
+                frame = out
         self.t = t
         self._frame += 1
         end = backbone[-1, :3, 3].copy()
         tm = self.robot.tip_marker
         truth = {"tip": markers[tm.name].copy() if tm is not None else end, "end": end, "markers": markers,
                  "q_true": q_true, "tensions": state.tensions.copy(), "backbone": backbone,
-                 "converged": state.converged}
+                 "converged": state.converged, **extra}
         return RigSample(t_s=t, frame=frame, q_cmd=self._q_cmd.copy(), q_enc=q_enc, truth=truth)
 
     def stop(self) -> None:

@@ -139,6 +139,19 @@ def test_ideal_plant_matches_calib_kinematics_at_the_seed_bend():
     assert plant.n_unconverged == 0
 
 
+def test_finely_sampled_backbone_lies_on_the_cc_arc():
+    """backbone(m) adds frames inside each section on its arc: CC frames at s = k ell / (7 m)."""
+    plant = Plant(ROBOT, nominal_params(ROBOT).ideal())
+    ramp_path(plant, lambda u: q_for_bend(u * 7.0, 0.3))
+    fine = plant.backbone(8)
+    ref = K.backbone_transforms(np.array([7.0]), np.array([0.3]), np.array([ROBOT.length]),
+                                np.linspace(0, ROBOT.length, 57), ROBOT)
+    assert fine.shape == (57, 4, 4)
+    np.testing.assert_array_equal(fine[::8], plant.backbone())
+    assert np.max(np.linalg.norm(fine[:, :3, 3] - ref[:, :3, 3], axis=1)) < 0.05e-3
+    np.testing.assert_allclose(fine[:, :3, :3], ref[:, :3, :3], atol=1e-5)
+
+
 def test_straight_robot_is_exact():
     plant = Plant(ROBOT, nominal_params(ROBOT).ideal())
     np.testing.assert_allclose(plant.tip(), [0, 0, ROBOT.length], atol=1e-12)

@@ -114,7 +114,7 @@ def test_renderer_is_injected_and_gets_the_truth():
             tip = s.truth["markers"]["tip"]
             assert s.frame[int(250 - tip[2] * 1e3), int(100 + tip[0] * 1e3), 2] == 255
     assert [c[0] for c in calls] == [s_ / 10 for s_ in range(5)]
-    assert calls[0][1] == (8, 4, 4) and calls[0][2] == sorted(m.name for m in ROBOT.markers)
+    assert calls[0][1] == (57, 4, 4) and calls[0][2] == sorted(m.name for m in ROBOT.markers)
     assert isinstance(rig, Rig) and rig.closed
 
 
@@ -201,3 +201,17 @@ def test_overload_command_stalls_the_actuators_and_the_plant_stays_solved():
           f"stall counts {rig.actuators.clamp_counts['stall']}")
     assert rig.actuators.clamp_counts["stall"] > 0
     assert stall <= max(tension) < 1.2 * stall
+
+
+def test_renderer_returning_image_and_pixel_truth():
+    """SceneRenderer.render's (image, truth_px, occluded) form: the dicts land in the truth."""
+    def render(markers, backbone, t_s):
+        img = np.zeros((4, 4, 3), np.uint8)
+        np.testing.assert_array_equal(backbone[::8], rig.plant.backbone())   # disks every 8th frame
+        return img, {n: np.array([1.0, 2.0]) for n in markers}, {n: False for n in markers}
+
+    rig = VirtualRig(ROBOT, seed=0, fps=10.0, renderer=render)
+    rig.start()
+    s = rig.read()
+    assert s.frame.shape == (4, 4, 3)
+    assert set(s.truth["pixels"]) == {m.name for m in ROBOT.markers} and s.truth["occluded"]["tip"] is False
