@@ -27,7 +27,7 @@ from .exceptions import InputError
 from .plant import Plant, PlantParams, draw_true_params
 from .rig import Rig, RigSample
 
-__all__ = ["VirtualRig", "Renderer", "run_open_loop"]
+__all__ = ["VirtualRig", "Renderer", "run_open_loop", "camera_to_dict"]
 
 # render(marker_positions_base, backbone_base (k, 4, 4), t_s) -> BGR image or (image, truth_px, occluded)
 Renderer = Callable[[dict, np.ndarray, float], np.ndarray]
@@ -143,9 +143,26 @@ class VirtualRig(Rig):
     def meta(self) -> dict:
         """recording.json fields this rig knows (kind, robot, fps, seed, true parameters, actuators)."""
         from tdcr.calib.robot import robot_to_dict
-        return {"rig": self.kind, "robot": robot_to_dict(self.robot), "camera": None,
+        return {"rig": self.kind, "robot": robot_to_dict(self.robot), "camera": camera_to_dict(self.camera),
                 "markers": [m.name for m in self.robot.markers], "fps": self.fps, "seed": self.seed,
                 "true_params": self.params.to_dict(), "actuator_params": self.actuator_params.to_dict()}
+
+
+def camera_to_dict(camera) -> dict | None:
+    """recording.json's ``camera`` table from a camera object (tdcr.tracking.camera.Camera's fields), or None.
+
+    Keys: camera_matrix (3x3), dist_coeffs, width, height, base2camera (4x4 or
+    null), as tdcr.control.replay's ``camera_from_dict`` reads them.
+    """
+    if camera is None:
+        return None
+    if isinstance(camera, dict):
+        return camera
+    b2c = getattr(camera, "base2camera", None)
+    return {"camera_matrix": np.asarray(camera.camera_matrix, float).tolist(),
+            "dist_coeffs": np.asarray(camera.dist_coeffs, float).ravel().tolist(),
+            "width": int(camera.width), "height": int(camera.height),
+            "base2camera": None if b2c is None else np.asarray(b2c, float).tolist()}
 
 
 def run_open_loop(rig: Rig, traj, writer=None, duration: float | None = None, *, interpolate: bool = False):

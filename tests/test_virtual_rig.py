@@ -215,3 +215,21 @@ def test_renderer_returning_image_and_pixel_truth():
     s = rig.read()
     assert s.frame.shape == (4, 4, 3)
     assert set(s.truth["pixels"]) == {m.name for m in ROBOT.markers} and s.truth["occluded"]["tip"] is False
+
+
+def test_meta_carries_the_camera_table():
+    from dataclasses import dataclass
+
+    @dataclass(frozen=True)
+    class Cam:                       # the fields of tdcr.tracking.camera.Camera
+        camera_matrix: np.ndarray
+        dist_coeffs: np.ndarray
+        width: int
+        height: int
+        base2camera: np.ndarray | None = None
+
+    K = np.array([[900.0, 0, 640], [0, 900.0, 360], [0, 0, 1]])
+    cam = Cam(K, np.array([0.1, -0.05, 0, 0, 0]), 1280, 720, np.eye(4))
+    m = VirtualRig(ROBOT, camera=cam).meta()["camera"]
+    assert m["camera_matrix"] == K.tolist() and m["width"] == 1280 and m["base2camera"] == np.eye(4).tolist()
+    assert VirtualRig(ROBOT).meta()["camera"] is None
