@@ -12,6 +12,7 @@ Rows (one core, no rendering; render and encode rows are the camera's):
 
 from __future__ import annotations
 
+import logging
 import tempfile
 import time
 
@@ -29,12 +30,18 @@ def rows(quick: bool = False) -> list[dict]:
     traj = seed_bend(robot)
     duration = 30.0 if quick else traj.duration
     rig = VirtualRig(robot, seed=0, fps=30.0)
+    # held samples make the actuators ramp at their speed limit once a sample; those
+    # (expected) speed-clamp warnings would flood the benchmark table's terminal
+    act_log = logging.getLogger("tdcr.control.actuators")
+    level = act_log.level
+    act_log.setLevel(logging.ERROR)
     with tempfile.TemporaryDirectory() as tmp:
         w = RecordingWriter(tmp, rig.meta(), robot.n_tendons, [m.name for m in robot.markers], truth=True)
         t0 = time.perf_counter()
         samples = run_open_loop(rig, traj, w, duration=duration)
         wall = time.perf_counter() - t0
         w.close()
+    act_log.setLevel(level)
     sim = samples[-1].t_s
     rate = sim / wall
 
