@@ -765,9 +765,12 @@ class Plant:
             out.append((mk.name, k, frac, np.array(mk.offset)))
         return out
 
-    def marker_positions(self) -> dict[str, np.ndarray]:
-        """Marker name -> position (3,) in the base frame (m), offset in the local frame at the marker's disk."""
-        T = self.backbone()
+    def marker_positions(self, disks=None) -> dict[str, np.ndarray]:
+        """Marker name -> position (3,) in the base frame (m), offset in the local frame at the marker's disk.
+
+        ``disks`` may pass this state's :meth:`backbone` (disk frames) to save recomputing it.
+        """
+        T = self.backbone() if disks is None else disks
         out = {}
         for name, k, frac, off in self._marker_where:
             F = T[k]

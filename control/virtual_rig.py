@@ -109,7 +109,7 @@ class VirtualRig(Rig):
         q_true, q_enc = self.actuators.step(t, None, load=self.plant.state.tensions)
         state = self.plant.step(q_true)
         backbone = self.plant.backbone()
-        markers = self.plant.marker_positions()
+        markers = self.plant.marker_positions(backbone)
         frame, extra = None, {}
         if self.renderer is not None:
             out = self.renderer(markers, self.plant.backbone(self.render_samples), t)
