@@ -10,8 +10,9 @@ they do on a real rig.
 Actuator coordinate: ``a = home + q`` (m), within ``[0, stroke]``; q > 0 pulls
 the tendon. ``home`` is where the straight robot sits (mid-stroke by default),
 because bending releases the antagonist tendons (q < 0). Commands outside the
-stroke, or asking for more than the speed limit since the previous command,
-are clamped, counted (:attr:`Actuators.clamp_counts`) and logged as warnings
+stroke are clamped to it; commands asking for more than the speed limit since
+the previous command are executed at the limit (the position loop saturates).
+Both are counted (:attr:`Actuators.clamp_counts`) and logged as warnings
 (rate-limited in simulated time, never silent); so is a stall, when the tendon
 tension the plant reports reaches the actuator's stall force.
 """
@@ -144,7 +145,7 @@ class Actuators:
         p = params
         self.motor = np.full(self.n, p.home)          # actuator coordinate, encoder side
         self.output = np.full(self.n, p.home)         # tendon side of the backlash
-        self._target = np.full(self.n, p.home)        # last accepted (clamped) set-point
+        self._target = np.full(self.n, p.home)        # last accepted (stroke-clamped) set-point
         self._active = np.full(self.n, p.home)        # set-point the loop currently acts on
         self._queue: list[tuple[float, np.ndarray]] = []
         self._t = float(t0)
@@ -168,7 +169,7 @@ class Actuators:
             self._since_warn[kind] = 0
 
     def _accept(self, t, q):
-        """Clamp a commanded q (m) to the stroke and the speed limit; returns the set-point (actuator coordinate)."""
+        """Clamp a commanded q (m) to the stroke, flag it if faster than the speed limit; the set-point (actuator coordinate)."""
         p = self.params
         a = p.home + q
         out = np.clip(a, 0.0, p.stroke)
@@ -178,15 +179,16 @@ class Actuators:
                        f"q = {np.array2string(q[bad] * 1e3, precision=3)} mm outside the stroke "
                        f"[{-p.home * 1e3:.1f}, {(p.stroke - p.home) * 1e3:.1f}] mm of tendon(s) {np.flatnonzero(bad).tolist()}")
         dt = t - self._t_cmd
-        reach = p.speed * dt
         step = out - self._target
-        fast = np.abs(step) > reach * (1 + 1e-9) + 1e-12
+        fast = np.abs(step) > p.speed * dt * (1 + 1e-9) + 1e-12
         if np.any(fast):
+            # the set-point is kept: the loop's speed saturation is the clamp, the motor
+            # gets there at the limit (a rate-limited set-point would stall short of it
+            # when commands stop)
             self._warn("speed", t, int(fast.sum()),
                        f"tendon(s) {np.flatnonzero(fast).tolist()} asked to move "
                        f"{np.array2string(np.abs(step[fast]) * 1e3, precision=3)} mm in {dt:.3f} s "
-                       f"(limit {p.speed * 1e3:.2f} mm/s): set-point ramps at the limit")
-            out = np.where(fast, self._target + np.clip(step, -reach, reach), out)
+                       f"(limit {p.speed * 1e3:.2f} mm/s): the actuator moves at the limit")
         self._target = out
         self._t_cmd = t
         return out

@@ -124,3 +124,19 @@ def test_stall_force_stops_pulling_but_not_releasing(caplog):
     for t in np.arange(61, 121) / FPS:                       # releasing works under load
         act.step(t, [0.0, 0.0, 0.0], load=[P.stall_force + 1.0, 0.0, 0.0])
     assert act.motor[0] < pos
+
+
+def test_one_fast_command_is_still_carried_out_at_the_speed_limit():
+    """A single step command (then silence) is executed at the limit, not stopped where a ramp would end."""
+    act = Actuators(P, 3)
+    act.step(0.0, [0.010, 0.0, 0.0])
+    assert act.clamp_counts["speed"] == 1
+    for t in np.arange(1, 91) / FPS:
+        true_q, enc = act.step(t, None)
+    assert abs(enc[0] - 0.010) <= P.deadband + P.encoder_resolution
+    # 10 mm at 5.7 mm/s: 1.75 s plus the latency, not sooner
+    act2 = Actuators(P, 3)
+    act2.step(0.0, [0.010, 0.0, 0.0])
+    for t in np.arange(1, 46) / FPS:
+        true_q, _ = act2.step(t, None)
+    assert true_q[0] <= P.speed * (1.5 - P.latency) + 1e-9
