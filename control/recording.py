@@ -79,7 +79,8 @@ class RecordingWriter:
     Parameters
     ----------
     folder : path
-        Created if missing; existing recording files in it are overwritten.
+        Created if missing. A folder that already holds a recording is refused
+        unless ``overwrite`` (recordings are data; a rerun must not eat one).
     meta : dict
         recording.json content besides ``format_version`` and ``complete``:
         at least ``rig`` (kind), ``robot`` (dict), ``fps``; see the module docstring.
@@ -91,12 +92,18 @@ class RecordingWriter:
     video_writer : object, optional
         Anything with ``write(image)`` and ``close()`` (e.g. tdcr.tracking.video's);
         None makes :meth:`add_frame` a no-op.
+    overwrite : bool
     """
 
     def __init__(self, folder, meta: dict, n_tendons: int, marker_names=(), *, truth: bool = False,
-                 video_writer=None):
+                 video_writer=None, overwrite: bool = False):
         self.folder = Path(folder)
+        if (self.folder / "recording.json").exists() and not overwrite:
+            raise InputError(f"{self.folder} already holds a recording; pick a new folder or pass overwrite=True")
         self.folder.mkdir(parents=True, exist_ok=True)
+        for name in ("frames", "actuators", "targets", "truth"):
+            # no stale table of an earlier run may sit beside this one's
+            (self.folder / f"{name}.csv").unlink(missing_ok=True)
         self.n_tendons = int(n_tendons)
         self.marker_names = tuple(marker_names)
         self.video_writer = video_writer

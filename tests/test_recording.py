@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from tdcr.calib.robot import builtin_robot, robot_from_dict, robot_to_dict
-from tdcr.control.exceptions import FileFormatError
+from tdcr.control.exceptions import FileFormatError, InputError
 from tdcr.control.recording import FORMAT_VERSION, RecordingWriter, read_recording
 from tdcr.control.trajectories import seed_bend
 from tdcr.control.virtual_rig import VirtualRig, run_open_loop
@@ -86,6 +86,17 @@ def test_run_killed_halfway_leaves_a_readable_recording(tmp_path):
     t = rec.column("truth", "t_s")
     np.testing.assert_allclose(np.diff(t), 1 / 30.0, rtol=1e-9)
     assert np.all(np.isfinite(rec.tables["truth"][1]))
+
+
+def test_an_existing_recording_is_not_overwritten_by_accident(tmp_path):
+    _record(tmp_path, duration=0.5)
+    before = (tmp_path / "truth.csv").read_bytes()
+    with pytest.raises(InputError, match="already holds a recording"):
+        RecordingWriter(tmp_path, {"rig": "virtual"}, 3)
+    assert (tmp_path / "truth.csv").read_bytes() == before
+    RecordingWriter(tmp_path, {"rig": "virtual"}, 3, overwrite=True).close()
+    assert not (tmp_path / "truth.csv").exists()            # no stale table of the earlier run
+    assert read_recording(tmp_path).tables["frames"][1].shape == (0, 2)
 
 
 def test_truncated_last_row_is_dropped(tmp_path):
