@@ -380,3 +380,22 @@ def test_two_segment_ideal_plant_matches_cc():
     print(f"\ntwo-segment ideal plant vs CC: {err * 1e3:.2e} mm")
     assert err < 0.05e-3
     assert plant.n_unconverged == 0
+
+
+def test_horizontal_cantilever_sags_as_linear_beam_theory_predicts():
+    """Gravity direction is configurable: mounted sideways (gravity along -x of the base), tendons slack,
+    the tip sags by sum_k (M_k / k)(L - s_k - h/2), M_k = sum_(j>k) m g (s_j - s_k - h/2), to within the
+    second-order terms (< 3 %)."""
+    p = nominal_params(ROBOT, friction_on=False, gravity=(-9.81, 0.0, 0.0))
+    plant = Plant(ROBOT, p)
+    ramp_path(plant, lambda u: np.full(3, -0.005 * u), steps=5)
+    assert np.all(plant.state.tensions == 0)
+    n, h, L = p.n_sections, p.section_lengths[0], ROBOT.length
+    m, g = p.section_masses[0], 9.81
+    k = p.bending_stiffness[0] / h
+    s = h * np.arange(n + 1)                              # disk positions; mass j sits at s[j], j = 1..n
+    M = np.array([sum(m * g * (s[j] - s[i] - h / 2) for j in range(i + 1, n + 1)) for i in range(n)])
+    sag = float(np.sum(M / k * (L - s[:-1] - h / 2)))
+    got = -plant.tip()[0]
+    print(f"\nhorizontal cantilever sag: plant {got * 1e3:.3f} mm, linear beam theory {sag * 1e3:.3f} mm")
+    assert got > 0 and abs(got - sag) < 0.03 * sag
