@@ -20,7 +20,7 @@ from typing import Callable
 
 import numpy as np
 
-from tdcr.calib.robot import Robot
+from tdcr.calib.robot import Robot, robot_to_dict
 
 from .actuators import ActuatorParams, Actuators
 from .exceptions import InputError
@@ -75,7 +75,6 @@ class VirtualRig(Rig):
         self.plant = Plant(robot, self.params)
         self.actuators = Actuators(self.actuator_params, robot.n_tendons)
         self._q_cmd = np.zeros(robot.n_tendons)
-        self._q_enc = self.actuators.encoder_q()
         self._frame = 0
         self.t = 0.0
         self.started = False
@@ -102,8 +101,8 @@ class VirtualRig(Rig):
 
     def read(self) -> RigSample:
         """Advance to the next frame time and return its sample (truth included)."""
-        if not self.started:
-            raise InputError("call start() before read()")
+        if not self.started or self.closed:
+            raise InputError("call start() before read(), and not after close()")
         t = self._frame / self.fps
         # the tensions of the last equilibrium load the actuators (stall), one frame behind
         q_true, q_enc = self.actuators.step(t, None, load=self.plant.state.tensions)
@@ -142,7 +141,6 @@ class VirtualRig(Rig):
 
     def meta(self) -> dict:
         """recording.json fields this rig knows (kind, robot, fps, seed, true parameters, actuators)."""
-        from tdcr.calib.robot import robot_to_dict
         return {"rig": self.kind, "robot": robot_to_dict(self.robot), "camera": camera_to_dict(self.camera),
                 "markers": [m.name for m in self.robot.markers], "fps": self.fps, "seed": self.seed,
                 "true_params": self.params.to_dict(), "actuator_params": self.actuator_params.to_dict()}
