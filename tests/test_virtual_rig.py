@@ -233,3 +233,17 @@ def test_meta_carries_the_camera_table():
     m = VirtualRig(ROBOT, camera=cam).meta()["camera"]
     assert m["camera_matrix"] == K.tolist() and m["width"] == 1280 and m["base2camera"] == np.eye(4).tolist()
     assert VirtualRig(ROBOT).meta()["camera"] is None
+
+
+def test_random_commands_within_the_stroke_keep_the_plant_solved():
+    """Seeded random set-points (a new one every 5 s, up to +-60 mm): every frame converges."""
+    rng = np.random.default_rng(11)
+    rig = VirtualRig(ROBOT, seed=4, fps=30.0)
+    rig.start()
+    for i in range(900):
+        if i % 150 == 0:
+            q = rng.uniform(-0.06, 0.06, 3)
+        rig.command(i / 30, q)
+        rig.read()
+    assert rig.plant.n_unconverged == 0
+    assert rig.actuators.clamp_counts["stall"] > 0        # the sequence does reach overloads
