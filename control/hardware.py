@@ -1,0 +1,1112 @@
+"""The hardware rig: Phidget-driven linear tendon actuators and a live camera.
+
+The seed's prototype: three linear actuators (150 mm stroke, 5.7 mm/s,
+magnetic encoders) each on a Phidget 1065 motor controller board, and one
+camera. A session drives this rig through the same interface as the virtual
+rig (``start``, ``command``, ``read``, ``stop``, ``close``, context manager), so
+everything downstream (tracking, controllers, recordings) is the same.
+
+Data flow::
+
+    command(t, q) --> soft limits --> target q --+
+                                                 v
+    control thread (loop.rate_hz): encoder counts -> q_enc -> P loop with
+        deadband and speed saturation -> DCMotor.setTargetVelocity(duty)
+        + watchdog (command age, encoder events, stall, runaway)
+    read() <-- newest camera frame (LiveCamera) + q_cmd + q_enc
+
+Why a control thread rather than stepping the loop from ``command``/``read``:
+the watchdog must act when the caller stops calling (a hung tracker, a
+debugger breakpoint), and the loop rate must not depend on the camera's frame
+rate. At 100 Hz and 5.7 mm/s an actuator moves 0.057 mm per period, below the
+default 0.1 mm deadband, so the loop settles instead of limit-cycling; its
+compute latency with the fake is measured by ``benchmarks/bench_hardware.py``.
+
+The 1065's DCMotor channel takes a target duty cycle in [-1, 1] (no position
+mode), so the position loop runs here, in software. Duty 1 is taken to move the
+actuator at ``robot.actuators.speed``.
+
+phidget22 is an optional dependency (``pip install 'tdcr[hardware]'``, plus the
+vendor's native library and libusb); it is imported only when a rig without an
+``api`` is started. Tests pass ``tests/fake_phidget22.py``'s fake.
+
+The rig file (TOML) is described in ``docs/hardware.md``; an example is
+``docs/hardware_rig.example.toml``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import signal
+import threading
+import time
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tdcr.control.exceptions import FileFormatError, InputError, RigFault
+
+__all__ = ["RigSample", "ChannelAddress", "ActuatorConfig", "LoopConfig", "WatchdogConfig",
+           "HomingConfig", "CameraConfig", "HardwareConfig", "load_hardware_config",
+           "hardware_config_from_dict", "HardwareRig", "open_hardware_rig", "import_phidget22",
+           "duty_from_error"]
+
+log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------ the sample
+
+@dataclass(frozen=True, eq=False)
+class RigSample:
+    """One reading of a rig.
+
+    Defined here because ``control/rig.py`` (branch ``rig``) did not exist yet
+    when this module was written; the lead merges the two.
+
+    Attributes
+    ----------
+    t_s : float
+        Time of the sample (s since the rig started): the camera frame's
+        timestamp when there is a camera, else the time of the reading.
+    frame : ndarray or None
+        BGR camera frame, shape (h, w, 3), uint8.
+    q_cmd : ndarray, shape (n,)
+        Commanded tendon displacements after soft limits (m).
+    q_enc : ndarray, shape (n,)
+        Encoder tendon displacements (m); NaN in a dry run (nothing measured).
+    truth : None
+        Ground truth exists only on the virtual rig.
+    """
+
+    t_s: float
+    frame: np.ndarray | None
+    q_cmd: np.ndarray
+    q_enc: np.ndarray
+    truth: None = None
+
+
+# ------------------------------------------------------------------ the config
+
+@dataclass(frozen=True)
+class ChannelAddress:
+    """Where a Phidget channel is: board serial number, VINT hub port, channel index.
+
+    ``hub_port`` is None for USB boards such as the 1065 (not set on the channel).
+    """
+
+    serial: int
+    channel: int = 0
+    hub_port: int | None = None
+
+
+@dataclass(frozen=True)
+class ActuatorConfig:
+    """One tendon actuator: its channels, encoder scale, signs and limits.
+
+    Attributes
+    ----------
+    name : str
+    motor, encoder : ChannelAddress
+    counts_per_m : float
+        Encoder counts (quadrature edges) per metre of actuator travel, > 0.
+    motor_direction : int
+        +1 if a positive duty cycle pulls the tendon, -1 if it releases it.
+    encoder_direction : int
+        +1 if the encoder counts up while the tendon is pulled, else -1.
+    home_q : float
+        Tendon displacement (m) at the release end stop homing drives to; q = 0
+        (the straight robot) is ``-home_q`` further in the pull direction.
+    q_min, q_max : float
+        Soft limits on the tendon displacement (m), inside the stroke.
+    max_speed : float
+        Speed limit of the position loop (m/s), <= the actuator's speed.
+    """
+
+    name: str
+    motor: ChannelAddress
+    encoder: ChannelAddress
+    counts_per_m: float
+    motor_direction: int = 1
+    encoder_direction: int = 1
+    home_q: float = -0.075
+    q_min: float = -0.070
+    q_max: float = 0.070
+    max_speed: float = 0.0057
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Software position loop: ``v = clip(kp e, -max_speed, max_speed)``, 0 inside the deadband.
+
+    Attributes
+    ----------
+    rate_hz : float
+        Control thread rate (Hz).
+    kp : float
+        Proportional gain (1/s): speed (m/s) per metre of position error.
+    deadband : float
+        Position error (m) below which the motor is not driven.
+    acceleration : float
+        The board's duty-cycle ramp (duty cycle per second), ``DCMotor.setAcceleration``.
+    encoder_interval_s : float
+        Encoder event interval (s), ``Encoder.setDataInterval``; the events prove
+        the encoder is alive (watchdog).
+    """
+
+    rate_hz: float = 100.0
+    kp: float = 10.0
+    deadband: float = 1e-4
+    acceleration: float = 50.0
+    encoder_interval_s: float = 0.02
+
+
+@dataclass(frozen=True)
+class WatchdogConfig:
+    """Safety timeouts (s). Any of them trips: motors to zero velocity, RigFault.
+
+    Attributes
+    ----------
+    command_timeout_s : float
+        No ``command`` for this long after the first one.
+    encoder_timeout_s : float
+        No encoder event for this long (the encoder stopped updating).
+    stall_timeout_s : float
+        Duty cycle >= ``stall_min_duty`` for this long with less than
+        ``stall_min_m`` of travel.
+    stall_min_duty : float
+    stall_min_m : float
+    limit_margin_m : float
+        Encoder beyond a soft limit by more than this: runaway (e.g. a wrong
+        direction sign).
+    """
+
+    command_timeout_s: float = 1.0
+    encoder_timeout_s: float = 0.5
+    stall_timeout_s: float = 0.5
+    stall_min_duty: float = 0.3
+    stall_min_m: float = 5e-5
+    limit_margin_m: float = 0.002
+
+
+@dataclass(frozen=True)
+class HomingConfig:
+    """How ``start()`` finds the encoders' zero.
+
+    Attributes
+    ----------
+    method : str
+        ``"end_stop"``: drive every actuator toward its release end stop at
+        ``speed`` until its encoder has not changed for ``settle_s``, and call
+        that position ``home_q``. ``"none"``: the current position is q = 0
+        (a rig zeroed by hand).
+    speed : float
+        Homing speed (m/s).
+    timeout_s : float
+        Homing (and the move to q = 0) fails after this long.
+    settle_s : float
+    move_to_zero : bool
+        After homing, drive to q = 0 and wait until there.
+    """
+
+    method: str = "end_stop"
+    speed: float = 0.003
+    timeout_s: float = 60.0
+    settle_s: float = 0.3
+    move_to_zero: bool = True
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Live camera settings (see :class:`tdcr.control.camera_live.LiveCamera`).
+
+    ``source`` is a device index or a URL/path; ``exposure`` is in the
+    backend's units (V4L2: 100 us steps), ``white_balance`` in kelvin; None
+    leaves a setting alone. ``calibration_file`` is the camera model
+    (OpenCV FileStorage YAML) loaded as ``rig.camera``.
+    """
+
+    source: int | str
+    width: int
+    height: int
+    fps: float
+    exposure: float | None = None
+    white_balance: float | None = None
+    strict: bool = False
+    calibration_file: str | None = None
+
+
+@dataclass(frozen=True)
+class HardwareConfig:
+    """A hardware rig file, parsed and validated."""
+
+    actuators: tuple[ActuatorConfig, ...]
+    loop: LoopConfig = field(default_factory=LoopConfig)
+    watchdog: WatchdogConfig = field(default_factory=WatchdogConfig)
+    homing: HomingConfig = field(default_factory=HomingConfig)
+    camera: CameraConfig | None = None
+    attach_timeout_s: float = 5.0
+    path: str | None = None
+
+
+_TOP = {"attach_timeout_s", "loop", "watchdog", "homing", "camera", "actuators", "description"}
+_LOOP = {"rate_hz", "kp_per_s", "deadband_m", "acceleration_duty_per_s", "encoder_interval_s"}
+_WATCHDOG = {"command_timeout_s", "encoder_timeout_s", "stall_timeout_s", "stall_min_duty", "stall_min_m",
+             "limit_margin_m"}
+_HOMING = {"method", "speed_m_s", "timeout_s", "settle_s", "move_to_zero"}
+_CAMERA = {"source", "width", "height", "fps", "exposure", "white_balance_k", "strict", "calibration_file"}
+_ACTUATOR = {"name", "motor", "encoder", "counts_per_m", "motor_direction", "encoder_direction",
+             "home_q_m", "q_min_m", "q_max_m", "max_speed_m_s"}
+_MOTOR = {"serial", "channel", "hub_port"}
+_HOMING_METHODS = ("end_stop", "none")
+
+
+class _Reader:
+    """Typed access to one TOML table; every error names the file and the field."""
+
+    def __init__(self, table, where, path, allowed):
+        self.path, self.where = path, where
+        if not isinstance(table, dict):
+            raise FileFormatError(path, where or None, f"expected a table, got {type(table).__name__}")
+        unknown = set(table) - allowed
+        if unknown:
+            raise FileFormatError(path, where or None, f"unknown key(s) {sorted(unknown)}; allowed: {sorted(allowed)}")
+        self.t = table
+
+    def field(self, key):
+        return f"{self.where}.{key}" if self.where else key
+
+    def fail(self, key, problem):
+        raise FileFormatError(self.path, self.field(key), problem)
+
+    def number(self, key, default=None, *, lo=None, hi=None, lo_open=False, required=False):
+        if key not in self.t:
+            if required:
+                self.fail(key, "missing (expected a number)")
+            return default
+        v = self.t[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            self.fail(key, f"expected a finite number, got {v!r}")
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            self.fail(key, f"expected a number {'>' if lo_open else '>='} {lo}, got {v!r}")
+        if hi is not None and v > hi:
+            self.fail(key, f"expected a number <= {hi}, got {v!r}")
+        return float(v)
+
+    def integer(self, key, default=None, *, lo=None, required=False, choices=None):
+        if key not in self.t:
+            if required:
+                self.fail(key, "missing (expected an integer)")
+            return default
+        v = self.t[key]
+        if isinstance(v, bool) or not isinstance(v, int):
+            self.fail(key, f"expected an integer, got {v!r}")
+        if lo is not None and v < lo:
+            self.fail(key, f"expected an integer >= {lo}, got {v!r}")
+        if choices is not None and v not in choices:
+            self.fail(key, f"expected one of {list(choices)}, got {v!r}")
+        return v
+
+    def boolean(self, key, default):
+        v = self.t.get(key, default)
+        if not isinstance(v, bool):
+            self.fail(key, f"expected true or false, got {v!r}")
+        return v
+
+    def string(self, key, default=None, *, choices=None):
+        v = self.t.get(key, default)
+        if v is None:
+            return None
+        if not isinstance(v, str) or not v:
+            self.fail(key, f"expected a non-empty string, got {v!r}")
+        if choices is not None and v not in choices:
+            self.fail(key, f"expected one of {list(choices)}, got {v!r}")
+        return v
+
+    def table(self, key, allowed, *, required=False):
+        if key not in self.t:
+            if required:
+                self.fail(key, "missing table")
+            return _Reader({}, self.field(key), self.path, allowed)
+        return _Reader(self.t[key], self.field(key), self.path, allowed)
+
+
+def _address(r: _Reader, key: str) -> ChannelAddress:
+    t = r.table(key, _MOTOR, required=True)
+    hub = t.integer("hub_port", None, lo=-1)
+    return ChannelAddress(serial=t.integer("serial", required=True, lo=-1),
+                          channel=t.integer("channel", 0, lo=0),
+                          hub_port=None if hub is None else hub)
+
+
+def hardware_config_from_dict(data: dict, path=None, *, stroke: float = 0.150) -> HardwareConfig:
+    """Validate a parsed rig TOML table (see ``docs/hardware.md``).
+
+    Parameters
+    ----------
+    data : dict
+        The parsed TOML document.
+    path : str or Path, optional
+        The file, for error messages.
+    stroke : float
+        Actuator stroke (m) the soft limits must fit in.
+
+    Raises
+    ------
+    FileFormatError
+        Naming the file and the field, for unknown keys and bad values.
+    """
+    top = _Reader(data, "", path, _TOP)
+    lp = top.table("loop", _LOOP)
+    loop = LoopConfig(
+        rate_hz=lp.number("rate_hz", 100.0, lo=1.0, hi=1000.0),
+        kp=lp.number("kp_per_s", 10.0, lo=0.0, lo_open=True),
+        deadband=lp.number("deadband_m", 1e-4, lo=0.0),
+        acceleration=lp.number("acceleration_duty_per_s", 50.0, lo=0.0, lo_open=True),
+        encoder_interval_s=lp.number("encoder_interval_s", 0.02, lo=0.001, hi=1.0),
+    )
+    wd = top.table("watchdog", _WATCHDOG)
+    watchdog = WatchdogConfig(
+        command_timeout_s=wd.number("command_timeout_s", 1.0, lo=0.0, lo_open=True),
+        encoder_timeout_s=wd.number("encoder_timeout_s", 0.5, lo=0.0, lo_open=True),
+        stall_timeout_s=wd.number("stall_timeout_s", 0.5, lo=0.0, lo_open=True),
+        stall_min_duty=wd.number("stall_min_duty", 0.3, lo=0.0, lo_open=True, hi=1.0),
+        stall_min_m=wd.number("stall_min_m", 5e-5, lo=0.0),
+        limit_margin_m=wd.number("limit_margin_m", 0.002, lo=0.0),
+    )
+    if watchdog.encoder_timeout_s <= 2 * loop.encoder_interval_s:
+        wd.fail("encoder_timeout_s", f"must exceed twice loop.encoder_interval_s ({loop.encoder_interval_s} s), "
+                                     f"got {watchdog.encoder_timeout_s}")
+    hm = top.table("homing", _HOMING)
+    homing = HomingConfig(
+        method=hm.string("method", "end_stop", choices=_HOMING_METHODS),
+        speed=hm.number("speed_m_s", 0.003, lo=0.0, lo_open=True),
+        timeout_s=hm.number("timeout_s", 60.0, lo=0.0, lo_open=True),
+        settle_s=hm.number("settle_s", 0.3, lo=0.0, lo_open=True),
+        move_to_zero=hm.boolean("move_to_zero", True),
+    )
+    if homing.settle_s <= 2 * loop.encoder_interval_s:
+        hm.fail("settle_s", f"must exceed twice loop.encoder_interval_s ({loop.encoder_interval_s} s), "
+                            f"got {homing.settle_s}")
+    camera = None
+    if "camera" in data:
+        cm = top.table("camera", _CAMERA)
+        src = cm.t.get("source")
+        if isinstance(src, bool) or not isinstance(src, (int, str)) or (isinstance(src, int) and src < 0) or src == "":
+            cm.fail("source", f"expected a device index >= 0 or a URL/path string, got {src!r}")
+        camera = CameraConfig(
+            source=src,
+            width=cm.integer("width", required=True, lo=1),
+            height=cm.integer("height", required=True, lo=1),
+            fps=cm.number("fps", required=True, lo=0.0, lo_open=True),
+            exposure=cm.number("exposure"),
+            white_balance=cm.number("white_balance_k", lo=1000.0, hi=15000.0),
+            strict=cm.boolean("strict", False),
+            calibration_file=cm.string("calibration_file"),
+        )
+    acts_raw = data.get("actuators")
+    if not isinstance(acts_raw, list) or not acts_raw:
+        raise FileFormatError(path, "actuators", "expected at least one [[actuators]] table")
+    actuators, names, channels = [], set(), {}
+    for k, raw in enumerate(acts_raw):
+        a = _Reader(raw, f"actuators[{k}]", path, _ACTUATOR)
+        name = a.string("name", f"tendon{k + 1}")
+        if name in names:
+            a.fail("name", f"duplicate actuator name {name!r}")
+        names.add(name)
+        act = ActuatorConfig(
+            name=name,
+            motor=_address(a, "motor"),
+            encoder=_address(a, "encoder"),
+            counts_per_m=a.number("counts_per_m", required=True, lo=0.0, lo_open=True),
+            motor_direction=a.integer("motor_direction", 1, choices=(1, -1)),
+            encoder_direction=a.integer("encoder_direction", 1, choices=(1, -1)),
+            home_q=a.number("home_q_m", -stroke / 2, hi=0.0),
+            q_min=a.number("q_min_m", None, required=True),
+            q_max=a.number("q_max_m", None, required=True),
+            max_speed=a.number("max_speed_m_s", 0.0057, lo=0.0, lo_open=True),
+        )
+        if not act.q_min < act.q_max:
+            a.fail("q_max_m", f"must exceed q_min_m ({act.q_min}), got {act.q_max}")
+        if act.q_min < act.home_q:
+            a.fail("q_min_m", f"below the home end stop home_q_m = {act.home_q} m, got {act.q_min}")
+        if act.q_max > act.home_q + stroke:
+            a.fail("q_max_m", f"beyond the stroke: home_q_m + {stroke} m = {act.home_q + stroke:.4g} m, "
+                              f"got {act.q_max}")
+        for kind, addr in (("motor", act.motor), ("encoder", act.encoder)):
+            key = (kind, addr.serial, addr.hub_port, addr.channel)
+            if addr.serial >= 0 and key in channels:
+                a.fail(kind, f"the same channel as {channels[key]}'s {kind} ({addr})")
+            channels[key] = name
+        actuators.append(act)
+    return HardwareConfig(actuators=tuple(actuators), loop=loop, watchdog=watchdog, homing=homing,
+                          camera=camera,
+                          attach_timeout_s=top.number("attach_timeout_s", 5.0, lo=0.0, lo_open=True),
+                          path=None if path is None else str(path))
+
+
+def load_hardware_config(path, *, stroke: float = 0.150) -> HardwareConfig:
+    """Read and validate a hardware rig TOML file.
+
+    Raises
+    ------
+    FileFormatError
+        The file is missing, not TOML, or a field is unknown or out of range
+        (the message names the file and the field).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileFormatError(p, None, "no such rig file")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as e:
+        raise FileFormatError(p, None, f"not valid TOML: {e}") from None
+    except UnicodeDecodeError as e:
+        raise FileFormatError(p, None, f"not a UTF-8 text file: {e}") from None
+    return hardware_config_from_dict(data, p, stroke=stroke)
+
+
+# ------------------------------------------------------------- the phidget API
+
+def import_phidget22():
+    """The real ``Phidget22`` package, with its native library loaded.
+
+    Raises
+    ------
+    RigFault
+        With install instructions when the package or the vendor's native
+        library (libphidget22, which needs libusb-1.0) is missing.
+    """
+    try:
+        import Phidget22
+    except ImportError as e:
+        raise RigFault("the hardware rig needs phidget22: pip install 'tdcr[hardware]', and the vendor's "
+                       f"Phidget22 library (https://www.phidgets.com/docs/OS_-_Linux) ({e})") from None
+    try:
+        # The package loads libphidget22 lazily; load it now so a missing native
+        # library is reported here, not half-way through opening channels.
+        Phidget22.Phidget.getLibraryVersion()
+    except OSError as e:
+        raise RigFault("phidget22 is installed but its native library could not be loaded: install the vendor's "
+                       "libphidget22 and libusb-1.0 (https://www.phidgets.com/docs/OS_-_Linux) "
+                       f"({e})") from None
+    return Phidget22
+
+
+def duty_from_error(error, kp, deadband, max_speed, full_speed):
+    """Duty cycle of the P position loop, per actuator (pure function).
+
+    ``v = clip(kp e, -max_speed, max_speed)``, 0 where ``|e| < deadband``;
+    ``duty = v / full_speed`` (full_speed: actuator speed at duty 1).
+
+    Parameters
+    ----------
+    error : array_like, shape (n,)
+        Target minus encoder position, in the pull direction (m).
+    kp : float
+        Gain (1/s).
+    deadband : float
+        (m).
+    max_speed : array_like, shape (n,)
+        Speed limits (m/s).
+    full_speed : float
+        (m/s).
+
+    Returns
+    -------
+    ndarray, shape (n,)
+        Duty cycles in [-1, 1], positive = pull (before the motor direction sign).
+    """
+    e = np.asarray(error, dtype=np.float64)
+    v = np.clip(kp * e, -np.asarray(max_speed), np.asarray(max_speed))
+    v = np.where(np.abs(e) < deadband, 0.0, v)
+    return np.clip(v / full_speed, -1.0, 1.0)
+
+
+def _err_text(e) -> str:
+    """A PhidgetException (real or fake) as one line: code name and details."""
+    code = getattr(e, "code", None)
+    name = getattr(type(code), "getName", None)
+    try:
+        cname = name(code) if name else str(code)
+    except Exception:  # a real ErrorCode.getName on an unknown code returns None; never fail while reporting
+        cname = str(code)
+    det = (getattr(e, "details", "") or getattr(e, "description", "") or "").strip().splitlines()
+    return f"{cname}" + (f": {det[0]}" if det else "")
+
+
+# ------------------------------------------------------------------- the rig
+
+class _Axis:
+    """Runtime state of one actuator (control thread and handlers)."""
+
+    def __init__(self, cfg: ActuatorConfig):
+        self.cfg = cfg
+        self.motor = None
+        self.encoder = None
+        self.counts0 = 0          # encoder counts at q = q_offset
+        self.q_offset = 0.0
+        self.last_event = None    # clock time of the last encoder event
+        self.clamped = False      # for warning once per clamping episode
+        self.stall_since = None
+        self.stall_q = 0.0
+        self.duty = 0.0
+
+
+class HardwareRig:
+    """A rig of Phidget DC motor boards with encoders, and a live camera.
+
+    Parameters
+    ----------
+    robot : tdcr.calib.robot.Robot
+        Its ``n_tendons`` must match the rig file's actuators; its actuators'
+        speed is the speed at duty cycle 1.
+    config : HardwareConfig
+    api : module-like, optional
+        The phidget22 namespace (``DCMotor``, ``Encoder``, ``PhidgetException``,
+        ``ErrorCode``, ``Phidget``); default: the real ``Phidget22`` package,
+        imported at ``start()``. Tests pass the fake.
+    camera_source : object, optional
+        A frame source with ``start()``, ``wait_newer(t, timeout)``, ``close()``
+        and ``fps`` (e.g. a :class:`~tdcr.control.camera_live.LiveCamera`);
+        default: a LiveCamera built from ``config.camera`` if there is one.
+    dry_run : bool
+        Open nothing; log every command it would send, with timestamps.
+    clock : callable
+        Monotonic time source (s).
+
+    Attributes
+    ----------
+    kind : str
+        ``"hardware"``.
+    robot, fps, camera
+        ``camera`` is the camera model (``tdcr.tracking.camera.Camera``) from
+        ``config.camera.calibration_file``, else None.
+    stats : dict
+        Counters: ticks, clamped commands, watchdog trips.
+    """
+
+    kind = "hardware"
+
+    def __init__(self, robot, config: HardwareConfig, *, api=None, camera_source=None, dry_run=False,
+                 clock=time.monotonic):
+        if len(config.actuators) != robot.n_tendons:
+            raise InputError(f"rig file has {len(config.actuators)} actuators, robot {robot.name!r} has "
+                             f"{robot.n_tendons} tendons")
+        full = robot.actuators.speed
+        for a in config.actuators:
+            if a.max_speed > full * (1 + 1e-9):
+                raise InputError(f"actuator {a.name!r}: max_speed {a.max_speed} m/s exceeds the actuator's "
+                                 f"speed {full} m/s")
+            if a.q_max - a.home_q > robot.actuators.stroke + 1e-12:
+                raise InputError(f"actuator {a.name!r}: soft limit q_max {a.q_max} m is beyond the stroke "
+                                 f"{robot.actuators.stroke} m from home_q {a.home_q} m")
+        self.robot = robot
+        self.config = config
+        self.dry_run = bool(dry_run)
+        self._api = api
+        self._clock = clock
+        self._camera_src = camera_source
+        self._own_camera = camera_source is None
+        self.camera = None
+        self.fps = (camera_source.fps if camera_source is not None
+                    else config.camera.fps if config.camera is not None else config.loop.rate_hz)
+        n = robot.n_tendons
+        self._axes = [_Axis(a) for a in config.actuators]
+        self._q_min = np.array([a.q_min for a in config.actuators])
+        self._q_max = np.array([a.q_max for a in config.actuators])
+        self._max_speed = np.array([a.max_speed for a in config.actuators])
+        self._target = np.zeros(n)
+        self._q_cmd = np.zeros(n)
+        self._q_enc = np.full(n, np.nan)
+        self._lock = threading.RLock()
+        self._wake = threading.Event()
+        self._thread = None
+        self._enabled = False        # loop drives the motors
+        self._estop = False          # latched: a fault or an emergency stop
+        self._fault = None           # the message RigFault carries
+        self._last_cmd = None        # clock time of the last command (watchdog arms on the first)
+        self._closing = False
+        self._closed = False
+        self._started = False
+        self._t0 = None
+        self._last_frame_t = None
+        self._prev_sigint = None
+        self.stats = {"ticks": 0, "clamped": 0, "watchdog_trips": 0, "tick_s": []}
+
+    # ----------------------------------------------------------- context manager
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is not None:
+            log.error("hardware rig: emergency stop on %s: %s", exc_type.__name__, exc)
+            self._trip(f"emergency stop on {exc_type.__name__}")
+        self.close()
+        return False
+
+    # ------------------------------------------------------------------ start
+    def start(self):
+        """Open the channels and the camera, home, start the control loop.
+
+        Raises
+        ------
+        RigFault
+            A channel did not attach, homing failed, or the camera did not open.
+            Everything opened so far is stopped and closed first.
+        """
+        if self._closed:
+            raise RigFault("hardware rig: start() after close()")
+        if self._started:
+            return
+        self._started = True
+        if self.dry_run:
+            self._dry_start()
+            return
+        try:
+            if self._api is None:
+                self._api = import_phidget22()
+            self._open_channels()
+            self._open_camera()
+            self._install_sigint()
+            self._home()
+            self._thread = threading.Thread(target=self._run, name="tdcr-hardware-loop", daemon=True)
+            self._thread.start()
+            if self.config.homing.move_to_zero and self.config.homing.method != "none":
+                self._move_to_zero()
+            self._t0 = self._clock()
+        except BaseException:
+            self.close()
+            raise
+
+    def _dry_start(self):
+        cfg = self.config
+        for a in cfg.actuators:
+            log.info("dry run: would open DCMotor %s and Encoder %s of actuator %r (counts/m %g, motor %+d, "
+                     "encoder %+d, soft limits [%.1f, %.1f] mm)", a.motor, a.encoder, a.name, a.counts_per_m,
+                     a.motor_direction, a.encoder_direction, a.q_min * 1e3, a.q_max * 1e3)
+        if cfg.homing.method == "end_stop":
+            log.info("dry run: would home every actuator to its release end stop at %.1f mm/s (settle %.2f s, "
+                     "timeout %.0f s)%s", cfg.homing.speed * 1e3, cfg.homing.settle_s, cfg.homing.timeout_s,
+                     ", then move to q = 0" if cfg.homing.move_to_zero else "")
+        if cfg.camera is not None and self._own_camera:
+            log.info("dry run: would open camera %r at %dx%d, %g fps", cfg.camera.source, cfg.camera.width,
+                     cfg.camera.height, cfg.camera.fps)
+        self._t0 = self._clock()
+
+    def _open_one(self, cls, addr: ChannelAddress, axis: _Axis, what: str):
+        ch = cls()
+        ch.setDeviceSerialNumber(addr.serial)
+        if addr.hub_port is not None:
+            ch.setHubPort(addr.hub_port)
+        ch.setChannel(addr.channel)
+        ch.setOnAttachHandler(lambda c, a=axis, w=what: log.info("%s of %r attached", w, a.cfg.name))
+        ch.setOnDetachHandler(lambda c, a=axis, w=what: self._on_detach(a, w))
+        ch.setOnErrorHandler(lambda c, code, desc, a=axis, w=what: self._on_error(a, w, code, desc))
+        setattr(axis, what, ch)  # set before opening, so that close() closes it whatever happens
+        try:
+            ch.openWaitForAttachment(int(round(self.config.attach_timeout_s * 1000)))
+        except self._api.PhidgetException as e:
+            raise RigFault(f"actuator {axis.cfg.name!r}: {what} {addr} did not attach within "
+                           f"{self.config.attach_timeout_s} s ({_err_text(e)})") from None
+        return ch
+
+    def _open_channels(self):
+        api = self._api
+        lp = self.config.loop
+        for ax in self._axes:
+            m = self._open_one(api.DCMotor, ax.cfg.motor, ax, "motor")
+            enc = self._open_one(api.Encoder, ax.cfg.encoder, ax, "encoder")
+            try:
+                m.setTargetVelocity(0.0)
+                m.setAcceleration(min(max(lp.acceleration, m.getMinAcceleration()), m.getMaxAcceleration()))
+                interval = int(round(lp.encoder_interval_s * 1000))
+                enc.setDataInterval(min(max(interval, enc.getMinDataInterval()), enc.getMaxDataInterval()))
+                enc.setPositionChangeTrigger(0)  # an event every interval, moving or not: proof of life
+                enc.setOnPositionChangeHandler(lambda ch, dp, dt_ms, idx, a=ax: self._on_position(a))
+            except api.PhidgetException as e:
+                raise RigFault(f"actuator {ax.cfg.name!r}: configuring its channels failed ({_err_text(e)})") from None
+            try:
+                # A board-side watchdog stops the motor even if this process dies; the 1065
+                # has none (EPHIDGET_UNSUPPORTED), then only the software watchdog guards.
+                m.enableFailsafe(int(round(self.config.watchdog.command_timeout_s * 1000)))
+                log.info("actuator %r: board failsafe enabled", ax.cfg.name)
+            except api.PhidgetException as e:
+                if e.code != api.ErrorCode.EPHIDGET_UNSUPPORTED:
+                    raise RigFault(f"actuator {ax.cfg.name!r}: enableFailsafe failed ({_err_text(e)})") from None
+            ax.last_event = self._clock()
+
+    def _open_camera(self):
+        cc = self.config.camera
+        if self._camera_src is None and cc is not None:
+            from tdcr.control.camera_live import LiveCamera
+            self._camera_src = LiveCamera(cc.source, cc.width, cc.height, cc.fps, exposure=cc.exposure,
+                                          white_balance=cc.white_balance, strict=cc.strict)
+            self.fps = cc.fps
+        if cc is not None and cc.calibration_file:
+            # tdcr.tracking.camera comes with branch `vision`; imported here so the
+            # rest of the rig works without it.
+            from tdcr.tracking.camera import load_camera
+            self.camera = load_camera(cc.calibration_file)
+        if self._camera_src is not None:
+            self._camera_src.start()
+
+    # --------------------------------------------------------------- handlers
+    # Called from the Phidget library's threads: set flags only, never block;
+    # the control thread stops the motors within one period.
+    def _on_detach(self, axis, what):
+        if self._closing:
+            return
+        self._trip(f"actuator {axis.cfg.name!r}: {what} detached", from_handler=True)
+
+    def _on_error(self, axis, what, code, desc):
+        log.warning("actuator %r: %s error event %s: %s", axis.cfg.name, what, code, desc)
+        name = getattr(type(code), "getName", lambda c: str(c))(code) or str(code)
+        if any(k in name for k in ("OVERCURRENT", "OVERTEMP", "MOTORSTALL", "BADPOWER", "FAILSAFE", "ESTOP",
+                                   "FAULT", "OVERVOLTAGE")):
+            self._trip(f"actuator {axis.cfg.name!r}: {what} reported {name}: {desc}", from_handler=True)
+
+    def _on_position(self, axis):
+        axis.last_event = self._clock()
+
+    # ------------------------------------------------------------ stop/faults
+    def _trip(self, message, *, from_handler=False):
+        """Latch a fault: no more driving; motors to zero velocity."""
+        if self._fault is None:
+            self._fault = message
+            self.stats["watchdog_trips"] += message.startswith("watchdog")
+            log.error("hardware rig: %s; motors stopped", message)
+        self._estop = True
+        self._enabled = False
+        if from_handler:
+            self._wake.set()  # the control thread halts the motors now
+            return
+        with self._lock:
+            self._halt()
+
+    def _halt(self):
+        """Zero velocity on every motor that still answers (caller holds the lock)."""
+        if self._api is None:
+            return
+        for ax in self._axes:
+            ax.duty = 0.0
+            if ax.motor is None:
+                continue
+            try:
+                ax.motor.setTargetVelocity(0.0)
+            except self._api.PhidgetException:
+                pass  # a detached board cannot be told; its motor lost its controller anyway
+            except Exception as e:  # stopping the others matters more than this one's error
+                log.error("actuator %r: stopping the motor failed: %r", ax.cfg.name, e)
+
+    def _raise_if_faulted(self):
+        if self._fault is not None:
+            raise RigFault(f"hardware rig stopped: {self._fault}")
+
+    def stop(self):
+        """Motors to zero velocity and hold (the loop stops driving until the next command)."""
+        self._enabled = False
+        self._last_cmd = None
+        if self.dry_run:
+            log.info("dry run: would stop every motor")
+            return
+        with self._lock:
+            self._halt()
+
+    def _install_sigint(self):
+        if threading.current_thread() is not threading.main_thread():
+            return  # signal handlers can only be installed from the main thread
+        self._prev_sigint = signal.getsignal(signal.SIGINT)
+        prev = self._prev_sigint
+
+        def on_sigint(signum, frame):
+            # Stop first, then let the previous handler raise KeyboardInterrupt
+            # so that __exit__ closes everything.
+            self._trip("emergency stop on Ctrl-C (SIGINT)")
+            if callable(prev):
+                prev(signum, frame)
+            else:
+                raise KeyboardInterrupt
+        signal.signal(signal.SIGINT, on_sigint)
+
+    def _restore_sigint(self):
+        if self._prev_sigint is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, self._prev_sigint)
+            self._prev_sigint = None
+
+    def close(self):
+        """Stop, then close every channel and the camera; idempotent."""
+        if self._closed:
+            return
+        self._closing = True
+        try:
+            if not self.dry_run:
+                self._enabled = False
+                with self._lock:
+                    self._halt()
+            if self._thread is not None:
+                self._stop_thread = True
+                self._wake.set()
+                self._thread.join(timeout=2.0)
+                with self._lock:
+                    self._halt()  # in case the thread wrote a duty between the halt and its exit
+            for ax in self._axes:
+                for ch in (ax.motor, ax.encoder):
+                    if ch is None:
+                        continue
+                    try:
+                        ch.close()
+                    except Exception as e:  # close the others whatever this one says
+                        log.error("actuator %r: closing a channel failed: %r", ax.cfg.name, e)
+            if self._camera_src is not None and (self._own_camera or self._started):
+                try:
+                    self._camera_src.close()
+                except Exception as e:
+                    log.error("closing the camera failed: %r", e)
+        finally:
+            self._restore_sigint()
+            self._closed = True
+            if self.dry_run:
+                log.info("dry run: would close every channel")
+
+    # ----------------------------------------------------------- the loop
+    _stop_thread = False
+
+    def _encoder_q(self, ax: _Axis) -> float:
+        c = ax.encoder.getPosition()
+        return ax.cfg.encoder_direction * (c - ax.counts0) / ax.cfg.counts_per_m + ax.q_offset
+
+    def _run(self):
+        period = 1.0 / self.config.loop.rate_hz
+        nxt = self._clock()
+        while not self._stop_thread:
+            if self._estop:
+                with self._lock:
+                    self._halt()
+                self._wake.wait(period)
+                self._wake.clear()
+                continue
+            t0 = time.perf_counter()
+            self.tick(self._clock())
+            self.stats["tick_s"].append(time.perf_counter() - t0)
+            if len(self.stats["tick_s"]) > 100000:
+                del self.stats["tick_s"][:50000]
+            nxt += period
+            now = self._clock()
+            if nxt < now:  # overran (a busy machine): do not try to catch up
+                nxt = now
+            if self._wake.wait(nxt - now):
+                self._wake.clear()
+
+    def tick(self, now: float):
+        """One period of the position loop and the watchdog (the control thread calls it)."""
+        wd = self.config.watchdog
+        with self._lock:
+            if self._estop or self._stop_thread:
+                self._halt()
+                return
+            api = self._api
+            try:
+                q = np.array([self._encoder_q(ax) for ax in self._axes])
+            except api.PhidgetException as e:
+                self._trip(f"reading the encoders failed ({_err_text(e)})")
+                return
+            self._q_enc = q
+            self.stats["ticks"] += 1
+            for ax in self._axes:
+                if now - ax.last_event > wd.encoder_timeout_s:
+                    self._trip(f"watchdog: encoder of actuator {ax.cfg.name!r} sent no update for "
+                               f"{now - ax.last_event:.2f} s (> {wd.encoder_timeout_s} s)")
+                    return
+            if self._last_cmd is not None and now - self._last_cmd > wd.command_timeout_s:
+                self._trip(f"watchdog: no command for {now - self._last_cmd:.2f} s (> {wd.command_timeout_s} s)")
+                return
+            beyond = (q < self._q_min - wd.limit_margin_m) | (q > self._q_max + wd.limit_margin_m)
+            if beyond.any():
+                k = int(np.flatnonzero(beyond)[0])
+                self._trip(f"actuator {self._axes[k].cfg.name!r} at {q[k] * 1e3:.2f} mm is beyond its soft limits "
+                           f"[{self._q_min[k] * 1e3:.1f}, {self._q_max[k] * 1e3:.1f}] mm by more than "
+                           f"{wd.limit_margin_m * 1e3:.1f} mm (runaway: check motor_direction/encoder_direction)")
+                return
+            if not self._enabled:
+                duty = np.zeros(len(self._axes))
+            else:
+                duty = duty_from_error(self._target - q, self.config.loop.kp, self.config.loop.deadband,
+                                       self._max_speed, self.robot.actuators.speed)
+            for k, ax in enumerate(self._axes):
+                if abs(duty[k]) >= wd.stall_min_duty:
+                    if ax.stall_since is None or np.sign(duty[k]) != np.sign(ax.duty):
+                        ax.stall_since, ax.stall_q = now, q[k]
+                    elif abs(q[k] - ax.stall_q) >= wd.stall_min_m:
+                        ax.stall_since, ax.stall_q = now, q[k]
+                    elif now - ax.stall_since > wd.stall_timeout_s:
+                        self._trip(f"watchdog: actuator {ax.cfg.name!r} stalled at {q[k] * 1e3:.2f} mm (duty "
+                                   f"{duty[k]:+.2f} for {now - ax.stall_since:.2f} s, moved < "
+                                   f"{wd.stall_min_m * 1e3:.2f} mm)")
+                        return
+                else:
+                    ax.stall_since = None
+                try:
+                    ax.motor.setTargetVelocity(float(ax.cfg.motor_direction * duty[k]))
+                except api.PhidgetException as e:
+                    self._trip(f"actuator {ax.cfg.name!r}: setTargetVelocity failed ({_err_text(e)})")
+                    return
+                ax.duty = duty[k]
+
+    # ---------------------------------------------------------------- homing
+    def _home(self):
+        hm = self.config.homing
+        api = self._api
+        if hm.method == "none":
+            for ax in self._axes:
+                ax.counts0, ax.q_offset = ax.encoder.getPosition(), 0.0
+            log.info("homing: none; the current position is q = 0")
+            return
+        duty = hm.speed / self.robot.actuators.speed
+        if duty > 1:
+            raise RigFault(f"homing speed {hm.speed} m/s exceeds the actuator's speed {self.robot.actuators.speed} m/s")
+        period = 1.0 / self.config.loop.rate_hz
+        t_start = self._clock()
+        last = {}
+        done = set()
+        log.info("homing: every actuator to its release end stop at %.1f mm/s", hm.speed * 1e3)
+        try:
+            for ax in self._axes:
+                ax.motor.setTargetVelocity(-ax.cfg.motor_direction * duty)
+                last[ax.cfg.name] = (ax.encoder.getPosition(), t_start)
+            while len(done) < len(self._axes):
+                time.sleep(period)
+                self._raise_if_faulted()
+                now = self._clock()
+                for ax in self._axes:
+                    if ax.cfg.name in done:
+                        continue
+                    c = ax.encoder.getPosition()
+                    c_prev, t_change = last[ax.cfg.name]
+                    if c != c_prev:
+                        last[ax.cfg.name] = (c, now)
+                        continue
+                    if now - t_change >= hm.settle_s:
+                        ax.motor.setTargetVelocity(0.0)
+                        ax.counts0, ax.q_offset = c, ax.cfg.home_q
+                        done.add(ax.cfg.name)
+                        log.info("homing: actuator %r at its end stop after %.2f s; q = %.1f mm there",
+                                 ax.cfg.name, now - t_start, ax.cfg.home_q * 1e3)
+                if now - t_start > hm.timeout_s and len(done) < len(self._axes):
+                    missing = [ax.cfg.name for ax in self._axes if ax.cfg.name not in done]
+                    raise RigFault(f"homing: actuator(s) {missing} did not reach an end stop within "
+                                   f"{hm.timeout_s} s")
+        except api.PhidgetException as e:
+            raise RigFault(f"homing failed ({_err_text(e)})") from None
+        finally:
+            with self._lock:
+                self._halt()
+        self._target = np.array([ax.q_offset for ax in self._axes])
+
+    def _move_to_zero(self):
+        hm = self.config.homing
+        self._target = np.zeros(len(self._axes))
+        self._q_cmd = self._target.copy()
+        self._enabled = True
+        t0 = self._clock()
+        tol = max(2 * self.config.loop.deadband, 1e-4)
+        while True:
+            time.sleep(1.0 / self.config.loop.rate_hz)
+            self._raise_if_faulted()
+            with self._lock:
+                q = self._q_enc.copy()
+            if np.all(np.abs(q) <= tol):
+                log.info("homing: at q = 0 after %.2f s", self._clock() - t0)
+                return
+            if self._clock() - t0 > hm.timeout_s:
+                raise RigFault(f"homing: not at q = 0 within {hm.timeout_s} s (q = {np.round(q * 1e3, 2)} mm)")
+
+    # ------------------------------------------------------------- interface
+    def command(self, t_s: float, q) -> np.ndarray:
+        """Command tendon displacements (m, positive = pulled, relative to the homed zero).
+
+        Commands outside the soft limits are clamped, with a warning once per
+        clamping episode per actuator.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            The command actually sent (after clamping).
+
+        Raises
+        ------
+        RigFault
+            After a fault or an emergency stop.
+        InputError
+            ``q`` has the wrong shape or is not finite.
+        """
+        self._raise_if_faulted()
+        if not self._started or self._closed:
+            raise RigFault("hardware rig: command() before start() or after close()")
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != self._target.shape or not np.all(np.isfinite(q)):
+            raise InputError(f"q must be {self._target.shape[0]} finite displacements (m), got {q!r}")
+        qc = np.clip(q, self._q_min, self._q_max)
+        for k, ax in enumerate(self._axes):
+            if qc[k] != q[k]:
+                self.stats["clamped"] += 1
+                if not ax.clamped:
+                    log.warning("actuator %r: command %.2f mm clamped to its soft limit %.2f mm", ax.cfg.name,
+                                q[k] * 1e3, qc[k] * 1e3)
+                ax.clamped = True
+            else:
+                ax.clamped = False
+        if self.dry_run:
+            log.info("dry run t = %.3f s: would command %s", t_s,
+                     ", ".join(f"{ax.cfg.name} (motor {ax.cfg.motor.serial}/{ax.cfg.motor.channel}) -> "
+                               f"{qc[k] * 1e3:.2f} mm" for k, ax in enumerate(self._axes)))
+            self._q_cmd = qc
+            return qc
+        with self._lock:
+            self._target = qc
+            self._q_cmd = qc
+            self._last_cmd = self._clock()
+            self._enabled = True
+        return qc
+
+    def read(self) -> RigSample:
+        """The newest camera frame (waiting for one newer than the last read) and the actuators' state.
+
+        Raises
+        ------
+        RigFault
+            After a fault or an emergency stop, or when the camera sends no new
+            frame within ``max(1 s, 5 / fps)``.
+        """
+        self._raise_if_faulted()
+        if not self._started or self._closed:
+            raise RigFault("hardware rig: read() before start() or after close()")
+        frame, t = None, None
+        if self._camera_src is not None and not self.dry_run:
+            t, frame = self._camera_src.wait_newer(self._last_frame_t, timeout=max(1.0, 5.0 / self.fps))
+            self._last_frame_t = t
+            self._raise_if_faulted()  # a fault while waiting for the frame
+        with self._lock:
+            q_cmd = self._q_cmd.copy()
+            q_enc = self._q_enc.copy() if not self.dry_run else np.full(len(self._axes), np.nan)
+        t_s = (t if t is not None else self._clock()) - self._t0
+        return RigSample(t_s=float(t_s), frame=frame, q_cmd=q_cmd, q_enc=q_enc, truth=None)
+
+
+def open_hardware_rig(robot, config_path, *, dry_run=False, api=None, camera_source=None) -> HardwareRig:
+    """The hardware rig a rig file describes, for ``tdcr session --rig hardware --config RIG.toml``.
+
+    Not started: call ``start()`` (inside ``with``) to open, home and run it.
+
+    Raises
+    ------
+    FileFormatError
+        The rig file is invalid or does not fit the robot (names file and field).
+    """
+    cfg = load_hardware_config(config_path, stroke=robot.actuators.stroke)
+    try:
+        return HardwareRig(robot, cfg, api=api, camera_source=camera_source, dry_run=dry_run)
+    except InputError as e:
+        raise FileFormatError(config_path, "actuators", str(e)) from None
