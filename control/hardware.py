@@ -56,6 +56,9 @@ __all__ = ["RigSample", "ChannelAddress", "ActuatorConfig", "LoopConfig", "Watch
 
 log = logging.getLogger(__name__)
 
+# Without a camera read() is paced at this rate, so a session steps as it would with one.
+_NO_CAMERA_FPS = 30.0
+
 
 # ------------------------------------------------------------------ the sample
 
@@ -612,7 +615,8 @@ class HardwareRig:
         self._own_camera = camera_source is None
         self.camera = None
         self.fps = (camera_source.fps if camera_source is not None
-                    else config.camera.fps if config.camera is not None else config.loop.rate_hz)
+                    else config.camera.fps if config.camera is not None else _NO_CAMERA_FPS)
+        self._next_read = None
         n = robot.n_tendons
         self._axes = [_Axis(a) for a in config.actuators]
         self._q_min = np.array([a.q_min for a in config.actuators])
@@ -1074,6 +1078,8 @@ class HardwareRig:
     def read(self) -> RigSample:
         """The newest camera frame (waiting for one newer than the last read) and the actuators' state.
 
+        Without a camera (or in a dry run) it is paced at ``fps`` instead.
+
         Raises
         ------
         RigFault
@@ -1088,6 +1094,10 @@ class HardwareRig:
             t, frame = self._camera_src.wait_newer(self._last_frame_t, timeout=max(1.0, 5.0 / self.fps))
             self._last_frame_t = t
             self._raise_if_faulted()  # a fault while waiting for the frame
+        else:
+            now = self._clock()
+            self._next_read = now if self._next_read is None else max(self._next_read + 1 / self.fps, now)
+            time.sleep(max(0.0, self._next_read - now))
         with self._lock:
             q_cmd = self._q_cmd.copy()
             q_enc = self._q_enc.copy() if not self.dry_run else np.full(len(self._axes), np.nan)
