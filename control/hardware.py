@@ -893,7 +893,12 @@ class HardwareRig:
                 self._wake.clear()
                 continue
             t0 = time.perf_counter()
-            self.tick(self._clock())
+            try:
+                self.tick(self._clock())
+            except Exception as e:  # a dead loop must not leave the motors running
+                log.exception("hardware rig: control loop crashed")
+                self._trip(f"control loop crashed: {e!r}")
+                continue
             self.stats["tick_s"].append(time.perf_counter() - t0)
             if len(self.stats["tick_s"]) > 100000:
                 del self.stats["tick_s"][:50000]
@@ -912,11 +917,14 @@ class HardwareRig:
                 self._halt()
                 return
             api = self._api
-            try:
-                q = np.array([self._encoder_q(ax) for ax in self._axes])
-            except api.PhidgetException as e:
-                self._trip(f"reading the encoders failed ({_err_text(e)})")
-                return
+            q = np.empty(len(self._axes))
+            for k, ax in enumerate(self._axes):
+                try:
+                    q[k] = self._encoder_q(ax)
+                except api.PhidgetException as e:
+                    # e.g. EPHIDGET_NOTATTACHED when a board goes before its detach event arrives
+                    self._trip(f"actuator {ax.cfg.name!r}: reading its encoder failed ({_err_text(e)})")
+                    return
             self._q_enc = q
             self.stats["ticks"] += 1
             for ax in self._axes:
@@ -946,7 +954,7 @@ class HardwareRig:
                     elif abs(q[k] - ax.stall_q) >= wd.stall_min_m:
                         ax.stall_since, ax.stall_q = now, q[k]
                     elif now - ax.stall_since > wd.stall_timeout_s:
-                        self._trip(f"watchdog: actuator {ax.cfg.name!r} stalled at {q[k] * 1e3:.2f} mm (duty "
+                        self._trip(f"watchdog: actuator {ax.cfg.name!r} stalled (or its encoder is stuck) at {q[k] * 1e3:.2f} mm (duty "
                                    f"{duty[k]:+.2f} for {now - ax.stall_since:.2f} s, moved < "
                                    f"{wd.stall_min_m * 1e3:.2f} mm)")
                         return
@@ -987,6 +995,10 @@ class HardwareRig:
                 for ax in self._axes:
                     if ax.cfg.name in done:
                         continue
+                    if now - ax.last_event > self.config.watchdog.encoder_timeout_s:
+                        # a dead encoder would look like an actuator at its end stop
+                        raise RigFault(f"homing: encoder of actuator {ax.cfg.name!r} sent no update for "
+                                       f"{now - ax.last_event:.2f} s")
                     c = ax.encoder.getPosition()
                     c_prev, t_change = last[ax.cfg.name]
                     if c != c_prev:

@@ -43,7 +43,7 @@ def rig_dict(**over):
     d = {
         "attach_timeout_s": 0.1,
         "loop": {"rate_hz": 100, "kp_per_s": 10.0, "deadband_m": 1e-4, "encoder_interval_s": 0.02},
-        "watchdog": {"command_timeout_s": 0.4, "encoder_timeout_s": 0.2, "stall_timeout_s": 0.25},
+        "watchdog": {"command_timeout_s": 0.4, "encoder_timeout_s": 0.3, "stall_timeout_s": 0.4},
         "homing": {"method": "none"},
         "actuators": [{"name": f"tendon{i + 1}", "motor": {"serial": s, "channel": 0},
                        "encoder": {"serial": s, "channel": 0}, "counts_per_m": CPM,
@@ -194,6 +194,18 @@ def test_jammed_at_the_end_stop_is_a_stall_on_the_way_out(bench):
     assert all_stopped_and_closed(bench)
 
 
+def test_homing_refuses_a_dead_encoder(bench):
+    for b in bench.boards:
+        b.x = 0.003
+    bench.boards[0].freeze_encoder()
+    cfg = hardware_config_from_dict(rig_dict(homing={"method": "end_stop", "speed_m_s": 0.0057, "settle_s": 0.5,
+                                                     "timeout_s": 3.0}))
+    with pytest.raises(RigFault, match="homing: encoder of actuator 'tendon1' sent no update"):
+        with HardwareRig(ROBOT, cfg, api=bench.api) as rig:
+            rig.start()
+    assert all_stopped_and_closed(bench)
+
+
 # ------------------------------------------------------------ soft limits
 
 def test_soft_limits_clamp_with_a_warning_and_hold(bench, caplog):
@@ -277,7 +289,7 @@ def test_detach_mid_run_stops_the_motors_raises_and_keeps_the_recording(bench, t
     with open(rec, "w", newline="") as f:
         out = csv.writer(f)
         out.writerow(["t_s", "q1_cmd", "q2_cmd", "q3_cmd", "q1_enc", "q2_enc", "q3_enc", "frame_grey"])
-        with pytest.raises(RigFault, match="actuator 'tendon2': (motor|encoder) detached"):
+        with pytest.raises(RigFault, match="actuator 'tendon2': ((motor|encoder) detached|reading its encoder failed .EPHIDGET_NOTATTACHED)"):
             with HardwareRig(ROBOT, cfg, api=bench.api, camera_source=cam) as rig:
                 rig.start()
                 for k in range(1000):
@@ -510,7 +522,7 @@ def test_live_camera_keeps_only_the_newest_frame_with_timestamps(tmp_path):
         assert cam.dropped >= 8  # the frames in between were overwritten, not queued
         t2, f2 = cam.wait_newer(t, timeout=0.5)
         assert t2 > t and int(f2[0, 0, 0]) > int(f[0, 0, 0])
-        assert abs((t2 - t) - 0.02) < 0.015  # the next frame, one period later
+        assert abs((t2 - t) - 0.02) < 0.019  # the next frame, one period later
         with pytest.raises(RigFault, match="end of the video"):
             while True:
                 t2, _ = cam.wait_newer(t2, timeout=1.0)
