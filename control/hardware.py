@@ -49,7 +49,7 @@ import numpy as np
 
 from tdcr.control.exceptions import FileFormatError, InputError, RigFault
 
-__all__ = ["RigSample", "ChannelAddress", "ActuatorConfig", "LoopConfig", "WatchdogConfig",
+__all__ = ["ChannelAddress", "ActuatorConfig", "LoopConfig", "WatchdogConfig",
            "HomingConfig", "CameraConfig", "HardwareConfig", "load_hardware_config",
            "hardware_config_from_dict", "HardwareRig", "open_hardware_rig", "import_phidget22",
            "duty_from_error"]
@@ -62,33 +62,37 @@ _NO_CAMERA_FPS = 30.0
 
 # ------------------------------------------------------------------ the sample
 
-@dataclass(frozen=True, eq=False)
-class RigSample:
-    """One reading of a rig.
+try:
+    from tdcr.control.rig import Rig, RigSample
+except ImportError:  # until branch `rig` merges: the same interface, copied from rig:control/rig.py
+    @dataclass(frozen=True)
+    class RigSample:
+        """One read of a rig (copy of ``tdcr.control.rig.RigSample``; removed when branch ``rig`` merges).
 
-    Defined here because ``control/rig.py`` (branch ``rig``) did not exist yet
-    when this module was written; the lead merges the two.
+        Attributes
+        ----------
+        t_s : float
+            Time of the sample (s since start): the camera frame's timestamp.
+        frame : ndarray or None
+            BGR uint8 (H, W, 3), or None without a camera.
+        q_cmd : ndarray, (n_tendons,)
+            Last commanded tendon displacements (m), as given.
+        q_enc : ndarray, (n_tendons,)
+            Encoder readings as tendon displacements (m); NaN in a dry run.
+        truth : None
+            Virtual rig only.
+        """
 
-    Attributes
-    ----------
-    t_s : float
-        Time of the sample (s since the rig started): the camera frame's
-        timestamp when there is a camera, else the time of the reading.
-    frame : ndarray or None
-        BGR camera frame, shape (h, w, 3), uint8.
-    q_cmd : ndarray, shape (n,)
-        Commanded tendon displacements after soft limits (m).
-    q_enc : ndarray, shape (n,)
-        Encoder tendon displacements (m); NaN in a dry run (nothing measured).
-    truth : None
-        Ground truth exists only on the virtual rig.
-    """
+        t_s: float
+        frame: np.ndarray | None
+        q_cmd: np.ndarray
+        q_enc: np.ndarray
+        truth: dict | None = None
 
-    t_s: float
-    frame: np.ndarray | None
-    q_cmd: np.ndarray
-    q_enc: np.ndarray
-    truth: None = None
+    class Rig:
+        """Stand-in base of ``tdcr.control.rig.Rig`` (removed when branch ``rig`` merges)."""
+
+        camera = None
 
 
 # ------------------------------------------------------------------ the config
@@ -558,7 +562,7 @@ class _Axis:
         self.duty = 0.0
 
 
-class HardwareRig:
+class HardwareRig(Rig):
     """A rig of Phidget DC motor boards with encoders, and a live camera.
 
     Parameters
@@ -1040,6 +1044,20 @@ class HardwareRig:
                 raise RigFault(f"homing: not at q = 0 within {hm.timeout_s} s (q = {np.round(q * 1e3, 2)} mm)")
 
     # ------------------------------------------------------------- interface
+    @property
+    def q_target(self) -> np.ndarray:
+        """The position loop's target: the last command after soft limits (m)."""
+        return self._target.copy()
+
+    def meta(self) -> dict:
+        """recording.json fields this rig knows (kind, robot, fps, the rig file's contents)."""
+        from tdcr.calib.robot import robot_to_dict
+        cc = self.config.camera
+        return {"rig": self.kind, "robot": robot_to_dict(self.robot),
+                "camera": cc.calibration_file if cc is not None else None,
+                "markers": [m.name for m in self.robot.markers], "fps": self.fps, "seed": None,
+                "hardware": _asdict(self.config), "dry_run": self.dry_run}
+
     def command(self, t_s: float, q) -> np.ndarray:
         """Command tendon displacements (m, positive = pulled, relative to the homed zero).
 
@@ -1078,11 +1096,12 @@ class HardwareRig:
             log.info("dry run t = %.3f s: would command %s", t_s,
                      ", ".join(f"{ax.cfg.name} (motor {ax.cfg.motor.serial}/{ax.cfg.motor.channel}) -> "
                                f"{qc[k] * 1e3:.2f} mm" for k, ax in enumerate(self._axes)))
-            self._q_cmd = qc
+            self._q_cmd = q.copy()
+            self._target = qc
             return qc
         with self._lock:
             self._target = qc
-            self._q_cmd = qc
+            self._q_cmd = q.copy()
             self._last_cmd = self._clock()
             self._enabled = True
         return qc
@@ -1115,6 +1134,11 @@ class HardwareRig:
             q_enc = self._q_enc.copy() if not self.dry_run else np.full(len(self._axes), np.nan)
         t_s = (t if t is not None else self._clock()) - self._t0
         return RigSample(t_s=float(t_s), frame=frame, q_cmd=q_cmd, q_enc=q_enc, truth=None)
+
+
+def _asdict(obj):
+    from dataclasses import asdict
+    return asdict(obj)
 
 
 def open_hardware_rig(robot, config_path, *, dry_run=False, api=None, camera_source=None) -> HardwareRig:

@@ -11,6 +11,7 @@ import copy
 import csv
 import importlib.util
 import inspect
+import json
 import logging
 import os
 import signal
@@ -227,6 +228,9 @@ def test_soft_limits_clamp_with_a_warning_and_hold(bench, caplog):
             time.sleep(0.01)
         s = rig.read()
         assert s.q_enc[0] <= 0.004 + 1e-4 and s.q_enc[2] >= -0.002 - 1e-4
+        # the sample keeps the command as given (tdcr.control.rig); the loop's target is clamped
+        np.testing.assert_allclose(s.q_cmd, [0.010, 0.003, -0.010])
+        np.testing.assert_allclose(rig.q_target, [0.004, 0.003, -0.002])
         assert bench.boards[2].x >= x0 - 0.002 - 1e-4  # physically never past the limit
         assert rig.stats["clamped"] >= 100
     assert all_stopped_and_closed(bench)
@@ -428,6 +432,8 @@ def test_dry_run_opens_nothing_and_logs_each_command(bench, caplog):
     assert any("would home" in m for m in msgs) and any("would open DCMotor" in m for m in msgs)
     np.testing.assert_allclose(s.q_cmd, 0.0)
     assert np.all(np.isnan(s.q_enc)) and s.frame is None
+    meta = json.loads(json.dumps(rig.meta()))  # recording.json material
+    assert meta["rig"] == "hardware" and meta["dry_run"] and len(meta["hardware"]["actuators"]) == 3
 
 
 # ------------------------------------------------------------------ config
