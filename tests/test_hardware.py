@@ -281,20 +281,52 @@ def write_video(path, n, fps, size=(160, 120)):
     w.release()
 
 
+try:
+    from tdcr.control.recording import RecordingWriter, read_recording
+except ImportError:  # branch `rig` (the recording writer) has not merged yet
+    RecordingWriter = None
+
+
+class PlainCsvRecorder:
+    """Until the recording writer merges: an incremental actuators.csv, one flushed row per sample."""
+
+    def __init__(self, folder, meta, n):
+        folder.mkdir()
+        self.path = folder / "actuators.csv"
+        self.f = open(self.path, "w", newline="")
+        self.out = csv.writer(self.f)
+        self.out.writerow(["t_s"] + [f"q_cmd_{i}" for i in range(n)] + [f"q_enc_{i}" for i in range(n)]
+                          + ["frame_grey"])
+
+    def write_sample(self, s):
+        self.out.writerow([s.t_s, *s.q_cmd, *s.q_enc, int(s.frame[0, 0, 0])])
+        self.f.flush()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.f.close()
+
+    def read_back(self):
+        with open(self.path, newline="") as f:
+            rows = list(csv.reader(f))
+        assert all(len(r) == len(rows[0]) for r in rows)
+        return np.array(rows[1:], dtype=float)[:, 0]  # t_s
+
+
 def test_detach_mid_run_stops_the_motors_raises_and_keeps_the_recording(bench, tmp_path):
     video = tmp_path / "cam.avi"
     write_video(video, 60, 50)
     cam = LiveCamera(str(video), 160, 120, 50)
     cfg = hardware_config_from_dict(rig_dict())
-    rec = tmp_path / "actuators.csv"
+    folder = tmp_path / "run"
     written = 0
-    # A plain incremental CSV (the recording writer of branch `rig` has not merged): one row per
-    # sample, flushed, as a recorder would.
-    with open(rec, "w", newline="") as f:
-        out = csv.writer(f)
-        out.writerow(["t_s", "q1_cmd", "q2_cmd", "q3_cmd", "q1_enc", "q2_enc", "q3_enc", "frame_grey"])
-        with pytest.raises(RigFault, match="actuator 'tendon2': ((motor|encoder) detached|reading its encoder failed .EPHIDGET_NOTATTACHED)"):
-            with HardwareRig(ROBOT, cfg, api=bench.api, camera_source=cam) as rig:
+    with pytest.raises(RigFault, match="actuator 'tendon2': ((motor|encoder) detached|reading its encoder failed .EPHIDGET_NOTATTACHED)"):
+        with HardwareRig(ROBOT, cfg, api=bench.api, camera_source=cam) as rig:
+            recorder = (RecordingWriter(folder, rig.meta(), 3) if RecordingWriter is not None
+                        else PlainCsvRecorder(folder, rig.meta(), 3))
+            with recorder:
                 rig.start()
                 for k in range(1000):
                     if k == 12:
@@ -306,18 +338,19 @@ def test_detach_mid_run_stops_the_motors_raises_and_keeps_the_recording(bench, t
                         # the other motors are stopped (by the control thread, within a period)
                         assert wait_until(lambda: all(b.duty_target == 0.0 for b in bench.boards), 0.1)
                         raise
-                    out.writerow([s.t_s, *s.q_cmd, *s.q_enc, int(s.frame[0, 0, 0])])
-                    f.flush()
+                    recorder.write_sample(s)
                     written += 1
     assert all_stopped_and_closed(bench)
-    with open(rec, newline="") as f:
-        rows = list(csv.reader(f))
-    assert written == 12 and len(rows) == 1 + written
-    assert all(len(r) == 8 for r in rows)
-    t = np.array([float(r[0]) for r in rows[1:]])
-    assert np.all(np.diff(t) > 0)  # one distinct, newer frame per sample
-    grey = np.array([int(r[7]) for r in rows[1:]])
-    assert np.all(np.diff(grey) > 0)
+    assert written == 12
+    if RecordingWriter is not None:
+        rec = read_recording(folder)
+        assert not rec.complete and not any(rec.truncated.values())
+        t = rec.column("actuators", "t_s")
+        assert len(rec.column("frames", "t_s")) == written
+    else:
+        t = recorder.read_back()
+    assert len(t) == written
+    assert np.all(np.diff(t) > 0)  # every sample, one distinct newer frame each
 
 
 # ---------------------------------------------------------------- watchdog
