@@ -7,7 +7,8 @@ calls are cheap Python; the real library's are USB round trips, so on the rig
 the figure is a lower bound of the tick time, and what it bounds is our share.
 
 Baseline: the target, p99 <= 5 ms (half the 10 ms loop period); ratio =
-value / target.
+value / target. A third row gives the p99 of the loop's period (10 ms
+nominal), i.e. how fixed the fixed rate is on this machine.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ import fake_phidget22 as fake  # noqa: E402
 TARGET_MS = 5.0
 
 
-def _run(seconds: float) -> np.ndarray:
+def _run(seconds: float):
     bench = fake.FakeBench()
     serials = (1, 2, 3)
     for s in serials:
@@ -47,13 +48,14 @@ def _run(seconds: float) -> np.ndarray:
                 rig.read()
                 time.sleep(0.02)
             ticks = np.array(rig.stats["tick_s"]) * 1e3
+            periods = np.diff(rig.stats["tick_start_s"]) * 1e3
     finally:
         bench.shutdown()
-    return ticks
+    return ticks, periods
 
 
 def rows(quick: bool = False) -> list[dict]:
-    ticks = _run(1.0 if quick else 5.0)
+    ticks, periods = _run(1.0 if quick else 5.0)
     p50, p99 = np.percentile(ticks, [50, 99])
     n = len(ticks)
     return [
@@ -61,6 +63,8 @@ def rows(quick: bool = False) -> list[dict]:
          "unit": "ms", "baseline": TARGET_MS, "ratio": float(p50) / TARGET_MS},
         {"figure": f"hardware loop tick latency p99, fake, 3 actuators (target <= {TARGET_MS:g} ms)",
          "value": float(p99), "unit": "ms", "baseline": TARGET_MS, "ratio": float(p99) / TARGET_MS},
+        {"figure": "hardware loop period p99 (100 Hz: 10 ms nominal)", "value": float(np.percentile(periods, 99)),
+         "unit": "ms", "baseline": 10.0, "ratio": float(np.percentile(periods, 99)) / 10.0},
     ]
 
 

@@ -443,6 +443,8 @@ def hardware_config_from_dict(data: dict, path=None, *, stroke: float = 0.150) -
             a.fail("q_max_m", f"beyond the stroke: home_q_m + {stroke} m = {act.home_q + stroke:.4g} m, "
                               f"got {act.q_max}")
         for kind, addr in (("motor", act.motor), ("encoder", act.encoder)):
+            if addr.serial == -1 and len(acts_raw) > 1:
+                a.fail(kind, "serial = -1 (any board) is ambiguous with more than one actuator")
             key = (kind, addr.serial, addr.hub_port, addr.channel)
             if addr.serial >= 0 and key in channels:
                 a.fail(kind, f"the same channel as {channels[key]}'s {kind} ({addr})")
@@ -592,7 +594,8 @@ class HardwareRig(Rig):
         ``camera`` is the camera model (``tdcr.tracking.camera.Camera``) from
         ``config.camera.calibration_file``, else None.
     stats : dict
-        Counters: ticks, clamped commands, watchdog trips.
+        Counters (ticks, clamped commands, watchdog trips) and the control
+        thread's tick compute times and start times (perf_counter s).
     """
 
     kind = "hardware"
@@ -642,7 +645,7 @@ class HardwareRig(Rig):
         self._t0 = None
         self._last_frame_t = None
         self._prev_sigint = None
-        self.stats = {"ticks": 0, "clamped": 0, "watchdog_trips": 0, "tick_s": []}
+        self.stats = {"ticks": 0, "clamped": 0, "watchdog_trips": 0, "tick_s": [], "tick_start_s": []}
 
     # ----------------------------------------------------------- context manager
     def __enter__(self):
@@ -897,6 +900,7 @@ class HardwareRig(Rig):
                 self._wake.clear()
                 continue
             t0 = time.perf_counter()
+            self.stats["tick_start_s"].append(t0)
             try:
                 self.tick(self._clock())
             except Exception as e:  # a dead loop must not leave the motors running
@@ -906,6 +910,7 @@ class HardwareRig(Rig):
             self.stats["tick_s"].append(time.perf_counter() - t0)
             if len(self.stats["tick_s"]) > 100000:
                 del self.stats["tick_s"][:50000]
+                del self.stats["tick_start_s"][:50000]
             nxt += period
             now = self._clock()
             if nxt < now:  # overran (a busy machine): do not try to catch up
@@ -999,6 +1004,8 @@ class HardwareRig(Rig):
                 for ax in self._axes:
                     if ax.cfg.name in done:
                         continue
+                    # re-sent every period: on boards with a failsafe only set calls reset its timer
+                    ax.motor.setTargetVelocity(-ax.cfg.motor_direction * duty)
                     if now - ax.last_event > self.config.watchdog.encoder_timeout_s:
                         # a dead encoder would look like an actuator at its end stop
                         raise RigFault(f"homing: encoder of actuator {ax.cfg.name!r} sent no update for "

@@ -505,6 +505,7 @@ def three(extra_first="", top=""):
     (three().replace("serial = 102 }\nencoder", "serial = 101 }\nencoder"), "actuators[1].motor",
      "the same channel as t0's motor"),
     ("attach_timeout_s = 1\n", "actuators", "expected at least one [[actuators]] table"),
+    (three().replace("serial = 102 }\nencoder", "serial = -1 }\nencoder"), "actuators[1].motor", "ambiguous"),
 ])
 def test_config_errors_name_the_file_and_the_field(tmp_path, text, field, problem):
     p = write_toml(tmp_path / "rig.toml", text)
