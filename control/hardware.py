@@ -562,6 +562,7 @@ class _Axis:
         self.stall_since = None
         self.stall_q = 0.0
         self.duty = 0.0
+        self.failsafe = False     # the board has a failsafe and it is enabled
 
 
 class HardwareRig(Rig):
@@ -682,6 +683,7 @@ class HardwareRig(Rig):
             self._open_channels()
             self._open_camera()
             self._install_sigint()
+            self._enable_failsafes()
             self._home()
             self._thread = threading.Thread(target=self._run, name="tdcr-hardware-loop", daemon=True)
             self._thread.start()
@@ -739,15 +741,27 @@ class HardwareRig(Rig):
                 enc.setOnPositionChangeHandler(lambda ch, dp, dt_ms, idx, a=ax: self._on_position(a))
             except api.PhidgetException as e:
                 raise RigFault(f"actuator {ax.cfg.name!r}: configuring its channels failed ({_err_text(e)})") from None
+            ax.last_event = self._clock()
+
+    def _enable_failsafes(self):
+        """Board-side watchdogs, where the board has one: they stop a motor even if this process dies.
+
+        Enabled last, just before homing starts re-sending duties every period,
+        because only set calls reset the timer. The 1065 has none
+        (EPHIDGET_UNSUPPORTED): then the software watchdog alone guards.
+        """
+        api = self._api
+        ms = int(round(self.config.watchdog.command_timeout_s * 1000))
+        for ax in self._axes:
             try:
-                # A board-side watchdog stops the motor even if this process dies; the 1065
-                # has none (EPHIDGET_UNSUPPORTED), then only the software watchdog guards.
-                m.enableFailsafe(int(round(self.config.watchdog.command_timeout_s * 1000)))
-                log.info("actuator %r: board failsafe enabled", ax.cfg.name)
+                m = ax.motor
+                m.enableFailsafe(min(max(ms, m.getMinFailsafeTime()), m.getMaxFailsafeTime()))
+                ax.failsafe = True
+                log.info("actuator %r: board failsafe enabled (%d ms)", ax.cfg.name, ms)
             except api.PhidgetException as e:
                 if e.code != api.ErrorCode.EPHIDGET_UNSUPPORTED:
                     raise RigFault(f"actuator {ax.cfg.name!r}: enableFailsafe failed ({_err_text(e)})") from None
-            ax.last_event = self._clock()
+                log.info("actuator %r: no board failsafe (%s); software watchdog only", ax.cfg.name, _err_text(e))
 
     def _open_camera(self):
         cc = self.config.camera

@@ -29,12 +29,15 @@ What of the real API it reproduces (checked against the sources of
   duty after the acceleration ramp), ``setAcceleration``/``getAcceleration``/
   ``getMinAcceleration``/``getMaxAcceleration``, ``setDataInterval``/
   ``getDataInterval``/``getMinDataInterval``/``getMaxDataInterval``,
-  ``getMinVelocity``/``getMaxVelocity``, ``enableFailsafe(ms)``/``resetFailsafe()``;
+  ``getMinVelocity``/``getMaxVelocity``, ``enableFailsafe(failsafeTime)``/
+  ``resetFailsafe()``/``getMinFailsafeTime``/``getMaxFailsafeTime``;
 - ``Encoder``: ``getPosition``/``setPosition`` (int counts, a local offset like
   the real one), ``setPositionChangeTrigger``/``getPositionChangeTrigger``,
   ``setDataInterval``/``getDataInterval``/min/max, ``setOnPositionChangeHandler(
   handler(ch, positionChange, timeChange_ms, indexTriggered))`` fired every data
   interval from a library thread when the trigger is 0;
+- ``DCMotor.setOnVelocityUpdateHandler`` is accepted but never fired (the rig
+  does not use it);
 - events come from another thread than the caller's, as in the real library;
 - errors: ``openWaitForAttachment`` blocks for the timeout and raises
   EPHIDGET_TIMEOUT when no matching channel attaches (no board, detached,
@@ -45,7 +48,11 @@ What of the real API it reproduces (checked against the sources of
 Assumptions where the real behaviour of a 1065 is not in the sources (stated
 so they can be checked on the rig):
 
-- the 1065 has no board failsafe: ``enableFailsafe`` raises EPHIDGET_UNSUPPORTED;
+- the 1065 has no board failsafe: ``enableFailsafe`` raises EPHIDGET_UNSUPPORTED
+  (``FakeBoard(failsafe=True)`` models a board that has one, as the real
+  docstring describes it: any call but a get resets the timer; on expiry the
+  motor is disengaged, an EEPHIDGET_FAILSAFE error event fires and further
+  calls raise EPHIDGET_FAILSAFE until the channel is reopened);
 - acceleration range [0.1, 100] duty/s; data intervals [8, 60000] ms;
 - a detached board's motor stops (its logic is USB-powered);
 - ``close()`` fires the detach handler of an attached channel but does NOT
@@ -78,6 +85,7 @@ class ErrorCode(IntEnum):
     EPHIDGET_UNEXPECTED = 28
     EPHIDGET_NOTATTACHED = 52
     EPHIDGET_CLOSED = 56
+    EPHIDGET_FAILSAFE = 59
 
     @classmethod
     def getName(cls, val):
@@ -113,6 +121,7 @@ _DESCRIPTIONS = {
     ErrorCode.EPHIDGET_NOTATTACHED: "Device not Attached",
     ErrorCode.EPHIDGET_CLOSED: "Closed",
     ErrorCode.EPHIDGET_BUSY: "Resource Busy",
+    ErrorCode.EPHIDGET_FAILSAFE: "Failsafe Triggered",
 }
 
 
@@ -154,8 +163,12 @@ class FakeBoard:
     sku = "1065"
 
     def __init__(self, bench, serial, *, x0=0.0, counts_per_m=200_000.0, motor_sign=1, encoder_sign=1,
-                 stroke=0.150, speed=0.0057):
+                 stroke=0.150, speed=0.0057, failsafe=False):
         self.bench = bench
+        self.failsafe_supported = failsafe
+        self.failsafe_deadline = None   # monotonic time the failsafe trips unless reset
+        self.failsafe_ms = None
+        self.failsafe_tripped = False
         self.serial = serial
         self.x = float(x0)
         self.counts_per_m = counts_per_m
@@ -378,7 +391,7 @@ class DCMotor(Phidget):
         self._onVelocityUpdate = None
 
     def setTargetVelocity(self, TargetVelocity):
-        self._need_attached()
+        self._set_call()
         v = float(TargetVelocity)
         if not -1.0 <= v <= 1.0:
             _raise(ErrorCode.EPHIDGET_INVALIDARG, f"TargetVelocity {v} outside [-1, 1]")
@@ -406,7 +419,7 @@ class DCMotor(Phidget):
         return 1.0
 
     def setAcceleration(self, Acceleration):
-        self._need_attached()
+        self._set_call()
         a = float(Acceleration)
         if not self.getMinAcceleration() <= a <= self.getMaxAcceleration():
             _raise(ErrorCode.EPHIDGET_INVALIDARG, f"Acceleration {a} outside [0.1, 100]")
@@ -447,13 +460,44 @@ class DCMotor(Phidget):
     def setOnVelocityUpdateHandler(self, handler):
         self._onVelocityUpdate = handler
 
+    def _set_call(self):
+        """Every call but a get: needs attachment, fails after a failsafe trip, resets the failsafe timer."""
+        self._need_attached()
+        b = self._board
+        if b.failsafe_tripped:
+            _raise(ErrorCode.EPHIDGET_FAILSAFE, "failsafe triggered: close and reopen the channel")
+        if b.failsafe_ms is not None:
+            b.failsafe_deadline = time.monotonic() + b.failsafe_ms / 1000
+
+    def getMinFailsafeTime(self):
+        self._need_attached()
+        if not self._board.failsafe_supported:
+            _raise(ErrorCode.EPHIDGET_UNSUPPORTED, "the 1065 has no failsafe")
+        return 100
+
+    def getMaxFailsafeTime(self):
+        self._need_attached()
+        if not self._board.failsafe_supported:
+            _raise(ErrorCode.EPHIDGET_UNSUPPORTED, "the 1065 has no failsafe")
+        return 30000
+
     def enableFailsafe(self, failsafeTime):
         self._need_attached()
-        _raise(ErrorCode.EPHIDGET_UNSUPPORTED, "the 1065 has no failsafe")
+        if not self._board.failsafe_supported:
+            _raise(ErrorCode.EPHIDGET_UNSUPPORTED, "the 1065 has no failsafe")
+        if not 100 <= int(failsafeTime) <= 30000:
+            _raise(ErrorCode.EPHIDGET_INVALIDARG, f"failsafeTime {failsafeTime} outside [100, 30000] ms")
+        with self._bench.lock:
+            self._board.failsafe_ms = int(failsafeTime)
+            self._set_call()
+        self._bench._ensure_event_thread()
 
     def resetFailsafe(self):
         self._need_attached()
-        _raise(ErrorCode.EPHIDGET_UNSUPPORTED, "the 1065 has no failsafe")
+        if self._board.failsafe_ms is None:
+            _raise(ErrorCode.EPHIDGET_UNSUPPORTED if not self._board.failsafe_supported
+                   else ErrorCode.EPHIDGET_UNEXPECTED, "no failsafe enabled")
+        self._set_call()
 
 
 class Encoder(Phidget):
@@ -574,21 +618,28 @@ class FakeBench:
         t.join()
 
     def _ensure_event_thread(self):
-        if self._thread is None:
+        if self._thread is None:  # one library thread for encoder events and failsafe timers
             self._thread = threading.Thread(target=self._event_loop, name="fake-phidget22-encoders", daemon=True)
             self._thread.start()
 
     def _event_loop(self):
-        while not self._stop.wait(0.004):
+        while not self._stop.wait(0.004):  # a 4 ms tick: finer than the 8 ms minimum data interval
             now = time.monotonic()
             with self.lock:
                 due = [e for b in self.boards for c in list(b.channels) if isinstance(c, Encoder)
                        for e in [c._due_event(now)] if e is not None]
+                for b in self.boards:
+                    if b.failsafe_deadline is not None and not b.failsafe_tripped and now > b.failsafe_deadline:
+                        b.update(now)
+                        b.failsafe_tripped = True
+                        b.duty_target = b.duty = 0.0  # the board disengages the motor by itself
+                        due += [(c._onError, (c, ErrorEventCode.EEPHIDGET_FAILSAFE, "Failsafe condition detected"))
+                                for c in b.channels if isinstance(c, DCMotor) and c._onError is not None]
             for h, args in due:
                 try:
                     h(*args)
                 except Exception as e:  # the real library prints and carries on
-                    print(f"fake phidget22: exception in PositionChange handler: {e!r}")
+                    print(f"fake phidget22: exception in an event handler: {e!r}")
 
     def shutdown(self):
         self._stop.set()

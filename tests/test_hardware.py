@@ -157,9 +157,11 @@ def test_duty_from_error_saturates_and_has_a_deadband():
 
 # ------------------------------------------------------------------ homing
 
-def test_homing_finds_the_end_stop_and_zeroes(bench):
+@pytest.mark.parametrize("failsafe", [False, True], ids=["1065", "board-with-failsafe"])
+def test_homing_finds_the_end_stop_and_zeroes(bench, failsafe):
     for b, x0 in zip(bench.boards, (0.003, 0.005, 0.004)):
         b.x = x0
+        b.failsafe_supported = failsafe  # homing (1 s) outlasts the 0.4 s failsafe: it must keep resetting it
     cfg = hardware_config_from_dict(rig_dict(homing={"method": "end_stop", "speed_m_s": 0.0057, "settle_s": 0.1,
                                                      "timeout_s": 3.0}))
     with HardwareRig(ROBOT, cfg, api=bench.api) as rig:
@@ -168,6 +170,8 @@ def test_homing_finds_the_end_stop_and_zeroes(bench):
         # q = 0 is 2 mm (home_q = -2 mm) from the end stop at x = 0, on every actuator
         np.testing.assert_allclose([b.x for b in bench.boards], 0.002, atol=2e-4)
         np.testing.assert_allclose(s.q_enc, 0.0, atol=2e-4)
+        assert [b.failsafe_ms for b in bench.boards] == ([400] * 3 if failsafe else [None] * 3)
+        assert not any(b.failsafe_tripped for b in bench.boards)
     assert all_stopped_and_closed(bench)
 
 
@@ -417,6 +421,26 @@ def test_an_error_event_from_the_board_stops_the_rig(bench):
         with pytest.raises(RigFault, match="tendon3.*EEPHIDGET_OVERCURRENT"):
             rig.command(0.1, np.array([0.004, 0.004, 0.004]))
     assert all_stopped_and_closed(bench)
+
+
+def test_a_board_failsafe_stops_its_motor_when_the_control_loop_dies(bench):
+    for b in bench.boards:
+        b.failsafe_supported = True
+    cfg = hardware_config_from_dict(rig_dict())
+    with HardwareRig(ROBOT, cfg, api=bench.api) as rig:
+        rig.start()
+        for k in range(40):  # 0.4 s of normal running: the loop's set calls keep the failsafe reset
+            rig.command(k * 0.01, np.array([0.004, 0.004, 0.004]))
+            time.sleep(0.01)
+        assert not any(b.failsafe_tripped for b in bench.boards)
+        assert all(abs(b.duty_target) > 0.5 for b in bench.boards)
+        rig._stop_thread = True  # the control thread dies (a hung process): nothing resets the timers
+        rig._thread.join()
+        assert wait_until(lambda: all(b.failsafe_tripped for b in bench.boards), 1.0)
+        assert [b.duty_target for b in bench.boards] == [0.0, 0.0, 0.0]  # the boards stopped themselves
+        with pytest.raises(RigFault, match="EEPHIDGET_FAILSAFE"):
+            rig.command(1.0, np.zeros(3))
+    assert all(not ch.getAttached() for ch in bench.created)
 
 
 def test_a_missing_board_fails_to_attach_with_a_clear_error(bench):
