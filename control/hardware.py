@@ -437,6 +437,10 @@ def hardware_config_from_dict(data: dict, path=None, *, stroke: float = 0.150) -
         )
         if not act.q_min < act.q_max:
             a.fail("q_max_m", f"must exceed q_min_m ({act.q_min}), got {act.q_max}")
+        if not act.q_min <= 0.0 <= act.q_max:
+            # q = 0 is where homing leaves the actuator (and "none" zeroes it)
+            a.fail("q_min_m" if act.q_min > 0 else "q_max_m",
+                   f"the soft limits [{act.q_min}, {act.q_max}] m must contain q = 0")
         if act.q_min < act.home_q:
             a.fail("q_min_m", f"below the home end stop home_q_m = {act.home_q} m, got {act.q_min}")
         if act.q_max > act.home_q + stroke:
@@ -977,9 +981,9 @@ class HardwareRig(Rig):
                     elif abs(q[k] - ax.stall_q) >= wd.stall_min_m:
                         ax.stall_since, ax.stall_q = now, q[k]
                     elif now - ax.stall_since > wd.stall_timeout_s:
-                        self._trip(f"watchdog: actuator {ax.cfg.name!r} stalled (or its encoder is stuck) at {q[k] * 1e3:.2f} mm (duty "
-                                   f"{duty[k]:+.2f} for {now - ax.stall_since:.2f} s, moved < "
-                                   f"{wd.stall_min_m * 1e3:.2f} mm)")
+                        self._trip(f"watchdog: actuator {ax.cfg.name!r} stalled (or its encoder is stuck) at "
+                                   f"{q[k] * 1e3:.2f} mm (duty {duty[k]:+.2f} for {now - ax.stall_since:.2f} s, "
+                                   f"moved < {wd.stall_min_m * 1e3:.2f} mm)")
                         return
                 else:
                     ax.stall_since = None

@@ -136,7 +136,8 @@ def test_fake_matches_the_real_api_surface():
             if meth.startswith("_") or not callable(fn):
                 continue
             assert hasattr(rl, meth), f"{name}.{meth} is not in the real API"
-            assert (list(inspect.signature(fn).parameters) == list(inspect.signature(getattr(rl, meth)).parameters)), meth
+            fake_params = list(inspect.signature(fn).parameters)
+            assert fake_params == list(inspect.signature(getattr(rl, meth)).parameters), f"{name}.{meth}"
     for code in fake.ErrorCode:
         assert real.ErrorCode[code.name] == code
     for code in fake.ErrorEventCode:
@@ -326,7 +327,8 @@ def test_detach_mid_run_stops_the_motors_raises_and_keeps_the_recording(bench, t
     cfg = hardware_config_from_dict(rig_dict())
     folder = tmp_path / "run"
     written = 0
-    with pytest.raises(RigFault, match="actuator 'tendon2': ((motor|encoder) detached|reading its encoder failed .EPHIDGET_NOTATTACHED)"):
+    detached = "actuator 'tendon2': ((motor|encoder) detached|reading its encoder failed .EPHIDGET_NOTATTACHED)"
+    with pytest.raises(RigFault, match=detached):
         with HardwareRig(ROBOT, cfg, api=bench.api, camera_source=cam) as rig:
             recorder = (RecordingWriter(folder, rig.meta(), 3) if RecordingWriter is not None
                         else PlainCsvRecorder(folder, rig.meta(), 3))
@@ -521,6 +523,7 @@ def three(extra_first="", top=""):
     (three(extra_first="speed = 3\n"), "actuators[1]", "unknown key(s) ['speed']"),
     (three(extra_first="motor_direction = 2\n"), "actuators[1].motor_direction", "expected one of [1, -1]"),
     (three(extra_first="home_q_m = -0.01\n"), "actuators[1].q_min_m", "below the home end stop"),
+    (three().replace("q_min_m = -0.07", "q_min_m = 0.01", 1), "actuators[0].q_min_m", "must contain q = 0"),
     (three(top="[homing]\nmethod = \"magic\"\n"), "homing.method", "expected one of ['end_stop', 'none']"),
     (three(top="[loop]\nkp_per_s = -1\n"), "loop.kp_per_s", "expected a number > 0.0"),
     (three(top="[camera]\nsource = -1\nwidth = 640\nheight = 480\nfps = 30\n"), "camera.source", "device index"),
