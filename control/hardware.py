@@ -62,37 +62,7 @@ _NO_CAMERA_FPS = 30.0
 
 # ------------------------------------------------------------------ the sample
 
-try:
-    from tdcr.control.rig import Rig, RigSample
-except ImportError:  # until branch `rig` merges: the same interface, copied from rig:control/rig.py
-    @dataclass(frozen=True)
-    class RigSample:
-        """One read of a rig (copy of ``tdcr.control.rig.RigSample``; removed when branch ``rig`` merges).
-
-        Attributes
-        ----------
-        t_s : float
-            Time of the sample (s since start): the camera frame's timestamp.
-        frame : ndarray or None
-            BGR uint8 (H, W, 3), or None without a camera.
-        q_cmd : ndarray, (n_tendons,)
-            Last commanded tendon displacements (m), as given.
-        q_enc : ndarray, (n_tendons,)
-            Encoder readings as tendon displacements (m); NaN in a dry run.
-        truth : None
-            Virtual rig only.
-        """
-
-        t_s: float
-        frame: np.ndarray | None
-        q_cmd: np.ndarray
-        q_enc: np.ndarray
-        truth: dict | None = None
-
-    class Rig:
-        """Stand-in base of ``tdcr.control.rig.Rig`` (removed when branch ``rig`` merges)."""
-
-        camera = None
+from tdcr.control.rig import Rig, RigSample
 
 
 # ------------------------------------------------------------------ the config

@@ -8,7 +8,6 @@ are skipped without it (set TDCR_HARDWARE_RIG=path/to/rig.toml on the rig).
 from __future__ import annotations
 
 import copy
-import csv
 import importlib.util
 import inspect
 import json
@@ -286,38 +285,7 @@ def write_video(path, n, fps, size=(160, 120)):
     w.release()
 
 
-try:
-    from tdcr.control.recording import RecordingWriter, read_recording
-except ImportError:  # branch `rig` (the recording writer) has not merged yet
-    RecordingWriter = None
-
-
-class PlainCsvRecorder:
-    """Until the recording writer merges: an incremental actuators.csv, one flushed row per sample."""
-
-    def __init__(self, folder, meta, n):
-        folder.mkdir()
-        self.path = folder / "actuators.csv"
-        self.f = open(self.path, "w", newline="")
-        self.out = csv.writer(self.f)
-        self.out.writerow(["t_s"] + [f"q_cmd_{i}" for i in range(n)] + [f"q_enc_{i}" for i in range(n)]
-                          + ["frame_grey"])
-
-    def write_sample(self, s):
-        self.out.writerow([s.t_s, *s.q_cmd, *s.q_enc, int(s.frame[0, 0, 0])])
-        self.f.flush()
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        self.f.close()
-
-    def read_back(self):
-        with open(self.path, newline="") as f:
-            rows = list(csv.reader(f))
-        assert all(len(r) == len(rows[0]) for r in rows)
-        return np.array(rows[1:], dtype=float)[:, 0]  # t_s
+from tdcr.control.recording import RecordingWriter, read_recording  # noqa: E402
 
 
 def test_detach_mid_run_stops_the_motors_raises_and_keeps_the_recording(bench, tmp_path):
@@ -330,8 +298,7 @@ def test_detach_mid_run_stops_the_motors_raises_and_keeps_the_recording(bench, t
     detached = "actuator 'tendon2': ((motor|encoder) detached|reading its encoder failed .EPHIDGET_NOTATTACHED)"
     with pytest.raises(RigFault, match=detached):
         with HardwareRig(ROBOT, cfg, api=bench.api, camera_source=cam) as rig:
-            recorder = (RecordingWriter(folder, rig.meta(), 3) if RecordingWriter is not None
-                        else PlainCsvRecorder(folder, rig.meta(), 3))
+            recorder = RecordingWriter(folder, rig.meta(), 3)
             with recorder:
                 rig.start()
                 for k in range(1000):
@@ -348,13 +315,10 @@ def test_detach_mid_run_stops_the_motors_raises_and_keeps_the_recording(bench, t
                     written += 1
     assert all_stopped_and_closed(bench)
     assert written == 12
-    if RecordingWriter is not None:
-        rec = read_recording(folder)
-        assert not rec.complete and not any(rec.truncated.values())
-        t = rec.column("actuators", "t_s")
-        assert len(rec.column("frames", "t_s")) == written
-    else:
-        t = recorder.read_back()
+    rec = read_recording(folder)
+    assert not rec.complete and not any(rec.truncated.values())
+    t = rec.column("actuators", "t_s")
+    assert len(rec.column("frames", "t_s")) == written
     assert len(t) == written
     assert np.all(np.diff(t) > 0)  # every sample, one distinct newer frame each
 
