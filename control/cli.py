@@ -61,6 +61,8 @@ def _replay(p: argparse.ArgumentParser):
                    help="log every N-th camera frame to the .rrd (0: none; default 10)")
     p.add_argument("--no-rrd", action="store_true", help="do not write the rerun file")
     p.add_argument("--sigma-px", type=float, default=0.05, help="centroid noise of a clean detection (px)")
+    p.add_argument("--plane-std-mm", type=float, default=2.0,
+                   help="how far the markers may be off their plane, 1 sigma (mm; default 2)")
 
     def run(args):
         from tdcr.control.replay import replay_source
@@ -69,7 +71,7 @@ def _replay(p: argparse.ArgumentParser):
             print("tdcr replay: a recording folder brings its own camera, robot and timestamps; "
                   "--camera/--robot/--frames-csv are ignored", file=sys.stderr)
         kw = dict(rrd=not args.no_rrd, image_every=args.image_every, max_frames=args.max_frames,
-                  sigma_px=args.sigma_px)
+                  sigma_px=args.sigma_px, plane_std=args.plane_std_mm * 1e-3)
         if not src.is_dir():
             kw["frames_csv"] = args.frames_csv
         r = replay_source(args.source, camera=args.camera, robot=args.robot, out=args.out, **kw)

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from tdcr.calib.robot import Robot, load_robot, robot_from_dict
-from tdcr.tracking.camera import Camera, load_camera, plane_from_pixels, project, triangulate
+from tdcr.tracking.camera import Camera, camera_center, load_camera, plane_from_pixels, project, triangulate
 from tdcr.tracking.exceptions import FileFormatError, InputError
 from tdcr.tracking.filter import StepFlags, TipFilter, process_noise_from_speed
 from tdcr.tracking.markers import Detection, MarkerSpec, MarkerTracker
@@ -106,10 +106,17 @@ class FrameTracker:
         Filter process noise density (m^2/s^3); default from :func:`tip_speed_bound`.
     max_marker_misses : int
         Frames a non-tip marker is searched around its last position before a full-frame search.
+    max_coast : int
+        Frames without a tip measurement before the filter's track is lost.
+    plane_std : float
+        How far (m, 1 sigma) the markers may be off their plane: tilt of the
+        base, twist of the tendon pattern, out-of-plane bending. It enters the
+        measurement covariance along the ray (default 2 mm; the virtual rig's
+        drawn parameters put the tip 1.7-3.1 mm off the nominal plane).
     """
 
     def __init__(self, camera: Camera, robot: Robot, *, sigma_px: float = 0.05, q: float | None = None,
-                 max_marker_misses: int = 5, max_coast: int = 30):
+                 max_marker_misses: int = 5, max_coast: int = 30, plane_std: float = 2e-3):
         if camera.base2camera is None:
             raise InputError("replay needs a camera file with base2camera (run the extrinsics calibration)")
         if not robot.markers:
@@ -127,6 +134,10 @@ class FrameTracker:
         base_px = project(camera, np.array([0.0, robot.markers[0].offset[1], 0.0]))
         self.tracker = MarkerTracker(self.specs, chain_start_px=base_px)
         self.sigma_px = float(sigma_px)
+        if not plane_std >= 0:
+            raise InputError(f"plane_std must be >= 0 m, got {plane_std}")
+        self.plane_std = float(plane_std)
+        self._center = camera_center(camera)
         q = q if q is not None else process_noise_from_speed(tip_speed_bound(robot), 1.0)
         self.filter = TipFilter(q, max_coast=max_coast)
         self.max_marker_misses = int(max_marker_misses)
@@ -163,7 +174,11 @@ class FrameTracker:
         # is missing and its centroid is biased by up to r x the missing fraction
         sig = self.sigma_px * (1.0 + ((1.0 - det.quality) / 0.1) ** 2)
         J = (P[1:] - P[0]).T / self._H_PX  # (3, 2) metres per px
-        return sig ** 2 * J @ J.T + (1e-4) ** 2 * np.outer(_NORMAL, _NORMAL)  # 0.1 mm out of the plane
+        # a marker delta off its plane is seen where its ray meets the plane:
+        # displaced by delta d / (d . n) along the ray d, not along the normal
+        d = P[0] - self._center
+        a = d / (d @ _NORMAL)
+        return sig ** 2 * J @ J.T + self.plane_std ** 2 * np.outer(a, a) + 1e-14 * np.eye(3)
 
     def step(self, image_bgr, t_s: float) -> FrameResult:
         """Track one frame taken at time ``t_s`` (s)."""
@@ -306,7 +321,7 @@ class ReplayResult:
 
 def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=None, rrd: bool = True,
                  image_every: int = 10, max_frames: int | None = None, progress: bool | None = None,
-                 sigma_px: float = 0.05) -> ReplayResult:
+                 sigma_px: float = 0.05, plane_std: float = 2e-3) -> ReplayResult:
     """Track a video; write ``out_dir/track.csv`` and ``out_dir/replay.rrd``.
 
     Parameters
@@ -325,13 +340,15 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
         Stop after this many frames.
     progress : bool or None
         Show a progress bar; default: when stderr is a terminal.
+    sigma_px, plane_std : float
+        See :class:`FrameTracker`.
     """
     from tqdm import tqdm
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     reader = VideoReader(video, frames_csv, prefetch=4)  # decoding overlaps tracking (one core each)
-    ft = FrameTracker(camera, robot, sigma_px=sigma_px)
+    ft = FrameTracker(camera, robot, sigma_px=sigma_px, plane_std=plane_std)
     if (reader.width, reader.height) != camera.size:
         raise InputError(f"the video is {reader.width}x{reader.height} px but the camera file says "
                          f"{camera.width}x{camera.height}")

@@ -154,10 +154,23 @@ def test_sigma_px_flag_reaches_the_filter(rendered):
     for sigma in ("0.05", "0.5"):
         out = d / f"sig{sigma}"
         assert main(["replay", str(video), "--camera", str(d / "cam.yaml"), "--robot", "mosqueda2018",
-                     "--out", str(out), "--max-frames", "10", "--no-rrd", "--sigma-px", sigma]) == 0
+                     "--out", str(out), "--max-frames", "10", "--no-rrd", "--sigma-px", sigma,
+                     "--plane-std-mm", "0"]) == 0
         _, col = _read(out / "track.csv")
         stds.append(col("tip_filt_sx_m")[-1])
     assert stds[1] > 3 * stds[0]
+
+
+def test_plane_std_flag_reaches_the_filter(rendered):
+    d, video, _, _ = rendered
+    stds = []
+    for mm in ("0", "5"):
+        out = d / f"plane{mm}"
+        assert main(["replay", str(video), "--camera", str(d / "cam.yaml"), "--robot", "mosqueda2018",
+                     "--out", str(out), "--max-frames", "10", "--no-rrd", "--plane-std-mm", mm]) == 0
+        _, col = _read(out / "track.csv")
+        stds.append(col("tip_filt_sy_m")[-1])
+    assert stds[0] < 1e-4 and stds[1] > 2e-3  # the depth (y) uncertainty is the plane's
 
 
 def test_two_cameras_track_the_tip_in_3d(robot):
@@ -177,3 +190,48 @@ def test_two_cameras_track_the_tip_in_3d(robot):
     e = np.linalg.norm(np.array(errs)[10:], axis=1)
     print(f"two cameras: filtered 3D tip RMS {np.sqrt(np.mean(e ** 2)) * 1e3:.4f} mm")
     assert np.sqrt(np.mean(e ** 2)) < 1e-4
+
+
+@pytest.mark.slow
+def test_virtual_rig_recording_replays_with_no_other_argument(tmp_path, robot):
+    """End to end with the rig: VirtualRig + SceneRenderer -> recording (default codec) -> tdcr replay FOLDER."""
+    from tdcr.control.recording import RecordingWriter, read_recording
+    from tdcr.control.trajectories import seed_bend
+    from tdcr.control.virtual_rig import VirtualRig, run_open_loop
+
+    cam = default_camera(robot)
+    renderer = SceneRenderer(cam, robot, seed=0)  # default occlusion rate: on, low
+    rig = VirtualRig(robot, seed=0, fps=30.0, renderer=renderer.render, camera=cam)
+    video = VideoWriter(tmp_path / ("video" + CODECS[DEFAULT_CODEC][1]), 30.0, cam.size, DEFAULT_CODEC, threaded=True)
+    w = RecordingWriter(tmp_path, rig.meta(), robot.n_tendons, [m.name for m in robot.markers], truth=True,
+                        video_writer=video)
+    run_open_loop(rig, seed_bend(robot), w, duration=4.0)
+    w.close()
+    assert main(["replay", str(tmp_path), "--image-every", "0"]) == 0
+    rows, col = _read(tmp_path / "track.csv")
+    rec = read_recording(tmp_path)
+    truth = np.stack([rec.column("truth", k) for k in ("tip_x", "tip_y", "tip_z")], 1)
+    assert len(rows) == len(truth)
+    tip = np.stack([col("tip_filt_x_m"), col("tip_filt_y_m"), col("tip_filt_z_m")], 1)
+    sd = np.stack([col("tip_filt_sx_m"), col("tip_filt_sy_m"), col("tip_filt_sz_m")], 1)
+    flagged = (col("coasting") > 0) | (col("lost") > 0)
+    ok = ~flagged
+    ok[:10] = False
+    # the rig's drawn parameters (pattern twist, base tilt) bend the robot out of
+    # its nominal plane: one camera cannot see that depth, so compare the true tip
+    # with the measured ray (the image pipeline's error) and check the filter's
+    # sigma covers the rest
+    from tdcr.tracking.camera import camera_center
+    meas = np.stack([col("tip_x_m"), col("tip_y_m"), col("tip_z_m")], 1)
+    ray = meas - camera_center(cam)
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    off = truth - camera_center(cam)
+    ray_err = np.linalg.norm(off - np.sum(off * ray, axis=1, keepdims=True) * ray, axis=1)
+    err = np.linalg.norm(tip - truth, axis=1)
+    rms_ray = np.sqrt(np.mean(ray_err[ok] ** 2))
+    print(f"virtual rig -> {DEFAULT_CODEC} recording -> replay: distance of the true tip from the measured ray "
+          f"RMS {rms_ray * 1e3:.4f} mm; filtered tip RMS {np.sqrt(np.mean(err[ok] ** 2)) * 1e3:.3f} mm with the tip "
+          f"{np.abs(truth[:, 1] + 0.041).min() * 1e3:.1f}-{np.abs(truth[:, 1] + 0.041).max() * 1e3:.1f} mm off the "
+          f"plane; {flagged.sum()} frames flagged")
+    assert rms_ray < 1e-4
+    assert np.all(np.abs(tip - truth)[ok] <= 3 * sd[ok])
