@@ -56,6 +56,8 @@ def test_writer_checks_codec_extension_and_frame_shape(tmp_path):
         VideoWriter(tmp_path / "v.avi", 30, (160, 96), "H264")
     with pytest.raises(InputError, match=".mkv"):
         VideoWriter(tmp_path / "v.avi", 30, (160, 96), "FFV1")
+    with pytest.raises(FileFormatError, match="does not exist"):
+        VideoWriter(tmp_path / "no" / "v.avi", 30, (160, 96), "MJPG")
     with VideoWriter(tmp_path / "v.avi", 30, (160, 96), "MJPG") as w, pytest.raises(InputError, match="uint8"):
         w.write(np.zeros((96, 160, 3)))
 

@@ -200,6 +200,8 @@ class VideoWriter:
         self.path = Path(path)
         if self.path.suffix.lower() != ext:
             raise InputError(f"codec {codec} writes {ext} files, got {self.path.name}")
+        if not self.path.parent.is_dir():
+            raise FileFormatError(self.path, None, f"the folder {self.path.parent} does not exist")
         self.size = (int(size[0]), int(size[1]))
         self.codec = codec
         self._w = cv2.VideoWriter(str(self.path), backend, cv2.VideoWriter_fourcc(*fourcc), float(fps), self.size)
