@@ -113,10 +113,14 @@ class FrameTracker:
         base, twist of the tendon pattern, out-of-plane bending. It enters the
         measurement covariance along the ray (default 2 mm; the virtual rig's
         drawn parameters put the tip 1.7-3.1 mm off the nominal plane).
+    min_update_quality : float
+        Tip detections below this quality (partly covered) do not update the
+        filter, which coasts instead (flagged); a lost track takes any detection.
     """
 
     def __init__(self, camera: Camera, robot: Robot, *, sigma_px: float = 0.05, q: float | None = None,
-                 max_marker_misses: int = 5, max_coast: int = 30, plane_std: float = 2e-3):
+                 max_marker_misses: int = 5, max_coast: int = 30, plane_std: float = 2e-3,
+                 min_update_quality: float = 0.8):
         if camera.base2camera is None:
             raise InputError("replay needs a camera file with base2camera (run the extrinsics calibration)")
         if not robot.markers:
@@ -137,6 +141,7 @@ class FrameTracker:
         if not plane_std >= 0:
             raise InputError(f"plane_std must be >= 0 m, got {plane_std}")
         self.plane_std = float(plane_std)
+        self.min_update_quality = float(min_update_quality)
         self._center = camera_center(camera)
         q = q if q is not None else process_noise_from_speed(tip_speed_bound(robot), 1.0)
         self.filter = TipFilter(q, max_coast=max_coast)
@@ -216,9 +221,11 @@ class FrameTracker:
             markers[ks] = P[:len(ks)]
             if with_tip:
                 tip_P = np.concatenate([markers[self.tip_index][None], P[len(ks):]])
-        if tip_P is not None and np.all(np.isfinite(tip_P)):
+        if tip_P is not None and np.all(np.isfinite(tip_P)) and (f.lost or tip.quality >= self.min_update_quality):
             f.update(tip_P[0], self._covariance(tip, tip_P))
         else:
+            # a partly covered tip (quality below ~0.8) is biased by up to a
+            # radius; coasting on a good velocity is more accurate, and flagged
             f.miss()
         return FrameResult(dets, markers, f.position, f.position_std, f.last)
 
