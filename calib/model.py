@@ -1,0 +1,466 @@
+r"""The calibrated robot model: tendon displacements -> tip marker in the sensor frame.
+
+Sits between the nominal :class:`~tdcr.calib.robot.Robot` (what the builder
+measured) and everything that needs a model that matches the real robot: the
+fit (:mod:`tdcr.calib.fit`) estimates its parameters, the closed-loop
+controller and the session call :meth:`CalibratedModel.tip`,
+:meth:`CalibratedModel.jacobian` and :meth:`CalibratedModel.inverse`.
+
+Parameters (groups; all SI, angles in rad)
+
+=============  ========  ==================================================
+group          shape     meaning
+=============  ========  ==================================================
+``length``     (m,)      effective segment lengths ell_j (m)
+``offset``     (m,)      tendon offset d_j of each segment's tendons (m)
+``rotation``   (m,)      rotation of each segment's tendon pattern about z
+``zero``       (n,)      per-tendon zero offset: displacement at which the
+                         model's zero is (m)
+``gain``       (n,)      per-tendon gain on displacement (1 nominal)
+``base``       (6,)      ``base2sensor``: rotation vector (3) + translation (3, m)
+``marker``     (3,)      tip marker in the tip frame (m)
+``hysteresis`` (n,)      per-tendon backlash: the effective displacement lags
+                         by this much against the direction of the last move (m)
+``stiffness``  (m,)      inextensible model: backbone bending stiffness of each
+                         segment relative to tendon stiffness, kappa_j / d_j^2
+                         (dimensionless); small = stiff tendons
+=============  ========  ==================================================
+
+Effective displacement of tendon i, with ``direction`` the sign of its last move:
+
+    u_i = gain_i (q_i - zero_i) - hysteresis_i direction_i
+
+Two backbone models (``kind``):
+
+``extensible``
+    :mod:`tdcr.calib.kinematics` as is: tendon lengths ``rest - u`` give every
+    segment's arc, the arc length is the mean tendon length, so pulling all
+    tendons of a segment shortens it.
+``inextensible``
+    The backbone does not compress: segment j has length ``length_j`` and a
+    bend w_j = (a_j, b_j) (arc coordinates, a = theta cos phi). A tendon of
+    segment k at angle sigma_i runs through segments 1..k and needs the path
+    shortening ``G_i w = sum_{j<=k} d_k (a_j cos sigma_i + b_j sin sigma_i)``
+    (continuous routing). Its stretch ``r_i = u_i - G_i w`` carries tension
+    ``k_i tau(r_i)``; the bend is the quasi-static equilibrium that minimises
+
+        E(w) = 1/2 sum_j kappa_j |w_j|^2 + sum_i k_i rho(r_i),   rho' = tau,
+
+    with tendon stiffness ``k_i`` proportional to 1 / (its rest length). With
+    ``slack=True`` tau is a smooth ramp (a tendon cannot push: released tendons
+    go slack), else tau(r) = r (bilateral, a linear map). The common mode of a
+    segment's tendons only stretches them and does not bend the robot (while
+    they are taut), and a distal tendon's tension bends the proximal segments
+    when their own tendons are slack: the coupling of proximal segments.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from . import kinematics as K
+from .exceptions import InputError
+from .robot import Robot, Segment, robot_from_dict, robot_to_dict
+
+__all__ = ["CalibratedModel", "GROUPS", "KINDS"]
+
+GROUPS = ("length", "offset", "rotation", "zero", "gain", "base", "marker", "hysteresis", "stiffness")
+KINDS = ("inextensible", "extensible")
+_FORMAT = "tdcr.calibrated_model"
+
+
+def _ramp(r, beta):
+    """Smooth ramp tau(r) = (r + sqrt(r^2 + beta^2)) / 2, its derivative and integral rho."""
+    s = np.sqrt(r * r + beta * beta)
+    tau = 0.5 * (r + s)
+    dtau = 0.5 * (1.0 + r / s)
+    # rho = int tau = (r^2 + r s + beta^2 asinh(r / beta)) / 4 (elementary, for the line search)
+    rho = 0.25 * (r * r + r * s + beta * beta * np.arcsinh(r / beta))
+    return tau, dtau, rho
+
+
+@dataclass(frozen=True, eq=False)
+class CalibratedModel:
+    """A robot with calibrated parameters (see the module docstring for the groups).
+
+    Build one with :meth:`nominal` and change it with :meth:`replace` (or
+    ``dataclasses.replace``); every array is read-only.
+
+    Attributes
+    ----------
+    robot : Robot
+        The nominal robot (segments, tendon angles, markers).
+    kind : {"inextensible", "extensible"}
+    length, offset, rotation, stiffness : ndarray, shape (m,)
+    zero, gain, hysteresis : ndarray, shape (n,)
+    base2sensor : ndarray, shape (6,)
+        Rotation vector (rad) and translation (m) mapping base-frame points to
+        the sensor frame; zeros = the sensor frame is the base frame.
+    marker : ndarray, shape (3,)
+        Tip marker position in the tip frame (m).
+    slack : bool
+        Inextensible model: tendons only pull (one-sided, smooth ramp of width
+        ``slack_width``); False: bilateral tendons.
+    slack_width : float
+        Width beta (m) of the smooth ramp.
+    """
+
+    robot: Robot
+    kind: str = "inextensible"
+    length: np.ndarray = None
+    offset: np.ndarray = None
+    rotation: np.ndarray = None
+    zero: np.ndarray = None
+    gain: np.ndarray = None
+    base2sensor: np.ndarray = None
+    marker: np.ndarray = None
+    hysteresis: np.ndarray = None
+    stiffness: np.ndarray = None
+    slack: bool = True
+    slack_width: float = 2e-4
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        r = self.robot
+        m, n = len(r.segments), r.n_tendons
+        if self.kind not in KINDS:
+            raise InputError(f"kind must be one of {KINDS}, got {self.kind!r}")
+        tipm = r.tip_marker
+        defaults = {
+            "length": [s.length for s in r.segments], "offset": [s.tendon_offset for s in r.segments],
+            "rotation": np.zeros(m), "zero": np.zeros(n), "gain": np.ones(n), "base2sensor": np.zeros(6),
+            "marker": tipm.offset if tipm is not None and abs(tipm.s - r.length) < 1e-9 else np.zeros(3),
+            "hysteresis": np.zeros(n), "stiffness": np.full(m, 0.01),
+        }
+        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "zero": n, "gain": n,
+                  "hysteresis": n, "base2sensor": 6, "marker": 3}
+        for name, size in shapes.items():
+            v = getattr(self, name)
+            v = np.array(defaults[name] if v is None else v, dtype=float).reshape(-1)
+            if v.shape != (size,):
+                raise InputError(f"{name} must have shape ({size},) for robot {r.name!r}, got {v.shape}")
+            if not np.all(np.isfinite(v)):
+                raise InputError(f"{name} must be finite, got {v}")
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+        if np.any(self.length <= 0) or np.any(self.offset <= 0):
+            raise InputError(f"segment lengths and tendon offsets must be > 0, got {self.length}, {self.offset}")
+        if np.any(self.stiffness <= 0):
+            raise InputError(f"stiffness must be > 0, got {self.stiffness}")
+        if not self.slack_width > 0:
+            raise InputError(f"slack_width must be > 0 m, got {self.slack_width}")
+
+    # ------------------------------------------------------------ construction
+
+    @classmethod
+    def nominal(cls, robot: Robot, kind: str = "inextensible", **values) -> "CalibratedModel":
+        """The robot's nominal model (identity base pose unless given), any group overridden by ``values``."""
+        return cls(robot=robot, kind=kind, **values)
+
+    def replace(self, **changes) -> "CalibratedModel":
+        """A copy with some fields changed (``base`` is accepted for ``base2sensor``)."""
+        if "base" in changes:
+            changes["base2sensor"] = changes.pop("base")
+        return replace(self, _cache={}, **changes)
+
+    def group(self, name: str) -> np.ndarray:
+        """Values of a parameter group by its :data:`GROUPS` name."""
+        return self.base2sensor if name == "base" else getattr(self, name)
+
+    @property
+    def n_tendons(self) -> int:
+        return self.robot.n_tendons
+
+    # --------------------------------------------------------------- geometry
+
+    def _robot_eff(self) -> Robot:
+        """The robot with calibrated lengths, offsets and pattern rotations (extensible model)."""
+        if "robot" not in self._cache:
+            segs = tuple(Segment(length=float(L), tendon_offset=float(d),
+                                 tendon_angles=tuple(np.asarray(s.tendon_angles) + rot),
+                                 n_sections=s.n_sections, disk_diameter=s.disk_diameter)
+                         for s, L, d, rot in zip(self.robot.segments, self.length, self.offset, self.rotation))
+            self._cache["robot"] = Robot(self.robot.name, segs, self.robot.actuators)  # markers stay on the nominal body
+        return self._cache["robot"]
+
+    def _statics(self):
+        """G (n, 2m), tendon stiffness k (n,), bending stiffness kappa (2m,) of the inextensible model."""
+        if "statics" not in self._cache:
+            r = self.robot
+            seg_of = r.tendon_segment
+            sigma = np.concatenate([np.asarray(s.tendon_angles) for s in r.segments]) + self.rotation[seg_of]
+            d = self.offset[seg_of]
+            m = len(r.segments)
+            G = np.zeros((r.n_tendons, 2 * m))
+            for j in range(m):
+                through = seg_of >= j
+                G[through, 2 * j] = d[through] * np.cos(sigma[through])
+                G[through, 2 * j + 1] = d[through] * np.sin(sigma[through])
+            # same tendon material: stiffness ~ 1 / length, scaled to 1 for the shortest
+            rest = np.cumsum(self.length)[seg_of]
+            k = rest.min() / rest
+            kappa = np.repeat(self.stiffness * self.offset ** 2, 2)
+            self._cache["statics"] = (G, k, kappa)
+        return self._cache["statics"]
+
+    def _base2sensor_matrix(self):
+        if "R" not in self._cache:
+            self._cache["R"] = Rotation.from_rotvec(np.array(self.base2sensor[:3])).as_matrix()
+        return self._cache["R"], self.base2sensor[3:]
+
+    def effective(self, q, direction=None):
+        """Effective displacements u = gain (q - zero) - hysteresis direction, (..., n) (m)."""
+        q = np.asarray(q, dtype=float)
+        if q.shape[-1:] != (self.n_tendons,):
+            raise InputError(f"q must have shape (..., {self.n_tendons}) for robot {self.robot.name!r}, got {q.shape}")
+        u = self.gain * (q - self.zero)
+        if direction is not None and np.any(self.hysteresis):
+            u = u - self.hysteresis * np.asarray(direction, dtype=float)
+        return u
+
+    def bend(self, q, direction=None, *, w0=None, return_stretch=False):
+        """Inextensible model: the equilibrium bends w, shape (..., m, 2) (arc coordinates a, b; rad).
+
+        Damped Newton on the convex energy E(w) of the module docstring, all
+        samples at once; ``w0`` (..., m, 2) warm-starts it.
+
+        Returns
+        -------
+        w : ndarray, shape (..., m, 2)
+        stretch : ndarray, shape (..., n), only with ``return_stretch``
+            r = u - G w (m): negative = slack.
+        """
+        u = self.effective(q, direction)
+        G, k, kappa = self._statics()
+        batch = u.shape[:-1]
+        uf = u.reshape(-1, u.shape[-1])
+        A = G.T * k                                           # (2m, n)
+        # Bilateral tendons: (kappa I + G^T diag(k) G) w = G^T diag(k) u, a linear map.
+        H_lin = np.diag(kappa) + A @ G
+        if not self.slack:
+            w = np.linalg.solve(H_lin, (uf @ A.T).T).T
+        else:
+            w = (np.zeros((uf.shape[0], G.shape[1])) if w0 is None
+                 else np.array(w0, dtype=float).reshape(uf.shape[0], -1))
+            beta = self.slack_width
+
+            E = energy_rows(w, uf, G, k, kappa, beta)
+            active = np.ones(uf.shape[0], dtype=bool)
+            for _ in range(60):
+                idx = np.flatnonzero(active)
+                if idx.size == 0:
+                    break
+                wa = w[idx]
+                r = uf[idx] - wa @ G.T
+                tau, dtau, _ = _ramp(r, beta)
+                # grad E = kappa w - G^T (k tau);  Hess E = kappa I + G^T diag(k tau') G
+                grad = wa * kappa - (tau * k) @ G
+                H = np.einsum("ai,ni,ib->nab", A, dtau, G) + np.diag(kappa)
+                step = np.linalg.solve(H, grad[..., None])[..., 0]
+                t = np.ones(idx.size)
+                Ea = E[idx]
+                for _ in range(8):  # backtracking: the ramp's curvature jumps near r = 0
+                    wn = wa - t[:, None] * step
+                    En = energy_rows(wn, uf[idx], G, k, kappa, beta)
+                    bad = En > Ea + 1e-18
+                    if not np.any(bad):
+                        break
+                    t = np.where(bad, 0.5 * t, t)
+                w[idx] = wn
+                E[idx] = En
+                done = np.max(np.abs(t[:, None] * step), axis=1) < 1e-11
+                active[idx[done]] = False
+        w = w.reshape(batch + (len(self.robot.segments), 2))
+        if return_stretch:
+            return w, u - np.einsum("ia,...a->...i", G, w.reshape(batch + (-1,)))
+        return w
+
+    def coords(self, q, direction=None):
+        """Arc coordinates (ell, a, b) of every segment, shape (..., m, 3)."""
+        if self.kind == "extensible":
+            r = self._robot_eff()
+            lengths = r.rest_lengths - self.effective(q, direction)
+            return K._coords_from_tendon_lengths(lengths, r, None)
+        w = self.bend(q, direction)
+        ell = np.broadcast_to(self.length, w.shape[:-1])
+        return np.concatenate([ell[..., None], w], axis=-1)
+
+    def tip2base(self, q, direction=None):
+        """Tip frame in the base frame, shape (..., 4, 4)."""
+        return K._compose(K._transform_from_coords(self.coords(q, direction)))[..., -1, :, :]
+
+    def _to_sensor(self, p):
+        R, t = self._base2sensor_matrix()
+        return p @ R.T + t
+
+    def tip(self, q, direction=None):
+        """Tip marker position in the sensor frame.
+
+        Parameters
+        ----------
+        q : array_like, shape (..., n)
+            Tendon displacements (m), positive = pulled.
+        direction : array_like, shape (..., n), optional
+            Sign of each tendon's last move (for the hysteresis term); None
+            puts every tendon in the middle of its backlash.
+
+        Returns
+        -------
+        tip : ndarray, shape (..., 3)
+            Tip marker position (m) in the sensor frame.
+        """
+        T = self.tip2base(q, direction)
+        return self._to_sensor(T[..., :3, :3] @ self.marker + T[..., :3, 3])
+
+    def markers(self, q, direction=None):
+        """Positions of the robot's markers in the sensor frame, shape (..., K, 3).
+
+        The markers of the robot file, at their material arc lengths on the
+        calibrated arcs; the tip marker (if it is at the tip) uses the
+        calibrated ``marker`` offset.
+        """
+        x = self.coords(q, direction)
+        kappa, phi, ell = K.arc_from_coords(x)
+        # marker s is measured on the nominal body; backbone_transforms maps it to
+        # the same fraction of the calibrated arc
+        p = K.marker_positions(kappa, phi, ell, self.robot)
+        tipm = self.robot.tip_marker
+        for k, mk in enumerate(self.robot.markers):
+            if mk is tipm and abs(mk.s - self.robot.length) < 1e-9:
+                T = K._compose(K._transform_from_coords(x))[..., -1, :, :]
+                p[..., k, :] = T[..., :3, :3] @ self.marker + T[..., :3, 3]
+        return self._to_sensor(p)
+
+    def jacobian(self, q, direction=None, *, step=1e-7):
+        """d tip / d q, shape (..., 3, n) (m/m).
+
+        Extensible model with the marker on the tip frame's origin: analytic,
+        :func:`tdcr.calib.kinematics.tip_jacobian` and the chain rule through
+        gains and the base rotation. Otherwise central differences of
+        :meth:`tip` (one vectorised call for all 2n perturbations).
+        """
+        q = np.asarray(q, dtype=float)
+        R, _ = self._base2sensor_matrix()
+        if self.kind == "extensible" and not np.any(self.marker):
+            J = K.tip_jacobian(self.effective(q, direction), self._robot_eff())
+            return R @ J * self.gain
+        n = self.n_tendons
+        E = np.eye(n) * step
+        qq = np.concatenate([q[..., None, :] + E, q[..., None, :] - E], axis=-2)   # (..., 2n, n)
+        dd = None if direction is None else np.broadcast_to(np.asarray(direction, float)[..., None, :], qq.shape)
+        p = self.tip(qq, dd)
+        return np.swapaxes((p[..., :n, :] - p[..., n:, :]) / (2 * step), -1, -2)
+
+    # --------------------------------------------------------------- inverse
+
+    def inverse(self, target, q0=None, *, q_min=None, q_max=None, pretension=5e-4, iterations=60,
+                damping=1e-3, tol=1e-9):
+        """Tendon displacements that put the tip marker at ``target`` (damped least squares).
+
+        Newton steps ``dq = J^T (J J^T + lambda^2 I)^-1 e`` on the model,
+        clipped to the bounds. In the inextensible model the common mode of
+        each segment's tendons does not move the robot: the steps use only the
+        differential modes and each segment's common mode is then set so that
+        its least-stretched tendon keeps ``pretension`` of stretch (m), i.e.
+        stays taut.
+
+        Parameters
+        ----------
+        target : array_like, shape (..., 3)
+            Tip marker positions in the sensor frame (m).
+        q0 : array_like, shape (..., n), optional
+            Start (default: zeros, the straight robot).
+        q_min, q_max : float or array_like (n,), optional
+            Displacement bounds (m); default +- the actuator stroke.
+        pretension : float
+            Minimum stretch (m) on the least-pulled tendon of each segment
+            (inextensible model only).
+
+        Returns
+        -------
+        q : ndarray, shape (..., n)
+        """
+        target = np.asarray(target, dtype=float)
+        if target.shape[-1:] != (3,):
+            raise InputError(f"target must have shape (..., 3), got {target.shape}")
+        n = self.n_tendons
+        stroke = self.robot.actuators.stroke
+        lo = np.broadcast_to(-stroke if q_min is None else np.asarray(q_min, float), (n,))
+        hi = np.broadcast_to(stroke if q_max is None else np.asarray(q_max, float), (n,))
+        q = np.zeros(target.shape[:-1] + (n,)) if q0 is None else np.array(
+            np.broadcast_to(q0, target.shape[:-1] + (n,)), dtype=float)
+        seg_of = self.robot.tendon_segment
+        m = len(self.robot.segments)
+        if self.kind == "inextensible":
+            # orthonormal basis of the differential modes (orthogonal to each segment's common mode)
+            C = np.stack([(seg_of == j) / math.sqrt(np.sum(seg_of == j)) for j in range(m)], axis=1)
+            B = np.linalg.svd(np.eye(n) - C @ C.T)[0][:, : n - m]
+        else:
+            B = np.eye(n)
+        lam2 = (damping * self.robot.length) ** 2
+        for _ in range(iterations):
+            if self.kind == "inextensible":
+                q = self._set_pretension(q, pretension, lo, hi)
+            e = target - self.tip(q)
+            if np.max(np.abs(e), initial=0.0) < tol:
+                break
+            JB = self.jacobian(q) @ B                                # (..., 3, n')
+            JJt = JB @ np.swapaxes(JB, -1, -2) + lam2 * np.eye(3)
+            dz = np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, e[..., None])[..., 0])
+            q = np.clip(q + dz @ B.T, lo, hi)
+        if self.kind == "inextensible":
+            q = self._set_pretension(q, pretension, lo, hi)
+        return q
+
+    def _set_pretension(self, q, pretension, lo, hi):
+        """Shift each segment's common mode so its least-stretched tendon has ``pretension`` of stretch."""
+        seg_of = self.robot.tendon_segment
+        for _ in range(3):  # a distal shift changes proximal stretches a little: repeat
+            _, r = self.bend(q, return_stretch=True)
+            for j in range(len(self.robot.segments)):
+                own = seg_of == j
+                # r is in effective units (gain); divide to get displacement
+                shift = (pretension - np.min(r[..., own], axis=-1)) / np.mean(self.gain[own])
+                q = q.copy()
+                q[..., own] = np.clip(q[..., own] + shift[..., None], lo[own], hi[own])
+        return q
+
+    # -------------------------------------------------------------- JSON
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form (SI); ``from_dict(to_dict(m)) == m`` in every value."""
+        return {"format": _FORMAT, "version": 1, "kind": self.kind,
+                "robot": robot_to_dict(self.robot),
+                "params": {g: self.group(g).tolist() for g in GROUPS},
+                "slack": self.slack, "slack_width_m": self.slack_width,
+                "units": "SI: m, rad; base = rotation vector (rad) + translation (m) of base2sensor"}
+
+    def to_json(self, **kw) -> str:
+        return json.dumps(self.to_dict(), **kw)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "CalibratedModel":
+        if not isinstance(d, dict) or d.get("format") != _FORMAT:
+            raise InputError(f"not a {_FORMAT} JSON document (format = {d.get('format') if isinstance(d, dict) else d!r})")
+        p = d["params"]
+        unknown = set(p) - set(GROUPS)
+        if unknown:
+            raise InputError(f"unknown parameter group(s) {sorted(unknown)}; known: {GROUPS}")
+        vals = {("base2sensor" if g == "base" else g): p[g] for g in GROUPS if g in p}
+        return cls(robot=robot_from_dict(d["robot"]), kind=d["kind"], slack=bool(d.get("slack", True)),
+                   slack_width=float(d.get("slack_width_m", 2e-4)), **vals)
+
+    @classmethod
+    def from_json(cls, text: str) -> "CalibratedModel":
+        return cls.from_dict(json.loads(text))
+
+
+def energy_rows(w, u, G, k, kappa, beta):
+    """E(w) of :meth:`CalibratedModel.bend` for rows of w (N, 2m) and u (N, n)."""
+    r = u - w @ G.T
+    return 0.5 * (w * w) @ kappa + _ramp(r, beta)[2] @ k
