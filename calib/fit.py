@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from . import kinematics as K
 from .exceptions import InputError
-from .model import GROUPS, CalibratedModel
+from .model import GROUPS, CalibratedModel, _ramp
 from .robot import Robot
 
 __all__ = ["FitSpec", "FitResult", "fit", "evaluate", "split", "kabsch", "param_names"]
@@ -384,24 +384,54 @@ class _Problem:
         e = (self._post(model, self._tip2base(model, update=True)) - self.tip).ravel()
         return np.concatenate([e, self.prior_w[self.has_prior] * (x - self.x0_prior)[self.has_prior]])
 
+    def _grad(self, model, w):
+        """Gradient of the equilibrium energy at bends w (N, 2m) for ``model``'s parameters."""
+        G, k, kappa = model._statics()
+        r = model.effective(self.q, self.dir) - w @ G.T
+        tau = _ramp(r, model.slack_width)[0]
+        return w * kappa - (tau * k) @ G
+
+    def _T_from_w(self, model, w):
+        w = w.reshape(w.shape[:-1] + (-1, 2))
+        ell = np.broadcast_to(model.length, w.shape[:-1])
+        x = np.concatenate([ell[..., None], w], axis=-1)
+        return K._compose(K._transform_from_coords(x))[..., -1, :, :]
+
     def jac(self, x):
         model = self.p.model_of(x)
         T0 = self._tip2base(model, update=True)
         f0 = self._post(model, T0).ravel()
         J = np.zeros((f0.size + self.has_prior.size, x.size))
-        for k, (g, _) in enumerate(self.p.entries):
+        statics = model.kind == "inextensible" and model.slack
+        if statics:
+            # Implicit function theorem: the equilibrium moves by dw = -H^-1 d(grad E); one
+            # factorisation serves every parameter instead of a Newton solve each.
+            G, k, kappa = model._statics()
+            w0 = self.w_cache.reshape(len(self.q), -1)
+            r = model.effective(self.q, self.dir) - w0 @ G.T
+            dtau = _ramp(r, model.slack_width)[1]
+            H = np.einsum("ai,ni,ib->nab", G.T * k, dtau, G) + np.diag(kappa)
+            Hinv = np.linalg.inv(H)
+            g0 = self._grad(model, w0)
+        for k_, (g, _) in enumerate(self.p.entries):
             ref = 0.1 if g in ("length", "offset", "marker", "zero", "hysteresis") else 1.0
-            h = 1e-7 * max(ref, abs(x[k]))
+            h = 1e-7 * max(ref, abs(x[k_]))
             xk = x.copy()
-            xk[k] += h
-            if xk[k] > self.p.hi[k]:
+            xk[k_] += h
+            if xk[k_] > self.p.hi[k_]:
                 h = -h
-                xk[k] = x[k] + h
+                xk[k_] = x[k_] + h
             mk = self.p.model_of(xk)
-            T = T0 if g in _POST else self._tip2base(mk, update=False)
-            J[: f0.size, k] = (self._post(mk, T).ravel() - f0) / h
-        for r, k in enumerate(self.has_prior):
-            J[f0.size + r, k] = self.prior_w[k]
+            if g in _POST:
+                T = T0
+            elif statics:
+                dg = self._grad(mk, w0) - g0
+                T = self._T_from_w(mk, w0 - np.einsum("nab,nb->na", Hinv, dg))
+            else:
+                T = self._tip2base(mk, update=False)
+            J[: f0.size, k_] = (self._post(mk, T).ravel() - f0) / h
+        for r_, k_ in enumerate(self.has_prior):
+            J[f0.size + r_, k_] = self.prior_w[k_]
         return J
 
 

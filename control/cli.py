@@ -38,6 +38,21 @@ def _model(p: argparse.ArgumentParser):
     return run
 
 
+# --- calibration (issue 5): tdcr fit / tdcr evaluate, see control/fit_cmd.py
+@command("fit", "fit calibrated model parameters to tip data (held-out evaluation by default)")
+def _fit(p: argparse.ArgumentParser):
+    from tdcr.control.fit_cmd import add_fit_arguments, run_fit
+    add_fit_arguments(p)
+    return run_fit
+
+
+@command("evaluate", "tip error of a fitted model on tip data (RMSE, median, p95, max in mm)")
+def _evaluate(p: argparse.ArgumentParser):
+    from tdcr.control.fit_cmd import add_evaluate_arguments, run_evaluate
+    add_evaluate_arguments(p)
+    return run_evaluate
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tdcr",
