@@ -524,7 +524,9 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
     scale[scale == 0] = 1.0
     Js = J / scale
     U, sv, Vt = np.linalg.svd(Js, full_matrices=False)
-    tolr = sv.max() * max(M, P) * np.finfo(float).eps * 1e3
+    # the Jacobian is a forward difference (relative error ~1e-7): below 1e-6 of the largest
+    # singular value a direction is numerically unidentified
+    tolr = sv.max() * 1e-6
     rank = int(np.sum(sv > tolr))
     cond = float(sv.max() / sv.min()) if sv.min() > 0 else float("inf")
     inv_sv2 = np.where(sv > tolr, 1.0 / np.maximum(sv, tolr) ** 2, 0.0)
@@ -545,7 +547,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
             v = Vt[k]
             involved = [names[i] for i in np.argsort(-np.abs(v))[:3] if abs(v[i]) > 0.2]
             warnings.append(f"rank deficient ({rank} of {P}): the data cannot separate {', '.join(involved)}")
-    elif cond > 1e6:
+    elif cond > 1e4:
         v = Vt[-1]
         involved = [names[i] for i in np.argsort(-np.abs(v))[:3] if abs(v[i]) > 0.2]
         warnings.append(f"ill-conditioned (condition {cond:.2g}): weakly identified combination of "

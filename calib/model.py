@@ -75,12 +75,19 @@ _FORMAT = "tdcr.calibrated_model"
 
 
 def _ramp(r, beta):
-    """Smooth ramp tau(r) = (r + sqrt(r^2 + beta^2)) / 2, its derivative and integral rho."""
-    s = np.sqrt(r * r + beta * beta)
-    tau = 0.5 * (r + s)
-    dtau = 0.5 * (1.0 + r / s)
-    # rho = int tau = (r^2 + r s + beta^2 asinh(r / beta)) / 4 (elementary, for the line search)
-    rho = 0.25 * (r * r + r * s + beta * beta * np.arcsinh(r / beta))
+    """Smooth ramp tau(r) (tendon tension per stiffness), its derivative and its integral rho.
+
+    tau = 0 for r <= -beta, (r + beta)^2 / (4 beta) for |r| < beta, r for r >= beta:
+    C1, and exactly zero for a slack tendon (a heavier tail, e.g. the hyperbolic
+    ramp, lets a released tendon at -10 mm still pull a little, which moved a
+    stiff-tendon model by a mm). rho is elementary, for the Newton line search.
+    """
+    lo, hi = r <= -beta, r >= beta
+    mid = ~(lo | hi)
+    rb = r + beta
+    tau = np.where(hi, r, np.where(mid, rb * rb / (4 * beta), 0.0))
+    dtau = np.where(hi, 1.0, np.where(mid, rb / (2 * beta), 0.0))
+    rho = np.where(hi, 0.5 * r * r + beta * beta / 6, np.where(mid, rb ** 3 / (12 * beta), 0.0))
     return tau, dtau, rho
 
 

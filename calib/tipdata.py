@@ -110,8 +110,8 @@ class TipData:
         return self.q.shape[1]
 
     def subset(self, index) -> "TipData":
-        """The samples at ``index`` (integer array or boolean mask), order kept."""
-        idx = np.arange(len(self))[index]
+        """The samples at ``index`` (integer array or boolean mask), in recording order."""
+        idx = np.unique(np.arange(len(self))[index])
         labels = None if self.labels is None else tuple(self.labels[i] for i in idx)
         return TipData(self.q[idx], self.tip[idx], labels, self.direction[idx], self.source)
 

@@ -63,7 +63,9 @@ def spec_from_args(args, robot):
         raise InputError(f"--extensions: unknown {bad}; choose from {','.join(EXTENSIONS)} or 'none'")
     if args.kind == "extensible" or args.no_slack:
         ext = [e for e in ext if e != "stiffness"]   # stiffness exists only in the slack statics
-    free = ["length", "offset"]
+    # With per-tendon gains only gain / d is identified (the bend scales with both):
+    # keep d at its nominal value then.
+    free = ["length"] if "gain" in ext else ["length", "offset"]
     m = len(robot.segments)
     if args.base_known:
         free.append("rotation")

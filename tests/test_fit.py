@@ -1,0 +1,165 @@
+"""Calibration: synthetic recovery with honest standard errors (acceptance 1),
+identifiability warnings, statistics, the held-out split, and the real datasets
+through the CLI (acceptance 2 and 3)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import DATA
+from tdcr.calib import builtin_robot
+from tdcr.calib.fit import FitSpec, evaluate, fit, kabsch, split
+from tdcr.calib.model import CalibratedModel
+from tdcr.control.cli import main
+
+ARMLAB = DATA / "armlab-tdcr" / "Dataset.txt"
+OPENCR = DATA / "opencr-ftdcr" / "ftdcr_v4" / "tdcr_sysid_20260511-183002_{}.csv"
+needs_data = pytest.mark.skipif(not ARMLAB.is_file() or not OPENCR.parent.is_dir(),
+                                reason=f"real datasets not found beside the checkout ({DATA})")
+
+
+def synthetic_truth(robot, rng, kind):
+    """Parameters drawn around nominal, the sensor frame somewhere in front of the robot."""
+    L = np.array([s.length for s in robot.segments])
+    d = np.array([s.tendon_offset for s in robot.segments])
+    base = np.concatenate([rng.uniform(-0.5, 0.5, 3), rng.uniform(-0.2, 0.2, 3)])
+    return CalibratedModel.nominal(robot, kind, length=L * rng.uniform(0.85, 1.15, L.size),
+                                   offset=d * rng.uniform(0.85, 1.15, d.size), base2sensor=base)
+
+
+@pytest.mark.parametrize("kind", ["extensible", "inextensible"])
+def test_recovered_parameters_within_3_standard_errors_in_95_percent_of_100_trials(kind):
+    robot = builtin_robot("armlab_tdcr")
+    spec = FitSpec(kind=kind, free=("length", "offset", "base"), loss="linear", starts=1, slack=False)
+    hits = 0
+    for seed in range(100):
+        rng = np.random.default_rng(seed)
+        truth = synthetic_truth(robot, rng, kind)
+        q = rng.uniform(0, 0.01, (80, 3))
+        tip = truth.tip(q) + rng.normal(0, 1e-4, (80, 3))          # 0.1 mm noise
+        res = fit(q, tip, robot, spec)
+        true = np.concatenate([truth.length, truth.offset, truth.base2sensor])
+        hits += bool(np.all(np.abs(res.values - true) <= 3 * res.se))
+        assert res.rank == 8
+    assert hits >= 95, f"only {hits} of 100 trials within 3 standard errors"
+
+
+def test_slack_model_is_recovered_on_a_three_segment_robot():
+    robot = builtin_robot("opencr_ftdcr_v4")
+    rng = np.random.default_rng(11)
+    truth = synthetic_truth(robot, rng, "inextensible").replace(
+        zero=rng.uniform(-5e-4, 5e-4, 9), stiffness=rng.uniform(0.05, 0.3, 3))
+    q = rng.uniform(-0.01, 0.006, (400, 9))
+    tip = truth.tip(q) + rng.normal(0, 1e-4, (400, 3))
+    spec = FitSpec(free=("length", "offset", "base", "rotation[1,2]", "zero", "stiffness"), loss="linear",
+                   starts=1)
+    res = fit(q[:300], tip[:300], robot, spec)
+    held = evaluate(res.model, q[300:], tip[300:])
+    assert held["rmse"] < 2e-4                      # the 0.1 mm noise (x sqrt 3), not model error
+    np.testing.assert_allclose(res.model.length, truth.length, atol=4 * res.se[:3].max() + 1e-6)
+
+
+def test_base_yaw_and_first_pattern_rotation_are_flagged_as_one_motion():
+    robot = builtin_robot("armlab_tdcr")
+    rng = np.random.default_rng(3)
+    truth = synthetic_truth(robot, rng, "extensible")
+    q = rng.uniform(0, 0.01, (60, 3))
+    res = fit(q, truth.tip(q), robot, FitSpec(kind="extensible", free=("length", "offset", "rotation", "base"),
+                                             loss="linear", starts=1))
+    assert res.rank == 8
+    assert any("rank deficient" in w and "rotation[s0]" in w for w in res.warnings), res.warnings
+
+
+def test_planar_data_are_flagged():
+    robot = builtin_robot("armlab_tdcr")
+    rng = np.random.default_rng(4)
+    truth = CalibratedModel.nominal(robot, "extensible")
+    t = rng.uniform(0, 0.008, 50)
+    q = np.stack([t, np.zeros_like(t), np.zeros_like(t)], axis=1)      # one cable: one bending plane
+    res = fit(q, truth.tip(q), robot, FitSpec(kind="extensible", free=("length", "offset", "rotation"),
+                                             loss="linear", starts=1))
+    assert any("plane" in w for w in res.warnings), res.warnings
+
+
+def test_evaluate_statistics_and_the_mean_offset_aligned_rmse():
+    robot = builtin_robot("mosqueda2018")
+    model = CalibratedModel.nominal(robot)
+    q = np.random.default_rng(5).uniform(0, 0.01, (50, 3))
+    s = evaluate(model, q, model.tip(q) + [0.003, 0.0, -0.004])      # a pure offset of 5 mm
+    assert s["rmse"] == pytest.approx(0.005) and s["max"] == pytest.approx(0.005)
+    assert s["aligned_rmse"] < 1e-12
+    np.testing.assert_allclose(s["mean_offset"], [-0.003, 0.0, 0.004])
+
+
+def test_split_is_seeded_disjoint_and_sized():
+    tr, te = split(30, 1 / 3, seed=7)
+    assert len(te) == 10 and len(tr) == 20 and not set(tr) & set(te)
+    assert np.array_equal(split(30, 1 / 3, seed=7)[1], te) and not np.array_equal(split(30, 1 / 3, 8)[1], te)
+    with pytest.raises(ValueError):
+        split(30, 1.5)
+
+
+def test_kabsch_recovers_a_rigid_motion():
+    rng = np.random.default_rng(6)
+    from scipy.spatial.transform import Rotation
+    R = Rotation.from_rotvec(rng.normal(size=3)).as_matrix()
+    src = rng.normal(size=(20, 3))
+    R2, t2 = kabsch(src, src @ R.T + [1, 2, 3])
+    np.testing.assert_allclose(R2, R, atol=1e-12)
+    np.testing.assert_allclose(t2, [1, 2, 3], atol=1e-12)
+
+
+def test_fit_result_json_and_table(tmp_path):
+    robot = builtin_robot("armlab_tdcr")
+    rng = np.random.default_rng(8)
+    truth = synthetic_truth(robot, rng, "inextensible")
+    q = rng.uniform(0, 0.01, (60, 3))
+    res = fit(q, truth.tip(q), robot, FitSpec(free=("length", "offset", "base"), starts=1))
+    d = json.loads(res.to_json())
+    assert d["model"]["format"] == "tdcr.calibrated_model" and len(d["parameters"]) == 8
+    back = CalibratedModel.from_dict(d["model"])
+    np.testing.assert_allclose(back.tip(q), res.model.tip(q), atol=1e-15)
+    assert "length[s0]" in res.table() and "mm" in res.table()
+
+
+# ---------------------------------------------------------------- real data, through the CLI
+
+@needs_data
+@pytest.mark.slow
+def test_armlab_held_out_rmse_beats_the_plain_cc_fit(tmp_path, capsys):
+    out = tmp_path / "fit.json"
+    assert main(["fit", f"armlab:{ARMLAB}", "--robot", "armlab_tdcr", "--out", str(out),
+                 "--holdout", "0.3333333333", "--seed", "0"]) == 0
+    r = json.loads(out.read_text())
+    assert r["data"] == {"train": f"armlab:{ARMLAB}", "holdout": 0.3333333333, "seed": 0,
+                         "n_train": 20000, "n_test": 10000}
+    assert r["test"]["rmse"] <= 2.5e-3, r["test"]
+    # evaluate reads the fit back and scores the held-out third the same way
+    capsys.readouterr()
+    assert main(["evaluate", f"armlab:{ARMLAB}", "--robot", "armlab_tdcr", "--params", str(out), "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["n"] == 30000 and ev["rmse"] < 2.5e-3
+
+
+@needs_data
+def test_opencr_val_rmse_beats_the_labs_mujoco_model(tmp_path, capsys):
+    out = tmp_path / "fit.json"
+    train, val = str(OPENCR).format("train"), str(OPENCR).format("val")
+    assert main(["fit", f"opencr:{train}", "--test", f"opencr:{val}", "--robot", "opencr_ftdcr_v4",
+                 "--out", str(out), "--json"]) == 0
+    r = json.loads(out.read_text())
+    assert r["data"]["n_train"] == 1620 and r["data"]["n_test"] == 443
+    # the lab's calibrated MuJoCo model: 9.38 mm on val, mean-offset-aligned (data README)
+    assert r["test"]["aligned_rmse"] < 9.38e-3 and r["test"]["rmse"] < 9.38e-3, r["test"]
+    capsys.readouterr()
+    assert main(["evaluate", f"opencr:{val}", "--robot", "opencr_ftdcr_v4", "--params", str(out), "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["rmse"] == pytest.approx(r["test"]["rmse"], rel=1e-9)
+
+
+def test_cli_rejects_a_robot_that_does_not_match_the_data(tmp_path, capsys):
+    p = tmp_path / "d.csv"
+    p.write_text("q0_m,q1_m,q2_m,q3_m,x_m,y_m,z_m\n0,0,0,0,0,0,0.1\n")
+    assert main(["fit", str(p), "--robot", "mosqueda2018", "--out", str(tmp_path / "f.json")]) == 2
+    assert "4 tendon columns" in capsys.readouterr().err

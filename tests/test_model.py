@@ -1,0 +1,178 @@
+"""CalibratedModel: agreement with tdcr.calib.kinematics, Jacobians against finite
+differences, inverse(tip(q)) round trips, the inextensible physics (common mode,
+slack, equilibrium) and the JSON round trip."""
+
+import json
+
+import numpy as np
+import pytest
+
+from tdcr.calib import builtin_robot, robot_to_dict
+from tdcr.calib import kinematics as K
+from tdcr.calib.model import GROUPS, CalibratedModel, energy_rows
+
+
+def perturbed(robot, rng, kind, slack=True):
+    m, n = len(robot.segments), robot.n_tendons
+    L = np.array([s.length for s in robot.segments])
+    d = np.array([s.tendon_offset for s in robot.segments])
+    return CalibratedModel.nominal(
+        robot, kind, length=L * rng.uniform(0.95, 1.05, m), offset=d * rng.uniform(0.9, 1.1, m),
+        rotation=rng.uniform(-0.1, 0.1, m), zero=rng.uniform(-5e-4, 5e-4, n), gain=rng.uniform(0.9, 1.1, n),
+        base2sensor=np.concatenate([rng.uniform(-0.3, 0.3, 3), rng.uniform(-0.1, 0.1, 3)]),
+        marker=rng.uniform(-0.01, 0.01, 3), hysteresis=rng.uniform(0, 3e-4, n),
+        stiffness=rng.uniform(0.05, 0.5, m), slack=slack)
+
+
+ROBOTS = ["mosqueda2018", "opencr_ftdcr_v4", "armlab_tdcr"]
+
+
+def sample_q(robot, rng, size, lo=-0.6, hi=1.0):
+    """Displacements within a fraction of what bends a segment by about 1 rad."""
+    d = np.concatenate([np.full(s.n_tendons, s.tendon_offset) for s in robot.segments])
+    return rng.uniform(lo, hi, (size, robot.n_tendons)) * d * 0.5
+
+
+def test_nominal_extensible_equals_kinematics_module():
+    rng = np.random.default_rng(0)
+    for name in ROBOTS:
+        robot = builtin_robot(name)
+        model = CalibratedModel.nominal(robot, "extensible", marker=np.zeros(3))
+        q = sample_q(robot, rng, 200)
+        np.testing.assert_allclose(model.tip(q), K.tip_from_displacements(q, robot, tol=None), atol=1e-14)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("kind,slack", [("extensible", True), ("inextensible", False), ("inextensible", True)])
+def test_jacobian_matches_finite_differences(name, kind, slack):
+    rng = np.random.default_rng(1)
+    robot = builtin_robot(name)
+    model = perturbed(robot, rng, kind, slack)
+    q = sample_q(robot, rng, 20)
+    J = model.jacobian(q)
+    assert J.shape == (20, 3, robot.n_tendons)
+    h = 1e-6
+    for i in range(robot.n_tendons):
+        e = np.zeros(robot.n_tendons)
+        e[i] = h
+        fd = (model.tip(q + e) - model.tip(q - e)) / (2 * h)
+        # the C1 slack ramp has a curvature jump at |r| = beta: allow 1e-5 relative there
+        np.testing.assert_allclose(J[..., i], fd, atol=1e-5 * max(1.0, np.abs(fd).max()))
+
+
+def test_analytic_extensible_jacobian_equals_central_differences():
+    rng = np.random.default_rng(2)
+    robot = builtin_robot("mosqueda2018")
+    model = perturbed(robot, rng, "extensible").replace(marker=np.zeros(3))
+    q = sample_q(robot, rng, 50)
+    J = model.jacobian(q)                       # analytic branch (marker on the tip origin)
+    Jfd = model.replace(marker=np.array([0, 0, 1e-300])).jacobian(q)   # forced central differences
+    np.testing.assert_allclose(J, Jfd, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ROBOTS)
+@pytest.mark.parametrize("kind", ["extensible", "inextensible"])
+def test_inverse_of_tip_round_trip(name, kind):
+    rng = np.random.default_rng(3)
+    robot = builtin_robot(name)
+    model = perturbed(robot, rng, kind).replace(hysteresis=np.zeros(robot.n_tendons))
+    q_true = sample_q(robot, rng, 30, lo=0.0, hi=1.0)
+    target = model.tip(q_true)
+    q = model.inverse(target, q_min=-0.02, q_max=0.02, pretension=5e-4)
+    err = np.linalg.norm(model.tip(q) - target, axis=-1)
+    assert np.percentile(err, 90) < 1e-6 and err.max() < 1e-4
+
+
+def test_inextensible_inverse_keeps_the_pretension_on_the_least_pulled_tendon():
+    rng = np.random.default_rng(4)
+    robot = builtin_robot("opencr_ftdcr_v4")
+    model = perturbed(robot, rng, "inextensible").replace(hysteresis=np.zeros(9))
+    target = model.tip(sample_q(robot, rng, 10, lo=0.0, hi=1.0))
+    for pre in (2e-4, 1e-3):
+        q = model.inverse(target, q_min=-0.03, q_max=0.03, pretension=pre)
+        _, r = model.bend(q, return_stretch=True)
+        for j in range(3):
+            np.testing.assert_allclose(r[:, 3 * j:3 * j + 3].min(axis=1), pre, atol=2e-5)
+
+
+def test_common_mode_moves_only_the_extensible_model():
+    robot = builtin_robot("mosqueda2018")
+    q = np.array([0.004, 0.0, 0.001])
+    for kind, moves in (("extensible", True), ("inextensible", False)):
+        model = CalibratedModel.nominal(robot, kind)
+        dp = np.linalg.norm(model.tip(q + 0.003) - model.tip(q))
+        assert (dp > 1e-4) == moves, (kind, dp)
+
+
+def test_a_released_tendon_is_slack_and_pulling_it_back_to_taut_matters():
+    robot = builtin_robot("opencr_ftdcr_v4")
+    model = CalibratedModel.nominal(robot, "inextensible")
+    q = np.full(9, -0.010)
+    q[0] = 0.004
+    q2 = q.copy()
+    q2[1] = -0.015                         # release further: already slack, nothing moves
+    assert np.linalg.norm(model.tip(q2) - model.tip(q)) < 1e-5
+    bil = model.replace(slack=False)       # bilateral tendons would push
+    assert np.linalg.norm(bil.tip(q2) - bil.tip(q)) > 1e-3
+
+
+def test_bend_is_the_energy_minimum():
+    rng = np.random.default_rng(5)
+    robot = builtin_robot("opencr_ftdcr_v4")
+    model = perturbed(robot, rng, "inextensible")
+    q = sample_q(robot, rng, 40, lo=-2.0, hi=1.0)
+    w = model.bend(q).reshape(40, -1)
+    G, k, kappa = model._statics()
+    u = model.effective(q)
+    E0 = energy_rows(w, u, G, k, kappa, model.slack_width)
+    for _ in range(20):
+        dw = rng.normal(0, 1e-3, w.shape)
+        assert np.all(energy_rows(w + dw, u, G, k, kappa, model.slack_width) >= E0 - 1e-15)
+
+
+def test_bilateral_single_segment_is_the_differential_model():
+    """Stiff tendons, bilateral: theta (cos phi, sin phi) = (2 / 3d) sum q_i (cos, sin) sigma_i (DESIGN.md)."""
+    robot = builtin_robot("mosqueda2018")
+    model = CalibratedModel.nominal(robot, "inextensible", slack=False, stiffness=[1e-9])
+    rng = np.random.default_rng(6)
+    q = rng.uniform(-0.005, 0.005, (100, 3))
+    sig = np.asarray(robot.segments[0].tendon_angles)
+    d = robot.segments[0].tendon_offset
+    expect = 2 / (3 * d) * np.stack([q @ np.cos(sig), q @ np.sin(sig)], axis=-1)
+    np.testing.assert_allclose(model.bend(q)[:, 0], expect, atol=1e-9)
+
+
+def test_markers_at_the_tip_equal_tip():
+    rng = np.random.default_rng(7)
+    robot = builtin_robot("mosqueda2018")
+    for kind in ("extensible", "inextensible"):
+        model = perturbed(robot, rng, kind)
+        q = sample_q(robot, rng, 10)
+        mk = model.markers(q)
+        assert mk.shape == (10, len(robot.markers), 3)
+        np.testing.assert_allclose(mk[:, -1], model.tip(q), atol=1e-14)
+
+
+def test_json_round_trip_keeps_every_value():
+    rng = np.random.default_rng(8)
+    for name in ROBOTS:
+        for kind in ("extensible", "inextensible"):
+            model = perturbed(builtin_robot(name), rng, kind, slack=bool(rng.integers(2)))
+            text = model.to_json()
+            json.loads(text)                                   # plain JSON
+            back = CalibratedModel.from_json(text)
+            assert back.kind == model.kind and back.slack == model.slack
+            # the robot travels as robot_to_dict (angles in degrees): equal to the last ulp
+            assert robot_to_dict(back.robot) == robot_to_dict(model.robot)
+            for g in GROUPS:
+                np.testing.assert_array_equal(back.group(g), model.group(g))
+            q = sample_q(model.robot, rng, 5)
+            np.testing.assert_allclose(back.tip(q), model.tip(q), rtol=0, atol=1e-15)
+
+
+def test_bad_shapes_are_rejected_with_the_shape():
+    model = CalibratedModel.nominal(builtin_robot("mosqueda2018"))
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3\)"):
+        model.tip(np.zeros(4))
+    with pytest.raises(ValueError, match="zero must have shape"):
+        model.replace(zero=np.zeros(2))
