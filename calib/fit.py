@@ -39,7 +39,7 @@ from scipy.spatial.transform import Rotation
 
 from . import kinematics as K
 from .exceptions import InputError
-from .model import GROUPS, CalibratedModel, _ramp
+from .model import GROUPS, CalibratedModel, _ramp, _stiffening_grad, _stiffening_hess
 from .robot import Robot
 
 __all__ = ["FitSpec", "FitResult", "fit", "evaluate", "split", "kabsch", "param_names"]
@@ -90,7 +90,7 @@ class FitSpec:
     f_scale: float = 5e-3
     slack: bool = True
     slack_width: float = 2e-4
-    starts: int = 3
+    starts: int = 1
     max_nfev: int = 200
 
     def __post_init__(self):
@@ -110,7 +110,7 @@ class FitSpec:
         b = {"length": (0.3 * nominal_L, 3.0 * nominal_L), "offset": (0.2 * nominal_d, 5.0 * nominal_d),
              "rotation": (-math.pi, math.pi), "zero": (-stroke, stroke), "gain": (0.2, 5.0),
              "base": (-np.inf, np.inf), "marker": (-0.1, 0.1), "hysteresis": (-0.005, 0.005),
-             "stiffness": (1e-4, 1e2)}
+             "stiffness": (1e-4, 1e2), "stiffening": (0.0, 100.0)}
         b.update(self.bounds)
         return b
 
@@ -130,7 +130,7 @@ def param_names(model: CalibratedModel, group: str) -> list[str]:
         return ["base.rx", "base.ry", "base.rz", "base.tx", "base.ty", "base.tz"]
     if group == "marker":
         return ["marker.x", "marker.y", "marker.z"]
-    if group in ("length", "offset", "rotation", "stiffness"):
+    if group in ("length", "offset", "rotation", "stiffness", "stiffening"):
         return [f"{group}[s{j}]" for j in range(n)]
     return [f"{group}[t{i}]" for i in range(n)]
 
@@ -298,7 +298,7 @@ class FitResult:
         for name, v, s in zip(self.names, self.values, self.se):
             if name.startswith(("rotation", "base.r")):
                 lines.append(f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg")
-            elif name.startswith(("gain", "stiffness")):
+            elif name.startswith(("gain", "stiffness", "stiffening")):
                 lines.append(f"{name:<18}{v:>12.4f}{s:>12.4f}  -")
             else:
                 lines.append(f"{name:<18}{v * 1e3:>12.3f}{s * 1e3:>12.3f}  mm")
@@ -389,7 +389,7 @@ class _Problem:
         G, k, kappa = model._statics()
         r = model.effective(self.q, self.dir) - w @ G.T
         tau = _ramp(r, model.slack_width)[0]
-        return w * kappa - (tau * k) @ G
+        return w * kappa - (tau * k) @ G + _stiffening_grad(w, kappa, np.repeat(model.stiffening, 2))
 
     def _T_from_w(self, model, w):
         w = w.reshape(w.shape[:-1] + (-1, 2))
@@ -410,7 +410,8 @@ class _Problem:
             w0 = self.w_cache.reshape(len(self.q), -1)
             r = model.effective(self.q, self.dir) - w0 @ G.T
             dtau = _ramp(r, model.slack_width)[1]
-            H = np.einsum("ai,ni,ib->nab", G.T * k, dtau, G) + np.diag(kappa)
+            H = (np.einsum("ai,ni,ib->nab", G.T * k, dtau, G) + np.diag(kappa)
+                 + _stiffening_hess(w0, kappa, np.repeat(model.stiffening, 2)))
             Hinv = np.linalg.inv(H)
             g0 = self._grad(model, w0)
         for k_, (g, _) in enumerate(self.p.entries):
@@ -500,11 +501,11 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
                 c = c.replace(base=_initial_base(c, q, tip, direction))
             candidates.append(c)
     if len(candidates) > 1:
-        sub = np.random.default_rng(0).permutation(len(q))[: min(len(q), 1500)]
+        sub = np.random.default_rng(0).permutation(len(q))[: min(len(q), 1000)]
         dsub = None if direction is None else np.asarray(direction)[sub]
         best = None
         for c in candidates:
-            res, pk, _ = solve(c, q[sub], tip[sub], dsub, 30)
+            res, pk, _ = solve(c, q[sub], tip[sub], dsub, 15)
             if best is None or res.cost < best[0]:
                 best = (res.cost, pk.model_of(res.x))
         start_refined = best[1]

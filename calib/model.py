@@ -24,6 +24,9 @@ group          shape     meaning
 ``stiffness``  (m,)      inextensible model: backbone bending stiffness of each
                          segment relative to tendon stiffness, kappa_j / d_j^2
                          (dimensionless); small = stiff tendons
+``stiffening`` (m,)      inextensible model: the backbone stiffens at large
+                         bends, bending energy 1/2 kappa |w|^2 (1 + c |w|^2 / 2),
+                         c in rad^-2 (0 = linear)
 =============  ========  ==================================================
 
 Effective displacement of tendon i, with ``direction`` the sign of its last move:
@@ -44,7 +47,7 @@ Two backbone models (``kind``):
     (continuous routing). Its stretch ``r_i = u_i - G_i w`` carries tension
     ``k_i tau(r_i)``; the bend is the quasi-static equilibrium that minimises
 
-        E(w) = 1/2 sum_j kappa_j |w_j|^2 + sum_i k_i rho(r_i),   rho' = tau,
+        E(w) = 1/2 sum_j kappa_j |w_j|^2 (1 + c_j |w_j|^2 / 2) + sum_i k_i rho(r_i),   rho' = tau,
 
     with tendon stiffness ``k_i`` proportional to 1 / (its rest length). With
     ``slack=True`` tau is a smooth ramp (a tendon cannot push: released tendons
@@ -69,7 +72,8 @@ from .robot import Robot, Segment, robot_from_dict, robot_to_dict
 
 __all__ = ["CalibratedModel", "GROUPS", "KINDS"]
 
-GROUPS = ("length", "offset", "rotation", "zero", "gain", "base", "marker", "hysteresis", "stiffness")
+GROUPS = ("length", "offset", "rotation", "zero", "gain", "base", "marker", "hysteresis", "stiffness",
+          "stiffening")
 KINDS = ("inextensible", "extensible")
 _FORMAT = "tdcr.calibrated_model"
 
@@ -82,6 +86,8 @@ def _ramp(r, beta):
     ramp, lets a released tendon at -10 mm still pull a little, which moved a
     stiff-tendon model by a mm). rho is elementary, for the Newton line search.
     """
+    if beta is None:                      # bilateral tendon: tension = stretch
+        return r, np.ones_like(r), 0.5 * r * r
     lo, hi = r <= -beta, r >= beta
     mid = ~(lo | hi)
     rb = r + beta
@@ -128,6 +134,7 @@ class CalibratedModel:
     marker: np.ndarray = None
     hysteresis: np.ndarray = None
     stiffness: np.ndarray = None
+    stiffening: np.ndarray = None
     slack: bool = True
     slack_width: float = 2e-4
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
@@ -142,9 +149,9 @@ class CalibratedModel:
             "length": [s.length for s in r.segments], "offset": [s.tendon_offset for s in r.segments],
             "rotation": np.zeros(m), "zero": np.zeros(n), "gain": np.ones(n), "base2sensor": np.zeros(6),
             "marker": tipm.offset if tipm is not None and abs(tipm.s - r.length) < 1e-9 else np.zeros(3),
-            "hysteresis": np.zeros(n), "stiffness": np.full(m, 0.01),
+            "hysteresis": np.zeros(n), "stiffness": np.full(m, 0.01), "stiffening": np.zeros(m),
         }
-        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "zero": n, "gain": n,
+        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "stiffening": m, "zero": n, "gain": n,
                   "hysteresis": n, "base2sensor": 6, "marker": 3}
         for name, size in shapes.items():
             v = getattr(self, name)
@@ -157,6 +164,8 @@ class CalibratedModel:
             object.__setattr__(self, name, v)
         if np.any(self.length <= 0) or np.any(self.offset <= 0):
             raise InputError(f"segment lengths and tendon offsets must be > 0, got {self.length}, {self.offset}")
+        if np.any(self.stiffening < 0):
+            raise InputError(f"stiffening must be >= 0, got {self.stiffening}")
         if np.any(self.stiffness <= 0):
             raise InputError(f"stiffness must be > 0, got {self.stiffness}")
         if not self.slack_width > 0:
@@ -249,14 +258,15 @@ class CalibratedModel:
         A = G.T * k                                           # (2m, n)
         # Bilateral tendons: (kappa I + G^T diag(k) G) w = G^T diag(k) u, a linear map.
         H_lin = np.diag(kappa) + A @ G
-        if not self.slack:
+        c3 = np.repeat(self.stiffening, 2)
+        if not self.slack and not np.any(c3):
             w = np.linalg.solve(H_lin, (uf @ A.T).T).T
         else:
             w = (np.zeros((uf.shape[0], G.shape[1])) if w0 is None
                  else np.array(w0, dtype=float).reshape(uf.shape[0], -1))
-            beta = self.slack_width
+            beta = self.slack_width if self.slack else None
 
-            E = energy_rows(w, uf, G, k, kappa, beta)
+            E = energy_rows(w, uf, G, k, kappa, beta, c3)
             active = np.ones(uf.shape[0], dtype=bool)
             for _ in range(60):
                 idx = np.flatnonzero(active)
@@ -265,15 +275,15 @@ class CalibratedModel:
                 wa = w[idx]
                 r = uf[idx] - wa @ G.T
                 tau, dtau, _ = _ramp(r, beta)
-                # grad E = kappa w - G^T (k tau);  Hess E = kappa I + G^T diag(k tau') G
-                grad = wa * kappa - (tau * k) @ G
-                H = np.einsum("ai,ni,ib->nab", A, dtau, G) + np.diag(kappa)
+                # grad E = kappa w - G^T (k tau) (+ stiffening);  Hess E = kappa I + G^T diag(k tau') G (+ ...)
+                grad = wa * kappa - (tau * k) @ G + _stiffening_grad(wa, kappa, c3)
+                H = np.einsum("ai,ni,ib->nab", A, dtau, G) + np.diag(kappa) + _stiffening_hess(wa, kappa, c3)
                 step = np.linalg.solve(H, grad[..., None])[..., 0]
                 t = np.ones(idx.size)
                 Ea = E[idx]
                 for _ in range(8):  # backtracking: the ramp's curvature jumps near r = 0
                     wn = wa - t[:, None] * step
-                    En = energy_rows(wn, uf[idx], G, k, kappa, beta)
+                    En = energy_rows(wn, uf[idx], G, k, kappa, beta, c3)
                     bad = En > Ea + 1e-18
                     if not np.any(bad):
                         break
@@ -467,7 +477,39 @@ class CalibratedModel:
         return cls.from_dict(json.loads(text))
 
 
-def energy_rows(w, u, G, k, kappa, beta):
-    """E(w) of :meth:`CalibratedModel.bend` for rows of w (N, 2m) and u (N, n)."""
+def energy_rows(w, u, G, k, kappa, beta, c3=None):
+    """E(w) of :meth:`CalibratedModel.bend` for rows of w (N, 2m) and u (N, n); beta None = bilateral."""
     r = u - w @ G.T
-    return 0.5 * (w * w) @ kappa + _ramp(r, beta)[2] @ k
+    rho = _ramp(r, beta)[2]
+    E = 0.5 * (w * w) @ kappa + rho @ k
+    if c3 is not None and np.any(c3):
+        s2 = _seg_sq(w)
+        E = E + 0.25 * (s2 * s2 * c3.reshape(-1, 2)[:, 0] * kappa.reshape(-1, 2)[:, 0]).sum(-1)
+    return E
+
+
+def _seg_sq(w):
+    """|w_j|^2 per segment, (N, m), from w (N, 2m)."""
+    return (w.reshape(w.shape[0], -1, 2) ** 2).sum(-1)
+
+
+def _stiffening_grad(w, kappa, c3):
+    """d/dw of 1/4 kappa c |w_j|^4 = kappa c |w_j|^2 w_j, (N, 2m)."""
+    if not np.any(c3):
+        return 0.0
+    return np.repeat(_seg_sq(w), 2, axis=1) * w * kappa * c3
+
+
+def _stiffening_hess(w, kappa, c3):
+    """Hessian of the stiffening energy: kappa c (|w_j|^2 I + 2 w_j w_j^T) per segment block, (N, 2m, 2m)."""
+    if not np.any(c3):
+        return 0.0
+    N, P = w.shape
+    H = np.zeros((N, P, P))
+    s2 = _seg_sq(w)
+    for j in range(P // 2):
+        wj = w[:, 2 * j:2 * j + 2]
+        f = kappa[2 * j] * c3[2 * j]
+        H[:, 2 * j:2 * j + 2, 2 * j:2 * j + 2] = f * (s2[:, j, None, None] * np.eye(2)
+                                                     + 2 * wj[:, :, None] * wj[:, None, :])
+    return H

@@ -18,7 +18,7 @@ __all__ = ["add_fit_arguments", "add_evaluate_arguments", "run_fit", "run_evalua
            "EXTENSIONS", "PRIORS"]
 
 # Model extensions a user can switch on or off, each a parameter group of the model.
-EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness")
+EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening")
 # Priors toward nominal (SI) for the weakly identified groups: a tendon's zero
 # within a few mm, gains near 1, backlash below a mm, the marker near its drawing.
 PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3}
@@ -44,6 +44,8 @@ def add_fit_arguments(p):
     p.add_argument("--loss", default="soft_l1", choices=("linear", "soft_l1", "huber", "cauchy"),
                    help="robust loss of least_squares (default soft_l1)")
     p.add_argument("--f-scale-mm", type=float, default=5.0, help="residual scale of the robust loss, mm")
+    p.add_argument("--starts", type=int, default=1,
+                   help="scaled length/offset starts tried on a subsample (default 1: nominal + closed-form base pose)")
     p.add_argument("--json", action="store_true", help="print the result JSON instead of the table")
 
 
@@ -62,7 +64,7 @@ def spec_from_args(args, robot):
     if bad:
         raise InputError(f"--extensions: unknown {bad}; choose from {','.join(EXTENSIONS)} or 'none'")
     if args.kind == "extensible" or args.no_slack:
-        ext = [e for e in ext if e != "stiffness"]   # stiffness exists only in the slack statics
+        ext = [e for e in ext if e not in ("stiffness", "stiffening")]   # only in the slack statics
     # With per-tendon gains only gain / d is identified (the bend scales with both):
     # keep d at its nominal value then.
     free = ["length"] if "gain" in ext else ["length", "offset"]
@@ -76,7 +78,8 @@ def spec_from_args(args, robot):
             free.append("rotation[" + ",".join(str(j) for j in range(1, m)) + "]")
     free += ext
     return FitSpec(kind=args.kind, free=tuple(free), prior={k: v for k, v in PRIORS.items() if k in ext},
-                   loss=args.loss, f_scale=args.f_scale_mm * 1e-3, slack=not args.no_slack)
+                   loss=args.loss, f_scale=args.f_scale_mm * 1e-3, slack=not args.no_slack,
+                   starts=args.starts)
 
 
 def _mm(stats):
