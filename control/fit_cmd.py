@@ -41,8 +41,10 @@ def add_fit_arguments(p):
                         "'none' for the plain CC fit (default: all)")
     p.add_argument("--base-known", action="store_true",
                    help="the sensor frame is the base frame: do not fit base2sensor")
-    p.add_argument("--loss", default="soft_l1", choices=("linear", "soft_l1", "huber", "cauchy"),
-                   help="robust loss of least_squares (default soft_l1)")
+    # Default linear: on opencr a soft_l1 loss at 5 mm down-weighted the large bends and
+    # cost 0.7 mm of val RMSE; a robust loss is for data with tracking glitches.
+    p.add_argument("--loss", default="linear", choices=("linear", "soft_l1", "huber", "cauchy"),
+                   help="least_squares loss; soft_l1/huber/cauchy are robust to outliers (default linear)")
     p.add_argument("--f-scale-mm", type=float, default=5.0, help="residual scale of the robust loss, mm")
     p.add_argument("--starts", type=int, default=1,
                    help="scaled length/offset starts tried on a subsample (default 1: nominal + closed-form base pose)")

@@ -147,7 +147,7 @@ def test_opencr_val_rmse_beats_the_labs_mujoco_model(tmp_path, capsys):
     out = tmp_path / "fit.json"
     train, val = str(OPENCR).format("train"), str(OPENCR).format("val")
     assert main(["fit", f"opencr:{train}", "--test", f"opencr:{val}", "--robot", "opencr_ftdcr_v4",
-                 "--out", str(out), "--json"]) == 0
+                 "--out", str(out), "--json"]) == 0  # default loss: linear
     r = json.loads(out.read_text())
     assert r["data"]["n_train"] == 1620 and r["data"]["n_test"] == 443
     # the lab's calibrated MuJoCo model: 9.38 mm on val, mean-offset-aligned (data README)
