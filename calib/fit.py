@@ -78,6 +78,11 @@ class FitSpec:
         Width of the smooth slack ramp (m).
     starts : int
         Number of scaled starts (length/offset) when those are free; 1 = nominal only.
+    presample : int
+        With more samples than twice this, the fit first converges on a random
+        subsample of this size and then refines on all samples (a few
+        iterations from a converged start instead of dozens on all: 30,000
+        samples in seconds). 0 disables.
     max_nfev : int
     """
 
@@ -92,6 +97,7 @@ class FitSpec:
     slack_width: float = 2e-4
     starts: int = 1
     max_nfev: int = 200
+    presample: int = 5000
 
     def __post_init__(self):
         object.__setattr__(self, "free", tuple(self.free))
@@ -368,15 +374,13 @@ class _Problem:
             w = model.bend(self.q, self.dir, w0=self.w_cache)
             if update:
                 self.w_cache = w
-            ell = np.broadcast_to(model.length, w.shape[:-1])
-            x = np.concatenate([ell[..., None], w], axis=-1)
-            return K._compose(K._transform_from_coords(x))[..., -1, :, :]
+            return self._T_from_w(model, w)
         return model.tip2base(self.q, self.dir)
 
     @staticmethod
     def _post(model, T):
         R, t = model._base2sensor_matrix()
-        return (T[..., :3, :3] @ model.marker + T[..., :3, 3]) @ R.T + t
+        return (np.einsum("nij,j->ni", T[:, :3, :3], model.marker) + T[:, :3, 3]) @ R.T + t
 
     def residual(self, x):
         self.nfev += 1
@@ -392,9 +396,11 @@ class _Problem:
         return w * kappa - (tau * k) @ G + _stiffening_grad(w, kappa, np.repeat(model.stiffening, 2))
 
     def _T_from_w(self, model, w):
-        w = w.reshape(w.shape[:-1] + (-1, 2))
+        w = w.reshape(len(w), -1, 2)
         ell = np.broadcast_to(model.length, w.shape[:-1])
         x = np.concatenate([ell[..., None], w], axis=-1)
+        if x.shape[-2] == 1:
+            return K._transform_from_coords(x[..., 0, :])
         return K._compose(K._transform_from_coords(x))[..., -1, :, :]
 
     def jac(self, x):
@@ -480,12 +486,16 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
     if not packer.entries:
         raise InputError("nothing to fit: spec.free is empty")
 
-    def solve(model0, qs, tips, dirs, max_nfev):
+    def solve(model0, qs, tips, dirs, max_nfev, tol=1e-8):
         pk = _Packer(model0, spec)
         pr = _Problem(pk, qs, tips, dirs, spec, nominal)
         x0 = np.clip(pk.x_of(model0), pk.lo + 1e-12, pk.hi - 1e-12)
+        # Large problems: the dense SVD trf does each iteration on a (3N, P) Jacobian dominates
+        # the time; LSMR solves the same trust-region subproblem iteratively.
+        big = 3 * len(qs) > 15000
         res = least_squares(pr.residual, x0, jac=pr.jac, bounds=(pk.lo, pk.hi), loss=spec.loss,
-                            f_scale=spec.f_scale, x_scale="jac", max_nfev=max_nfev, method="trf")
+                            f_scale=spec.f_scale, x_scale="jac", max_nfev=max_nfev, method="trf",
+                            tr_solver="lsmr" if big else "exact", ftol=tol, xtol=tol)
         return res, pk, pr
 
     # Multi-start over the length/offset scale (bends scale with 1/d and tip reach with ell),
@@ -512,7 +522,15 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
     else:
         start_refined = start
 
-    res, pk, pr = solve(start_refined, q, tip, direction, spec.max_nfev)
+    if spec.presample and len(q) > 2 * spec.presample:
+        sub = np.sort(np.random.default_rng(1).permutation(len(q))[: spec.presample])
+        res, pk, _ = solve(start_refined, q[sub], tip[sub], None if direction is None else np.asarray(direction)[sub],
+                           spec.max_nfev)
+        start_refined = pk.model_of(res.x)
+        # from a converged start, 1e-6 relative change in cost is below any reported digit
+        res, pk, pr = solve(start_refined, q, tip, direction, min(spec.max_nfev, 6), tol=1e-6)
+    else:
+        res, pk, pr = solve(start_refined, q, tip, direction, spec.max_nfev)
     model = pk.model_of(res.x)
     seconds = time.perf_counter() - t_start
 

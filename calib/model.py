@@ -309,7 +309,10 @@ class CalibratedModel:
 
     def tip2base(self, q, direction=None):
         """Tip frame in the base frame, shape (..., 4, 4)."""
-        return K._compose(K._transform_from_coords(self.coords(q, direction)))[..., -1, :, :]
+        x = self.coords(q, direction)
+        if x.shape[-2] == 1:                     # one segment: no product to form
+            return K._transform_from_coords(x[..., 0, :])
+        return K._compose(K._transform_from_coords(x))[..., -1, :, :]
 
     def _to_sensor(self, p):
         R, t = self._base2sensor_matrix()
