@@ -47,7 +47,7 @@ ROWS_EXT = [(f"extensible + {e}", ["--kind", "extensible", "--extensions", e])
 
 def run(which, rows=ROWS):
     shown, real = SETS[which]
-    print(f"\n{which}: held-out tip RMSE (mm); fit on the train part, loss linear\n")
+    print(f"\n{which}: held-out tip RMSE (mm); fit on the train part, default loss (soft_l1, 20 mm)\n")
     print("| model | train | held out | held out, aligned | fit s | command |")
     print("|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
@@ -57,13 +57,13 @@ def run(which, rows=ROWS):
             import contextlib
             import io
             with contextlib.redirect_stdout(io.StringIO()):
-                rc = main(["fit", *real, "--out", str(out), "--loss", "linear", *extra])
+                rc = main(["fit", *real, "--out", str(out), *extra])
             dt = time.perf_counter() - t0
             if rc != 0:
                 print(f"| {label} | failed ({rc}) | | | | |")
                 continue
             r = json.loads(out.read_text())
-            cmd = " ".join(["tdcr fit", *shown, "--out FIT.json --loss linear", *extra])
+            cmd = " ".join(["tdcr fit", *shown, "--out FIT.json", *extra])
             print(f"| {label} | {r['fit']['rmse'] * 1e3:.3f} | {r['test']['rmse'] * 1e3:.3f} | "
                   f"{r['test']['aligned_rmse'] * 1e3:.3f} | {dt:.1f} | `{cmd}` |", flush=True)
 

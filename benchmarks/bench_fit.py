@@ -25,12 +25,18 @@ ROOT = Path(__file__).resolve().parents[1]
 DATA = next((p / "shared" / "data" for p in ROOT.parents if (p / "shared" / "data").is_dir()),
             ROOT.parent / "shared" / "data")
 PLAIN = FitSpec(kind="extensible", free=("length", "offset", "base"), loss="linear")
-PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3}
-EXT = ("zero", "gain", "hysteresis", "marker")
-# what `tdcr fit --loss linear` fits (control/fit_cmd.py: with gains free, d stays nominal)
-ARMLAB_FULL = FitSpec(kind="extensible", free=("length", "base") + EXT, prior=PRIORS, loss="linear")
-OPENCR_FULL = FitSpec(kind="inextensible", free=("length", "base", "rotation[1,2]") + EXT
-                      + ("stiffness", "stiffening"), prior=PRIORS, loss="linear")
+
+
+def _cli_spec(robot_name, *extra):
+    """The FitSpec `tdcr fit DATA --robot ROBOT [extra]` uses (so the rows are the CLI's numbers)."""
+    from tdcr.control.cli import build_parser
+    from tdcr.control.fit_cmd import spec_from_args
+    args = build_parser().parse_args(["fit", "DATA", "--robot", robot_name, "--out", "FIT.json", *extra])
+    return spec_from_args(args, builtin_robot(robot_name))
+
+
+ARMLAB_FULL = _cli_spec("armlab_tdcr", "--kind", "extensible")
+OPENCR_FULL = _cli_spec("opencr_ftdcr_v4")
 
 
 def _timed(fn, repeats=1):
@@ -63,7 +69,7 @@ def rows(quick: bool = False) -> list[dict]:
                     "value": t30k, "unit": "s", "baseline": 5.0, "ratio": t30k / 5.0})
         if not quick:
             tfull, _ = _timed(lambda: fit(d.q, d.tip, r, ARMLAB_FULL, direction=d.direction))
-            out.append({"figure": "fit time, 30,000 ARM-Lab samples, calibrated model (18 parameters)",
+            out.append({"figure": "fit time, 30,000 ARM-Lab samples, calibrated extensible model (19 parameters)",
                         "value": tfull, "unit": "s", "baseline": 5.0, "ratio": tfull / 5.0})
             tr, te = split(len(d), 1 / 3, 0)
             a, b = d.subset(tr), d.subset(te)

@@ -92,7 +92,7 @@ class FitSpec:
     prior: dict = field(default_factory=dict)
     sigma_tip: float = 1e-3
     loss: str = "soft_l1"
-    f_scale: float = 5e-3
+    f_scale: float = 2e-2
     slack: bool = True
     slack_width: float = 2e-4
     starts: int = 1
@@ -114,7 +114,7 @@ class FitSpec:
         nominal_L = np.array([s.length for s in model.robot.segments])
         nominal_d = np.array([s.tendon_offset for s in model.robot.segments])
         b = {"length": (0.3 * nominal_L, 3.0 * nominal_L), "offset": (0.2 * nominal_d, 5.0 * nominal_d),
-             "rotation": (-math.pi, math.pi), "zero": (-stroke, stroke), "gain": (0.2, 5.0),
+             "rotation": (-math.pi, math.pi), "angle": (-0.5, 0.5), "zero": (-stroke, stroke), "gain": (0.2, 5.0),
              "base": (-np.inf, np.inf), "marker": (-0.1, 0.1), "hysteresis": (-0.005, 0.005),
              "stiffness": (1e-4, 1e2), "stiffening": (0.0, 100.0)}
         b.update(self.bounds)
@@ -302,7 +302,7 @@ class FitResult:
                  f"{self.seconds * 1e3:.0f} ms; loss {self.spec.loss} (f_scale {self.spec.f_scale * 1e3:g} mm)",
                  "", f"{'parameter':<18}{'value':>12}{'std err':>12}  unit"]
         for name, v, s in zip(self.names, self.values, self.se):
-            if name.startswith(("rotation", "base.r")):
+            if name.startswith(("rotation", "angle", "base.r")):
                 lines.append(f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg")
             elif name.startswith(("gain", "stiffness", "stiffening")):
                 lines.append(f"{name:<18}{v:>12.4f}{s:>12.4f}  -")

@@ -14,6 +14,8 @@ group          shape     meaning
 ``length``     (m,)      effective segment lengths ell_j (m)
 ``offset``     (m,)      tendon offset d_j of each segment's tendons (m)
 ``rotation``   (m,)      rotation of each segment's tendon pattern about z
+``angle``      (n,)      per-tendon angle correction (rad), on top of its
+                         segment's pattern rotation
 ``zero``       (n,)      per-tendon zero offset: displacement at which the
                          model's zero is (m)
 ``gain``       (n,)      per-tendon gain on displacement (1 nominal)
@@ -72,8 +74,8 @@ from .robot import Robot, Segment, robot_from_dict, robot_to_dict
 
 __all__ = ["CalibratedModel", "GROUPS", "KINDS"]
 
-GROUPS = ("length", "offset", "rotation", "zero", "gain", "base", "marker", "hysteresis", "stiffness",
-          "stiffening")
+GROUPS = ("length", "offset", "rotation", "angle", "zero", "gain", "base", "marker", "hysteresis",
+          "stiffness", "stiffening")
 KINDS = ("inextensible", "extensible")
 _FORMAT = "tdcr.calibrated_model"
 
@@ -128,6 +130,7 @@ class CalibratedModel:
     length: np.ndarray = None
     offset: np.ndarray = None
     rotation: np.ndarray = None
+    angle: np.ndarray = None
     zero: np.ndarray = None
     gain: np.ndarray = None
     base2sensor: np.ndarray = None
@@ -147,11 +150,11 @@ class CalibratedModel:
         tipm = r.tip_marker
         defaults = {
             "length": [s.length for s in r.segments], "offset": [s.tendon_offset for s in r.segments],
-            "rotation": np.zeros(m), "zero": np.zeros(n), "gain": np.ones(n), "base2sensor": np.zeros(6),
+            "rotation": np.zeros(m), "angle": np.zeros(n), "zero": np.zeros(n), "gain": np.ones(n), "base2sensor": np.zeros(6),
             "marker": tipm.offset if tipm is not None and abs(tipm.s - r.length) < 1e-9 else np.zeros(3),
             "hysteresis": np.zeros(n), "stiffness": np.full(m, 0.01), "stiffening": np.zeros(m),
         }
-        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "stiffening": m, "zero": n, "gain": n,
+        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "stiffening": m, "angle": n, "zero": n, "gain": n,
                   "hysteresis": n, "base2sensor": 6, "marker": 3}
         for name, size in shapes.items():
             v = getattr(self, name)
@@ -197,10 +200,12 @@ class CalibratedModel:
     def _robot_eff(self) -> Robot:
         """The robot with calibrated lengths, offsets and pattern rotations (extensible model)."""
         if "robot" not in self._cache:
+            seg_of = self.robot.tendon_segment
             segs = tuple(Segment(length=float(L), tendon_offset=float(d),
-                                 tendon_angles=tuple(np.asarray(s.tendon_angles) + rot),
+                                 tendon_angles=tuple(np.asarray(s.tendon_angles) + rot + self.angle[seg_of == j]),
                                  n_sections=s.n_sections, disk_diameter=s.disk_diameter)
-                         for s, L, d, rot in zip(self.robot.segments, self.length, self.offset, self.rotation))
+                         for j, (s, L, d, rot) in enumerate(zip(self.robot.segments, self.length, self.offset,
+                                                                self.rotation)))
             self._cache["robot"] = Robot(self.robot.name, segs, self.robot.actuators)  # markers stay on the nominal body
         return self._cache["robot"]
 
@@ -209,7 +214,8 @@ class CalibratedModel:
         if "statics" not in self._cache:
             r = self.robot
             seg_of = r.tendon_segment
-            sigma = np.concatenate([np.asarray(s.tendon_angles) for s in r.segments]) + self.rotation[seg_of]
+            sigma = (np.concatenate([np.asarray(s.tendon_angles) for s in r.segments]) + self.rotation[seg_of]
+                     + self.angle)
             d = self.offset[seg_of]
             m = len(r.segments)
             G = np.zeros((r.n_tendons, 2 * m))

@@ -15,13 +15,16 @@ import numpy as np
 from tdcr.calib.exceptions import FileFormatError, InputError
 
 __all__ = ["add_fit_arguments", "add_evaluate_arguments", "run_fit", "run_evaluate", "spec_from_args",
-           "EXTENSIONS", "PRIORS"]
+           "EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS"]
 
 # Model extensions a user can switch on or off, each a parameter group of the model.
-EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening")
+EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "angle")
+# The default set: what bought held-out accuracy on the real datasets (README). Per-tendon
+# angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in.
+DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening")
 # Priors toward nominal (SI) for the weakly identified groups: a tendon's zero
 # within a few mm, gains near 1, backlash below a mm, the marker near its drawing.
-PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3}
+PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3, "angle": 0.1}
 
 
 def add_fit_arguments(p):
@@ -36,16 +39,18 @@ def add_fit_arguments(p):
     p.add_argument("--kind", choices=("inextensible", "extensible"), default="inextensible",
                    help="backbone model (default inextensible: equal pulls do not move it)")
     p.add_argument("--no-slack", action="store_true", help="inextensible model: bilateral tendons (no slack)")
-    p.add_argument("--extensions", default=",".join(EXTENSIONS),
+    p.add_argument("--extensions", default=",".join(DEFAULT_EXTENSIONS),
                    help=f"comma-separated model extensions to fit, from {','.join(EXTENSIONS)}; "
-                        "'none' for the plain CC fit (default: all)")
+                        f"'none' for the plain CC fit (default: {','.join(DEFAULT_EXTENSIONS)})")
     p.add_argument("--base-known", action="store_true",
                    help="the sensor frame is the base frame: do not fit base2sensor")
-    # Default linear: on opencr a soft_l1 loss at 5 mm down-weighted the large bends and
-    # cost 0.7 mm of val RMSE; a robust loss is for data with tracking glitches.
-    p.add_argument("--loss", default="linear", choices=("linear", "soft_l1", "huber", "cauchy"),
-                   help="least_squares loss; soft_l1/huber/cauchy are robust to outliers (default linear)")
-    p.add_argument("--f-scale-mm", type=float, default=5.0, help="residual scale of the robust loss, mm")
+    # soft_l1 at 20 mm: quadratic for every ordinary residual (same held-out RMSE as linear
+    # on both datasets) and robust to tracking glitches. At 5 mm it down-weighted the large
+    # bends of opencr and cost 0.7 mm of val RMSE.
+    p.add_argument("--loss", default="soft_l1", choices=("linear", "soft_l1", "huber", "cauchy"),
+                   help="least_squares loss; soft_l1/huber/cauchy are robust to outliers (default soft_l1)")
+    p.add_argument("--f-scale-mm", type=float, default=20.0,
+                   help="residual scale of the robust loss, mm (default 20)")
     p.add_argument("--starts", type=int, default=1,
                    help="scaled length/offset starts tried on a subsample (default 1: nominal + closed-form base pose)")
     p.add_argument("--json", action="store_true", help="print the result JSON instead of the table")
