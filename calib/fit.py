@@ -576,6 +576,14 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         x = pk.x_of(model)[k]
         if np.isfinite(lo) and np.isfinite(hi) and (x - lo < 1e-6 * (hi - lo) or hi - x < 1e-6 * (hi - lo)):
             warnings.append(f"{names[k]} is at its bound: the fit wants it beyond [{lo:.4g}, {hi:.4g}]")
+    # Poorly determined: a standard error larger than a quarter of the parameter's
+    # plausible range (its bounds, or its own size for scale-like groups).
+    for k, (g, i) in enumerate(pk.entries):
+        lo, hi = pk.lo[k], pk.hi[k]
+        span = (hi - lo) if np.isfinite(hi - lo) and g != "stiffness" else abs(values[k]) * 4
+        if span > 0 and se[k] > span / 4 and not any(names[k] in w for w in warnings):
+            warnings.append(f"{names[k]} is poorly determined by these data (standard error {se[k]:.3g} "
+                            f"against a range of {span:.3g})")
     # Planar data: tip positions that span only a plane leave out-of-plane parameters unidentified.
     sv_tip = np.linalg.svd(tip - tip.mean(0), compute_uv=False)
     if sv_tip[-1] < 1e-3 * sv_tip[0]:

@@ -163,3 +163,41 @@ def test_cli_rejects_a_robot_that_does_not_match_the_data(tmp_path, capsys):
     p.write_text("q0_m,q1_m,q2_m,q3_m,x_m,y_m,z_m\n0,0,0,0,0,0,0.1\n")
     assert main(["fit", str(p), "--robot", "mosqueda2018", "--out", str(tmp_path / "f.json")]) == 2
     assert "4 tendon columns" in capsys.readouterr().err
+
+
+def test_cli_flags_reach_the_fit_spec():
+    from tdcr.control.cli import build_parser
+    from tdcr.control.fit_cmd import spec_from_args
+    robot = builtin_robot("opencr_ftdcr_v4")
+
+    def spec(*flags):
+        return spec_from_args(build_parser().parse_args(["fit", "D", "--robot", "R", "--out", "F", *flags]), robot)
+
+    s = spec()
+    assert s.kind == "inextensible" and s.slack and s.loss == "soft_l1" and s.f_scale == pytest.approx(0.02)
+    assert "base" in s.free and "rotation[1,2]" in s.free and "offset" not in s.free and "stiffness" in s.free
+    s = spec("--kind", "extensible", "--extensions", "none", "--base-known", "--loss", "huber", "--f-scale-mm", "3",
+             "--starts", "4")
+    assert s.kind == "extensible" and s.free == ("length", "offset", "rotation") and s.loss == "huber"
+    assert s.f_scale == pytest.approx(0.003) and s.starts == 4 and s.prior == {}
+    s = spec("--no-slack", "--extensions", "zero,stiffness")
+    assert not s.slack and "zero" in s.free and "stiffness" not in s.free and s.prior == {"zero": 2e-3}
+    with pytest.raises(ValueError, match="unknown"):
+        spec("--extensions", "magic")
+
+
+def test_evaluate_prints_mm_and_json_in_si(tmp_path, capsys):
+    from tdcr.calib.tipdata import TipData, save_csv
+    robot = builtin_robot("armlab_tdcr")
+    model = CalibratedModel.nominal(robot, "extensible")
+    q = np.random.default_rng(9).uniform(0, 0.01, (20, 3))
+    save_csv(TipData(q, model.tip(q) + [0.002, 0, 0]), tmp_path / "d.csv")
+    (tmp_path / "m.json").write_text(model.to_json())
+    assert main(["evaluate", str(tmp_path / "d.csv"), "--robot", "armlab_tdcr", "--params",
+                 str(tmp_path / "m.json")]) == 0
+    assert "rmse 2.000" in capsys.readouterr().out
+    assert main(["evaluate", str(tmp_path / "d.csv"), "--robot", "armlab_tdcr", "--params",
+                 str(tmp_path / "m.json"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["rmse"] == pytest.approx(0.002)
+    assert main(["evaluate", str(tmp_path / "d.csv"), "--robot", "opencr_ftdcr_v4", "--params",
+                 str(tmp_path / "m.json")]) == 2
