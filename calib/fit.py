@@ -354,8 +354,11 @@ class FitResult:
 class _Problem:
     """Residuals and their vectorised forward-difference Jacobian."""
 
-    def __init__(self, packer, q, tip, direction, spec, nominal):
+    def __init__(self, packer, q, tip, direction, spec, nominal, body=None):
         self.p, self.q, self.tip, self.dir, self.spec = packer, q, tip, direction, spec
+        # body markers (N, K, 3), NaN where not seen: their residuals use the full model
+        self.body = None if body is None else np.asarray(body, float)
+        self.seen = None if body is None else np.isfinite(self.body)
         self.x0_prior = packer.x_of(nominal)
         self.prior_w = np.zeros(len(packer.entries))
         for k, (g, i) in enumerate(packer.entries):
@@ -386,7 +389,12 @@ class _Problem:
         self.nfev += 1
         model = self.p.model_of(x)
         e = (self._post(model, self._tip2base(model, update=True)) - self.tip).ravel()
-        return np.concatenate([e, self.prior_w[self.has_prior] * (x - self.x0_prior)[self.has_prior]])
+        return np.concatenate([e, self._body(model), self.prior_w[self.has_prior] * (x - self.x0_prior)[self.has_prior]])
+
+    def _body(self, model):
+        if self.body is None:
+            return np.zeros(0)
+        return (model.markers(self.q, self.dir) - np.where(self.seen, self.body, 0.0))[self.seen]
 
     def _grad(self, model, w):
         """Gradient of the equilibrium energy at bends w (N, 2m) for ``model``'s parameters."""
@@ -407,7 +415,8 @@ class _Problem:
         model = self.p.model_of(x)
         T0 = self._tip2base(model, update=True)
         f0 = self._post(model, T0).ravel()
-        J = np.zeros((f0.size + self.has_prior.size, x.size))
+        b0 = self._body(model)
+        J = np.zeros((f0.size + b0.size + self.has_prior.size, x.size))
         statics = model.kind == "inextensible" and model.slack
         if statics:
             # Implicit function theorem: the equilibrium moves by dw = -H^-1 d(grad E); one
@@ -437,8 +446,10 @@ class _Problem:
             else:
                 T = self._tip2base(mk, update=False)
             J[: f0.size, k_] = (self._post(mk, T).ravel() - f0) / h
+            if b0.size:
+                J[f0.size: f0.size + b0.size, k_] = (self._body(mk) - b0) / h
         for r_, k_ in enumerate(self.has_prior):
-            J[f0.size + r_, k_] = self.prior_w[k_]
+            J[f0.size + b0.size + r_, k_] = self.prior_w[k_]
         return J
 
 
@@ -450,7 +461,7 @@ def _initial_base(model, q, tip, direction):
 
 
 def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, init: CalibratedModel | None = None,
-        direction=None) -> FitResult:
+        direction=None, markers=None) -> FitResult:
     """Fit the free parameters of ``spec`` to measured tips.
 
     Parameters
@@ -466,6 +477,11 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         Start model (default: nominal; base pose by Kabsch if free).
     direction : array_like, shape (N, n), optional
         Direction of each tendon's last move (for the hysteresis group).
+    markers : array_like, shape (N, K, 3), optional
+        Measured positions (m, sensor frame) of the robot's markers along the
+        body, in ``robot.markers`` order, NaN where a marker was not seen
+        (leave the tip marker's column NaN: ``tip`` carries it). They constrain
+        the per-segment parameters the tip alone leaves correlated.
 
     Returns
     -------
@@ -486,9 +502,15 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
     if not packer.entries:
         raise InputError("nothing to fit: spec.free is empty")
 
-    def solve(model0, qs, tips, dirs, max_nfev, tol=1e-8):
+    body = None if markers is None else np.asarray(markers, float)
+    if body is not None and body.shape != (len(q), len(nominal.robot.markers), 3):
+        raise InputError(f"markers must have shape (N, {len(nominal.robot.markers)}, 3) for the robot's markers, "
+                         f"got {body.shape}")
+
+    def solve(model0, qs, tips, dirs, max_nfev, tol=1e-8, sub=None):
         pk = _Packer(model0, spec)
-        pr = _Problem(pk, qs, tips, dirs, spec, nominal)
+        pr = _Problem(pk, qs, tips, dirs, spec, nominal,
+                      None if body is None else (body if sub is None else body[sub]))
         x0 = np.clip(pk.x_of(model0), pk.lo + 1e-12, pk.hi - 1e-12)
         # Large problems: the dense SVD trf does each iteration on a (3N, P) Jacobian dominates
         # the time; LSMR solves the same trust-region subproblem iteratively.
@@ -515,7 +537,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         dsub = None if direction is None else np.asarray(direction)[sub]
         best = None
         for c in candidates:
-            res, pk, _ = solve(c, q[sub], tip[sub], dsub, 15)
+            res, pk, _ = solve(c, q[sub], tip[sub], dsub, 15, sub=sub)
             if best is None or res.cost < best[0]:
                 best = (res.cost, pk.model_of(res.x))
         start_refined = best[1]
@@ -525,7 +547,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
     if spec.presample and len(q) > 2 * spec.presample:
         sub = np.sort(np.random.default_rng(1).permutation(len(q))[: spec.presample])
         res, pk, _ = solve(start_refined, q[sub], tip[sub], None if direction is None else np.asarray(direction)[sub],
-                           spec.max_nfev)
+                           spec.max_nfev, sub=sub)
         start_refined = pk.model_of(res.x)
         # from a converged start, 1e-6 relative change in cost is below any reported digit
         res, pk, pr = solve(start_refined, q, tip, direction, min(spec.max_nfev, 6), tol=1e-6)

@@ -201,3 +201,27 @@ def test_evaluate_prints_mm_and_json_in_si(tmp_path, capsys):
     assert json.loads(capsys.readouterr().out)["rmse"] == pytest.approx(0.002)
     assert main(["evaluate", str(tmp_path / "d.csv"), "--robot", "opencr_ftdcr_v4", "--params",
                  str(tmp_path / "m.json")]) == 2
+
+
+def test_body_markers_pin_down_what_the_tip_alone_leaves_loose():
+    """Two segments: the tip alone trades one segment's length for the other's; a marker
+    between them separates them (smaller standard errors), and both fits find the truth."""
+    from tdcr.calib import Marker, Robot, Segment
+    robot = Robot("two", (Segment(0.1, 0.01, (np.pi / 2, 7 * np.pi / 6, 11 * np.pi / 6)),
+                          Segment(0.1, 0.008, (0.0, 2 * np.pi / 3, 4 * np.pi / 3))),
+                  markers=(Marker("mid", 0.1), Marker("tip", 0.2)))
+    rng = np.random.default_rng(10)
+    truth = CalibratedModel.nominal(robot, "extensible", length=[0.105, 0.094], offset=[0.0104, 0.0077])
+    q = rng.uniform(0, 0.006, (120, 6))
+    tip = truth.tip(q) + rng.normal(0, 1e-4, (120, 3))
+    body = truth.markers(q) + rng.normal(0, 1e-4, (120, 2, 3))
+    body[:, 1] = np.nan                                      # the tip column: carried by `tip`
+    body[rng.random(120) < 0.3, 0] = np.nan                  # the mid marker occluded now and then
+    spec = FitSpec(kind="extensible", free=("length", "offset"), loss="linear")
+    tip_only = fit(q, tip, robot, spec)
+    both = fit(q, tip, robot, spec, markers=body)
+    for res in (tip_only, both):
+        assert np.all(np.abs(res.values - np.r_[truth.length, truth.offset]) < 4 * res.se)
+    assert both.se[0] < 0.7 * tip_only.se[0]
+    with pytest.raises(ValueError, match="markers must have shape"):
+        fit(q, tip, robot, spec, markers=body[:, :1])
