@@ -42,7 +42,7 @@ from .exceptions import InputError
 from .model import GROUPS, CalibratedModel, _ramp, _stiffening_grad, _stiffening_hess
 from .robot import Robot
 
-__all__ = ["FitSpec", "FitResult", "fit", "evaluate", "split", "kabsch", "param_names"]
+__all__ = ["FitSpec", "FitResult", "fit", "evaluate", "split", "kabsch", "initial_base", "param_names"]
 
 # Groups that only act after the kinematics (reuse tip2base in the Jacobian).
 _POST = ("base", "marker")
@@ -453,8 +453,8 @@ class _Problem:
         return J
 
 
-def _initial_base(model, q, tip, direction):
-    """base2sensor from Kabsch alignment of the model's base-frame tips to the measured ones."""
+def initial_base(model, q, tip, direction=None):
+    """base2sensor (6,) from a Kabsch alignment of the model's base-frame tips to the measured ones (N, 3)."""
     p = model.replace(base=np.zeros(6)).tip(q, direction)
     R, t = kabsch(p, tip)
     return np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
@@ -497,7 +497,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
                                                       slack_width=spec.slack_width)
     frees = {_parse_free(f)[0] for f in spec.free}
     if init is None and "base" in frees:
-        start = start.replace(base=_initial_base(start, q, tip, direction))
+        start = start.replace(base=initial_base(start, q, tip, direction))
     packer = _Packer(start, spec)
     if not packer.entries:
         raise InputError("nothing to fit: spec.free is empty")
@@ -530,7 +530,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
             c = start.replace(length=start.length * (s if "length" in frees else 1),
                               offset=start.offset * (s if "offset" in frees else 1))
             if "base" in frees:
-                c = c.replace(base=_initial_base(c, q, tip, direction))
+                c = c.replace(base=initial_base(c, q, tip, direction))
             candidates.append(c)
     if len(candidates) > 1:
         sub = np.random.default_rng(0).permutation(len(q))[: min(len(q), 1000)]

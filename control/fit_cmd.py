@@ -135,9 +135,9 @@ def run_fit(args) -> int:
 
 def res_start(res, start, train):
     """The nominal model with the fit's start base pose (so 'before' numbers are not just a frame offset)."""
-    from tdcr.calib.fit import _initial_base
+    from tdcr.calib.fit import initial_base
     if any(f.startswith("base") for f in res.spec.free):
-        return start.replace(kind=res.spec.kind, base=_initial_base(start, train.q, train.tip, train.direction))
+        return start.replace(kind=res.spec.kind, base=initial_base(start, train.q, train.tip, train.direction))
     return start
 
 

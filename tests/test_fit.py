@@ -45,6 +45,23 @@ def test_recovered_parameters_within_3_standard_errors_in_95_percent_of_100_tria
     assert hits >= 95, f"only {hits} of 100 trials within 3 standard errors"
 
 
+def test_slack_model_standard_errors_cover_the_truth_too():
+    """The default model (inextensible, slack) with tendon zero offsets free: released
+    cables (q < 0) go slack, so the zero offsets are identified only by the taut ones."""
+    robot = builtin_robot("armlab_tdcr")
+    spec = FitSpec(free=("length", "offset", "base", "zero"), loss="linear")
+    hits = 0
+    for seed in range(100):
+        rng = np.random.default_rng(seed)
+        truth = synthetic_truth(robot, rng, "inextensible").replace(zero=rng.uniform(-5e-4, 5e-4, 3))
+        q = rng.uniform(-0.005, 0.01, (80, 3))
+        tip = truth.tip(q) + rng.normal(0, 1e-4, (80, 3))
+        res = fit(q, tip, robot, spec)
+        true = np.concatenate([truth.length, truth.offset, truth.zero, truth.base2sensor])   # vector order
+        hits += bool(np.all(np.abs(res.values - true) <= 3 * res.se))
+    assert hits >= 95, f"only {hits} of 100 trials within 3 standard errors"
+
+
 def test_slack_model_is_recovered_on_a_three_segment_robot():
     robot = builtin_robot("opencr_ftdcr_v4")
     rng = np.random.default_rng(11)
@@ -156,6 +173,22 @@ def test_opencr_val_rmse_beats_the_labs_mujoco_model(tmp_path, capsys):
     assert main(["evaluate", f"opencr:{val}", "--robot", "opencr_ftdcr_v4", "--params", str(out), "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["rmse"] == pytest.approx(r["test"]["rmse"], rel=1e-9)
+
+
+def test_cli_fits_a_generic_csv_with_a_seeded_holdout(tmp_path, capsys):
+    from tdcr.calib.tipdata import TipData, save_csv
+    robot = builtin_robot("armlab_tdcr")
+    rng = np.random.default_rng(12)
+    truth = synthetic_truth(robot, rng, "extensible")
+    q = rng.uniform(0, 0.01, (200, 3))
+    save_csv(TipData(q, truth.tip(q) + rng.normal(0, 1e-4, (200, 3))), tmp_path / "d.csv")
+    out = tmp_path / "f.json"
+    assert main(["fit", str(tmp_path / "d.csv"), "--robot", "armlab_tdcr", "--out", str(out), "--holdout", "0.25",
+                 "--seed", "3", "--kind", "extensible", "--extensions", "none"]) == 0
+    r = json.loads(out.read_text())
+    assert (r["data"]["n_train"], r["data"]["n_test"], r["data"]["seed"]) == (150, 50, 3)
+    assert r["test"]["rmse"] < 3e-4 and r["model"]["kind"] == "extensible"
+    assert "held out, fitted" in capsys.readouterr().out
 
 
 def test_cli_rejects_a_robot_that_does_not_match_the_data(tmp_path, capsys):
