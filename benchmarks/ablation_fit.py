@@ -37,7 +37,8 @@ ROWS = [
     ("  + gains", ["--extensions", "stiffness,zero,gain"]),
     ("  + hysteresis", ["--extensions", "stiffness,zero,gain,hysteresis"]),
     ("  + marker offset", ["--extensions", "stiffness,zero,gain,hysteresis,marker"]),
-    ("  + stiffening (all, the default)", []),
+    ("  + stiffening", ["--extensions", "stiffness,zero,gain,hysteresis,marker,stiffening"]),
+    ("  + compression (all, the default)", []),
 ]
 
 # single extensions on the extensible model (ARM-Lab, where it fits best)

@@ -116,7 +116,7 @@ class FitSpec:
         b = {"length": (0.3 * nominal_L, 3.0 * nominal_L), "offset": (0.2 * nominal_d, 5.0 * nominal_d),
              "rotation": (-math.pi, math.pi), "angle": (-0.5, 0.5), "zero": (-stroke, stroke), "gain": (0.2, 5.0),
              "base": (-np.inf, np.inf), "marker": (-0.1, 0.1), "hysteresis": (-0.005, 0.005),
-             "stiffness": (1e-4, 1e2), "stiffening": (0.0, 100.0)}
+             "stiffness": (1e-4, 1e2), "stiffening": (0.0, 100.0), "compression": (0.0, 10.0)}
         b.update(self.bounds)
         return b
 
@@ -136,7 +136,7 @@ def param_names(model: CalibratedModel, group: str) -> list[str]:
         return ["base.rx", "base.ry", "base.rz", "base.tx", "base.ty", "base.tz"]
     if group == "marker":
         return ["marker.x", "marker.y", "marker.z"]
-    if group in ("length", "offset", "rotation", "stiffness", "stiffening"):
+    if group in ("length", "offset", "rotation", "stiffness", "stiffening", "compression"):
         return [f"{group}[s{j}]" for j in range(n)]
     return [f"{group}[t{i}]" for i in range(n)]
 
@@ -304,7 +304,7 @@ class FitResult:
         for name, v, s in zip(self.names, self.values, self.se):
             if name.startswith(("rotation", "angle", "base.r")):
                 lines.append(f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg")
-            elif name.startswith(("gain", "stiffness", "stiffening")):
+            elif name.startswith(("gain", "stiffness", "stiffening", "compression")):
                 lines.append(f"{name:<18}{v:>12.4f}{s:>12.4f}  -")
             else:
                 lines.append(f"{name:<18}{v * 1e3:>12.3f}{s * 1e3:>12.3f}  mm")
@@ -404,9 +404,7 @@ class _Problem:
         return w * kappa - (tau * k) @ G + _stiffening_grad(w, kappa, np.repeat(model.stiffening, 2))
 
     def _T_from_w(self, model, w):
-        w = w.reshape(len(w), -1, 2)
-        ell = np.broadcast_to(model.length, w.shape[:-1])
-        x = np.concatenate([ell[..., None], w], axis=-1)
+        x = model.coords_from_bend(w.reshape(len(w), -1, 2), model.effective(self.q, self.dir))
         if x.shape[-2] == 1:
             return K._transform_from_coords(x[..., 0, :])
         return K._compose(K._transform_from_coords(x))[..., -1, :, :]
@@ -597,7 +595,8 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         lo, hi = pk.lo[k], pk.hi[k]
         x = pk.x_of(model)[k]
         if np.isfinite(lo) and np.isfinite(hi) and (x - lo < 1e-6 * (hi - lo) or hi - x < 1e-6 * (hi - lo)):
-            warnings.append(f"{names[k]} is at its bound: the fit wants it beyond [{lo:.4g}, {hi:.4g}]")
+            blo, bhi = (math.exp(lo), math.exp(hi)) if g == "stiffness" else (lo, hi)
+            warnings.append(f"{names[k]} is at its bound: the fit wants it beyond [{blo:.4g}, {bhi:.4g}]")
     # Poorly determined: a standard error larger than a quarter of the parameter's
     # plausible range (its bounds, or its own size for scale-like groups).
     for k, (g, i) in enumerate(pk.entries):

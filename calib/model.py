@@ -29,6 +29,9 @@ group          shape     meaning
 ``stiffening`` (m,)      inextensible model: the backbone stiffens at large
                          bends, bending energy 1/2 kappa |w|^2 (1 + c |w|^2 / 2),
                          c in rad^-2 (0 = linear)
+``compression`` (m,)     inextensible model: axial compliance, segment j
+                         shortens by c_j sum k_i tau_i over the tendons
+                         through it (tension in stretch units; 0 = rigid)
 =============  ========  ==================================================
 
 Effective displacement of tendon i, with ``direction`` the sign of its last move:
@@ -75,7 +78,7 @@ from .robot import Robot, Segment, robot_from_dict, robot_to_dict
 __all__ = ["CalibratedModel", "GROUPS", "KINDS"]
 
 GROUPS = ("length", "offset", "rotation", "angle", "zero", "gain", "base", "marker", "hysteresis",
-          "stiffness", "stiffening")
+          "stiffness", "stiffening", "compression")
 KINDS = ("inextensible", "extensible")
 _FORMAT = "tdcr.calibrated_model"
 
@@ -138,6 +141,7 @@ class CalibratedModel:
     hysteresis: np.ndarray = None
     stiffness: np.ndarray = None
     stiffening: np.ndarray = None
+    compression: np.ndarray = None
     slack: bool = True
     slack_width: float = 2e-4
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
@@ -153,8 +157,9 @@ class CalibratedModel:
             "rotation": np.zeros(m), "angle": np.zeros(n), "zero": np.zeros(n), "gain": np.ones(n), "base2sensor": np.zeros(6),
             "marker": tipm.offset if tipm is not None and abs(tipm.s - r.length) < 1e-9 else np.zeros(3),
             "hysteresis": np.zeros(n), "stiffness": np.full(m, 0.01), "stiffening": np.zeros(m),
+            "compression": np.zeros(m),
         }
-        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "stiffening": m, "angle": n, "zero": n, "gain": n,
+        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "stiffening": m, "compression": m, "angle": n, "zero": n, "gain": n,
                   "hysteresis": n, "base2sensor": 6, "marker": 3}
         for name, size in shapes.items():
             v = getattr(self, name)
@@ -167,6 +172,8 @@ class CalibratedModel:
             object.__setattr__(self, name, v)
         if np.any(self.length <= 0) or np.any(self.offset <= 0):
             raise InputError(f"segment lengths and tendon offsets must be > 0, got {self.length}, {self.offset}")
+        if np.any(self.compression < 0):
+            raise InputError(f"compression must be >= 0, got {self.compression}")
         if np.any(self.stiffening < 0):
             raise InputError(f"stiffening must be >= 0, got {self.stiffening}")
         if np.any(self.stiffness <= 0):
@@ -310,7 +317,21 @@ class CalibratedModel:
             lengths = r.rest_lengths - self.effective(q, direction)
             return K._coords_from_tendon_lengths(lengths, r, None)
         w = self.bend(q, direction)
+        return self.coords_from_bend(w, self.effective(q, direction))
+
+    def coords_from_bend(self, w, u):
+        """Inextensible model: arc coordinates (..., m, 3) from bends w (..., m, 2) and effective
+        displacements u (..., n); the lengths shorten with the tendon tension (``compression``)."""
+        w = np.asarray(w, dtype=float)
         ell = np.broadcast_to(self.length, w.shape[:-1])
+        if np.any(self.compression):
+            G, k, _ = self._statics()
+            r = u - np.einsum("ia,...a->...i", G, w.reshape(w.shape[:-2] + (-1,)))
+            tension = k * _ramp(r, self.slack_width if self.slack else None)[0]
+            seg_of = self.robot.tendon_segment
+            # tendons through segment j: those ending in j or beyond
+            through = np.stack([tension[..., seg_of >= j].sum(-1) for j in range(len(self.robot.segments))], -1)
+            ell = ell - self.compression * through
         return np.concatenate([ell[..., None], w], axis=-1)
 
     def tip2base(self, q, direction=None):

@@ -18,10 +18,10 @@ __all__ = ["add_fit_arguments", "add_evaluate_arguments", "run_fit", "run_evalua
            "EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS"]
 
 # Model extensions a user can switch on or off, each a parameter group of the model.
-EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "angle")
+EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "angle")
 # The default set: what bought held-out accuracy on the real datasets (README). Per-tendon
 # angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in.
-DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening")
+DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression")
 # Priors toward nominal (SI) for the weakly identified groups: a tendon's zero
 # within a few mm, gains near 1, backlash below a mm, the marker near its drawing.
 PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3, "angle": 0.1}
@@ -71,7 +71,7 @@ def spec_from_args(args, robot):
     if bad:
         raise InputError(f"--extensions: unknown {bad}; choose from {','.join(EXTENSIONS)} or 'none'")
     if args.kind == "extensible" or args.no_slack:
-        ext = [e for e in ext if e not in ("stiffness", "stiffening")]   # only in the slack statics
+        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression")]   # inextensible only
     # With per-tendon gains only gain / d is identified (the bend scales with both):
     # keep d at its nominal value then.
     free = ["length"] if "gain" in ext else ["length", "offset"]
