@@ -443,7 +443,10 @@ class CalibratedModel:
             np.broadcast_to(q0, target.shape[:-1] + (n,)), dtype=float)
         seg_of = self.robot.tendon_segment
         m = len(self.robot.segments)
-        if self.kind == "inextensible":
+        # With axial compression the common mode moves the tip too (it sets the tension that
+        # shortens the backbone): then every mode is used and the pretension is a floor.
+        compress = self.kind == "inextensible" and bool(np.any(self.compression))
+        if self.kind == "inextensible" and not compress:
             # orthonormal basis of the differential modes (orthogonal to each segment's common mode)
             C = np.stack([(seg_of == j) / math.sqrt(np.sum(seg_of == j)) for j in range(m)], axis=1)
             B = np.linalg.svd(np.eye(n) - C @ C.T)[0][:, : n - m]
@@ -452,7 +455,7 @@ class CalibratedModel:
         lam2 = (damping * self.robot.length) ** 2
         for _ in range(iterations):
             if self.kind == "inextensible":
-                q = self._set_pretension(q, pretension, lo, hi)
+                q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
             e = target - self.tip(q)
             if np.max(np.abs(e), initial=0.0) < tol:
                 break
@@ -461,11 +464,12 @@ class CalibratedModel:
             dz = np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, e[..., None])[..., 0])
             q = np.clip(q + dz @ B.T, lo, hi)
         if self.kind == "inextensible":
-            q = self._set_pretension(q, pretension, lo, hi)
+            q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
         return q
 
-    def _set_pretension(self, q, pretension, lo, hi):
-        """Shift each segment's common mode so its least-stretched tendon has ``pretension`` of stretch."""
+    def _set_pretension(self, q, pretension, lo, hi, floor_only=False):
+        """Shift each segment's common mode so its least-stretched tendon has ``pretension`` of stretch
+        (with ``floor_only``: at least that much)."""
         seg_of = self.robot.tendon_segment
         for _ in range(3):  # a distal shift changes proximal stretches a little: repeat
             _, r = self.bend(q, return_stretch=True)
@@ -473,6 +477,8 @@ class CalibratedModel:
                 own = seg_of == j
                 # r is in effective units (gain); divide to get displacement
                 shift = (pretension - np.min(r[..., own], axis=-1)) / np.mean(self.gain[own])
+                if floor_only:
+                    shift = np.maximum(shift, 0.0)
                 q = q.copy()
                 q[..., own] = np.clip(q[..., own] + shift[..., None], lo[own], hi[own])
         return q

@@ -21,7 +21,8 @@ def perturbed(robot, rng, kind, slack=True):
         rotation=rng.uniform(-0.1, 0.1, m), zero=rng.uniform(-5e-4, 5e-4, n), gain=rng.uniform(0.9, 1.1, n),
         base2sensor=np.concatenate([rng.uniform(-0.3, 0.3, 3), rng.uniform(-0.1, 0.1, 3)]),
         marker=rng.uniform(-0.01, 0.01, 3), hysteresis=rng.uniform(0, 3e-4, n),
-        stiffness=rng.uniform(0.05, 0.5, m), slack=slack)
+        stiffness=rng.uniform(0.05, 0.5, m), stiffening=rng.uniform(0, 2, m), compression=rng.uniform(0, 0.5, m),
+        slack=slack)
 
 
 ROBOTS = ["mosqueda2018", "opencr_ftdcr_v4", "armlab_tdcr"]
@@ -86,13 +87,20 @@ def test_inverse_of_tip_round_trip(name, kind):
 def test_inextensible_inverse_keeps_the_pretension_on_the_least_pulled_tendon():
     rng = np.random.default_rng(4)
     robot = builtin_robot("opencr_ftdcr_v4")
-    model = perturbed(robot, rng, "inextensible").replace(hysteresis=np.zeros(9))
+    model = perturbed(robot, rng, "inextensible").replace(hysteresis=np.zeros(9), compression=np.zeros(3))
     target = model.tip(sample_q(robot, rng, 10, lo=0.0, hi=1.0))
     for pre in (2e-4, 1e-3):
         q = model.inverse(target, q_min=-0.03, q_max=0.03, pretension=pre)
         _, r = model.bend(q, return_stretch=True)
         for j in range(3):
             np.testing.assert_allclose(r[:, 3 * j:3 * j + 3].min(axis=1), pre, atol=2e-5)
+    # with compression the common mode is a degree of freedom and the pretension a floor
+    soft = model.replace(compression=np.full(3, 0.3))
+    target = soft.tip(sample_q(robot, rng, 10, lo=0.0, hi=1.0))
+    q = soft.inverse(target, q_min=-0.03, q_max=0.03, pretension=2e-4)
+    _, r = soft.bend(q, return_stretch=True)
+    assert np.all(r.reshape(10, 3, 3).min(axis=2) >= 2e-4 - 2e-5)
+    assert np.percentile(np.linalg.norm(soft.tip(q) - target, axis=-1), 90) < 1e-6
 
 
 def test_common_mode_moves_only_the_extensible_model():
@@ -102,6 +110,18 @@ def test_common_mode_moves_only_the_extensible_model():
         model = CalibratedModel.nominal(robot, kind)
         dp = np.linalg.norm(model.tip(q + 0.003) - model.tip(q))
         assert (dp > 1e-4) == moves, (kind, dp)
+
+
+def test_compression_shortens_the_straight_inextensible_robot_under_equal_pulls():
+    robot = builtin_robot("mosqueda2018")
+    rigid = CalibratedModel.nominal(robot, "inextensible", marker=np.zeros(3))
+    soft = rigid.replace(compression=[0.5])
+    q = np.full(3, 0.002)
+    np.testing.assert_allclose(rigid.tip(q), [0, 0, 0.22], atol=1e-12)
+    p = soft.tip(q)
+    np.testing.assert_allclose(p[:2], 0, atol=1e-12)
+    # all three taut with stretch 2 mm each: 0.22 - 0.5 * 3 * 2 mm
+    assert p[2] == pytest.approx(0.22 - 0.5 * 3 * 0.002, abs=1e-9)
 
 
 def test_a_released_tendon_is_slack_and_pulling_it_back_to_taut_matters():
@@ -124,10 +144,11 @@ def test_bend_is_the_energy_minimum():
     w = model.bend(q).reshape(40, -1)
     G, k, kappa = model._statics()
     u = model.effective(q)
-    E0 = energy_rows(w, u, G, k, kappa, model.slack_width)
+    c3 = np.repeat(model.stiffening, 2)
+    E0 = energy_rows(w, u, G, k, kappa, model.slack_width, c3)
     for _ in range(20):
         dw = rng.normal(0, 1e-3, w.shape)
-        assert np.all(energy_rows(w + dw, u, G, k, kappa, model.slack_width) >= E0 - 1e-15)
+        assert np.all(energy_rows(w + dw, u, G, k, kappa, model.slack_width, c3) >= E0 - 1e-15)
 
 
 def test_bilateral_single_segment_is_the_differential_model():
