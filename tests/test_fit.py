@@ -146,8 +146,9 @@ def test_fit_result_json_and_table(tmp_path):
 @pytest.mark.slow
 def test_armlab_held_out_rmse_beats_the_plain_cc_fit(tmp_path, capsys):
     out = tmp_path / "fit.json"
+    # the extensible backbone: what the data choose here (README), and a 2 s fit
     assert main(["fit", f"armlab:{ARMLAB}", "--robot", "armlab_tdcr", "--out", str(out),
-                 "--holdout", "0.3333333333", "--seed", "0"]) == 0
+                 "--holdout", "0.3333333333", "--seed", "0", "--kind", "extensible"]) == 0
     r = json.loads(out.read_text())
     assert r["data"] == {"train": f"armlab:{ARMLAB}", "holdout": 0.3333333333, "seed": 0,
                          "n_train": 20000, "n_test": 10000}
