@@ -154,6 +154,7 @@ class Actuators:
         self._last_warn = {"stroke": -math.inf, "speed": -math.inf, "stall": -math.inf}
         self._since_warn = {"stroke": 0, "speed": 0, "stall": 0}
         self._stalled = np.zeros(self.n, bool)
+        self._jammed = np.zeros(self.n, bool)   # fault injection: a motor that no longer turns
 
     @property
     def t(self) -> float:
@@ -205,6 +206,8 @@ class Actuators:
                 t_next = self._queue[0][0]
             tau = t_next - self._t
             for i in range(self.n):
+                if self._jammed[i]:
+                    continue                   # jammed (injected fault): holds whatever it is asked
                 if self._stalled[i] and self._active[i] > self.motor[i]:
                     continue                   # stalled: cannot pull further, holds position
                 self.motor[i] = _move(self.motor[i], self._active[i], tau, p)
@@ -214,6 +217,10 @@ class Actuators:
             self._t = t_next
         while self._queue and self._queue[0][0] <= self._t:
             self._active = self._queue.pop(0)[1]
+
+    def jam(self, tendon: int, jammed: bool = True) -> None:
+        """Fault injection: actuator ``tendon`` stops turning (a seized motor or gearbox)."""
+        self._jammed[int(tendon)] = bool(jammed)
 
     def step(self, t_s: float, commanded, load=None) -> tuple[np.ndarray, np.ndarray]:
         """Advance to ``t_s`` and issue ``commanded`` (tendon displacements, m), due after the latency.

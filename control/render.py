@@ -85,6 +85,19 @@ def planar_cc_pose(robot, kappa: float, n_points: int = 57):
 
 
 @dataclass
+def board_pose(rng, board, *, distance=(0.45, 0.7)) -> np.ndarray:
+    """A random calibration pose ``board2camera`` (4x4): tilted up to ~30 degrees, centred in view."""
+    ang = rng.uniform(-0.5, 0.5, 3)
+    ang[2] = rng.uniform(-0.3, 0.3)
+    R = cv2.Rodrigues(ang)[0]
+    c = np.array([(board.cols - 1) * board.square / 2, (board.rows - 1) * board.square / 2, 0])
+    t = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.07, 0.07), rng.uniform(*distance)])
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = t - R @ c
+    return T
+
+
 class _Occlusion:
     name: str
     frames_left: int

@@ -1,0 +1,606 @@
+"""``tdcr session``: the calibration session, end to end.
+
+camera calibration -> excitation run -> model fit -> the test trajectory in
+each mode (open loop with the nominal model, open loop with the calibrated
+model, closed loop on the tracked tip) -> report.
+
+Every run is a recording (DESIGN.md, "Recording format") in its own folder of
+the session folder, tracked live (``track.csv``), and the session writes
+``fit.json``, ``report.json`` (atomically), ``report.md``, two plots and one
+rerun file. Composes the rig (virtual by default), tdcr.tracking (the eyes),
+tdcr.calib (the model and its fit) and the controllers.
+
+Layout of a session folder::
+
+    SESSION/
+      cameras/camera0.yaml ...     calibrated cameras (OpenCV FileStorage)
+      excitation/                  a recording: the fit's data
+      open_loop_nominal/ open_loop_calibrated/ closed_loop/   recordings
+      fit.json  report.json  report.md  trajectories.png  errors.png  session.rrd
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from tdcr.calib import kinematics
+from tdcr.calib.fit import FitSpec, evaluate, fit, split
+from tdcr.calib.model import CalibratedModel
+from tdcr.calib.robot import Robot
+from tdcr.control.controllers import Limits, OpenLoop, make_controller
+from tdcr.control.exceptions import InputError, RigFault
+from tdcr.control.metrics import settled_errors, summarise
+from tdcr.control.recording import RecordingWriter, _write_json_atomic
+from tdcr.control.trajectories import Trajectory, _from_arcs, trajectory as named_trajectory
+
+log = logging.getLogger(__name__)
+
+__all__ = ["SessionOptions", "Faults", "run_session", "run_trajectory", "RunResult", "MODES",
+           "excitation_trajectory", "StallDetector"]
+
+MODES = ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Faults injected into a virtual run (tests and demonstrations).
+
+    lost_tracking : (t_start_s, duration_s) or None
+        The tip marker is covered in every camera.
+    stall : (tendon, t_start_s) or None
+        That actuator seizes (stops turning) from then on.
+    """
+
+    lost_tracking: tuple | None = None
+    stall: tuple | None = None
+
+
+@dataclass(frozen=True)
+class SessionOptions:
+    """What a session does; every CLI flag of ``tdcr session`` lands here.
+
+    Attributes
+    ----------
+    seed : int
+        The virtual rig's seed (true parameters, noise, occlusions).
+    fps : float
+        Camera frame rate (Hz); control runs once per frame.
+    n_cameras : int
+        1: the seed's planar measurement (ray-plane); 2: triangulated 3D.
+    trajectory : str
+        A named trajectory (``seed``, ``p2p``, ``circle``) or a CSV path.
+    controller : str
+        Closed-loop controller: ``pi``, ``resolved_rate`` or ``broyden``.
+    kind : str
+        Backbone model fitted and used: ``extensible`` or ``inextensible``.
+    excitation_samples : int
+        Configurations held during the excitation run.
+    hold_s : float
+        Hold per excitation configuration (s).
+    quick : bool
+        A shortened session (a trajectory of a quarter of the samples, fewer
+        excitation samples, fewer board views): for CI and demonstrations.
+    modes : tuple of str
+    video : bool
+        Record videos (MJPG, one per camera).
+    rerun : bool
+        Write ``session.rrd``.
+    image_every : int
+        Log every n-th camera frame to rerun.
+    faults : Faults
+        Injected into the closed-loop run.
+    progress : bool or None
+        Progress bars (default: when stderr is a terminal).
+    """
+
+    seed: int = 0
+    fps: float = 30.0
+    n_cameras: int = 2
+    trajectory: str = "seed"
+    controller: str = "pi"
+    kind: str = "extensible"
+    excitation_samples: int = 36
+    hold_s: float = 1.2
+    quick: bool = False
+    modes: tuple = MODES
+    video: bool = True
+    rerun: bool = True
+    image_every: int = 15
+    faults: Faults = field(default_factory=Faults)
+    progress: bool | None = None
+
+    def __post_init__(self):
+        if self.n_cameras not in (1, 2, 3):
+            raise InputError(f"--cameras must be 1, 2 or 3, got {self.n_cameras}")
+        for m in self.modes:
+            if m not in MODES:
+                raise InputError(f"unknown mode {m!r}; modes are {MODES}")
+        if not self.fps > 0:
+            raise InputError(f"--fps must be > 0, got {self.fps}")
+        if self.kind not in ("extensible", "inextensible"):
+            raise InputError(f"--kind must be extensible or inextensible, got {self.kind!r}")
+
+
+# ----------------------------------------------------------------- the rig
+
+def virtual_cameras(robot: Robot, n: int):
+    """The virtual rig's true cameras: the first faces the bending plane, the others turned about z."""
+    from tdcr.tracking.camera import default_camera
+    azimuths = (0.0, 55.0, -55.0)[:n]
+    return [default_camera(robot, azimuth_deg=a) for a in azimuths]
+
+
+class _MultiRenderer:
+    """One SceneRenderer per camera behind the VirtualRig's renderer callable; injects occlusions."""
+
+    def __init__(self, renderers, robot, faults: Faults):
+        self.renderers = renderers
+        self.tip = robot.tip_marker.name
+        self.faults = faults
+
+    def __call__(self, markers, backbone, t_s):
+        occlude = ()
+        lt = self.faults.lost_tracking
+        if lt is not None and lt[0] <= t_s < lt[0] + lt[1]:
+            occlude = (self.tip,)
+        outs = [r.render(markers, backbone, t_s, occlude=occlude) for r in self.renderers]
+        return tuple(o[0] for o in outs), [o[1] for o in outs], [o[2] for o in outs]
+
+
+def make_virtual_rig(robot: Robot, opts: SessionOptions, faults: Faults | None = None):
+    """A VirtualRig with ``opts.n_cameras`` rendered cameras; frames come as a tuple, one per camera."""
+    from tdcr.control.render import SceneRenderer
+    from tdcr.control.virtual_rig import VirtualRig
+    cams = virtual_cameras(robot, opts.n_cameras)
+    renderers = [SceneRenderer(c, robot, seed=opts.seed * 100 + k) for k, c in enumerate(cams)]
+    rig = VirtualRig(robot, seed=opts.seed, fps=opts.fps, renderer=_MultiRenderer(renderers, robot, faults or Faults()),
+                     camera=cams[0])
+    rig.true_cameras = cams
+    rig.renderers = renderers
+    return rig
+
+
+# ------------------------------------------------------- camera calibration
+
+def calibrate_cameras(rig, robot: Robot, out: Path, *, n_views: int, seed: int) -> tuple[list, dict]:
+    """Intrinsics from rendered chessboard views, extrinsics from the base-fixed target, per camera.
+
+    Returns the calibrated cameras (what tracking uses from now on: never the
+    rig's true cameras) and a report with the errors against the truth.
+    """
+    from tdcr.control.render import board_pose
+    from tdcr.tracking.camera import (Chessboard, calibrate_intrinsics, camera_center, default_target,
+                                      extrinsics_from_target, save_camera)
+    out.mkdir(parents=True, exist_ok=True)
+    board = Chessboard(9, 6, 0.025)
+    target = default_target(robot.length, robot.markers[0].offset[1] if robot.markers else 0.0)
+    rng = np.random.default_rng(seed)
+    cams, report = [], []
+    for k, (true, renderer) in enumerate(zip(rig.true_cameras, rig.renderers)):
+        views = [renderer.render_board_view(board, board_pose(rng, board)) for _ in range(n_views)]
+        cam, rep = calibrate_intrinsics(views, board)
+        T = extrinsics_from_target(cam, renderer.render_target(target), target)
+        cam = cam.with_extrinsics(T)
+        save_camera(cam, out / f"camera{k}.yaml")
+        R_err = true.base2camera[:3, :3].T @ T[:3, :3]
+        report.append({
+            "camera": k, "views_used": int(rep.n_used) if hasattr(rep, "n_used") else None,
+            "reprojection_rms_px": float(rep.rms_px) if hasattr(rep, "rms_px") else None,
+            "focal_error_rel": float(cam.focal_px / true.focal_px - 1),
+            "rotation_error_deg": float(np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)))),
+            "centre_error_m": float(np.linalg.norm(camera_center(cam) - camera_center(true))),
+        })
+    return cams, {"cameras": report}
+
+
+def make_eyes(cameras, robot: Robot):
+    """The per-frame tracker: ray-plane for one camera, triangulation for more."""
+    from tdcr.control.replay import FrameTracker, MultiCameraTracker
+    if len(cameras) == 1:
+        return FrameTracker(cameras[0], robot)
+    return MultiCameraTracker(cameras, robot)
+
+
+# ------------------------------------------------------------ trajectories
+
+def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float) -> Trajectory:
+    """Configurations that excite every parameter: bends in all directions and lengths.
+
+    A spiral in (theta, phi) from straight to the seed's bend (so consecutive
+    configurations are close: the actuators are slow), with the arc length
+    varied +-4 % (the common mode the extensible model needs).
+    """
+    if n_samples < 8:
+        raise InputError(f"the excitation needs >= 8 samples, got {n_samples}")
+    m = len(robot.segments)
+    u = np.linspace(0, 1, n_samples)
+    theta_max = np.array([s.length / 0.14 for s in robot.segments])
+    theta = np.sqrt(u)[:, None] * theta_max * 1.05
+    phi = np.repeat((2 * np.pi * 2.5 * u - np.pi)[:, None], m, 1)
+    ell = np.array([s.length for s in robot.segments]) * (1 + 0.04 * np.sin(2 * np.pi * 3.3 * u))[:, None]
+    kappa = theta / ell
+    return _from_arcs("excitation", robot, np.arange(n_samples) * hold_s, kappa, phi, ell)
+
+
+def quick_trajectory(traj: Trajectory, every: int = 4) -> Trajectory:
+    """Every ``every``-th sample at the same hold time (a shorter run of the same motion)."""
+    idx = np.arange(0, len(traj.t_s), every)
+    hold = float(np.median(np.diff(traj.t_s)))
+    return replace(traj, name=traj.name + "_quick", t_s=np.arange(len(idx)) * hold, kappa=traj.kappa[idx],
+                   phi=traj.phi[idx], ell=traj.ell[idx], tip=traj.tip[idx], q=traj.q[idx])
+
+
+def test_trajectory(name: str, robot: Robot) -> Trajectory:
+    path = Path(name)
+    if path.suffix.lower() == ".csv" or path.exists():
+        from tdcr.control.trajectories import load_trajectory_csv
+        return load_trajectory_csv(path, robot)
+    return named_trajectory(name, robot)
+
+
+# ------------------------------------------------------------------- a run
+
+class StallDetector:
+    """Flags an actuator that is told to move but whose encoder does not.
+
+    A tendon is stalled when its command has been more than ``min_error``
+    (m) from its encoder for ``window_s`` while the encoder moved less than
+    ``min_motion`` (m): a moving actuator covers speed * window_s (2.8 mm in
+    0.5 s at 5.7 mm/s), so 0.1 mm is far below any real motion and far above
+    encoder noise. Detection takes window_s plus the actuators' latency.
+    """
+
+    def __init__(self, n, fps, *, window_s=0.5, min_error=5e-4, min_motion=1e-4):
+        self.window = max(2, int(round(window_s * fps)))
+        self.min_error, self.min_motion = float(min_error), float(min_motion)
+        self._enc = []
+        self._err = []
+
+    def update(self, q_cmd, q_enc):
+        """Index of a stalled tendon, or None."""
+        self._enc.append(np.asarray(q_enc, float))
+        self._err.append(np.abs(np.asarray(q_cmd, float) - q_enc))
+        if len(self._enc) > self.window:
+            self._enc.pop(0)
+            self._err.pop(0)
+        if len(self._enc) < self.window:
+            return None
+        enc = np.array(self._enc)
+        moved = enc.max(axis=0) - enc.min(axis=0)
+        stuck = (np.min(self._err, axis=0) > self.min_error) & (moved < self.min_motion)
+        return int(np.flatnonzero(stuck)[0]) if np.any(stuck) else None
+
+
+@dataclass
+class RunResult:
+    """One run: what was commanded, seen and true, frame by frame, and its figures."""
+
+    name: str
+    folder: Path
+    t_s: np.ndarray
+    target: np.ndarray
+    tip_vision: np.ndarray
+    tip_std: np.ndarray
+    tip_true: np.ndarray | None
+    tracking_ok: np.ndarray
+    q_cmd: np.ndarray
+    q_enc: np.ndarray
+    traj: Trajectory
+    summary: dict
+    events: list
+    fault: str | None = None
+
+
+def _track_header(names, n_cameras):
+    cols = ["frame", "t_s"]
+    for n in names:
+        for c in range(n_cameras):
+            cols += [f"{n}_u{c}_px", f"{n}_v{c}_px"]
+        cols += [f"{n}_quality", f"{n}_x_m", f"{n}_y_m", f"{n}_z_m"]
+    cols += ["tip_filt_x_m", "tip_filt_y_m", "tip_filt_z_m", "tip_filt_sx_m", "tip_filt_sy_m", "tip_filt_sz_m",
+             "detected", "accepted", "gated", "coasting", "lost", "reacquired", "nis", "target_x_m", "target_y_m",
+             "target_z_m"]
+    return cols
+
+
+def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: Path, *, cameras, video=True,
+                   viz=None, progress=False, extra_meta=None, stall_detector=True, stall_fault=None) -> RunResult:
+    """Drive ``traj`` with ``controller`` on ``rig``, tracking every frame; record everything.
+
+    The measured tip fed back at frame k is the filter's estimate after frame
+    k-1 (the command for a frame is decided before the frame is seen).
+    A :class:`RigFault` (lost tracking beyond the controller's timeout, a
+    stalled actuator, a hardware fault) stops the run safely: the rig holds,
+    the recording is closed as incomplete and kept, and the result carries
+    the fault's message.
+    """
+    from tqdm import tqdm
+
+    from tdcr.tracking.video import VideoWriter
+    hold = float(np.median(np.diff(traj.t_s))) if len(traj.t_s) > 1 else 1.0
+    n_frames = int(math.floor((traj.duration + hold) * rig.fps + 1e-9))
+    robot = rig.robot
+    names = list(eyes.names)
+    meta = dict(rig.meta() if hasattr(rig, "meta") else {"rig": rig.kind})
+    from tdcr.control.virtual_rig import camera_to_dict
+    meta.update({"trajectory": traj.name, "mode": name, "controller": getattr(controller, "kind", None),
+                 "cameras": [camera_to_dict(c) for c in cameras], "camera": camera_to_dict(cameras[0]),
+                 "videos": [f"video_cam{k}.avi" for k in range(len(cameras))] if video else [],
+                 "samples_t_s": traj.t_s.tolist(), "samples_tip_m": traj.tip.tolist()})
+    meta.update(extra_meta or {})
+    has_truth = rig.kind == "virtual"
+    writer = RecordingWriter(folder, meta, robot.n_tendons, [m.name for m in robot.markers], truth=has_truth,
+                             overwrite=True)
+    videos = []
+    track_f = (folder / "track.csv").open("w", newline="", encoding="utf-8")
+    track = csv.writer(track_f, lineterminator="\n")
+    track.writerow(_track_header(names, len(cameras)))
+    rows_t, rows_target, rows_tip, rows_std, rows_true, rows_ok, rows_qc, rows_qe = ([] for _ in range(8))
+    stall = StallDetector(robot.n_tendons, rig.fps) if stall_detector else None
+    fault = None
+    measured, ok = None, False
+    show = sys.stderr.isatty() if progress is None else progress
+    bar = tqdm(total=n_frames, desc=f"{name:>22}", unit="frame", disable=not show, leave=True)
+    t_wall = time.perf_counter()
+    try:
+        rig.start()
+        for i in range(n_frames):
+            t = i / rig.fps
+            target, _ = traj.at(t)
+            if stall_fault is not None and t >= stall_fault[1] and hasattr(rig, "actuators"):
+                rig.actuators.jam(stall_fault[0])
+            q = controller.step(t, target, measured, ok)
+            rig.command(t, q)
+            s = rig.read()
+            frames = s.frame if isinstance(s.frame, tuple) else (s.frame,)
+            if video and s.frame is not None:
+                if not videos:
+                    videos = [VideoWriter(folder / f"video_cam{k}.avi", rig.fps, (f.shape[1], f.shape[0]),
+                                          threaded=True) for k, f in enumerate(frames)]
+                for vw, f in zip(videos, frames):
+                    vw.write(f)
+            r = eyes.step(frames if len(cameras) > 1 else frames[0], s.t_s)
+            writer.write_sample(s, target)
+            fl = r.flags
+            ok = bool(fl.accepted or (fl.coasting and not fl.lost and r.detections[eyes.tip_name].ok))
+            ok = bool(np.all(np.isfinite(r.tip)) and not fl.lost and not fl.coasting) or bool(fl.accepted)
+            measured = r.tip if np.all(np.isfinite(r.tip)) else None
+            row = [i, s.t_s]
+            dets = getattr(r, "per_camera", None)
+            for k, n in enumerate(names):
+                d = r.detections[n]
+                for c in range(len(cameras)):
+                    dc = dets[c][n] if dets is not None else d
+                    row += [dc.u, dc.v]
+                row += [d.quality, *r.markers_base[k]]
+            row += [*r.tip, *r.tip_std, int(r.detections[eyes.tip_name].ok), int(fl.accepted), int(fl.gated),
+                    int(fl.coasting), int(fl.lost), int(fl.reacquired), fl.nis, *target]
+            track.writerow([repr(float(v)) if isinstance(v, (float, np.floating)) else v for v in row])
+            rows_t.append(s.t_s)
+            rows_target.append(target)
+            rows_tip.append(r.tip)
+            rows_std.append(r.tip_std)
+            rows_ok.append(ok)
+            rows_qc.append(s.q_cmd)
+            rows_qe.append(s.q_enc)
+            if s.truth is not None:
+                rows_true.append(s.truth["tip"])
+            if viz is not None:
+                viz.log_run_frame(name, i, s, frames, r, target, controller)
+            if stall is not None:
+                bad = stall.update(s.q_cmd, s.q_enc)
+                if bad is not None:
+                    raise RigFault(f"actuator {bad} stalled at t = {s.t_s:.2f} s: commanded "
+                                   f"{s.q_cmd[bad] * 1e3:.2f} mm, encoder {s.q_enc[bad] * 1e3:.2f} mm and not moving "
+                                   f"for {stall.window / rig.fps:.2f} s; run stopped, actuators held")
+            bar.update(1)
+    except RigFault as e:
+        fault = str(e)
+        log.error("%s: %s", name, fault)
+        rig.stop()
+    finally:
+        bar.close()
+        track_f.close()
+        for vw in videos:
+            vw.close()
+    wall = time.perf_counter() - t_wall
+    t = np.array(rows_t)
+    tip = np.array(rows_tip).reshape(-1, 3)
+    tip_true = np.array(rows_true).reshape(-1, 3) if rows_true else None
+    ok = np.array(rows_ok, bool)
+    summary = {"frames": int(len(t)), "wall_s": wall, "realtime_factor": (len(t) / rig.fps) / max(wall, 1e-9),
+               "tracking_lost_frames": int(np.sum(~ok))}
+    n_done = traj.index(t[-1]) + 1 if len(t) else 0
+    if len(t):
+        st = traj.t_s[:n_done]
+        ev = settled_errors(st, traj.tip[:n_done], t, tip, ok, t_end=min(t[-1] + 1e-9, traj.duration + hold))
+        summary.update(summarise(ev, "vision"))
+        if tip_true is not None:
+            et = settled_errors(st, traj.tip[:n_done], t, tip_true, None, t_end=min(t[-1] + 1e-9, traj.duration + hold))
+            summary.update(summarise(et, "true"))
+    stats = getattr(controller, "stats", None)
+    events = list(stats.events) if stats is not None else []
+    if stats is not None:
+        summary.update({"saturated_steps": stats.saturated_steps, "lost_episodes": stats.lost_episodes})
+    if hasattr(rig, "actuators") and hasattr(rig.actuators, "clamp_counts"):
+        summary["actuator_clamps"] = dict(rig.actuators.clamp_counts)
+    if fault:
+        events.append((float(t[-1]) if len(t) else 0.0, fault))
+    summary["fault"] = fault
+    writer.close(complete=fault is None, summary=_jsonable(summary), fault=fault)
+    return RunResult(name, folder, t, np.array(rows_target).reshape(-1, 3), tip, np.array(rows_std).reshape(-1, 3),
+                     tip_true, ok, np.array(rows_qc), np.array(rows_qe), traj, summary, events, fault)
+
+
+def _jsonable(d):
+    return json.loads(json.dumps(d, default=lambda v: v.tolist() if hasattr(v, "tolist") else str(v)))
+
+
+# ------------------------------------------------------------------- the fit
+
+def settled_pairs(run: RunResult, window_s=0.3):
+    """(q_enc, tip_vision) means over the last ``window_s`` of each hold with valid tracking."""
+    traj = run.traj
+    ends = np.append(traj.t_s[1:], traj.t_s[-1] + float(np.median(np.diff(traj.t_s))))
+    q, tip = [], []
+    for t0, t1 in zip(traj.t_s, ends):
+        sel = (run.t_s >= t1 - window_s) & (run.t_s < t1) & run.tracking_ok
+        if np.sum(sel) >= 2:
+            q.append(run.q_enc[sel].mean(axis=0))
+            tip.append(run.tip_vision[sel].mean(axis=0))
+    return np.array(q), np.array(tip)
+
+
+def fit_session_model(robot: Robot, q, tip, kind: str, *, seed: int = 0):
+    """Fit on 2/3 of the excitation samples, score on the held-out third, then refit on all.
+
+    Free: effective length, tendon offset, pattern rotation, per-tendon zero
+    offsets and the base pose (the vision frame is the calibrated base
+    target, which is not exactly the robot's base: tilt). A weak prior keeps
+    weakly identified parameters near nominal.
+    """
+    spec = FitSpec(kind=kind, free=("length", "offset", "rotation", "zero", "base"), loss="soft_l1",
+                   f_scale=5e-3, prior={"zero": 5e-3, "rotation": 0.2}, sigma_tip=2e-4)
+    train, test = split(len(q), 1 / 3, seed)
+    res = fit(q[train], tip[train], robot, spec)
+    held = evaluate(res.model, q[test], tip[test])
+    nominal = evaluate(CalibratedModel.nominal(robot, kind=kind), q[test], tip[test])
+    full = fit(q, tip, robot, spec, init=res.model)
+    return full, {"held_out": held, "held_out_nominal": nominal, "n_train": int(len(train)), "n_test": int(len(test))}
+
+
+# ---------------------------------------------------------------- session
+
+def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, rig=None, rerun_args=None) -> dict:
+    """Run a whole calibration session into folder ``out``; returns the report (also report.json).
+
+    Parameters
+    ----------
+    out : path
+    robot : Robot
+        The nominal robot.
+    opts : SessionOptions
+    rig : Rig, optional
+        A rig to drive (hardware); default a virtual rig from ``opts``.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    report = {"format": "tdcr.session_report", "version": 1, "robot": robot.name, "seed": opts.seed,
+              "options": _jsonable({k: getattr(opts, k) for k in opts.__dataclass_fields__ if k != "faults"}),
+              "faults": _jsonable(opts.faults.__dict__), "modes": {}, "events": []}
+    virtual = rig is None
+    if virtual:
+        rig = make_virtual_rig(robot, opts, opts.faults)
+    report["rig"] = rig.kind
+    if virtual:
+        report["true_params"] = rig.params.to_dict()
+
+    viz = None
+    if opts.rerun:
+        from tdcr.control.viz import SessionViz
+        viz = SessionViz(out / "session.rrd", robot, rerun_args=rerun_args)
+
+    def say(msg):
+        report["events"].append((round(time.perf_counter() - t_start, 2), msg))
+        if viz is not None:
+            viz.log_event(msg)
+        print(msg, file=sys.stderr)
+
+    # 1. cameras
+    t0 = time.perf_counter()
+    if virtual:
+        cameras, cam_report = calibrate_cameras(rig, robot, out / "cameras", n_views=8 if opts.quick else 12,
+                                                seed=opts.seed)
+    else:
+        cameras, cam_report = [rig.camera], {"cameras": [{"camera": 0, "from": "rig config"}]}
+    report["camera_calibration"] = cam_report
+    say(f"cameras calibrated in {time.perf_counter() - t0:.1f} s: " + "; ".join(
+        f"cam{c['camera']} f err {100 * (c.get('focal_error_rel') or 0):+.3f} %, "
+        f"reproj {c.get('reprojection_rms_px') or float('nan'):.3f} px" for c in cam_report["cameras"]))
+    if viz is not None:
+        viz.log_cameras(cameras)
+
+    limits = Limits.from_robot(robot)
+    nominal = CalibratedModel.nominal(robot, kind=opts.kind)
+    test_traj = test_trajectory(opts.trajectory, robot)
+    if opts.quick:
+        test_traj = quick_trajectory(test_traj)
+    exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
+
+    def fresh_rig():
+        if not virtual:
+            return rig
+        r = make_virtual_rig(robot, opts, Faults())
+        r.camera = cameras[0]
+        return r
+
+    # 2. excitation (open loop on nominal displacements)
+    exc_rig = fresh_rig()
+    exc_run = run_trajectory("excitation", exc_rig, make_eyes(cameras, robot), OpenLoop(nominal, limits), exc,
+                             out / "excitation", cameras=cameras, video=opts.video, viz=viz, progress=opts.progress)
+    q_fit, tip_fit = settled_pairs(exc_run)
+    say(f"excitation: {len(q_fit)} settled samples")
+
+    # 3. fit
+    t0 = time.perf_counter()
+    result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed)
+    model = result.model
+    (out / "fit.json").write_text(result.to_json())
+    report["fit"] = {"seconds": time.perf_counter() - t0, **_jsonable(fit_eval),
+                     "parameters": _jsonable(result.to_dict().get("parameters", {}))}
+    say(f"fit in {report['fit']['seconds']:.2f} s: held-out RMSE "
+        f"{fit_eval['held_out']['rmse'] * 1e3:.2f} mm (nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
+
+    # 4. test runs
+    runs = {}
+    for mode in opts.modes:
+        if mode == "open_loop_nominal":
+            ctrl = OpenLoop(nominal, limits)
+        elif mode == "open_loop_calibrated":
+            ctrl = OpenLoop(model, limits)
+        else:
+            ctrl = make_controller(opts.controller, model, limits, dt=1 / opts.fps)
+        faults = opts.faults if mode == "closed_loop" else Faults()
+        r = fresh_rig() if faults == Faults() or not virtual else make_virtual_rig(robot, opts, faults)
+        if virtual:
+            r.camera = cameras[0]
+        run = run_trajectory(mode, r, make_eyes(cameras, robot), ctrl, test_traj, out / mode, cameras=cameras,
+                             video=opts.video, viz=viz, progress=opts.progress, stall_fault=faults.stall)
+        runs[mode] = run
+        report["modes"][mode] = _jsonable(run.summary)
+        for t_ev, msg in run.events:
+            say(f"{mode} t={t_ev:.2f} s: {msg}")
+        s = run.summary
+        say(f"{mode}: RMSE vision {_mm(s.get('rmse_vision_m'))} mm"
+            + (f", true {_mm(s.get('rmse_true_m'))} mm" if "rmse_true_m" in s else "")
+            + (f" [{s['fault']}]" if s.get("fault") else ""))
+
+    # 5. report
+    report["wall_s"] = time.perf_counter() - t_start
+    from tdcr.control.compare import plot_runs, report_markdown
+    plot_runs(runs, out)
+    if viz is not None:
+        viz.log_summary(runs)
+        viz.close()
+    report["outputs"] = {"report_md": "report.md", "plots": ["trajectories.png", "errors.png"],
+                         "rrd": "session.rrd" if opts.rerun else None, "fit": "fit.json"}
+    _write_json_atomic(out / "report.json", _jsonable(report))
+    md = report_markdown(report)
+    tmp = out / "report.md.tmp"
+    tmp.write_text(md, encoding="utf-8")
+    tmp.replace(out / "report.md")
+    return report
+
+
+def _mm(v):
+    return "-" if v is None else f"{v * 1e3:.2f}"
