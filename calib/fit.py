@@ -512,7 +512,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         x0 = np.clip(pk.x_of(model0), pk.lo + 1e-12, pk.hi - 1e-12)
         # Large problems: the dense SVD trf does each iteration on a (3N, P) Jacobian dominates
         # the time; LSMR solves the same trust-region subproblem iteratively.
-        big = 3 * len(qs) > 15000
+        big = 3 * len(qs) >= 15000
         res = least_squares(pr.residual, x0, jac=pr.jac, bounds=(pk.lo, pk.hi), loss=spec.loss,
                             f_scale=spec.f_scale, x_scale="jac", max_nfev=max_nfev, method="trf",
                             tr_solver="lsmr" if big else "exact", ftol=tol, xtol=tol)
