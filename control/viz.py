@@ -85,3 +85,150 @@ class ReplayViz:
             self._series = []
         self.rec.flush()
         rr.disconnect(self.rec)
+
+
+class SessionViz:
+    """Logs a whole session into one .rrd: cameras, every run's frames, tip, model, truth, errors, events.
+
+    Entities (timelines ``frame`` and ``time`` restart with each run, so the
+    modes overlay in time; each run has its own subtree)::
+
+        world                               view coordinates (z up), base frame {B}
+        world/cameras/cam{k}                calibrated camera poses and pinholes
+        runs/{mode}/cam{k}/image            compressed frames (every n-th)
+        runs/{mode}/cam{k}/detections       tracked centroids (px)
+        world/{mode}/tip                    filtered tip, world/{mode}/tip_3sigma its 3-sigma ellipsoid
+        world/{mode}/target                 desired tip, world/{mode}/desired_path the whole trajectory
+        world/{mode}/model_tip              the controller's model at the commanded displacements
+        world/{mode}/backbone/true|model|measured   backbone (rig truth), model markers, tracked markers
+        runs/{mode}/error/{vision,true}_mm  tip error time series; runs/{mode}/rmse/... per sample
+        log                                 text log of the session's events
+
+    Parameters
+    ----------
+    path : path
+        The .rrd file (always written).
+    robot : tdcr.calib.robot.Robot
+    rerun_args : dict, optional
+        ``spawn`` (open a viewer), ``connect`` (True or a gRPC URL), ``serve``
+        (serve gRPC and the web viewer): the stream also goes there; the file
+        is written in every case.
+    """
+
+    def __init__(self, path, robot, *, rerun_args=None, image_every: int = 15, image_scale: float = 0.5,
+                 jpeg_quality: int = 70, application_id: str = "tdcr_session"):
+        import rerun.blueprint as rrb
+        self.path = Path(path)
+        self.robot = robot
+        self.image_every, self.image_scale, self.jpeg_quality = int(image_every), float(image_scale), int(jpeg_quality)
+        self.blueprint = rrb.Blueprint(
+            rrb.Horizontal(
+                rrb.Spatial3DView(name="robot", origin="/world"),
+                rrb.Vertical(
+                    rrb.Spatial2DView(name="camera 0, closed loop", origin="/runs/closed_loop/cam0"),
+                    rrb.TimeSeriesView(name="tip error (mm)", origin="/runs", contents=["/runs/*/error/**"]),
+                    rrb.TextLogView(name="events", origin="/log"),
+                ),
+                column_shares=[3, 2],
+            ),
+            collapse_panels=True,
+        )
+        self.rec = rr.RecordingStream(application_id)
+        # the .rrd file is always written; a viewer gets the same stream on request
+        sinks = [rr.FileSink(str(self.path))]
+        opts = rerun_args or {}
+        if opts.get("spawn"):
+            rr.spawn(connect=False, recording=self.rec)
+            sinks.append(rr.GrpcSink())
+        if opts.get("connect"):
+            sinks.append(rr.GrpcSink(opts["connect"]) if isinstance(opts["connect"], str) else rr.GrpcSink())
+        self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+        if opts.get("serve"):
+            uri = rr.serve_grpc(recording=self.rec, default_blueprint=self.blueprint)
+            rr.serve_web_viewer(connect_to=uri)
+        self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        self._series = {}
+
+    def log_event(self, text: str, level: str = "INFO"):
+        self.rec.log("log", rr.TextLog(text, level=level))
+
+    def log_cameras(self, cameras):
+        for k, cam in enumerate(cameras):
+            if cam.base2camera is None:
+                continue
+            camera2base = np.linalg.inv(cam.base2camera)
+            ent = f"world/cameras/cam{k}"
+            self.rec.log(ent, rr.Transform3D(translation=camera2base[:3, 3], mat3x3=camera2base[:3, :3]), static=True)
+            self.rec.log(ent, rr.Pinhole(image_from_camera=cam.camera_matrix, width=cam.width, height=cam.height,
+                                         camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.05), static=True)
+
+    def log_run_frame(self, mode: str, frame: int, sample, images, result, target, controller):
+        rec = self.rec
+        rec.set_time("frame", sequence=int(frame))
+        rec.set_time("time", duration=float(sample.t_s))
+        if frame == 0:
+            traj = getattr(controller, "_traj_tips", None)
+            if traj is not None:
+                rec.log(f"world/{mode}/desired_path", rr.LineStrips3D([traj], radii=0.0006), static=True)
+        s = self.image_scale
+        if self.image_every > 0 and frame % self.image_every == 0:
+            for k, img in enumerate(images):
+                if img is None:
+                    continue
+                small = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s != 1 else img
+                rec.log(f"runs/{mode}/cam{k}/image", rr.Image(small, color_model="BGR").compress(
+                    jpeg_quality=self.jpeg_quality))
+                dets = result.per_camera[k] if getattr(result, "per_camera", None) else result.detections
+                uv = np.array([[d.u, d.v] for d in dets.values()]) * s
+                ok = np.all(np.isfinite(uv), axis=1)
+                rec.log(f"runs/{mode}/cam{k}/detections",
+                        rr.Points2D(uv[ok], radii=3.0, labels=[n for n, o in zip(dets, ok) if o]))
+            if sample.truth is not None and "backbone" in sample.truth:
+                rec.log(f"world/{mode}/backbone/true", rr.LineStrips3D([sample.truth["backbone"][:, :3, 3]],
+                                                                       radii=0.002, colors=[[160, 160, 160]]))
+            okm = np.all(np.isfinite(result.markers_base), axis=1)
+            if okm.sum() >= 2:
+                rec.log(f"world/{mode}/backbone/measured",
+                        rr.LineStrips3D([result.markers_base[okm]], radii=0.001, colors=[[40, 160, 255]]))
+            model = getattr(controller, "model", None)
+            if model is not None and hasattr(model, "markers"):
+                try:
+                    mk = np.asarray(model.markers(sample.q_cmd))
+                    rec.log(f"world/{mode}/backbone/model", rr.LineStrips3D([mk], radii=0.001, colors=[[255, 160, 40]]))
+                    rec.log(f"world/{mode}/model_tip", rr.Points3D(model.tip(sample.q_cmd)[None], radii=0.002,
+                                                                   colors=[[255, 160, 40]]))
+                except ValueError:
+                    pass  # a model that cannot evaluate this command: nothing to draw
+        if np.all(np.isfinite(result.tip)):
+            rec.log(f"world/{mode}/tip", rr.Points3D(result.tip[None], radii=0.0015, colors=[[0, 200, 0]]))
+            if frame % 3 == 0:
+                rec.log(f"world/{mode}/tip_3sigma", rr.Ellipsoids3D(centers=[result.tip],
+                                                                     half_sizes=[3 * result.tip_std],
+                                                                     colors=[[0, 200, 0, 80]]))
+        rec.log(f"world/{mode}/target", rr.Points3D(np.asarray(target)[None], radii=0.002, colors=[[220, 0, 0]]))
+        series = self._series.setdefault(mode, [])
+        true = sample.truth["tip"] if sample.truth is not None else np.full(3, np.nan)
+        series.append((frame, sample.t_s, float(np.linalg.norm(result.tip - target)),
+                       float(np.linalg.norm(true - target))))
+
+    def log_summary(self, runs):
+        for mode, run in runs.items():
+            a = np.array(self._series.get(mode, []), dtype=float)
+            if not len(a):
+                continue
+            idx = [rr.TimeColumn("frame", sequence=a[:, 0].astype(np.int64)), rr.TimeColumn("time", duration=a[:, 1])]
+            self.rec.send_columns(f"runs/{mode}/error/vision_mm", indexes=idx,
+                                  columns=rr.Scalars.columns(scalars=a[:, 2] * 1e3))
+            if np.any(np.isfinite(a[:, 3])):
+                self.rec.send_columns(f"runs/{mode}/error/true_mm", indexes=idx,
+                                      columns=rr.Scalars.columns(scalars=a[:, 3] * 1e3))
+            s = run.summary
+            for key in ("rmse_vision_m", "rmse_true_m"):
+                if s.get(key) is not None:
+                    self.rec.log(f"runs/{mode}/rmse/{key.removesuffix('_m')}_mm",
+                                 rr.Scalars(s[key] * 1e3), static=True)
+            self.log_event(f"{mode}: RMSE vision {s.get('rmse_vision_m')} m, true {s.get('rmse_true_m')} m")
+
+    def close(self):
+        self.rec.flush()
+        rr.disconnect(self.rec)
