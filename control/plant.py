@@ -75,7 +75,7 @@ from tdcr.calib.robot import Robot
 
 from .exceptions import InputError
 
-__all__ = ["PlantParams", "PlantState", "Plant", "draw_true_params", "DEFAULT_RANGES",
+__all__ = ["PlantParams", "PlantState", "Plant", "draw_true_params", "DEFAULT_RANGES", "FREE_LENGTH_RATIO",
            "nominal_params", "rotation_from_tilt"]
 
 # Perturbation half-ranges of the true robot around the nominal one (the issue's list).
@@ -86,6 +86,18 @@ DEFAULT_RANGES = {
     "pattern_rotation_rad": math.radians(5.0),
     "base_tilt_rad": math.radians(1.0),   # about base x and y each
 }
+
+# Free length of the backbone spring over the segment length: 12 % precompression.
+# It must exceed the longest true effective length (+5 %) with room for the
+# release the bends need, and the preload it gives (k_axial * 0.12 L = 60 N for
+# the default spring) must exceed the differential tension of the seed's bend
+# (~5 N) several-fold so that no tendon goes slack along the trajectory.
+FREE_LENGTH_RATIO = 1.12
+
+# Scale of the axial coordinate inside the solver: the unknowns are beta_k (rad)
+# and h_k / _LS, so that every gradient entry is in N m (a force times 1 cm for
+# the axial ones) and one capped Newton step (0.3) moves h_k by at most 3 mm.
+_LS = 0.01
 
 # Continuous-routing robots have no disks; the plant still needs sections.
 _SECTIONS_IF_CONTINUOUS = 10
@@ -189,7 +201,10 @@ class PlantParams:
     Attributes
     ----------
     segment_lengths : tuple of float, (n_segments,)
-        True bending length of each segment (m).
+        True arc length of each segment at actuator displacement q = 0 (m):
+        with every tendon taut it follows from where the actuators' zero sits
+        along the tendons (their rest path lengths), the robot's "effective
+        length" of the CC model. The backbone itself is free to change length.
     sections_per_segment : tuple of int, (n_segments,)
     tendon_offsets : tuple of float, (n_tendons,)
         True distance d_i of each tendon's holes from the backbone (m).
@@ -204,7 +219,17 @@ class PlantParams:
     base_tilt : tuple of float, (2,)
         Tilt of the base about world x and y (rad); ``base2world = exp([tx, ty, 0]x)``.
     bending_stiffness : tuple of float, (n_segments,)
-        Backbone flexural rigidity EI (N m^2); joint stiffness k = EI / h (N m / rad).
+        Backbone flexural rigidity EI (N m^2) at the length ``segment_lengths``;
+        joint stiffness k = EI / h_rest (N m / rad), h_rest = segment length / sections,
+        constant under compression (a coil spring's EI is proportional to its pitch,
+        so EI / h does not change when it shortens).
+    axial_stiffness : tuple of float, (n_segments,)
+        Axial stiffness of each segment's whole backbone spring (N/m); a section's
+        spring is n_sections times stiffer (springs in series).
+    free_lengths : tuple of float, (n_segments,)
+        Uncompressed (free) length of each segment's backbone spring (m). Longer
+        than the segment: the taut tendons hold it compressed (the preload).
+        Empty: ``free_length_ratio`` times ``segment_lengths``.
     section_masses : tuple of float, (n_segments,)
         Mass of one section (disk + backbone piece) of each segment (kg), lumped at its distal disk.
     gravity : tuple of float, (3,)
@@ -232,11 +257,13 @@ class PlantParams:
     zero_offsets: tuple
     pattern_rotation: tuple
     base_tilt: tuple = (0.0, 0.0)
-    bending_stiffness: tuple = (0.16,)
+    bending_stiffness: tuple = (0.040,)
+    axial_stiffness: tuple = (2280.0,)
+    free_lengths: tuple = ()
     section_masses: tuple = (0.025,)
     gravity: tuple = (0.0, 0.0, -9.81)
     tendon_stiffness: float = 5.0e4
-    friction_moment: float = 0.1
+    friction_moment: float = 0.025
     friction_stiffness: float = 50.0
     joint_limit: float = 0.8
     limit_stiffness: float = 200.0
@@ -246,7 +273,7 @@ class PlantParams:
     def __post_init__(self):
         for name in ("segment_lengths", "sections_per_segment", "tendon_offsets", "tendon_angles",
                      "tendon_segment", "zero_offsets", "pattern_rotation", "base_tilt",
-                     "bending_stiffness", "section_masses", "gravity"):
+                     "bending_stiffness", "axial_stiffness", "free_lengths", "section_masses", "gravity"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         m = len(self.segment_lengths)
         nt = len(self.tendon_offsets)
@@ -256,8 +283,15 @@ class PlantParams:
             object.__setattr__(self, "bending_stiffness", self.bending_stiffness * m)
         if len(self.section_masses) == 1 and m > 1:
             object.__setattr__(self, "section_masses", self.section_masses * m)
-        if len(self.bending_stiffness) != m or len(self.section_masses) != m:
-            raise InputError(f"bending_stiffness and section_masses need 1 or {m} entries")
+        if len(self.axial_stiffness) == 1 and m > 1:
+            object.__setattr__(self, "axial_stiffness", self.axial_stiffness * m)
+        if not self.free_lengths:
+            object.__setattr__(self, "free_lengths", tuple(FREE_LENGTH_RATIO * s for s in self.segment_lengths))
+        if len(self.bending_stiffness) != m or len(self.section_masses) != m or len(self.axial_stiffness) != m:
+            raise InputError(f"bending_stiffness, axial_stiffness and section_masses need 1 or {m} entries")
+        if len(self.free_lengths) != m or any(not (v > 0) for v in self.free_lengths + self.axial_stiffness):
+            raise InputError(f"free_lengths and axial_stiffness need {m} entries > 0, got "
+                             f"{self.free_lengths}, {self.axial_stiffness}")
         if not (len(self.tendon_angles) == len(self.tendon_segment) == len(self.zero_offsets) == nt) or nt < 3:
             raise InputError("tendon_offsets, tendon_angles, tendon_segment and zero_offsets need one entry per tendon")
         if len(self.gravity) != 3 or len(self.base_tilt) != 2:
@@ -287,6 +321,16 @@ class PlantParams:
         return np.concatenate([np.full(int(n), L / n) for L, n in zip(self.segment_lengths, self.sections_per_segment)])
 
     @property
+    def section_free_lengths(self) -> np.ndarray:
+        """Free (uncompressed) length h0_k of each section's spring (m), shape (n_sections,)."""
+        return np.concatenate([np.full(int(n), L / n) for L, n in zip(self.free_lengths, self.sections_per_segment)])
+
+    @property
+    def section_axial_stiffness(self) -> np.ndarray:
+        """Axial stiffness k_a of each section's spring (N/m), shape (n_sections,)."""
+        return np.concatenate([np.full(int(n), k * n) for k, n in zip(self.axial_stiffness, self.sections_per_segment)])
+
+    @property
     def section_segment(self) -> np.ndarray:
         return np.concatenate([np.full(int(n), j) for j, n in enumerate(self.sections_per_segment)])
 
@@ -298,7 +342,7 @@ class PlantParams:
 
     @property
     def rest_lengths(self) -> np.ndarray:
-        """True straight path length of each tendon (m), (n_tendons,)."""
+        """Path length of each tendon on the straight robot at q = 0 (m), (n_tendons,): where the actuator zero sits."""
         ends = np.cumsum(self.segment_lengths)
         return ends[np.array(self.tendon_segment)]
 
@@ -395,17 +439,21 @@ class PlantState:
     ----------
     beta : ndarray, (n_sections, 2)
         Joint bending vectors theta_k (cos phi_k, sin phi_k) (rad).
+    section_lengths : ndarray, (n_sections,)
+        Arc length h_k of each section (m), the backbone spring's compressed length.
     tensions : ndarray, (n_tendons,)
         Tendon tensions (N), 0 for slack tendons.
     path_lengths, free_lengths : ndarray, (n_tendons,)
         Chord path length and free cable length L_i (m).
     residual : float
-        Largest joint moment imbalance at the solution, max |dPhi/dbeta| (N m).
+        Largest imbalance at the solution: max over the joint moments |dPhi/dbeta| (N m)
+        and the axial forces |dPhi/dh| times 0.01 m.
     iterations : int
     converged : bool
     """
 
     beta: np.ndarray
+    section_lengths: np.ndarray
     tensions: np.ndarray
     path_lengths: np.ndarray
     free_lengths: np.ndarray
@@ -415,7 +463,7 @@ class PlantState:
 
 
 class Plant:
-    """Quasi-static tendon-driven robot with gravity, friction and one-sided tendons.
+    """Quasi-static tendon-driven robot with a spring backbone, gravity, friction and one-sided tendons.
 
     Parameters
     ----------
@@ -424,7 +472,8 @@ class Plant:
     params : PlantParams, optional
         True parameters; default the nominal geometry (:func:`nominal_params`).
     gtol : float
-        Convergence tolerance on the joint moment balance (N m).
+        Convergence tolerance on the joint moment balance (N m) and on the
+        axial force balance times 0.01 m.
     max_iter : int
 
     Examples
@@ -444,9 +493,11 @@ class Plant:
         self.max_iter = int(max_iter)
         n = p.n_sections
         self.n = n
-        self._h = p.section_lengths
+        self._h_rest = p.section_lengths
+        self._h0 = p.section_free_lengths
+        self._ka = p.section_axial_stiffness
         seg = p.section_segment
-        self._k = np.array(p.bending_stiffness)[seg] / self._h
+        self._k = np.array(p.bending_stiffness)[seg] / self._h_rest
         self._m = np.array(p.section_masses)[seg] if p.gravity_on else np.zeros(n)
         g_world = np.array(p.gravity, float)
         # world2base = base2world^T: gravity as the plant sees it.
@@ -458,9 +509,10 @@ class Plant:
         self._rest = p.rest_lengths
         self._zero = np.array(p.zero_offsets)
         self._Kc = float(p.tendon_stiffness)
-        # Tension K_c (path - L) cancels digits of path ~ 0.2 m: the moment balance
-        # cannot be checked below ~100 eps K_c path d, so the tolerance floors there.
-        self._tol = max(self.gtol, 100 * np.finfo(float).eps * self._Kc * float(np.max(self._rest)) * float(np.max(self._d)))
+        # Tension K_c (path - L) cancels digits of path ~ 0.2 m: the balance cannot be
+        # checked below ~100 eps K_c path max(d, _LS), so the tolerance floors there.
+        self._tol = max(self.gtol, 100 * np.finfo(float).eps * self._Kc * float(np.max(self._rest))
+                        * max(float(np.max(self._d)), _LS))
         self._fric = p.friction_on and p.friction_moment > 0
         self._grav = p.gravity_on and bool(np.any(self._m > 0)) and bool(np.any(self._g != 0))
         self._Mdist = np.cumsum(self._m[::-1])[::-1]
@@ -468,17 +520,28 @@ class Plant:
         self._Mf = float(p.friction_moment)
         self._lim, self._klim = float(p.joint_limit), float(p.limit_stiffness)
         self._kf = float(p.friction_stiffness)
-        self.beta = np.zeros((n, 2))          # warm start
-        self._beta_prev = self.beta
+        # solver unknowns y = (beta_x, beta_y, h / _LS) per section; warm start
+        self._y = np.concatenate([np.zeros((n, 2)), self._h_rest[:, None] / _LS], 1)
+        self._y_prev = self._y
         self.extrapolate = True
-        self._Hg = np.zeros((2 * n, 2 * n))  # gravity Hessian, refreshed when the shape has moved
+        self._Hg = np.zeros((3 * n, 3 * n))  # gravity Hessian, refreshed when the shape has moved
         self._Hg_at = None
-        self.hessian_refresh = 0.02           # rad
+        self.hessian_refresh = 0.02           # rad (and 0.2 mm of section length)
         self.z = np.zeros((n, 2))             # friction sliders (play operator state)
         self.state: PlantState | None = None
         self.n_unconverged = 0                # steps that hit max_iter (a report states it)
         self._marker_where = self._locate_markers()
         self.step(np.zeros(robot.n_tendons))
+
+    @property
+    def beta(self) -> np.ndarray:
+        """Current joint bending vectors (rad), (n_sections, 2)."""
+        return self._y[:, :2]
+
+    @property
+    def h(self) -> np.ndarray:
+        """Current section arc lengths (m), (n_sections,)."""
+        return self._y[:, 2] * _LS
 
     # -- energy -----------------------------------------------------------------
     def _joint(self, beta, f, deriv=False, h=None):
@@ -486,10 +549,11 @@ class Plant:
 
         ``f`` is :func:`_series` of |beta|^2; (w_a, v_a) is the twist (angular,
         linear velocity of the section's base point) of the distal disk per unit
-        beta_a, in the section's base frame.
+        beta_a, in the section's base frame. (Per unit h the twist is (0, p / h):
+        p is linear in h and R does not depend on it.)
         """
         n = beta.shape[0]
-        h = self._h if h is None else h
+        h = self.h if h is None else h
         C, A = f[:, 0], f[:, 1]
         w = np.zeros((n, 3))
         w[:, 0], w[:, 1] = -beta[:, 1], beta[:, 0]
@@ -523,9 +587,9 @@ class Plant:
             Rs[k + 1] = Rs[k] @ R[k]
         return Rs, os_
 
-    def _gravity(self, beta, f, grad):
-        """Gravity potential -sum m_k g . o_(k+1) (J) and, with ``grad``, its gradient (n, 2) (N m)."""
-        R, p, wa, va = self._joint(beta, f, deriv=grad)
+    def _gravity(self, beta, h, f, grad):
+        """Gravity potential -sum m_k g . o_(k+1) (J) and, with ``grad``, its gradient (n, 3) in y."""
+        R, p, wa, va = self._joint(beta, f, deriv=grad, h=h)
         Rs, os_ = self._frames(R, p)
         energy = -float(self._m @ (os_[1:] @ self._g))
         if not grad:
@@ -537,35 +601,48 @@ class Plant:
         # generalised force = F . (R_k v_a) + Mo . (R_k w_a) = (R_k^T F) . v_a + (R_k^T Mo) . w_a
         Fl = np.einsum("kji,j->ki", Rs[:-1], self._g) * M[:, None]
         Ml = np.einsum("kji,kj->ki", Rs[:-1], Mo)
-        return energy, -(np.einsum("kai,ki->ka", va, Fl) + np.einsum("kai,ki->ka", wa, Ml))
+        out = np.empty((self.n, 3))
+        out[:, :2] = -(np.einsum("kai,ki->ka", va, Fl) + np.einsum("kai,ki->ka", wa, Ml))
+        # lengthening section k lifts everything distal along R_k p_k / h_k (no rotation)
+        out[:, 2] = -_LS * np.einsum("ki,ki->k", Fl, p) / h
+        return energy, out
 
-    def _gravity_hessian(self, beta, eps=1e-6):
-        """Central-difference Hessian of the gravity potential (2n, 2n), symmetrised."""
-        n2 = 2 * self.n
-        H = np.empty((n2, n2))
-        for j in range(n2):
-            b = beta.ravel().copy()
+    def _gravity_hessian(self, y, eps=1e-6):
+        """Forward-difference Hessian of the gravity potential in y (3n, 3n), symmetrised.
+
+        Only the Newton matrix uses it (convergence is judged on the exact
+        gradient), so forward differences (3n + 1 gradients, O(eps) error) do.
+        """
+        n3 = 3 * self.n
+
+        def grad(v):
+            b = v.reshape(-1, 3)
+            be = b[:, :2]
+            return self._gravity(be, b[:, 2] * _LS, _series(np.einsum("ij,ij->i", be, be)), True)[1].ravel()
+        g0 = grad(y.ravel())
+        H = np.empty((n3, n3))
+        for j in range(n3):
+            b = y.ravel().copy()
             b[j] += eps
-            bp = b.reshape(-1, 2)
-            gp = self._gravity(bp, _series(np.einsum("ij,ij->i", bp, bp)), True)[1]
-            b[j] -= 2 * eps
-            gm = self._gravity(bp, _series(np.einsum("ij,ij->i", bp, bp)), True)[1]
-            H[:, j] = (gp - gm).ravel() / (2 * eps)
+            H[:, j] = (grad(b) - g0) / eps
         return 0.5 * (H + H.T)
 
-    def _phi(self, beta, L, hess):
-        """Incremental potential Phi, and with ``hess`` its gradient (2n,) and Hessian (2n, 2n).
+    def _phi(self, y, L, hess):
+        """Incremental potential Phi, and with ``hess`` its gradient (3n,) and Hessian (3n, 3n) in y.
 
         Returns (phi, grad, H, path, tensions).
         """
         n = self.n
+        beta = y[:, :2]
+        h = y[:, 2] * _LS
         x = np.einsum("ij,ij->i", beta, beta)
         f = _series(x)
-        # springs
-        phi = 0.5 * float(self._k @ x)
+        # springs: bending and axial
+        ext = h - self._h0
+        phi = 0.5 * float(self._k @ x) + 0.5 * float(self._ka @ (ext * ext))
         # tendons: path_i = sum_k S_k (h_k - d_i u_i . beta_k)
         S, Sd = f[:, 3], f[:, 6]
-        g = self._h - self._du @ beta.T                                    # (m, n)
+        g = h - self._du @ beta.T                                          # (m, n)
         path = (self._mask * g) @ S
         stretch = np.maximum(path - L, 0.0)
         t = self._Kc * stretch
@@ -578,7 +655,7 @@ class Plant:
             inside = ne <= r
             phi += float(np.sum(np.where(inside, 0.5 * self._kf * ne ** 2, self._Mf * (ne - r) + 0.5 * self._kf * r * r)))
         if self._grav:
-            eg, gg = self._gravity(beta, f, hess)
+            eg, gg = self._gravity(beta, h, f, hess)
             phi += eg
         # disk contact beyond the joint limit
         th = np.sqrt(x)
@@ -588,37 +665,48 @@ class Plant:
             phi += 0.5 * self._klim * float(over[hit] @ over[hit])
         if not hess:
             return phi, None, None, path, t
-        # dpath_i/dbeta_k = 2 S'_k g_ik beta_k - S_k d_i u_i
+        # dpath_i/dbeta_k = 2 S'_k g_ik beta_k - S_k d_i u_i,  dpath_i/dh_k = S_k (times _LS in y)
         mg = self._mask * g
-        G = (2 * Sd)[None, :, None] * mg[:, :, None] * beta[None] - (self._mask * S)[:, :, None] * self._du[:, None, :]
-        grad = self._k[:, None] * beta + np.einsum("i,ika->ka", t, G)
+        mS = self._mask * S
+        G = np.empty((len(L), n, 3))
+        G[:, :, :2] = (2 * Sd)[None, :, None] * mg[:, :, None] * beta[None] - mS[:, :, None] * self._du[:, None, :]
+        G[:, :, 2] = _LS * mS
+        grad = np.einsum("i,ika->ka", t, G)
+        grad[:, :2] += self._k[:, None] * beta
+        grad[:, 2] += _LS * self._ka * ext
         # Hessian blocks of the tendon paths, weighted by the tensions
         Sdd = f[:, 7]
         tg = t @ mg                                                        # (n,) sum_i t_i g_ik
+        tm = t @ self._mask                                                # (n,) sum_i t_i over section k
         tdu = (t[:, None] * self._mask).T @ self._du                      # (n, 2) sum_i t_i d_i u_i
         bb = beta[:, :, None] * beta[:, None, :]
         bu = beta[:, :, None] * tdu[:, None, :]
-        blk = (self._k + 2 * Sd * tg)[:, None, None] * _I2 + (4 * Sdd * tg)[:, None, None] * bb \
+        blk = np.zeros((n, 3, 3))
+        blk[:, :2, :2] = (self._k + 2 * Sd * tg)[:, None, None] * _I2 + (4 * Sdd * tg)[:, None, None] * bb \
             - (2 * Sd)[:, None, None] * (bu + bu.swapaxes(1, 2))
+        # d2 path / dbeta dh = 2 S' beta; d2 path / dh2 = 0
+        cross = (_LS * 2 * Sd * tm)[:, None] * beta
+        blk[:, :2, 2] = blk[:, 2, :2] = cross
+        blk[:, 2, 2] = _LS * _LS * self._ka
         if self._fric:
             safe = np.where(inside, 1.0, ne)
-            grad += np.where(inside[:, None], self._kf * e, self._Mf * e / safe[:, None])
+            grad[:, :2] += np.where(inside[:, None], self._kf * e, self._Mf * e / safe[:, None])
             eh = e / safe[:, None]
             out = (self._Mf / safe)[:, None, None] * (_I2 - eh[:, :, None] * eh[:, None, :])
-            blk += np.where(inside[:, None, None], self._kf * _I2, out)
+            blk[:, :2, :2] += np.where(inside[:, None, None], self._kf * _I2, out)
         if self._grav:
             grad += gg
         if np.any(hit):
             bh = beta[hit] / th[hit, None]
-            grad[hit] += (self._klim * over[hit])[:, None] * bh
+            grad[hit, :2] += (self._klim * over[hit])[:, None] * bh
             P = bh[:, :, None] * bh[:, None, :]
-            blk[hit] += self._klim * (P + (over[hit] / th[hit])[:, None, None] * (_I2 - P))
-        H = np.zeros((2 * n, 2 * n))
+            blk[hit, :2, :2] += self._klim * (P + (over[hit] / th[hit])[:, None, None] * (_I2 - P))
+        H = np.zeros((3 * n, 3 * n))
         idx = np.arange(n)
-        H.reshape(n, 2, n, 2)[idx, :, idx, :] = blk
+        H.reshape(n, 3, n, 3)[idx, :, idx, :] = blk
         taut = t > 0
         if np.any(taut):
-            Gt = G[taut].reshape(-1, 2 * n)
+            Gt = G[taut].reshape(-1, 3 * n)
             H += self._Kc * (Gt.T @ Gt)
         return phi, grad.ravel(), H, path, t
 
@@ -630,17 +718,26 @@ class Plant:
             raise InputError(f"tendon displacements must be {self.robot.n_tendons} finite numbers (m), got {q!r}")
         return self._rest - q - self._zero
 
-    def solve(self, L, beta0=None) -> PlantState:
-        """Equilibrium for free tendon lengths L (m), from ``beta0`` (default: the warm start); no state update."""
-        beta = (self.beta if beta0 is None else np.asarray(beta0, float)).copy()
-        if self._grav and (self._Hg_at is None or np.max(np.abs(beta - self._Hg_at)) > self.hessian_refresh):
-            # Gravity's Hessian changes slowly with the shape: refresh it (2n gradient
+    def _to_y(self, beta, h):
+        return np.concatenate([np.asarray(beta, float).reshape(-1, 2), np.asarray(h, float).reshape(-1, 1) / _LS], 1)
+
+    def solve(self, L, beta0=None, h0=None) -> PlantState:
+        """Equilibrium for free tendon lengths L (m) from (``beta0``, ``h0``) (default: the warm start); no state update.
+
+        ``h0`` defaults to the current section lengths.
+        """
+        y = self._to_y(self.beta if beta0 is None else beta0, self.h if h0 is None else h0)
+        return self._solve_y(np.asarray(L, float), y)
+
+    def _solve_y(self, L, y):
+        if self._grav and (self._Hg_at is None or np.max(np.abs(y - self._Hg_at)) > self.hessian_refresh):
+            # Gravity's Hessian changes slowly with the shape: refresh it (3n + 1 gradient
             # evaluations) only after the shape moved, and reuse it in between, which
             # turns the Newton method's linear rate (~0.03 per iteration without it)
             # back into a near-quadratic one.
-            self._Hg = self._gravity_hessian(beta)
-            self._Hg_at = beta.copy()
-        phi, g, H, path, t = self._phi(beta, L, True)
+            self._Hg = self._gravity_hessian(y)
+            self._Hg_at = y.copy()
+        phi, g, H, path, t = self._phi(y, L, True)
         it, converged, backtracked = 0, False, False
         for it in range(1, self.max_iter + 1):
             if np.max(np.abs(g)) < self._tol:
@@ -659,24 +756,25 @@ class Plant:
             if big < 1e-3 and not backtracked:
                 # A small Newton step from near the solution: take it unchecked (saves an
                 # evaluation); if it made things worse the next iteration searches.
-                beta = beta + step.reshape(-1, 2)
+                y = y + step.reshape(-1, 3)
                 g_old = np.max(np.abs(g))
-                phi, g, H, path, t = self._phi(beta, L, True)
+                phi, g, H, path, t = self._phi(y, L, True)
                 backtracked = np.max(np.abs(g)) > g_old
                 continue
             while True:
-                trial = beta + alpha * step.reshape(-1, 2)
+                trial = y + alpha * step.reshape(-1, 3)
                 phi_t = self._phi(trial, L, False)[0]
                 # tolerance for rounding: near the solution Phi changes below its own eps
                 if phi_t <= phi + 1e-4 * alpha * slope + 1e-15 * (1 + abs(phi)) or alpha < 1e-6:
                     break
                 alpha *= 0.5
-            beta = trial
-            phi, g, H, path, t = self._phi(beta, L, True)
+            y = trial
+            phi, g, H, path, t = self._phi(y, L, True)
         else:
             converged = bool(np.max(np.abs(g)) < self._tol)
-        return PlantState(beta=beta, tensions=t, path_lengths=path, free_lengths=np.asarray(L, float).copy(),
-                          residual=float(np.max(np.abs(g))), iterations=it, converged=converged)
+        return PlantState(beta=y[:, :2].copy(), section_lengths=y[:, 2] * _LS, tensions=t, path_lengths=path,
+                          free_lengths=L.copy(), residual=float(np.max(np.abs(g))), iterations=it,
+                          converged=converged)
 
     def step(self, q) -> PlantState:
         """Move to equilibrium for true tendon displacements q (m, positive = pulled), shape (n_tendons,).
@@ -687,10 +785,10 @@ class Plant:
         # Predictor: extrapolate the last move (the commanded motion is smooth), which
         # cuts the starting imbalance several-fold (stiff tendons turn 20 um of
         # tendon travel into ~0.03 N m); the solve corrects it.
-        guess = self.beta + (self.beta - self._beta_prev) if self.extrapolate else self.beta
-        state = self.solve(L, beta0=guess)
-        self._beta_prev = self.beta
-        self.beta = state.beta
+        guess = self._y + (self._y - self._y_prev) if self.extrapolate else self._y
+        state = self._solve_y(L, guess)
+        self._y_prev = self._y
+        self._y = self._to_y(state.beta, state.section_lengths)
         if self._fric:
             # play operator: each slider stays within M_f / k_f of its joint's bend
             e = self.beta - self.z
@@ -702,11 +800,16 @@ class Plant:
         self.n_unconverged += not state.converged
         return state
 
-    def moments(self, beta=None, L=None):
-        """Joint moment balance dPhi/dbeta (N m), shape (n_sections, 2), at ``beta`` (default: current)."""
-        beta = self.beta if beta is None else np.asarray(beta, float)
+    def moments(self, beta=None, L=None, h=None):
+        """Generalised force balance dPhi/d(beta, h): (n_sections, 3), joint moments (N m) and axial forces (N).
+
+        At ``beta``, ``h`` (default: current) and free lengths ``L`` (default: the last step's).
+        """
+        y = self._to_y(self.beta if beta is None else beta, self.h if h is None else h)
         L = self.state.free_lengths if L is None else L
-        return self._phi(beta, L, True)[1].reshape(-1, 2)
+        out = self._phi(y, L, True)[1].reshape(-1, 3)
+        out[:, 2] /= _LS
+        return out
 
     def backbone(self, samples_per_section: int = 1) -> np.ndarray:
         """Backbone frames in the base frame, base to tip.
@@ -731,7 +834,7 @@ class Plant:
             return T
         u = np.arange(1, m) / m                                           # fractions inside a section
         b = (self.beta[:, None, :] * u[None, :, None]).reshape(-1, 2)
-        h = (self._h[:, None] * u[None, :]).ravel()
+        h = (self.h[:, None] * u[None, :]).ravel()
         Rsub, psub, _, _ = self._joint(b, _series(np.einsum("ij,ij->i", b, b)), h=h)
         sub = np.zeros((len(b), 4, 4))
         sub[:, :3, :3], sub[:, :3, 3], sub[:, 3, 3] = Rsub, psub, 1.0
@@ -777,7 +880,7 @@ class Plant:
             if frac > 0:
                 # the part of section k below the marker is a sub-arc with the same curvature
                 b = self.beta[k:k + 1] * frac
-                R, p, _, _ = self._joint(b, _series(np.sum(b * b, 1)), h=self._h[k:k + 1] * frac)
+                R, p, _, _ = self._joint(b, _series(np.sum(b * b, 1)), h=self.h[k:k + 1] * frac)
                 local = np.eye(4)
                 local[:3, :3], local[:3, 3] = R[0], p[0]
                 F = F @ local
