@@ -76,7 +76,7 @@ from tdcr.calib.robot import Robot
 from .exceptions import InputError
 
 __all__ = ["PlantParams", "PlantState", "Plant", "draw_true_params", "DEFAULT_RANGES", "FREE_LENGTH_RATIO",
-           "nominal_params", "rotation_from_tilt"]
+           "TENDON_PRELOAD", "nominal_params", "rotation_from_tilt"]
 
 # Perturbation half-ranges of the true robot around the nominal one (the list).
 DEFAULT_RANGES = {
@@ -93,6 +93,15 @@ DEFAULT_RANGES = {
 # the default spring) must exceed the differential tension of the seed's bend
 # (~5 N) several-fold so that no tendon goes slack along the trajectory.
 FREE_LENGTH_RATIO = 1.12
+
+# Design tension of every tendon on the straight robot at q = 0 (N). A segment's
+# spring carries the tendons of its own and of all distal segments, so its
+# default axial stiffness is TENDON_PRELOAD * (tendons through it) / (free length
+# - segment length): 2273 N/m for the one-segment 0.22 m robot, the rate of a
+# steel coil spring of 2 mm wire, 16 mm mean diameter and 17 active coils
+# (G d^4 / (8 D^3 N) = 2278 N/m), whose bending rigidity at that pitch is the
+# default EI = 0.040 N m^2.
+TENDON_PRELOAD = 20.0
 
 # Scale of the axial coordinate inside the solver: the unknowns are beta_k (rad)
 # and h_k / _LS, so that every gradient entry is in N m (a force times 1 cm for
@@ -225,7 +234,9 @@ class PlantParams:
         so EI / h does not change when it shortens).
     axial_stiffness : tuple of float, (n_segments,)
         Axial stiffness of each segment's whole backbone spring (N/m); a section's
-        spring is n_sections times stiffer (springs in series).
+        spring is n_sections times stiffer (springs in series). Empty: the
+        stiffness that makes every tendon carry ``TENDON_PRELOAD`` on the
+        straight robot at q = 0 (with inextensible tendons).
     free_lengths : tuple of float, (n_segments,)
         Uncompressed (free) length of each segment's backbone spring (m). Longer
         than the segment: the taut tendons hold it compressed (the preload).
@@ -258,12 +269,12 @@ class PlantParams:
     pattern_rotation: tuple
     base_tilt: tuple = (0.0, 0.0)
     bending_stiffness: tuple = (0.040,)
-    axial_stiffness: tuple = (2280.0,)
+    axial_stiffness: tuple = ()
     free_lengths: tuple = ()
     section_masses: tuple = (0.025,)
     gravity: tuple = (0.0, 0.0, -9.81)
-    tendon_stiffness: float = 5.0e4
-    friction_moment: float = 0.025
+    tendon_stiffness: float = 1.5e4
+    friction_moment: float = 0.06
     friction_stiffness: float = 50.0
     joint_limit: float = 0.8
     limit_stiffness: float = 200.0
@@ -283,10 +294,17 @@ class PlantParams:
             object.__setattr__(self, "bending_stiffness", self.bending_stiffness * m)
         if len(self.section_masses) == 1 and m > 1:
             object.__setattr__(self, "section_masses", self.section_masses * m)
-        if len(self.axial_stiffness) == 1 and m > 1:
-            object.__setattr__(self, "axial_stiffness", self.axial_stiffness * m)
         if not self.free_lengths:
             object.__setattr__(self, "free_lengths", tuple(FREE_LENGTH_RATIO * s for s in self.segment_lengths))
+        if not self.axial_stiffness and len(self.free_lengths) == m:
+            through = [sum(1 for s in self.tendon_segment if s >= j) for j in range(m)]
+            if any(not (f > L) for f, L in zip(self.free_lengths, self.segment_lengths)):
+                raise InputError(f"free_lengths {self.free_lengths} must exceed segment_lengths "
+                                 f"{self.segment_lengths} to derive the axial stiffness")
+            object.__setattr__(self, "axial_stiffness", tuple(
+                TENDON_PRELOAD * c / (f - L) for c, f, L in zip(through, self.free_lengths, self.segment_lengths)))
+        if len(self.axial_stiffness) == 1 and m > 1:
+            object.__setattr__(self, "axial_stiffness", self.axial_stiffness * m)
         if len(self.bending_stiffness) != m or len(self.section_masses) != m or len(self.axial_stiffness) != m:
             raise InputError(f"bending_stiffness, axial_stiffness and section_masses need 1 or {m} entries")
         if len(self.free_lengths) != m or any(not (v > 0) for v in self.free_lengths + self.axial_stiffness):
