@@ -92,7 +92,7 @@ DEFAULT_RANGES = {
 # release the bends need, and the preload it gives (k_axial * 0.12 L = 60 N for
 # the default spring) must exceed the differential tension of the seed's bend
 # (~5 N) several-fold so that no tendon goes slack along the trajectory.
-FREE_LENGTH_RATIO = 1.12
+FREE_LENGTH_RATIO = 1.08
 
 # Design tension of every tendon on the straight robot at q = 0 (N). A segment's
 # spring carries the tendons of its own and of all distal segments, so its
@@ -101,7 +101,7 @@ FREE_LENGTH_RATIO = 1.12
 # steel coil spring of 2 mm wire, 16 mm mean diameter and 17 active coils
 # (G d^4 / (8 D^3 N) = 2278 N/m), whose bending rigidity at that pitch is the
 # default EI = 0.040 N m^2.
-TENDON_PRELOAD = 20.0
+TENDON_PRELOAD = 15.0
 
 # Scale of the axial coordinate inside the solver: the unknowns are beta_k (rad)
 # and h_k / _LS, so that every gradient entry is in N m (a force times 1 cm for
@@ -268,7 +268,7 @@ class PlantParams:
     zero_offsets: tuple
     pattern_rotation: tuple
     base_tilt: tuple = (0.0, 0.0)
-    bending_stiffness: tuple = (0.040,)
+    bending_stiffness: tuple = (0.044,)
     axial_stiffness: tuple = ()
     free_lengths: tuple = ()
     section_masses: tuple = (0.025,)
@@ -626,10 +626,12 @@ class Plant:
         return energy, out
 
     def _gravity_hessian(self, y, eps=1e-6):
-        """Forward-difference Hessian of the gravity potential in y (3n, 3n), symmetrised.
+        """Central-difference Hessian of the gravity potential in y (3n, 3n), symmetrised.
 
-        Only the Newton matrix uses it (convergence is judged on the exact
-        gradient), so forward differences (3n + 1 gradients, O(eps) error) do.
+        Central rather than forward differences (twice the gradients): a forward
+        difference's O(eps) error couples bend and length by ~1e-8 N m at the
+        straight robot, so a length change would bend a symmetric robot by 1e-10
+        rad; central differences keep those entries exactly zero there.
         """
         n3 = 3 * self.n
 
@@ -637,12 +639,12 @@ class Plant:
             b = v.reshape(-1, 3)
             be = b[:, :2]
             return self._gravity(be, b[:, 2] * _LS, _series(np.einsum("ij,ij->i", be, be)), True)[1].ravel()
-        g0 = grad(y.ravel())
         H = np.empty((n3, n3))
         for j in range(n3):
-            b = y.ravel().copy()
-            b[j] += eps
-            H[:, j] = (grad(b) - g0) / eps
+            bp, bm = y.ravel().copy(), y.ravel().copy()
+            bp[j] += eps
+            bm[j] -= eps
+            H[:, j] = (grad(bp) - grad(bm)) / (2 * eps)
         return 0.5 * (H + H.T)
 
     def _phi(self, y, L, hess):
@@ -749,7 +751,7 @@ class Plant:
 
     def _solve_y(self, L, y):
         if self._grav and (self._Hg_at is None or np.max(np.abs(y - self._Hg_at)) > self.hessian_refresh):
-            # Gravity's Hessian changes slowly with the shape: refresh it (3n + 1 gradient
+            # Gravity's Hessian changes slowly with the shape: refresh it (6n gradient
             # evaluations) only after the shape moved, and reuse it in between, which
             # turns the Newton method's linear rate (~0.03 per iteration without it)
             # back into a near-quadratic one.

@@ -153,8 +153,16 @@ def test_finely_sampled_backbone_lies_on_the_cc_arc():
 
 
 def test_straight_robot_is_exact():
-    plant = Plant(ROBOT, nominal_params(ROBOT).ideal())
-    np.testing.assert_allclose(plant.tip(), [0, 0, ROBOT.length], atol=1e-12)
+    """At q = 0 the straight spring backbone balances its preload against three equal tendons:
+    k_a (h0 - ell) = 3 K_c (ell - L), so ell = (k_a h0 + 3 K_c L) / (k_a + 3 K_c), exactly."""
+    p = nominal_params(ROBOT).ideal()
+    plant = Plant(ROBOT, p)
+    ka, h0, L, Kc = p.axial_stiffness[0], p.free_lengths[0], ROBOT.length, p.tendon_stiffness
+    ell = (ka * h0 + 3 * Kc * L) / (ka + 3 * Kc)
+    np.testing.assert_allclose(plant.tip(), [0, 0, ell], rtol=0, atol=1e-12)
+    # K_c (path - L) with K_c = 1e9 N/m cancels digits of path ~ 0.22 m: ~1e-7 N of 20 N
+    np.testing.assert_allclose(plant.state.tensions, ka * (h0 - ell) / 3, rtol=1e-8)
+    assert abs(ell - L) < 1e-7            # stiff tendons: the robot sits at its effective length
 
 
 def test_gravity_makes_the_plant_not_cc():
@@ -199,14 +207,16 @@ def _holes(T, p):
 
 
 @pytest.mark.parametrize("seed", [0, 3])
-def test_statics_joint_moments_balance_tendon_and_gravity(seed):
+def test_statics_joint_moments_and_axial_forces_balance_tendon_and_gravity(seed):
     """Newton-Euler: tendon forces along the chords at the holes plus gravity at the disks, mapped
-    through finite-difference virtual displacements, equal the joint spring and friction moments."""
+    through finite-difference virtual displacements of every bend (beta_k) and every section length
+    (h_k), equal the joint spring and friction moments and the axial spring forces k_a (h_k - h0_k)."""
     p = draw_true_params(ROBOT, np.random.default_rng(seed))
     plant = Plant(ROBOT, p)
     ramp(plant, q_for_bend(KAPPA_SEED * 0.7, 0.4), steps=25)
     st = plant.state
-    beta, h = plant.beta.copy(), p.section_lengths
+    beta, h = plant.beta.copy(), plant.h.copy()
+    np.testing.assert_array_equal(h, st.section_lengths)
     n = p.n_sections
     T = _independent_frames(beta, h)
     holes = _holes(T, p)
@@ -225,30 +235,41 @@ def test_statics_joint_moments_balance_tendon_and_gravity(seed):
                 f = f + st.tensions[i] * (holes[i, j + 1] - holes[i, j]) / np.linalg.norm(holes[i, j + 1] - holes[i, j])
             force_pts.append((j, "hole", i, f))
 
-    def points(b):
-        Tb = _independent_frames(b, h)
+    def points(b, hh):
+        Tb = _independent_frames(b, hh)
         hb = _holes(Tb, p)
         return [Tb[j, :3, 3] if kind == "centre" else hb[i, j] for j, kind, i, _ in force_pts]
 
-    eps = 1e-7
-    Q = np.zeros((n, 2))
+    eps, eps_h = 1e-7, 1e-8
+    Q = np.zeros((n, 2))                # generalised external forces on the bends (N m)
+    Qh = np.zeros(n)                    # ... and on the section lengths (N)
     for k in range(n):
         for a in range(2):
             bp, bm = beta.copy(), beta.copy()
             bp[k, a] += eps
             bm[k, a] -= eps
-            for (_, _, _, f), xp, xm in zip(force_pts, points(bp), points(bm)):
+            for (_, _, _, f), xp, xm in zip(force_pts, points(bp, h), points(bm, h)):
                 Q[k, a] += f @ (xp - xm) / (2 * eps)
-    spring = (np.array(p.bending_stiffness)[p.section_segment] / h)[:, None] * beta
+        hp, hm = h.copy(), h.copy()
+        hp[k] += eps_h
+        hm[k] -= eps_h
+        for (_, _, _, f), xp, xm in zip(force_pts, points(beta, hp), points(beta, hm)):
+            Qh[k] += f @ (xp - xm) / (2 * eps_h)
+    spring = (np.array(p.bending_stiffness)[p.section_segment] / p.section_lengths)[:, None] * beta
     friction = p.friction_stiffness * (beta - plant.z)      # the Jenkins element's moment, |.| <= M_f
     assert np.all(np.linalg.norm(friction, axis=1) <= p.friction_moment * (1 + 1e-9))
+    axial = p.section_axial_stiffness * (h - p.section_free_lengths)     # < 0: the spring is compressed
     residual = np.max(np.abs(spring + friction - Q))
+    residual_h = np.max(np.abs(axial - Qh))
     scale = np.max(np.abs(spring))
     print(f"\nstatics (seed {seed}): max |joint moment - tendon - gravity| = {residual:.2e} N m "
-          f"(joint moments up to {scale:.3f} N m; solver residual {st.residual:.1e} N m)")
+          f"(joint moments up to {scale:.3f} N m), max |axial spring - tendon - gravity| = {residual_h:.2e} N "
+          f"(axial forces up to {np.max(np.abs(axial)):.1f} N); solver residual {st.residual:.1e}")
     assert st.converged and st.residual <= 1e-8
     assert residual < 1e-6
-    assert np.any(st.tensions > 1.0)        # the check is not vacuous: tendons carry load
+    assert residual_h < 1e-6
+    assert np.all(st.tensions > 1.0)    # the check is not vacuous: every tendon carries load
+    assert np.all(axial < -10.0)        # and the backbone is compressed by them
 
 
 # ----------------------------------------------------------------- acceptance 2: hysteresis
@@ -283,31 +304,83 @@ def test_tip_moves_monotonically_with_the_pull():
 
 # ----------------------------------------------------------------- tendons, gravity, warm start
 
+# release beyond the backbone's precompression (17.6 mm for the 8 % longer spring), all tendons slack
+RELEASE = -0.035
+
+
 def test_released_tendons_are_slack_and_gravity_alone_bends_a_tilted_base():
     p = draw_true_params(ROBOT, np.random.default_rng(0), friction_on=False)
     plant = Plant(ROBOT, p)
-    ramp(plant, np.full(3, -0.005), steps=5)
+    ramp(plant, np.full(3, RELEASE), steps=10)
     assert np.all(plant.state.tensions == 0)
     assert np.all(plant.state.path_lengths < plant.state.free_lengths)
     # with no tendon load the tip droops along the gravity component in the base plane
     g_base = p.base2world.T @ np.array(p.gravity)
     tip = plant.tip()
     assert tip[:2] @ g_base[:2] > 0
-    # and the same robot upright (no tilt) stays exactly straight
+    # and the same robot upright (no tilt) stays exactly straight, at its free length less the
+    # spring's compression under the weight it carries: sum_k M_k g / k_a (M_k: mass above joint k)
     upright = Plant(ROBOT, nominal_params(ROBOT, friction_on=False))
-    ramp(upright, np.full(3, -0.005), steps=5)
-    np.testing.assert_allclose(upright.tip(), [0, 0, ROBOT.length], atol=1e-12)
+    ramp(upright, np.full(3, RELEASE), steps=10)
+    q = upright.params
+    carried = q.section_masses[0] * np.arange(q.n_sections, 0, -1)
+    ell = q.free_lengths[0] - float(np.sum(carried * 9.81 / q.section_axial_stiffness))
+    np.testing.assert_allclose(upright.tip(), [0, 0, ell], rtol=0, atol=1e-12)
 
 
 def test_taut_tendons_have_tension_only_when_stretched():
+    """The preload keeps every tendon of a bent robot taut with tension K_c (path - L); one released
+    far enough goes slack with path < L, and its tension is exactly zero."""
     plant = Plant(ROBOT, draw_true_params(ROBOT, np.random.default_rng(1)))
-    ramp(plant, q_for_bend(5.0, 1.0))
+    q = q_for_bend(5.0, 1.0)
+    ramp(plant, q)
+    st = plant.state
+    assert np.all(st.tensions > 1.0)        # seed 1 is the long (+4.5 %) robot: least preload
+    np.testing.assert_allclose(st.tensions, plant.params.tendon_stiffness * (st.path_lengths - st.free_lengths),
+                               rtol=1e-9)
+    q_rel = q.copy()
+    q_rel[np.argmin(q)] -= 0.04
+    ramp(plant, q_rel)
     st = plant.state
     taut = st.tensions > 0
-    assert np.any(taut) and not np.all(taut)
+    assert np.sum(taut) == 2
+    assert st.path_lengths[~taut] < st.free_lengths[~taut]
     np.testing.assert_allclose(st.tensions[taut], plant.params.tendon_stiffness
                                * (st.path_lengths - st.free_lengths)[taut], rtol=1e-9)
-    assert np.all(st.path_lengths[~taut] <= st.free_lengths[~taut])
+
+
+def test_a_tendon_released_beyond_the_bend_goes_slack_and_the_others_hold_the_shape():
+    """At the seed's bend (tendon 1, at 90 deg, needs +0.5 mm), release tendon 1 to -60 mm and to -75 mm
+    (the stroke's end): it is slack both times, the other two stay taut, and the shape is the same
+    both times (a slack tendon does nothing): the two taut tendons and the spring hold it alone.
+
+    A single tendon goes slack only after about 3 c of release (c = 17.6 mm, the spring's
+    precompression at the nominal length): the backbone lengthens by a third of it and the preload
+    falls with k_a c / 3 per tendon, so this needs most of the stroke."""
+    p = draw_true_params(ROBOT, np.random.default_rng(0), friction_on=False)
+    q = q_for_bend(KAPPA_SEED)
+    assert abs(q[0]) < 1e-3
+    plant = Plant(ROBOT, p)
+    ramp(plant, q, steps=30)
+    full = plant.backbone()
+    assert np.all(plant.state.tensions > 5.0)          # the bend itself keeps all three taut
+    shapes = {}
+    for release in (-0.060, -0.075):
+        q_rel = q.copy()
+        q_rel[0] = release
+        ramp(plant, q_rel, steps=20)
+        st = plant.state
+        assert st.converged
+        assert st.tensions[0] == 0 and st.path_lengths[0] < st.free_lengths[0]
+        assert np.all(st.tensions[1:] > 0.1)
+        shapes[release] = plant.backbone()
+    moved = np.linalg.norm(shapes[-0.060][-1, :3, 3] - full[-1, :3, 3])
+    same = np.max(np.abs(shapes[-0.060] - shapes[-0.075]))
+    print(f"\nslack tendon 1: tip {moved * 1e3:.1f} mm from the seed bend, tensions {plant.state.tensions.round(2)} N; "
+          f"-60 vs -75 mm release differ by {same:.1e} (m / rotation entries)")
+    # identical up to the solver's tolerance (1e-8 N m on ~1.4 N m/rad joints: ~1e-8 rad)
+    assert same < 1e-7
+    assert moved > 1e-3            # releasing it did change the robot: it is no longer held by tendon 1
 
 
 def test_warm_start_reaches_the_cold_start_equilibrium():
@@ -386,13 +459,16 @@ def test_horizontal_cantilever_sags_as_linear_beam_theory_predicts():
     """Gravity direction is configurable: mounted sideways (gravity along -x of the base), tendons slack,
     the tip sags by sum_k (M_k / k)(L - s_k - h/2), M_k = sum_(j>k) m g (s_j - s_k - h/2), to within the
     second-order terms (< 3 %)."""
-    p = nominal_params(ROBOT, friction_on=False, gravity=(-9.81, 0.0, 0.0))
+    # EI = 0.16 N m^2 (a rod-stiff backbone) keeps the sag small (~4 % of the length), where linear
+    # theory holds; the default spring (0.044 N m^2) sags 67 mm, a large deflection it cannot describe
+    p = nominal_params(ROBOT, friction_on=False, gravity=(-9.81, 0.0, 0.0), bending_stiffness=(0.16,))
     plant = Plant(ROBOT, p)
-    ramp_path(plant, lambda u: np.full(3, -0.005 * u), steps=5)
+    ramp_path(plant, lambda u: np.full(3, RELEASE * u), steps=10)
     assert np.all(plant.state.tensions == 0)
-    n, h, L = p.n_sections, p.section_lengths[0], ROBOT.length
+    # the slack robot stands at its spring's free length; its joints keep k = EI / h_rest
+    n, h, L = p.n_sections, p.section_free_lengths[0], p.free_lengths[0]
     m, g = p.section_masses[0], 9.81
-    k = p.bending_stiffness[0] / h
+    k = p.bending_stiffness[0] / p.section_lengths[0]
     s = h * np.arange(n + 1)                              # disk positions; mass j sits at s[j], j = 1..n
     M = np.array([sum(m * g * (s[j] - s[i] - h / 2) for j in range(i + 1, n + 1)) for i in range(n)])
     sag = float(np.sum(M / k * (L - s[:-1] - h / 2)))
