@@ -123,6 +123,39 @@ def test_ideal_plant_is_the_chord_cc_model(geometry):
     assert plant.n_unconverged == 0
 
 
+@pytest.mark.parametrize("geometry", ["nominal", "perturbed"])
+def test_ideal_plant_is_the_extensible_cc_model_of_its_free_tendon_lengths(geometry):
+    """With every tendon taut the spring backbone is a 3-DOF mechanism: the free tendon lengths alone
+    set (kappa, phi, ell), as tdcr.calib.kinematics.arcs_from_tendon_lengths (chord routing) says,
+    including commands that shorten (all pulled) or lengthen (all released) the robot. Every disk
+    frame agrees to < 0.05 mm, for the nominal and the seed-0 true geometry."""
+    from tdcr.calib.robot import Robot, Segment
+    p = nominal_params(ROBOT) if geometry == "nominal" else draw_true_params(ROBOT, np.random.default_rng(0))
+    p = p.ideal()
+    true_robot = Robot("true", (Segment(p.segment_lengths[0], p.tendon_offsets[0], p.tendon_angles,
+                                        n_sections=p.n_sections),))
+    plant = Plant(ROBOT, p)
+    n = p.n_sections
+    commands = [np.full(3, 0.015), np.full(3, -0.010), np.array([0.030, -0.020, 0.010]),
+                np.array([-0.030, 0.040, -0.020]), q_for_bend(KAPPA_SEED), np.array([0.050, 0.020, -0.010])]
+    worst, ells = 0.0, []
+    for q in commands:
+        ramp(plant, q, steps=30)
+        st = plant.state
+        assert st.converged and np.all(st.tensions > 1.0)
+        kappa, phi, ell = K.arcs_from_tendon_lengths(st.free_lengths, true_robot)
+        ells.append(float(ell[0]))
+        ref = K.backbone_transforms(kappa, phi, ell, np.arange(n + 1) * p.segment_lengths[0] / n, true_robot)
+        T = plant.backbone()
+        worst = max(worst, float(np.max(np.linalg.norm(T[:, :3, 3] - ref[:, :3, 3], axis=1))))
+        np.testing.assert_allclose(T[:, :3, :3], ref[:, :3, :3], atol=2e-6)
+    print(f"\nideal spring-backbone plant vs extensible CC ({geometry}): worst disk position error "
+          f"{worst * 1e3:.2e} mm over arc lengths {min(ells) * 1e3:.1f} to {max(ells) * 1e3:.1f} mm")
+    assert worst < 0.05e-3
+    assert max(ells) - min(ells) > 0.02         # the check spans a real length change
+    assert plant.n_unconverged == 0
+
+
 def test_ideal_plant_matches_calib_kinematics_at_the_seed_bend():
     """The same check against tdcr.calib.kinematics (a third formulation), tip and markers."""
     plant = Plant(ROBOT, nominal_params(ROBOT).ideal())
@@ -475,3 +508,44 @@ def test_horizontal_cantilever_sags_as_linear_beam_theory_predicts():
     got = -plant.tip()[0]
     print(f"\nhorizontal cantilever sag: plant {got * 1e3:.3f} mm, linear beam theory {sag * 1e3:.3f} mm")
     assert got > 0 and abs(got - sag) < 0.03 * sag
+
+
+# ----------------------------------------------------------------- reachability of the seed's targets
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_every_seed_bend_target_is_reachable_by_the_true_robot(seed):
+    """The nominal CC model's desired tips (seed_bend, tip marker) lie in the true robot's workspace:
+    least squares over q on the true plant (friction off) reaches every one to <= 1e-4 mm, within
+    the actuators' stroke (|q| <= 75 mm about mid-stroke) and with every tendon taut.
+
+    (With the inextensible backbone this floor was 4.3, 9.6 and 3.9 mm RMS for seeds 0-2: a
+    3-tendon segment then has 2 DOF, and a +-5 % length mismatch puts the targets off its surface.)
+    """
+    from tdcr.control.actuators import ActuatorParams
+    from tdcr.control.trajectories import seed_bend
+    traj = seed_bend(ROBOT)
+    half_stroke = ActuatorParams.from_robot(ROBOT).stroke / 2
+    plant = Plant(ROBOT, draw_true_params(ROBOT, np.random.default_rng(seed), friction_on=False))
+    plant.extrapolate = False              # each evaluation is a plain warm-started solve
+
+    def tip(q):
+        plant.step(q)
+        return plant.marker_positions()["tip"]
+
+    half = len(traj.t_s) // 2              # the ramp down repeats the ramp up's targets
+    q = traj.q[0].copy()
+    dist, qs, t_min = [], [], np.inf
+    for k in range(half):
+        sol = least_squares(lambda v: (tip(v) - traj.tip[k]) * 1e3, q, diff_step=1e-4, x_scale=0.01,
+                            xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        q = sol.x
+        dist.append(float(np.linalg.norm(tip(q) - traj.tip[k])))
+        qs.append(q)
+        assert plant.state.converged
+        t_min = min(t_min, float(plant.state.tensions.min()))
+    qs = np.array(qs)
+    print(f"\nreachability seed {seed}: worst target distance {max(dist) * 1e3:.1e} mm over {half} targets, "
+          f"q in [{qs.min() * 1e3:.1f}, {qs.max() * 1e3:.1f}] mm, min tension {t_min:.1f} N")
+    assert max(dist) <= 1e-7
+    assert np.all(np.abs(qs) <= half_stroke)
+    assert t_min > 1.0
