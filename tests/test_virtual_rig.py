@@ -183,12 +183,17 @@ def test_recorded_rig_replays_what_the_virtual_rig_recorded(tmp_path, caplog):
 
 
 def test_overload_command_stalls_the_actuators_and_the_plant_stays_solved():
-    """Pulling every tendon 30 mm would crush the robot: the actuators stall at their force instead.
+    """Pulling every tendon 30 mm into a stiff backbone would crush it: the actuators stall at their force.
 
-    The stall acts on the last frame's tension, so the tension may overshoot it
-    by one frame of travel (0.19 mm at 30 fps, ~20 N with three taut tendons).
+    The default spring backbone only shortens under that pull (see the next test), so this robot
+    has a rod-stiff one: axial 20 kN/m, free length 222 mm (7 mm over seed 0's 215 mm), EI 0.16
+    N m^2. The stall acts on the last frame's tension, so the tension may overshoot it by one frame
+    of travel (0.19 mm at 30 fps, ~1.3 N per tendon with this backbone).
     """
-    rig = VirtualRig(ROBOT, seed=0, fps=30.0)
+    from tdcr.control.plant import draw_true_params
+    params = draw_true_params(ROBOT, np.random.default_rng(0), axial_stiffness=(2.0e4,), free_lengths=(0.222,),
+                              bending_stiffness=(0.16,))
+    rig = VirtualRig(ROBOT, seed=0, fps=30.0, plant_params=params)
     rig.start()
     tension = []
     for i in range(300):
@@ -201,6 +206,31 @@ def test_overload_command_stalls_the_actuators_and_the_plant_stays_solved():
           f"stall counts {rig.actuators.clamp_counts['stall']}")
     assert rig.actuators.clamp_counts["stall"] > 0
     assert stall <= max(tension) < 1.2 * stall
+
+
+def test_pulling_every_tendon_compresses_the_spring_backbone():
+    """The default robot pulled 30 mm on every tendon shortens by the pull (less the cables' extra
+    stretch) and the spring carries the tendons and the weight: k_a (h0 - ell) = sum t + m g (n + 1) / 2
+    (the mean over the sections of the weight each carries); no stall."""
+    rig = VirtualRig(ROBOT, seed=0, fps=30.0)
+    rig.start()
+    ell0, t0 = rig.plant.h.sum(), rig.plant.state.tensions.mean()
+    for i in range(300):
+        rig.command(i / 30, [0.03, 0.03, 0.03])
+        s = rig.read()
+    p, st = rig.params, rig.plant.state
+    ell = rig.plant.h.sum()
+    spring = p.axial_stiffness[0] * (p.free_lengths[0] - ell)
+    n, m = p.n_sections, p.section_masses[0]
+    weight = m * 9.81 * (n + 1) / 2 * rig.plant.tip()[2] / ell      # axial part (base tilt 1 deg, the tip on axis)
+    stretch = (st.tensions.mean() - t0) / p.tendon_stiffness
+    print(f"\nall tendons pulled 30 mm: backbone {ell0 * 1e3:.2f} -> {ell * 1e3:.2f} mm, tensions {st.tensions.round(1)} N, "
+          f"spring {spring:.2f} N vs tendons + weight {st.tensions.sum() + weight:.2f} N")
+    assert rig.actuators.clamp_counts["stall"] == 0
+    np.testing.assert_allclose(st.tensions.sum() + weight, spring, rtol=1e-3)
+    pull = s.truth["q_true"]
+    np.testing.assert_allclose(pull, 0.03, atol=2e-4)                     # deadband and backlash
+    assert abs((ell0 - ell) - (pull.mean() - stretch)) < 1e-4
 
 
 def test_renderer_returning_image_and_pixel_truth():
@@ -236,14 +266,17 @@ def test_meta_carries_the_camera_table():
 
 
 def test_random_commands_within_the_stroke_keep_the_plant_solved():
-    """Seeded random set-points (a new one every 5 s, up to +-60 mm): every frame converges."""
+    """Seeded random set-points (a new one every 5 s, up to +-60 mm): every frame converges, through
+    all-taut and slack states (releases beyond the spring's 17.6 mm precompression slacken tendons)."""
     rng = np.random.default_rng(11)
     rig = VirtualRig(ROBOT, seed=4, fps=30.0)
     rig.start()
+    slack = []
     for i in range(900):
         if i % 150 == 0:
             q = rng.uniform(-0.06, 0.06, 3)
         rig.command(i / 30, q)
-        rig.read()
+        slack.append(int(np.sum(rig.read().truth["tensions"] == 0)))
+    print(f"\nrandom commands: frames with 0/1/2/3 slack tendons {np.bincount(slack, minlength=4)}")
     assert rig.plant.n_unconverged == 0
-    assert rig.actuators.clamp_counts["stall"] > 0        # the sequence does reach overloads
+    assert min(slack) == 0 and max(slack) >= 1          # the sequence crosses between taut and slack
