@@ -65,12 +65,13 @@ def rows(quick: bool = False) -> list[dict]:
         wnf_it.append(warm_nf.step(q).iterations)
         wnf_t += time.perf_counter() - t0
     zero = np.zeros_like(cold.beta)
+    rest_h = cold.params.section_lengths        # the straight robot at its rest length
     sub = Ls[:: 10]
     cold_t, cold_it = 0.0, []
     for L in sub:
         cold._Hg_at = None            # nothing carried over from the previous solve
         t0 = time.perf_counter()
-        st = cold.solve(L, beta0=zero)
+        st = cold.solve(L, beta0=zero, h0=rest_h)
         cold_t += time.perf_counter() - t0
         cold_it.append(st.iterations)
     n = len(pick)

@@ -1,67 +1,114 @@
-r"""The virtual rig's plant: quasi-static mechanics of a tendon-driven robot.
+r"""The virtual rig's plant: quasi-static mechanics of a tendon-driven robot with a spring backbone.
 
 Sits under :mod:`tdcr.control.virtual_rig`: true tendon displacements from the
 actuators go in, the true backbone (disk frames, tip, marker positions) comes
 out. It is deliberately *not* the constant-curvature (CC) model of
 :mod:`tdcr.calib.kinematics`, so that calibration and closed loop have
-something real to correct; with gravity, friction, compliance and parameter
-mismatches switched off it reduces to the CC model with chord routing exactly
+something real to correct; with gravity, friction, cable compliance and
+parameter mismatches switched off it reduces exactly to the extensible CC model
+with chord routing, arcs_from_tendon_lengths of the free tendon lengths
 (tests/test_plant.py checks both statements).
+
+Why the backbone is axially compliant
+-------------------------------------
+An inextensible backbone (fixed section lengths) leaves a 3-tendon segment 2
+DOF: its tip can only reach a 2-D surface. The CC model (Webster & Jones's
+robot-specific map, ell = mean of the tendon lengths) is the model of an
+*extensible* robot, and the true robot's effective length differs from the
+nominal one by up to +-5 %, so the nominal model's targets of the seed's
+trajectory lay off that surface: the closest reachable tip was 4.3, 9.6 and
+3.9 mm RMS away for seeds 0, 1, 2 (least squares over q, friction off), a floor
+no controller could close. Real spring-backbone TDCRs compress under tendon
+tension; with every tendon taut this plant is a 3-DOF mechanism per segment
+(bend a, b and length) like the CC model, and every seed_bend target is
+reachable within the stroke (to 1e-11 mm, tests/test_plant.py).
 
 Model
 -----
 The backbone is a chain of ``n`` sections, each between two rigid spacer disks.
-Section k is a 2-DOF elastic joint with bending vector
-``beta_k = theta_k (cos phi_k, sin phi_k)`` (no torsion, no extension): disk k+1
-sits on an arc of fixed length h_k bent by theta_k in direction phi_k from disk
-k, so its frame relative to disk k is
+Section k has three generalised coordinates: the bending vector
+``beta_k = theta_k (cos phi_k, sin phi_k)`` (no torsion) and its arc length
+h_k, the length of its piece of backbone spring. Disk k+1 sits on an arc of
+length h_k bent by theta_k in direction phi_k from disk k, so its frame
+relative to disk k is
 
     R = exp([w]),  w = (-beta_y, beta_x, 0),
     p = h (A(theta) beta_x, A(theta) beta_y, C(theta)),
 
-with C = sin(t)/t, A = (1 - cos t)/t^2. (A polygon of straight rigid links
-instead would differ from CC by about h theta^2 / 24 per section, 0.07 mm at the
-seed's bend, and could not meet the CC-agreement check.) Tendon i runs in
-straight chords between its holes (offset d_i, angle sigma_i in each disk's
-frame); because the chord over section k depends on beta_k only,
+with C = sin(t)/t, A = (1 - cos t)/t^2: p is linear in h and R does not depend
+on it. (A polygon of straight rigid links instead would differ from CC by
+about h theta^2 / 24 per section, 0.07 mm at the seed's bend, and could not
+meet the CC-agreement check.) Tendon i runs in straight chords between its
+holes (offset d_i, angle sigma_i in each disk's frame); the chord over section
+k depends on that section's coordinates only,
 
     path_i = sum_k S(theta_k) (h_k - d_i u_i . beta_k),   S(t) = sinc(t / 2),
 
 u_i = (cos sigma_i, sin sigma_i), the chord-routing CC formula section by
-section. Equilibrium minimises, per step, the incremental potential
+section, linear in h_k. Equilibrium minimises, per step, the incremental
+potential
 
-    Phi(beta) = sum_k k_k |beta_k|^2 / 2                 joint springs
-              - sum_k m_k g_base . o_(k+1)(beta)         gravity, masses at disks
-              + sum_i K_c max(0, path_i - L_i)^2 / 2     one-sided stiff tendons
-              + sum_k huber_k(beta_k - z_k)              joint friction
+    Phi(beta, h) = sum_k k_k |beta_k|^2 / 2             joint bending springs
+                 + sum_k k_a,k (h_k - h0_k)^2 / 2        axial backbone springs
+                 - sum_k m_k g_base . o_(k+1)(beta, h)   gravity, masses at disks
+                 + sum_i K_c max(0, path_i - L_i)^2 / 2  one-sided stiff tendons
+                 + sum_k huber_k(beta_k - z_k)           joint friction
 
 where L_i = rest_i - q_i - zero_offset_i is the free tendon length the
-actuator sets, tension t_i = K_c max(0, path_i - L_i) (zero when slack) and the
-Huber term is the exact incremental form of a Coulomb joint friction element
-(pre-sliding stiffness k_f in series with a slider of strength M_f; its state z_k
-is a play operator updated after each step). The gradient of Phi is the joint
-moment balance (elastic = tendon + gravity + friction moments); the solver is a
-Newton method on the 2n unknowns with the analytic Hessian of springs, tendons
-and friction, a finite-difference gravity Hessian refreshed only when the shape
-has moved (gravity is small next to the springs, m g r ~ 0.2 N m/rad against
-k ~ 5 N m/rad, and changes slowly), an Armijo line search, and a warm start
-extrapolated from the last two steps: one Newton iteration per 30 fps frame.
+actuator sets (rest_i: the tendon's path on the straight robot at q = 0, where
+the actuator's zero sits along it), tension t_i = K_c max(0, path_i - L_i)
+(zero when slack), h0_k the spring's free section length, and the Huber term is
+the exact incremental form of a Coulomb joint friction element (pre-sliding
+stiffness k_f in series with a slider of strength M_f; its state z_k is a play
+operator updated after each step). The gradient of Phi is the joint moment
+balance (elastic = tendon + gravity + friction moments) and the axial balance
+(spring force = the taut tendons' tensions along the section plus the weight it
+carries). The backbone is pre-compressed: its free length is longer than the
+segment, so at q = 0 the taut tendons hold it at the effective length; pulling
+shortens it, releasing lets it extend up to its free length, beyond which the
+tendons go slack.
 
-Default physical numbers (mosqueda2018, chosen by the checks in
-tests/test_plant.py): EI = 0.16 N m^2 (k = EI / h = 5.1 N m/rad per joint: the
-seed's bend, kappa = 1/0.14, needs ~40 N on the pulled tendon), 25 g per
-section (a 0.08 m PVC disk 3-4 mm thick plus its piece of backbone), tendon
-path stiffness 5e4 N/m (0.5 mm steel cable over ~0.4 m plus the actuator
-mount: ~0.8 mm stretch at 40 N), joint friction 0.1 N m with pre-sliding
-stiffness 50 N m/rad. With these, gravity leaves 0.48 mm RMS between the
-backbone and its best-fit CC arc at the seed's bend, friction gives 0.66 mm
-tip hysteresis at half that bend, and the seed-0 robot's nominal open-loop
-RMSE on the seed's trajectory is 6.1 mm (tip marker, settled at the end of each
-2 s hold; seeds 0-5 give 6.0 to 13.8 mm). Commands that would crush the robot
-are stopped by the actuators' stall force (tdcr.control.actuators); above ~700
-N of tendon tension the potential turns non-convex (the backbone buckles under
-the compression) and a step may end unconverged, which
-:attr:`Plant.n_unconverged` and ``PlantState.converged`` report.
+The solver is a Newton method on the 3n unknowns (beta_k, h_k / 1 cm, so that
+every gradient entry is in N m) with the analytic Hessian of springs, tendons
+and friction, a central-difference gravity Hessian refreshed only when the
+shape has moved (gravity is small next to the springs and changes slowly), an
+Armijo line search, and a warm start extrapolated from the last two steps:
+about one Newton iteration per 30 fps frame, ~1.0 ms a step without friction
+and ~1.6 ms with it (benchmarks/bench_rig.py; the rig runs ~16x real time).
+
+Default physical numbers (chosen by the checks in tests/test_plant.py, for the
+0.22 m, 0.08 m-disk robot): one steel coil spring as backbone, 2 mm wire, 16 mm
+mean diameter, 15 active coils, free length 0.2376 m (8 % longer than the
+segment, FREE_LENGTH_RATIO): its rate G d^4 / (8 D^3 N) = 2580 N/m and its
+bending rigidity at that 15.8 mm pitch, 4 E G / (E + 2 G) I_wire p / (pi D) =
+0.044 N m^2 (a coil spring's EI scales with its pitch, so the joint stiffness
+k = EI / h_rest = 1.40 N m/rad does not change when it compresses). The axial
+stiffness is derived from a 15 N per-tendon preload at q = 0 (TENDON_PRELOAD):
+3 x 15 N / 17.6 mm = 2557 N/m for the segment, 17.9 kN/m per section. Why 8 %:
+the free length must exceed the longest true effective length (+5 %) so that
+every drawn robot is taut at q = 0, and a single tendon goes slack only after
+about three times the precompression of release (the backbone lengthens by a
+third of it), so a longer spring would keep one released tendon taut over the
+whole +-75 mm stroke. The seed's bend (kappa = 1/0.14, phi = 0, +-43.5 mm on
+two tendons) needs ~5 N of differential tension against the 15 N preload: the
+nominal robot without gravity holds 9.0 / 14.2 / 19.4 N there, every tendon
+taut. 25 g per section (a 0.08 m PVC disk 3-4 mm thick plus its piece of
+spring), tendon path stiffness 1.5e4 N/m (0.5 mm braided polymer line over ~0.4
+m plus the actuator mount: ~1 mm stretch at the preload), joint friction 0.06 N m
+(the tendons' friction in the disk holes lumped at the joints: mu ~ 0.4 x 15 N x
+three tendons x ~0.1 rad of wrap x 32 mm) with pre-sliding stiffness 50 N m/rad.
+With these, gravity leaves 2.1 mm RMS between the backbone and its best-fit CC
+arc at the seed's bend, friction gives 0.59 mm tip hysteresis at half that bend
+(all tendons taut fix the arc nearly kinematically, so friction shows through
+the cables' compliance and the bend's distribution over the joints), and the
+seed-0 robot's nominal open-loop RMSE on the seed's trajectory is 11.7 mm (tip
+marker, settled at the end of each 2 s hold; seeds 0-5 give 5.8 to 17.5 mm).
+Pulling every tendon shortens the spring rather than crushing the robot (30 mm
+on all three: ~41 N each), so the actuators' stall force
+(tdcr.control.actuators) is reached only with a stiffer backbone; under very
+large compression the potential turns non-convex (the backbone buckles) and a
+step may end unconverged, which :attr:`Plant.n_unconverged` and
+``PlantState.converged`` report.
 """
 
 from __future__ import annotations
@@ -81,7 +128,10 @@ __all__ = ["PlantParams", "PlantState", "Plant", "draw_true_params", "DEFAULT_RA
 # Perturbation half-ranges of the true robot around the nominal one (the issue's list).
 DEFAULT_RANGES = {
     "tendon_offset_rel": 0.10,      # d_true = d (1 + U(-0.1, 0.1))
-    "length_rel": 0.05,             # ell_true = ell (1 + U(-0.05, 0.05))
+    # effective length: the tendons' rest path length at q = 0 (where the actuator zero sits
+    # along them), ell_true = ell (1 + U(-0.05, 0.05)); the spring's free length stays nominal
+    # (with every tendon taut it only sets the preload, not the shape)
+    "length_rel": 0.05,
     "zero_offset_m": 0.002,         # per tendon, U(-2, 2) mm
     "pattern_rotation_rad": math.radians(5.0),
     "base_tilt_rad": math.radians(1.0),   # about base x and y each
@@ -246,9 +296,11 @@ class PlantParams:
     gravity : tuple of float, (3,)
         Gravitational acceleration in the world frame (m/s^2); default base down, z up.
     tendon_stiffness : float
-        Series stiffness K_c of a tendon path: cable plus actuator mount (N/m).
+        Series stiffness K_c of a tendon path: cable plus actuator mount (N/m);
+        1.5e4 N/m is 0.5 mm braided polymer line over ~0.4 m with its mount.
     friction_moment : float
-        Coulomb friction moment M_f of each joint (N m).
+        Coulomb friction moment M_f of each joint (N m): the tendons' friction
+        in the disk holes lumped at the joints.
     friction_stiffness : float
         Pre-sliding stiffness k_f of the friction element (N m / rad).
     joint_limit : float
@@ -373,7 +425,11 @@ class PlantParams:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     def ideal(self) -> "PlantParams":
-        """The same geometry with gravity and friction off and near-inextensible tendons (CC conditions)."""
+        """The same geometry with gravity and friction off and near-inextensible tendons (CC conditions).
+
+        The backbone spring stays: with every tendon taut the robot is then the
+        extensible CC model of its free tendon lengths.
+        """
         return replace(self, gravity_on=False, friction_on=False, tendon_stiffness=1.0e9)
 
 
@@ -444,6 +500,9 @@ def draw_true_params(robot: Robot, rng: np.random.Generator, ranges: dict | None
         base_tilt=tuple(float(v) for v in tilt),
     )
     kw.update(overrides)
+    # ``nominal`` already holds the spring's free length and axial stiffness, so the true robot
+    # keeps the nominal spring: only its tendons' rest path lengths (the effective length) move,
+    # and with them the preload (a long robot is less compressed at q = 0).
     return replace(nominal, **kw)
 
 

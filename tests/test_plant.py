@@ -421,9 +421,10 @@ def test_warm_start_reaches_the_cold_start_equilibrium():
     p = draw_true_params(ROBOT, np.random.default_rng(2), friction_on=False)
     warm = Plant(ROBOT, p)
     ramp(warm, q_for_bend(KAPPA_SEED * 0.8, 0.3), steps=20)
-    cold = warm.solve(warm.state.free_lengths, beta0=np.zeros_like(warm.beta))
+    cold = warm.solve(warm.state.free_lengths, beta0=np.zeros_like(warm.beta), h0=p.section_lengths)
     assert cold.converged and cold.iterations > warm.state.iterations
     np.testing.assert_allclose(cold.beta, warm.beta, atol=1e-9)
+    np.testing.assert_allclose(cold.section_lengths, warm.h, rtol=0, atol=1e-11)
 
 
 def test_friction_off_is_exactly_off():
