@@ -52,10 +52,10 @@ def ramp(plant, q_end, steps=30):
 def ramp_path(plant, q_of_u, steps=30):
     """Step through q_of_u(u) for u in (0, 1].
 
-    For the ideal (inextensible) plant the path must stay consistent (all
-    tendons matching one bend): a straight line in q over-constrains the robot
-    in between (the chord terms are not linear), which with near-rigid tendons
-    means kilonewtons of tension and a buckling, non-convex potential.
+    Walks the ideal plant (near-rigid tendons) along a path of CC arcs. With the
+    spring backbone a straight line in q is consistent too (3 taut tendons, 3
+    DOF: any lengths are some arc) as long as no tendon goes slack; with the
+    former inextensible backbone it over-constrained the robot in between.
     """
     for u in np.linspace(0, 1, steps + 1)[1:]:
         plant.step(q_of_u(u))
