@@ -71,10 +71,12 @@ tendons go slack.
 The solver is a Newton method on the 3n unknowns (beta_k, h_k / 1 cm, so that
 every gradient entry is in N m) with the analytic Hessian of springs, tendons
 and friction, a central-difference gravity Hessian refreshed only when the
-shape has moved (gravity is small next to the springs and changes slowly), an
+shape has moved (gravity is small next to the springs and changes slowly;
+its 6n gradients are evaluated in one batch), an
 Armijo line search, and a warm start extrapolated from the last two steps:
-about one Newton iteration per 30 fps frame, ~1.0 ms a step without friction
-and ~1.6 ms with it (benchmarks/bench_rig.py; the rig runs ~16x real time).
+about one Newton iteration per 30 fps frame: 0.64 ms a step without friction
+and 1.07 ms with it (benchmarks/bench_rig.py, seed trajectory at 30 fps; the
+rig runs 25x real time).
 
 Default physical numbers (chosen by the checks in tests/test_plant.py, for the
 0.22 m, 0.08 m-disk robot): one steel coil spring as backbone, 2 mm wire, 16 mm
@@ -684,26 +686,47 @@ class Plant:
         out[:, 2] = -_LS * np.einsum("ki,ki->k", Fl, p) / h
         return energy, out
 
+    def _gravity_grads(self, Y):
+        """Gravity gradients (B, n, 3) in y of B configurations Y (B, n, 3) at once (see :meth:`_gravity`).
+
+        The same formulas batched over the leading axis: the Hessian refresh
+        needs 6n of them, which one by one would cost more than the solve.
+        """
+        B, n = Y.shape[0], self.n
+        beta = Y[..., :2].reshape(-1, 2)
+        h = Y[..., 2].ravel() * _LS
+        f = _series(np.einsum("ij,ij->i", beta, beta))
+        R, p, wa, va = self._joint(beta, f, deriv=True, h=h)
+        R, p = R.reshape(B, n, 3, 3), p.reshape(B, n, 3)
+        wa, va = wa.reshape(B, n, 2, 3), va.reshape(B, n, 2, 3)
+        Rs = np.empty((B, n + 1, 3, 3))
+        os_ = np.empty((B, n + 1, 3))
+        Rs[:, 0], os_[:, 0] = np.eye(3), 0.0
+        for k in range(n):
+            os_[:, k + 1] = os_[:, k] + np.einsum("bij,bj->bi", Rs[:, k], p[:, k])
+            Rs[:, k + 1] = Rs[:, k] @ R[:, k]
+        M = self._Mdist
+        first = np.cumsum((self._m[None, :, None] * os_[:, 1:])[:, ::-1], axis=1)[:, ::-1] - M[None, :, None] * os_[:, :-1]
+        Mo = _cross(first, self._g)
+        Fl = np.einsum("bkji,j->bki", Rs[:, :-1], self._g) * M[None, :, None]
+        Ml = np.einsum("bkji,bkj->bki", Rs[:, :-1], Mo)
+        out = np.empty((B, n, 3))
+        out[..., :2] = -(np.einsum("bkai,bki->bka", va, Fl) + np.einsum("bkai,bki->bka", wa, Ml))
+        out[..., 2] = -_LS * np.einsum("bki,bki->bk", Fl, p) / h.reshape(B, n)
+        return out
+
     def _gravity_hessian(self, y, eps=1e-6):
         """Central-difference Hessian of the gravity potential in y (3n, 3n), symmetrised.
 
-        Central rather than forward differences (twice the gradients): a forward
-        difference's O(eps) error couples bend and length by ~1e-8 N m at the
-        straight robot, so a length change would bend a symmetric robot by 1e-10
-        rad; central differences keep those entries exactly zero there.
+        Central rather than forward differences: a forward difference's O(eps)
+        error couples bend and length by ~1e-8 N m at the straight robot, so a
+        length change would bend a symmetric robot by 1e-10 rad; central
+        differences keep those entries exactly zero there.
         """
         n3 = 3 * self.n
-
-        def grad(v):
-            b = v.reshape(-1, 3)
-            be = b[:, :2]
-            return self._gravity(be, b[:, 2] * _LS, _series(np.einsum("ij,ij->i", be, be)), True)[1].ravel()
-        H = np.empty((n3, n3))
-        for j in range(n3):
-            bp, bm = y.ravel().copy(), y.ravel().copy()
-            bp[j] += eps
-            bm[j] -= eps
-            H[:, j] = (grad(bp) - grad(bm)) / (2 * eps)
+        D = eps * np.eye(n3).reshape(n3, self.n, 3)
+        G = self._gravity_grads(np.concatenate([y[None] + D, y[None] - D])).reshape(2, n3, n3)
+        H = ((G[0] - G[1]) / (2 * eps)).T                  # column j: d grad / d y_j
         return 0.5 * (H + H.T)
 
     def _phi(self, y, L, hess):
@@ -810,7 +833,7 @@ class Plant:
 
     def _solve_y(self, L, y):
         if self._grav and (self._Hg_at is None or np.max(np.abs(y - self._Hg_at)) > self.hessian_refresh):
-            # Gravity's Hessian changes slowly with the shape: refresh it (6n gradient
+            # Gravity's Hessian changes slowly with the shape: refresh it (6n batched gradient
             # evaluations) only after the shape moved, and reuse it in between, which
             # turns the Newton method's linear rate (~0.03 per iteration without it)
             # back into a near-quadratic one.
