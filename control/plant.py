@@ -280,7 +280,7 @@ class PlantParams:
     base_tilt : tuple of float, (2,)
         Tilt of the base about world x and y (rad); ``base2world = exp([tx, ty, 0]x)``.
     bending_stiffness : tuple of float, (n_segments,)
-        Backbone flexural rigidity EI (N m^2) at the length ``segment_lengths``;
+        Backbone flexural rigidity EI (N m^2) at the length ``segment_lengths``, default 0.044;
         joint stiffness k = EI / h_rest (N m / rad), h_rest = segment length / sections,
         constant under compression (a coil spring's EI is proportional to its pitch,
         so EI / h does not change when it shortens).
@@ -288,11 +288,11 @@ class PlantParams:
         Axial stiffness of each segment's whole backbone spring (N/m); a section's
         spring is n_sections times stiffer (springs in series). Empty: the
         stiffness that makes every tendon carry ``TENDON_PRELOAD`` on the
-        straight robot at q = 0 (with inextensible tendons).
+        straight robot at q = 0 (with inextensible tendons): 2557 N/m for the built-in robot.
     free_lengths : tuple of float, (n_segments,)
         Uncompressed (free) length of each segment's backbone spring (m). Longer
         than the segment: the taut tendons hold it compressed (the preload).
-        Empty: ``free_length_ratio`` times ``segment_lengths``.
+        Empty: ``FREE_LENGTH_RATIO`` (1.08) times ``segment_lengths``.
     section_masses : tuple of float, (n_segments,)
         Mass of one section (disk + backbone piece) of each segment (kg), lumped at its distal disk.
     gravity : tuple of float, (3,)
