@@ -1,67 +1,116 @@
-r"""The virtual rig's plant: quasi-static mechanics of a tendon-driven robot.
+r"""The virtual rig's plant: quasi-static mechanics of a tendon-driven robot with a spring backbone.
 
 Sits under :mod:`tdcr.control.virtual_rig`: true tendon displacements from the
 actuators go in, the true backbone (disk frames, tip, marker positions) comes
 out. It is deliberately *not* the constant-curvature (CC) model of
 :mod:`tdcr.calib.kinematics`, so that calibration and closed loop have
-something real to correct; with gravity, friction, compliance and parameter
-mismatches switched off it reduces to the CC model with chord routing exactly
+something real to correct; with gravity, friction, cable compliance and
+parameter mismatches switched off it reduces exactly to the extensible CC model
+with chord routing, arcs_from_tendon_lengths of the free tendon lengths
 (tests/test_plant.py checks both statements).
+
+Why the backbone is axially compliant
+-------------------------------------
+An inextensible backbone (fixed section lengths) leaves a 3-tendon segment 2
+DOF: its tip can only reach a 2-D surface. The CC model (Webster & Jones's
+robot-specific map, ell = mean of the tendon lengths) is the model of an
+*extensible* robot, and the true robot's effective length differs from the
+nominal one by up to +-5 %, so the nominal model's targets of the seed's
+trajectory lay off that surface: the closest reachable tip was 4.3, 9.6 and
+3.9 mm RMS away for seeds 0, 1, 2 (least squares over q, friction off), a floor
+no controller could close. Real spring-backbone TDCRs compress under tendon
+tension; with every tendon taut this plant is a 3-DOF mechanism per segment
+(bend a, b and length) like the CC model, and every seed_bend target is
+reachable within the stroke (to 1e-11 mm, tests/test_plant.py).
 
 Model
 -----
 The backbone is a chain of ``n`` sections, each between two rigid spacer disks.
-Section k is a 2-DOF elastic joint with bending vector
-``beta_k = theta_k (cos phi_k, sin phi_k)`` (no torsion, no extension): disk k+1
-sits on an arc of fixed length h_k bent by theta_k in direction phi_k from disk
-k, so its frame relative to disk k is
+Section k has three generalised coordinates: the bending vector
+``beta_k = theta_k (cos phi_k, sin phi_k)`` (no torsion) and its arc length
+h_k, the length of its piece of backbone spring. Disk k+1 sits on an arc of
+length h_k bent by theta_k in direction phi_k from disk k, so its frame
+relative to disk k is
 
     R = exp([w]),  w = (-beta_y, beta_x, 0),
     p = h (A(theta) beta_x, A(theta) beta_y, C(theta)),
 
-with C = sin(t)/t, A = (1 - cos t)/t^2. (A polygon of straight rigid links
-instead would differ from CC by about h theta^2 / 24 per section, 0.07 mm at the
-seed's bend, and could not meet the CC-agreement check.) Tendon i runs in
-straight chords between its holes (offset d_i, angle sigma_i in each disk's
-frame); because the chord over section k depends on beta_k only,
+with C = sin(t)/t, A = (1 - cos t)/t^2: p is linear in h and R does not depend
+on it. (A polygon of straight rigid links instead would differ from CC by
+about h theta^2 / 24 per section, 0.07 mm at the seed's bend, and could not
+meet the CC-agreement check.) Tendon i runs in straight chords between its
+holes (offset d_i, angle sigma_i in each disk's frame); the chord over section
+k depends on that section's coordinates only,
 
     path_i = sum_k S(theta_k) (h_k - d_i u_i . beta_k),   S(t) = sinc(t / 2),
 
 u_i = (cos sigma_i, sin sigma_i), the chord-routing CC formula section by
-section. Equilibrium minimises, per step, the incremental potential
+section, linear in h_k. Equilibrium minimises, per step, the incremental
+potential
 
-    Phi(beta) = sum_k k_k |beta_k|^2 / 2                 joint springs
-              - sum_k m_k g_base . o_(k+1)(beta)         gravity, masses at disks
-              + sum_i K_c max(0, path_i - L_i)^2 / 2     one-sided stiff tendons
-              + sum_k huber_k(beta_k - z_k)              joint friction
+    Phi(beta, h) = sum_k k_k |beta_k|^2 / 2             joint bending springs
+                 + sum_k k_a,k (h_k - h0_k)^2 / 2        axial backbone springs
+                 - sum_k m_k g_base . o_(k+1)(beta, h)   gravity, masses at disks
+                 + sum_i K_c max(0, path_i - L_i)^2 / 2  one-sided stiff tendons
+                 + sum_k huber_k(beta_k - z_k)           joint friction
 
 where L_i = rest_i - q_i - zero_offset_i is the free tendon length the
-actuator sets, tension t_i = K_c max(0, path_i - L_i) (zero when slack) and the
-Huber term is the exact incremental form of a Coulomb joint friction element
-(pre-sliding stiffness k_f in series with a slider of strength M_f; its state z_k
-is a play operator updated after each step). The gradient of Phi is the joint
-moment balance (elastic = tendon + gravity + friction moments); the solver is a
-Newton method on the 2n unknowns with the analytic Hessian of springs, tendons
-and friction, a finite-difference gravity Hessian refreshed only when the shape
-has moved (gravity is small next to the springs, m g r ~ 0.2 N m/rad against
-k ~ 5 N m/rad, and changes slowly), an Armijo line search, and a warm start
-extrapolated from the last two steps: one Newton iteration per 30 fps frame.
+actuator sets (rest_i: the tendon's path on the straight robot at q = 0, where
+the actuator's zero sits along it), tension t_i = K_c max(0, path_i - L_i)
+(zero when slack), h0_k the spring's free section length, and the Huber term is
+the exact incremental form of a Coulomb joint friction element (pre-sliding
+stiffness k_f in series with a slider of strength M_f; its state z_k is a play
+operator updated after each step). The gradient of Phi is the joint moment
+balance (elastic = tendon + gravity + friction moments) and the axial balance
+(spring force = the taut tendons' tensions along the section plus the weight it
+carries). The backbone is pre-compressed: its free length is longer than the
+segment, so at q = 0 the taut tendons hold it at the effective length; pulling
+shortens it, releasing lets it extend up to its free length, beyond which the
+tendons go slack.
 
-Default physical numbers (mosqueda2018, chosen by the checks in
-tests/test_plant.py): EI = 0.16 N m^2 (k = EI / h = 5.1 N m/rad per joint: the
-seed's bend, kappa = 1/0.14, needs ~40 N on the pulled tendon), 25 g per
-section (a 0.08 m PVC disk 3-4 mm thick plus its piece of backbone), tendon
-path stiffness 5e4 N/m (0.5 mm steel cable over ~0.4 m plus the actuator
-mount: ~0.8 mm stretch at 40 N), joint friction 0.1 N m with pre-sliding
-stiffness 50 N m/rad. With these, gravity leaves 0.48 mm RMS between the
-backbone and its best-fit CC arc at the seed's bend, friction gives 0.66 mm
-tip hysteresis at half that bend, and the seed-0 robot's nominal open-loop
-RMSE on the seed's trajectory is 6.1 mm (tip marker, settled at the end of each
-2 s hold; seeds 0-5 give 6.0 to 13.8 mm). Commands that would crush the robot
-are stopped by the actuators' stall force (tdcr.control.actuators); above ~700
-N of tendon tension the potential turns non-convex (the backbone buckles under
-the compression) and a step may end unconverged, which
-:attr:`Plant.n_unconverged` and ``PlantState.converged`` report.
+The solver is a Newton method on the 3n unknowns (beta_k, h_k / 1 cm, so that
+every gradient entry is in N m) with the analytic Hessian of springs, tendons
+and friction, a central-difference gravity Hessian refreshed only when the
+shape has moved (gravity is small next to the springs and changes slowly;
+its 6n gradients are evaluated in one batch), an
+Armijo line search, and a warm start extrapolated from the last two steps:
+about one Newton iteration per 30 fps frame: 0.64 ms a step without friction
+and 1.07 ms with it (benchmarks/bench_rig.py, seed trajectory at 30 fps; the
+rig runs 25x real time).
+
+Default physical numbers (chosen by the checks in tests/test_plant.py, for the
+0.22 m, 0.08 m-disk robot): one steel coil spring as backbone, 2 mm wire, 16 mm
+mean diameter, 15 active coils, free length 0.2376 m (8 % longer than the
+segment, FREE_LENGTH_RATIO): its rate G d^4 / (8 D^3 N) = 2580 N/m and its
+bending rigidity at that 15.8 mm pitch, 4 E G / (E + 2 G) I_wire p / (pi D) =
+0.044 N m^2 (a coil spring's EI scales with its pitch, so the joint stiffness
+k = EI / h_rest = 1.40 N m/rad does not change when it compresses). The axial
+stiffness is derived from a 15 N per-tendon preload at q = 0 (TENDON_PRELOAD):
+3 x 15 N / 17.6 mm = 2557 N/m for the segment, 17.9 kN/m per section. Why 8 %:
+the free length must exceed the longest true effective length (+5 %) so that
+every drawn robot is taut at q = 0, and a single tendon goes slack only after
+about three times the precompression of release (the backbone lengthens by a
+third of it), so a longer spring would keep one released tendon taut over the
+whole +-75 mm stroke. The seed's bend (kappa = 1/0.14, phi = 0, +-43.5 mm on
+two tendons) needs ~5 N of differential tension against the 15 N preload: the
+nominal robot without gravity holds 9.0 / 14.2 / 19.4 N there, every tendon
+taut. 25 g per section (a 0.08 m PVC disk 3-4 mm thick plus its piece of
+spring), tendon path stiffness 1.5e4 N/m (0.5 mm braided polymer line over ~0.4
+m plus the actuator mount: ~1 mm stretch at the preload), joint friction 0.06 N m
+(the tendons' friction in the disk holes lumped at the joints: mu ~ 0.4 x 15 N x
+three tendons x ~0.1 rad of wrap x 32 mm) with pre-sliding stiffness 50 N m/rad.
+With these, gravity leaves 2.1 mm RMS between the backbone and its best-fit CC
+arc at the seed's bend, friction gives 0.59 mm tip hysteresis at half that bend
+(all tendons taut fix the arc nearly kinematically, so friction shows through
+the cables' compliance and the bend's distribution over the joints), and the
+seed-0 robot's nominal open-loop RMSE on the seed's trajectory is 11.7 mm (tip
+marker, settled at the end of each 2 s hold; seeds 0-5 give 5.8 to 17.5 mm).
+Pulling every tendon shortens the spring rather than crushing the robot (30 mm
+on all three: ~41 N each), so the actuators' stall force
+(tdcr.control.actuators) is reached only with a stiffer backbone; under very
+large compression the potential turns non-convex (the backbone buckles) and a
+step may end unconverged, which :attr:`Plant.n_unconverged` and
+``PlantState.converged`` report.
 """
 
 from __future__ import annotations
@@ -75,17 +124,41 @@ from tdcr.calib.robot import Robot
 
 from .exceptions import InputError
 
-__all__ = ["PlantParams", "PlantState", "Plant", "draw_true_params", "DEFAULT_RANGES",
-           "nominal_params", "rotation_from_tilt"]
+__all__ = ["PlantParams", "PlantState", "Plant", "draw_true_params", "DEFAULT_RANGES", "FREE_LENGTH_RATIO",
+           "TENDON_PRELOAD", "nominal_params", "rotation_from_tilt"]
 
 # Perturbation half-ranges of the true robot around the nominal one (the issue's list).
 DEFAULT_RANGES = {
     "tendon_offset_rel": 0.10,      # d_true = d (1 + U(-0.1, 0.1))
-    "length_rel": 0.05,             # ell_true = ell (1 + U(-0.05, 0.05))
+    # effective length: the tendons' rest path length at q = 0 (where the actuator zero sits
+    # along them), ell_true = ell (1 + U(-0.05, 0.05)); the spring's free length stays nominal
+    # (with every tendon taut it only sets the preload, not the shape)
+    "length_rel": 0.05,
     "zero_offset_m": 0.002,         # per tendon, U(-2, 2) mm
     "pattern_rotation_rad": math.radians(5.0),
     "base_tilt_rad": math.radians(1.0),   # about base x and y each
 }
+
+# Free length of the backbone spring over the segment length: 12 % precompression.
+# It must exceed the longest true effective length (+5 %) with room for the
+# release the bends need, and the preload it gives (k_axial * 0.12 L = 60 N for
+# the default spring) must exceed the differential tension of the seed's bend
+# (~5 N) several-fold so that no tendon goes slack along the trajectory.
+FREE_LENGTH_RATIO = 1.08
+
+# Design tension of every tendon on the straight robot at q = 0 (N). A segment's
+# spring carries the tendons of its own and of all distal segments, so its
+# default axial stiffness is TENDON_PRELOAD * (tendons through it) / (free length
+# - segment length): 2273 N/m for the one-segment 0.22 m robot, the rate of a
+# steel coil spring of 2 mm wire, 16 mm mean diameter and 17 active coils
+# (G d^4 / (8 D^3 N) = 2278 N/m), whose bending rigidity at that pitch is the
+# default EI = 0.040 N m^2.
+TENDON_PRELOAD = 15.0
+
+# Scale of the axial coordinate inside the solver: the unknowns are beta_k (rad)
+# and h_k / _LS, so that every gradient entry is in N m (a force times 1 cm for
+# the axial ones) and one capped Newton step (0.3) moves h_k by at most 3 mm.
+_LS = 0.01
 
 # Continuous-routing robots have no disks; the plant still needs sections.
 _SECTIONS_IF_CONTINUOUS = 10
@@ -189,7 +262,10 @@ class PlantParams:
     Attributes
     ----------
     segment_lengths : tuple of float, (n_segments,)
-        True bending length of each segment (m).
+        True arc length of each segment at actuator displacement q = 0 (m):
+        with every tendon taut it follows from where the actuators' zero sits
+        along the tendons (their rest path lengths), the robot's "effective
+        length" of the CC model. The backbone itself is free to change length.
     sections_per_segment : tuple of int, (n_segments,)
     tendon_offsets : tuple of float, (n_tendons,)
         True distance d_i of each tendon's holes from the backbone (m).
@@ -204,15 +280,29 @@ class PlantParams:
     base_tilt : tuple of float, (2,)
         Tilt of the base about world x and y (rad); ``base2world = exp([tx, ty, 0]x)``.
     bending_stiffness : tuple of float, (n_segments,)
-        Backbone flexural rigidity EI (N m^2); joint stiffness k = EI / h (N m / rad).
+        Backbone flexural rigidity EI (N m^2) at the length ``segment_lengths``, default 0.044;
+        joint stiffness k = EI / h_rest (N m / rad), h_rest = segment length / sections,
+        constant under compression (a coil spring's EI is proportional to its pitch,
+        so EI / h does not change when it shortens).
+    axial_stiffness : tuple of float, (n_segments,)
+        Axial stiffness of each segment's whole backbone spring (N/m); a section's
+        spring is n_sections times stiffer (springs in series). Empty: the
+        stiffness that makes every tendon carry ``TENDON_PRELOAD`` on the
+        straight robot at q = 0 (with inextensible tendons): 2557 N/m for the built-in robot.
+    free_lengths : tuple of float, (n_segments,)
+        Uncompressed (free) length of each segment's backbone spring (m). Longer
+        than the segment: the taut tendons hold it compressed (the preload).
+        Empty: ``FREE_LENGTH_RATIO`` (1.08) times ``segment_lengths``.
     section_masses : tuple of float, (n_segments,)
         Mass of one section (disk + backbone piece) of each segment (kg), lumped at its distal disk.
     gravity : tuple of float, (3,)
         Gravitational acceleration in the world frame (m/s^2); default base down, z up.
     tendon_stiffness : float
-        Series stiffness K_c of a tendon path: cable plus actuator mount (N/m).
+        Series stiffness K_c of a tendon path: cable plus actuator mount (N/m);
+        1.5e4 N/m is 0.5 mm braided polymer line over ~0.4 m with its mount.
     friction_moment : float
-        Coulomb friction moment M_f of each joint (N m).
+        Coulomb friction moment M_f of each joint (N m): the tendons' friction
+        in the disk holes lumped at the joints.
     friction_stiffness : float
         Pre-sliding stiffness k_f of the friction element (N m / rad).
     joint_limit : float
@@ -232,11 +322,13 @@ class PlantParams:
     zero_offsets: tuple
     pattern_rotation: tuple
     base_tilt: tuple = (0.0, 0.0)
-    bending_stiffness: tuple = (0.16,)
+    bending_stiffness: tuple = (0.044,)
+    axial_stiffness: tuple = ()
+    free_lengths: tuple = ()
     section_masses: tuple = (0.025,)
     gravity: tuple = (0.0, 0.0, -9.81)
-    tendon_stiffness: float = 5.0e4
-    friction_moment: float = 0.1
+    tendon_stiffness: float = 1.5e4
+    friction_moment: float = 0.06
     friction_stiffness: float = 50.0
     joint_limit: float = 0.8
     limit_stiffness: float = 200.0
@@ -246,7 +338,7 @@ class PlantParams:
     def __post_init__(self):
         for name in ("segment_lengths", "sections_per_segment", "tendon_offsets", "tendon_angles",
                      "tendon_segment", "zero_offsets", "pattern_rotation", "base_tilt",
-                     "bending_stiffness", "section_masses", "gravity"):
+                     "bending_stiffness", "axial_stiffness", "free_lengths", "section_masses", "gravity"):
             object.__setattr__(self, name, tuple(getattr(self, name)))
         m = len(self.segment_lengths)
         nt = len(self.tendon_offsets)
@@ -256,8 +348,22 @@ class PlantParams:
             object.__setattr__(self, "bending_stiffness", self.bending_stiffness * m)
         if len(self.section_masses) == 1 and m > 1:
             object.__setattr__(self, "section_masses", self.section_masses * m)
-        if len(self.bending_stiffness) != m or len(self.section_masses) != m:
-            raise InputError(f"bending_stiffness and section_masses need 1 or {m} entries")
+        if not self.free_lengths:
+            object.__setattr__(self, "free_lengths", tuple(FREE_LENGTH_RATIO * s for s in self.segment_lengths))
+        if not self.axial_stiffness and len(self.free_lengths) == m:
+            through = [sum(1 for s in self.tendon_segment if s >= j) for j in range(m)]
+            if any(not (f > L) for f, L in zip(self.free_lengths, self.segment_lengths)):
+                raise InputError(f"free_lengths {self.free_lengths} must exceed segment_lengths "
+                                 f"{self.segment_lengths} to derive the axial stiffness")
+            object.__setattr__(self, "axial_stiffness", tuple(
+                TENDON_PRELOAD * c / (f - L) for c, f, L in zip(through, self.free_lengths, self.segment_lengths)))
+        if len(self.axial_stiffness) == 1 and m > 1:
+            object.__setattr__(self, "axial_stiffness", self.axial_stiffness * m)
+        if len(self.bending_stiffness) != m or len(self.section_masses) != m or len(self.axial_stiffness) != m:
+            raise InputError(f"bending_stiffness, axial_stiffness and section_masses need 1 or {m} entries")
+        if len(self.free_lengths) != m or any(not (v > 0) for v in self.free_lengths + self.axial_stiffness):
+            raise InputError(f"free_lengths and axial_stiffness need {m} entries > 0, got "
+                             f"{self.free_lengths}, {self.axial_stiffness}")
         if not (len(self.tendon_angles) == len(self.tendon_segment) == len(self.zero_offsets) == nt) or nt < 3:
             raise InputError("tendon_offsets, tendon_angles, tendon_segment and zero_offsets need one entry per tendon")
         if len(self.gravity) != 3 or len(self.base_tilt) != 2:
@@ -287,6 +393,16 @@ class PlantParams:
         return np.concatenate([np.full(int(n), L / n) for L, n in zip(self.segment_lengths, self.sections_per_segment)])
 
     @property
+    def section_free_lengths(self) -> np.ndarray:
+        """Free (uncompressed) length h0_k of each section's spring (m), shape (n_sections,)."""
+        return np.concatenate([np.full(int(n), L / n) for L, n in zip(self.free_lengths, self.sections_per_segment)])
+
+    @property
+    def section_axial_stiffness(self) -> np.ndarray:
+        """Axial stiffness k_a of each section's spring (N/m), shape (n_sections,)."""
+        return np.concatenate([np.full(int(n), k * n) for k, n in zip(self.axial_stiffness, self.sections_per_segment)])
+
+    @property
     def section_segment(self) -> np.ndarray:
         return np.concatenate([np.full(int(n), j) for j, n in enumerate(self.sections_per_segment)])
 
@@ -298,7 +414,7 @@ class PlantParams:
 
     @property
     def rest_lengths(self) -> np.ndarray:
-        """True straight path length of each tendon (m), (n_tendons,)."""
+        """Path length of each tendon on the straight robot at q = 0 (m), (n_tendons,): where the actuator zero sits."""
         ends = np.cumsum(self.segment_lengths)
         return ends[np.array(self.tendon_segment)]
 
@@ -311,7 +427,11 @@ class PlantParams:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     def ideal(self) -> "PlantParams":
-        """The same geometry with gravity and friction off and near-inextensible tendons (CC conditions)."""
+        """The same geometry with gravity and friction off and near-inextensible tendons (CC conditions).
+
+        The backbone spring stays: with every tendon taut the robot is then the
+        extensible CC model of its free tendon lengths.
+        """
         return replace(self, gravity_on=False, friction_on=False, tendon_stiffness=1.0e9)
 
 
@@ -382,6 +502,9 @@ def draw_true_params(robot: Robot, rng: np.random.Generator, ranges: dict | None
         base_tilt=tuple(float(v) for v in tilt),
     )
     kw.update(overrides)
+    # ``nominal`` already holds the spring's free length and axial stiffness, so the true robot
+    # keeps the nominal spring: only its tendons' rest path lengths (the effective length) move,
+    # and with them the preload (a long robot is less compressed at q = 0).
     return replace(nominal, **kw)
 
 
@@ -395,17 +518,21 @@ class PlantState:
     ----------
     beta : ndarray, (n_sections, 2)
         Joint bending vectors theta_k (cos phi_k, sin phi_k) (rad).
+    section_lengths : ndarray, (n_sections,)
+        Arc length h_k of each section (m), the backbone spring's compressed length.
     tensions : ndarray, (n_tendons,)
         Tendon tensions (N), 0 for slack tendons.
     path_lengths, free_lengths : ndarray, (n_tendons,)
         Chord path length and free cable length L_i (m).
     residual : float
-        Largest joint moment imbalance at the solution, max |dPhi/dbeta| (N m).
+        Largest imbalance at the solution: max over the joint moments |dPhi/dbeta| (N m)
+        and the axial forces |dPhi/dh| times 0.01 m.
     iterations : int
     converged : bool
     """
 
     beta: np.ndarray
+    section_lengths: np.ndarray
     tensions: np.ndarray
     path_lengths: np.ndarray
     free_lengths: np.ndarray
@@ -415,7 +542,7 @@ class PlantState:
 
 
 class Plant:
-    """Quasi-static tendon-driven robot with gravity, friction and one-sided tendons.
+    """Quasi-static tendon-driven robot with a spring backbone, gravity, friction and one-sided tendons.
 
     Parameters
     ----------
@@ -424,7 +551,8 @@ class Plant:
     params : PlantParams, optional
         True parameters; default the nominal geometry (:func:`nominal_params`).
     gtol : float
-        Convergence tolerance on the joint moment balance (N m).
+        Convergence tolerance on the joint moment balance (N m) and on the
+        axial force balance times 0.01 m.
     max_iter : int
 
     Examples
@@ -444,9 +572,11 @@ class Plant:
         self.max_iter = int(max_iter)
         n = p.n_sections
         self.n = n
-        self._h = p.section_lengths
+        self._h_rest = p.section_lengths
+        self._h0 = p.section_free_lengths
+        self._ka = p.section_axial_stiffness
         seg = p.section_segment
-        self._k = np.array(p.bending_stiffness)[seg] / self._h
+        self._k = np.array(p.bending_stiffness)[seg] / self._h_rest
         self._m = np.array(p.section_masses)[seg] if p.gravity_on else np.zeros(n)
         g_world = np.array(p.gravity, float)
         # world2base = base2world^T: gravity as the plant sees it.
@@ -458,9 +588,10 @@ class Plant:
         self._rest = p.rest_lengths
         self._zero = np.array(p.zero_offsets)
         self._Kc = float(p.tendon_stiffness)
-        # Tension K_c (path - L) cancels digits of path ~ 0.2 m: the moment balance
-        # cannot be checked below ~100 eps K_c path d, so the tolerance floors there.
-        self._tol = max(self.gtol, 100 * np.finfo(float).eps * self._Kc * float(np.max(self._rest)) * float(np.max(self._d)))
+        # Tension K_c (path - L) cancels digits of path ~ 0.2 m: the balance cannot be
+        # checked below ~100 eps K_c path max(d, _LS), so the tolerance floors there.
+        self._tol = max(self.gtol, 100 * np.finfo(float).eps * self._Kc * float(np.max(self._rest))
+                        * max(float(np.max(self._d)), _LS))
         self._fric = p.friction_on and p.friction_moment > 0
         self._grav = p.gravity_on and bool(np.any(self._m > 0)) and bool(np.any(self._g != 0))
         self._Mdist = np.cumsum(self._m[::-1])[::-1]
@@ -468,17 +599,28 @@ class Plant:
         self._Mf = float(p.friction_moment)
         self._lim, self._klim = float(p.joint_limit), float(p.limit_stiffness)
         self._kf = float(p.friction_stiffness)
-        self.beta = np.zeros((n, 2))          # warm start
-        self._beta_prev = self.beta
+        # solver unknowns y = (beta_x, beta_y, h / _LS) per section; warm start
+        self._y = np.concatenate([np.zeros((n, 2)), self._h_rest[:, None] / _LS], 1)
+        self._y_prev = self._y
         self.extrapolate = True
-        self._Hg = np.zeros((2 * n, 2 * n))  # gravity Hessian, refreshed when the shape has moved
+        self._Hg = np.zeros((3 * n, 3 * n))  # gravity Hessian, refreshed when the shape has moved
         self._Hg_at = None
-        self.hessian_refresh = 0.02           # rad
+        self.hessian_refresh = 0.02           # rad (and 0.2 mm of section length)
         self.z = np.zeros((n, 2))             # friction sliders (play operator state)
         self.state: PlantState | None = None
         self.n_unconverged = 0                # steps that hit max_iter (a report states it)
         self._marker_where = self._locate_markers()
         self.step(np.zeros(robot.n_tendons))
+
+    @property
+    def beta(self) -> np.ndarray:
+        """Current joint bending vectors (rad), (n_sections, 2)."""
+        return self._y[:, :2]
+
+    @property
+    def h(self) -> np.ndarray:
+        """Current section arc lengths (m), (n_sections,)."""
+        return self._y[:, 2] * _LS
 
     # -- energy -----------------------------------------------------------------
     def _joint(self, beta, f, deriv=False, h=None):
@@ -486,10 +628,11 @@ class Plant:
 
         ``f`` is :func:`_series` of |beta|^2; (w_a, v_a) is the twist (angular,
         linear velocity of the section's base point) of the distal disk per unit
-        beta_a, in the section's base frame.
+        beta_a, in the section's base frame. (Per unit h the twist is (0, p / h):
+        p is linear in h and R does not depend on it.)
         """
         n = beta.shape[0]
-        h = self._h if h is None else h
+        h = self.h if h is None else h
         C, A = f[:, 0], f[:, 1]
         w = np.zeros((n, 3))
         w[:, 0], w[:, 1] = -beta[:, 1], beta[:, 0]
@@ -523,9 +666,9 @@ class Plant:
             Rs[k + 1] = Rs[k] @ R[k]
         return Rs, os_
 
-    def _gravity(self, beta, f, grad):
-        """Gravity potential -sum m_k g . o_(k+1) (J) and, with ``grad``, its gradient (n, 2) (N m)."""
-        R, p, wa, va = self._joint(beta, f, deriv=grad)
+    def _gravity(self, beta, h, f, grad):
+        """Gravity potential -sum m_k g . o_(k+1) (J) and, with ``grad``, its gradient (n, 3) in y."""
+        R, p, wa, va = self._joint(beta, f, deriv=grad, h=h)
         Rs, os_ = self._frames(R, p)
         energy = -float(self._m @ (os_[1:] @ self._g))
         if not grad:
@@ -537,35 +680,71 @@ class Plant:
         # generalised force = F . (R_k v_a) + Mo . (R_k w_a) = (R_k^T F) . v_a + (R_k^T Mo) . w_a
         Fl = np.einsum("kji,j->ki", Rs[:-1], self._g) * M[:, None]
         Ml = np.einsum("kji,kj->ki", Rs[:-1], Mo)
-        return energy, -(np.einsum("kai,ki->ka", va, Fl) + np.einsum("kai,ki->ka", wa, Ml))
+        out = np.empty((self.n, 3))
+        out[:, :2] = -(np.einsum("kai,ki->ka", va, Fl) + np.einsum("kai,ki->ka", wa, Ml))
+        # lengthening section k lifts everything distal along R_k p_k / h_k (no rotation)
+        out[:, 2] = -_LS * np.einsum("ki,ki->k", Fl, p) / h
+        return energy, out
 
-    def _gravity_hessian(self, beta, eps=1e-6):
-        """Central-difference Hessian of the gravity potential (2n, 2n), symmetrised."""
-        n2 = 2 * self.n
-        H = np.empty((n2, n2))
-        for j in range(n2):
-            b = beta.ravel().copy()
-            b[j] += eps
-            bp = b.reshape(-1, 2)
-            gp = self._gravity(bp, _series(np.einsum("ij,ij->i", bp, bp)), True)[1]
-            b[j] -= 2 * eps
-            gm = self._gravity(bp, _series(np.einsum("ij,ij->i", bp, bp)), True)[1]
-            H[:, j] = (gp - gm).ravel() / (2 * eps)
+    def _gravity_grads(self, Y):
+        """Gravity gradients (B, n, 3) in y of B configurations Y (B, n, 3) at once (see :meth:`_gravity`).
+
+        The same formulas batched over the leading axis: the Hessian refresh
+        needs 6n of them, which one by one would cost more than the solve.
+        """
+        B, n = Y.shape[0], self.n
+        beta = Y[..., :2].reshape(-1, 2)
+        h = Y[..., 2].ravel() * _LS
+        f = _series(np.einsum("ij,ij->i", beta, beta))
+        R, p, wa, va = self._joint(beta, f, deriv=True, h=h)
+        R, p = R.reshape(B, n, 3, 3), p.reshape(B, n, 3)
+        wa, va = wa.reshape(B, n, 2, 3), va.reshape(B, n, 2, 3)
+        Rs = np.empty((B, n + 1, 3, 3))
+        os_ = np.empty((B, n + 1, 3))
+        Rs[:, 0], os_[:, 0] = np.eye(3), 0.0
+        for k in range(n):
+            os_[:, k + 1] = os_[:, k] + np.einsum("bij,bj->bi", Rs[:, k], p[:, k])
+            Rs[:, k + 1] = Rs[:, k] @ R[:, k]
+        M = self._Mdist
+        first = np.cumsum((self._m[None, :, None] * os_[:, 1:])[:, ::-1], axis=1)[:, ::-1] - M[None, :, None] * os_[:, :-1]
+        Mo = _cross(first, self._g)
+        Fl = np.einsum("bkji,j->bki", Rs[:, :-1], self._g) * M[None, :, None]
+        Ml = np.einsum("bkji,bkj->bki", Rs[:, :-1], Mo)
+        out = np.empty((B, n, 3))
+        out[..., :2] = -(np.einsum("bkai,bki->bka", va, Fl) + np.einsum("bkai,bki->bka", wa, Ml))
+        out[..., 2] = -_LS * np.einsum("bki,bki->bk", Fl, p) / h.reshape(B, n)
+        return out
+
+    def _gravity_hessian(self, y, eps=1e-6):
+        """Central-difference Hessian of the gravity potential in y (3n, 3n), symmetrised.
+
+        Central rather than forward differences: a forward difference's O(eps)
+        error couples bend and length by ~1e-8 N m at the straight robot, so a
+        length change would bend a symmetric robot by 1e-10 rad; central
+        differences keep those entries exactly zero there.
+        """
+        n3 = 3 * self.n
+        D = eps * np.eye(n3).reshape(n3, self.n, 3)
+        G = self._gravity_grads(np.concatenate([y[None] + D, y[None] - D])).reshape(2, n3, n3)
+        H = ((G[0] - G[1]) / (2 * eps)).T                  # column j: d grad / d y_j
         return 0.5 * (H + H.T)
 
-    def _phi(self, beta, L, hess):
-        """Incremental potential Phi, and with ``hess`` its gradient (2n,) and Hessian (2n, 2n).
+    def _phi(self, y, L, hess):
+        """Incremental potential Phi, and with ``hess`` its gradient (3n,) and Hessian (3n, 3n) in y.
 
         Returns (phi, grad, H, path, tensions).
         """
         n = self.n
+        beta = y[:, :2]
+        h = y[:, 2] * _LS
         x = np.einsum("ij,ij->i", beta, beta)
         f = _series(x)
-        # springs
-        phi = 0.5 * float(self._k @ x)
+        # springs: bending and axial
+        ext = h - self._h0
+        phi = 0.5 * float(self._k @ x) + 0.5 * float(self._ka @ (ext * ext))
         # tendons: path_i = sum_k S_k (h_k - d_i u_i . beta_k)
         S, Sd = f[:, 3], f[:, 6]
-        g = self._h - self._du @ beta.T                                    # (m, n)
+        g = h - self._du @ beta.T                                          # (m, n)
         path = (self._mask * g) @ S
         stretch = np.maximum(path - L, 0.0)
         t = self._Kc * stretch
@@ -578,7 +757,7 @@ class Plant:
             inside = ne <= r
             phi += float(np.sum(np.where(inside, 0.5 * self._kf * ne ** 2, self._Mf * (ne - r) + 0.5 * self._kf * r * r)))
         if self._grav:
-            eg, gg = self._gravity(beta, f, hess)
+            eg, gg = self._gravity(beta, h, f, hess)
             phi += eg
         # disk contact beyond the joint limit
         th = np.sqrt(x)
@@ -588,37 +767,48 @@ class Plant:
             phi += 0.5 * self._klim * float(over[hit] @ over[hit])
         if not hess:
             return phi, None, None, path, t
-        # dpath_i/dbeta_k = 2 S'_k g_ik beta_k - S_k d_i u_i
+        # dpath_i/dbeta_k = 2 S'_k g_ik beta_k - S_k d_i u_i,  dpath_i/dh_k = S_k (times _LS in y)
         mg = self._mask * g
-        G = (2 * Sd)[None, :, None] * mg[:, :, None] * beta[None] - (self._mask * S)[:, :, None] * self._du[:, None, :]
-        grad = self._k[:, None] * beta + np.einsum("i,ika->ka", t, G)
+        mS = self._mask * S
+        G = np.empty((len(L), n, 3))
+        G[:, :, :2] = (2 * Sd)[None, :, None] * mg[:, :, None] * beta[None] - mS[:, :, None] * self._du[:, None, :]
+        G[:, :, 2] = _LS * mS
+        grad = np.einsum("i,ika->ka", t, G)
+        grad[:, :2] += self._k[:, None] * beta
+        grad[:, 2] += _LS * self._ka * ext
         # Hessian blocks of the tendon paths, weighted by the tensions
         Sdd = f[:, 7]
         tg = t @ mg                                                        # (n,) sum_i t_i g_ik
+        tm = t @ self._mask                                                # (n,) sum_i t_i over section k
         tdu = (t[:, None] * self._mask).T @ self._du                      # (n, 2) sum_i t_i d_i u_i
         bb = beta[:, :, None] * beta[:, None, :]
         bu = beta[:, :, None] * tdu[:, None, :]
-        blk = (self._k + 2 * Sd * tg)[:, None, None] * _I2 + (4 * Sdd * tg)[:, None, None] * bb \
+        blk = np.zeros((n, 3, 3))
+        blk[:, :2, :2] = (self._k + 2 * Sd * tg)[:, None, None] * _I2 + (4 * Sdd * tg)[:, None, None] * bb \
             - (2 * Sd)[:, None, None] * (bu + bu.swapaxes(1, 2))
+        # d2 path / dbeta dh = 2 S' beta; d2 path / dh2 = 0
+        cross = (_LS * 2 * Sd * tm)[:, None] * beta
+        blk[:, :2, 2] = blk[:, 2, :2] = cross
+        blk[:, 2, 2] = _LS * _LS * self._ka
         if self._fric:
             safe = np.where(inside, 1.0, ne)
-            grad += np.where(inside[:, None], self._kf * e, self._Mf * e / safe[:, None])
+            grad[:, :2] += np.where(inside[:, None], self._kf * e, self._Mf * e / safe[:, None])
             eh = e / safe[:, None]
             out = (self._Mf / safe)[:, None, None] * (_I2 - eh[:, :, None] * eh[:, None, :])
-            blk += np.where(inside[:, None, None], self._kf * _I2, out)
+            blk[:, :2, :2] += np.where(inside[:, None, None], self._kf * _I2, out)
         if self._grav:
             grad += gg
         if np.any(hit):
             bh = beta[hit] / th[hit, None]
-            grad[hit] += (self._klim * over[hit])[:, None] * bh
+            grad[hit, :2] += (self._klim * over[hit])[:, None] * bh
             P = bh[:, :, None] * bh[:, None, :]
-            blk[hit] += self._klim * (P + (over[hit] / th[hit])[:, None, None] * (_I2 - P))
-        H = np.zeros((2 * n, 2 * n))
+            blk[hit, :2, :2] += self._klim * (P + (over[hit] / th[hit])[:, None, None] * (_I2 - P))
+        H = np.zeros((3 * n, 3 * n))
         idx = np.arange(n)
-        H.reshape(n, 2, n, 2)[idx, :, idx, :] = blk
+        H.reshape(n, 3, n, 3)[idx, :, idx, :] = blk
         taut = t > 0
         if np.any(taut):
-            Gt = G[taut].reshape(-1, 2 * n)
+            Gt = G[taut].reshape(-1, 3 * n)
             H += self._Kc * (Gt.T @ Gt)
         return phi, grad.ravel(), H, path, t
 
@@ -630,17 +820,26 @@ class Plant:
             raise InputError(f"tendon displacements must be {self.robot.n_tendons} finite numbers (m), got {q!r}")
         return self._rest - q - self._zero
 
-    def solve(self, L, beta0=None) -> PlantState:
-        """Equilibrium for free tendon lengths L (m), from ``beta0`` (default: the warm start); no state update."""
-        beta = (self.beta if beta0 is None else np.asarray(beta0, float)).copy()
-        if self._grav and (self._Hg_at is None or np.max(np.abs(beta - self._Hg_at)) > self.hessian_refresh):
-            # Gravity's Hessian changes slowly with the shape: refresh it (2n gradient
+    def _to_y(self, beta, h):
+        return np.concatenate([np.asarray(beta, float).reshape(-1, 2), np.asarray(h, float).reshape(-1, 1) / _LS], 1)
+
+    def solve(self, L, beta0=None, h0=None) -> PlantState:
+        """Equilibrium for free tendon lengths L (m) from (``beta0``, ``h0``) (default: the warm start); no state update.
+
+        ``h0`` defaults to the current section lengths.
+        """
+        y = self._to_y(self.beta if beta0 is None else beta0, self.h if h0 is None else h0)
+        return self._solve_y(np.asarray(L, float), y)
+
+    def _solve_y(self, L, y):
+        if self._grav and (self._Hg_at is None or np.max(np.abs(y - self._Hg_at)) > self.hessian_refresh):
+            # Gravity's Hessian changes slowly with the shape: refresh it (6n batched gradient
             # evaluations) only after the shape moved, and reuse it in between, which
             # turns the Newton method's linear rate (~0.03 per iteration without it)
             # back into a near-quadratic one.
-            self._Hg = self._gravity_hessian(beta)
-            self._Hg_at = beta.copy()
-        phi, g, H, path, t = self._phi(beta, L, True)
+            self._Hg = self._gravity_hessian(y)
+            self._Hg_at = y.copy()
+        phi, g, H, path, t = self._phi(y, L, True)
         it, converged, backtracked = 0, False, False
         for it in range(1, self.max_iter + 1):
             if np.max(np.abs(g)) < self._tol:
@@ -659,24 +858,25 @@ class Plant:
             if big < 1e-3 and not backtracked:
                 # A small Newton step from near the solution: take it unchecked (saves an
                 # evaluation); if it made things worse the next iteration searches.
-                beta = beta + step.reshape(-1, 2)
+                y = y + step.reshape(-1, 3)
                 g_old = np.max(np.abs(g))
-                phi, g, H, path, t = self._phi(beta, L, True)
+                phi, g, H, path, t = self._phi(y, L, True)
                 backtracked = np.max(np.abs(g)) > g_old
                 continue
             while True:
-                trial = beta + alpha * step.reshape(-1, 2)
+                trial = y + alpha * step.reshape(-1, 3)
                 phi_t = self._phi(trial, L, False)[0]
                 # tolerance for rounding: near the solution Phi changes below its own eps
                 if phi_t <= phi + 1e-4 * alpha * slope + 1e-15 * (1 + abs(phi)) or alpha < 1e-6:
                     break
                 alpha *= 0.5
-            beta = trial
-            phi, g, H, path, t = self._phi(beta, L, True)
+            y = trial
+            phi, g, H, path, t = self._phi(y, L, True)
         else:
             converged = bool(np.max(np.abs(g)) < self._tol)
-        return PlantState(beta=beta, tensions=t, path_lengths=path, free_lengths=np.asarray(L, float).copy(),
-                          residual=float(np.max(np.abs(g))), iterations=it, converged=converged)
+        return PlantState(beta=y[:, :2].copy(), section_lengths=y[:, 2] * _LS, tensions=t, path_lengths=path,
+                          free_lengths=L.copy(), residual=float(np.max(np.abs(g))), iterations=it,
+                          converged=converged)
 
     def step(self, q) -> PlantState:
         """Move to equilibrium for true tendon displacements q (m, positive = pulled), shape (n_tendons,).
@@ -687,10 +887,10 @@ class Plant:
         # Predictor: extrapolate the last move (the commanded motion is smooth), which
         # cuts the starting imbalance several-fold (stiff tendons turn 20 um of
         # tendon travel into ~0.03 N m); the solve corrects it.
-        guess = self.beta + (self.beta - self._beta_prev) if self.extrapolate else self.beta
-        state = self.solve(L, beta0=guess)
-        self._beta_prev = self.beta
-        self.beta = state.beta
+        guess = self._y + (self._y - self._y_prev) if self.extrapolate else self._y
+        state = self._solve_y(L, guess)
+        self._y_prev = self._y
+        self._y = self._to_y(state.beta, state.section_lengths)
         if self._fric:
             # play operator: each slider stays within M_f / k_f of its joint's bend
             e = self.beta - self.z
@@ -702,11 +902,16 @@ class Plant:
         self.n_unconverged += not state.converged
         return state
 
-    def moments(self, beta=None, L=None):
-        """Joint moment balance dPhi/dbeta (N m), shape (n_sections, 2), at ``beta`` (default: current)."""
-        beta = self.beta if beta is None else np.asarray(beta, float)
+    def moments(self, beta=None, L=None, h=None):
+        """Generalised force balance dPhi/d(beta, h): (n_sections, 3), joint moments (N m) and axial forces (N).
+
+        At ``beta``, ``h`` (default: current) and free lengths ``L`` (default: the last step's).
+        """
+        y = self._to_y(self.beta if beta is None else beta, self.h if h is None else h)
         L = self.state.free_lengths if L is None else L
-        return self._phi(beta, L, True)[1].reshape(-1, 2)
+        out = self._phi(y, L, True)[1].reshape(-1, 3)
+        out[:, 2] /= _LS
+        return out
 
     def backbone(self, samples_per_section: int = 1) -> np.ndarray:
         """Backbone frames in the base frame, base to tip.
@@ -731,7 +936,7 @@ class Plant:
             return T
         u = np.arange(1, m) / m                                           # fractions inside a section
         b = (self.beta[:, None, :] * u[None, :, None]).reshape(-1, 2)
-        h = (self._h[:, None] * u[None, :]).ravel()
+        h = (self.h[:, None] * u[None, :]).ravel()
         Rsub, psub, _, _ = self._joint(b, _series(np.einsum("ij,ij->i", b, b)), h=h)
         sub = np.zeros((len(b), 4, 4))
         sub[:, :3, :3], sub[:, :3, 3], sub[:, 3, 3] = Rsub, psub, 1.0
@@ -777,7 +982,7 @@ class Plant:
             if frac > 0:
                 # the part of section k below the marker is a sub-arc with the same curvature
                 b = self.beta[k:k + 1] * frac
-                R, p, _, _ = self._joint(b, _series(np.sum(b * b, 1)), h=self._h[k:k + 1] * frac)
+                R, p, _, _ = self._joint(b, _series(np.sum(b * b, 1)), h=self.h[k:k + 1] * frac)
                 local = np.eye(4)
                 local[:3, :3], local[:3, 3] = R[0], p[0]
                 F = F @ local
