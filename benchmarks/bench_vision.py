@@ -75,7 +75,7 @@ def rows(quick: bool = True) -> list[dict]:
     tmp = Path(tempfile.mkdtemp(prefix="bench_vision_"))
     lossless_bytes = None
     videos = {}
-    for codec in ("FFV1", "MJPG", "MJPG-HQ", "mp4v", "VP9"):
+    for codec in ("FFV1", "MJPG", "MJPG-HQ", "JPEG", "mp4v", "VP9"):
         m = n if codec != "VP9" else min(n, 8)  # VP9 encodes at ~0.5 s/frame
         p = tmp / ("v_" + codec + CODECS[codec][1])
         t0 = time.perf_counter()

@@ -97,6 +97,85 @@ def _evaluate(p: argparse.ArgumentParser):
     return run_evaluate
 
 
+@command("session", "run a calibration session: cameras, excitation, fit, open- and closed-loop test runs, report")
+def _session(p: argparse.ArgumentParser):
+    p.add_argument("--out", metavar="DIR", default="tdcr_session", help="session folder (default: tdcr_session)")
+    p.add_argument("--robot", default="mosqueda2018", help="robot TOML file or built-in name")
+    p.add_argument("--rig", choices=("virtual", "hardware"), default="virtual", help="which rig to drive")
+    p.add_argument("--config", metavar="RIG.toml", help="hardware rig file (--rig hardware)")
+    p.add_argument("--dry-run", action="store_true", help="hardware: print the commands, open nothing")
+    p.add_argument("--seed", type=int, default=0, help="virtual rig seed (true parameters, noise)")
+    p.add_argument("--fps", type=float, default=15.0,
+                   help="camera frame rate and control rate (Hz; default 15: 30 updates per 2 s sample of the seed's "
+                        "test, and the session fits in 3 minutes; the rig itself does 30)")
+    p.add_argument("--cameras", type=int, default=2, choices=(1, 2, 3),
+                   help="virtual cameras: 1 = the seed's planar measurement, 2+ = triangulated 3D (default 2)")
+    p.add_argument("--trajectory", default="seed", help="seed, p2p, circle, or a CSV file (t_s,x_m,y_m,z_m)")
+    p.add_argument("--controller", default="pi", choices=("pi", "resolved_rate", "broyden"),
+                   help="closed-loop controller (default pi)")
+    p.add_argument("--kind", default="extensible", choices=("extensible", "inextensible"),
+                   help="backbone model to fit and control with")
+    p.add_argument("--modes", nargs="+", default=None, metavar="MODE",
+                   help="subset of open_loop_nominal open_loop_calibrated closed_loop")
+    p.add_argument("--quick", action="store_true", help="a shortened session (a quarter of the samples)")
+    p.add_argument("--no-video", action="store_true", help="do not record videos")
+    p.add_argument("--no-rerun", action="store_true", help="do not write session.rrd")
+    p.add_argument("--spawn", action="store_true", help="rerun: also stream to a spawned viewer")
+    p.add_argument("--connect", nargs="?", const=True, metavar="URL", help="rerun: also stream to a running viewer")
+    p.add_argument("--serve", action="store_true", help="rerun: also serve the stream and a web viewer")
+    p.add_argument("--lose-tracking", nargs=2, type=float, metavar=("T", "DURATION"),
+                   help="fault injection (virtual): cover the tip marker in the closed-loop run from T for DURATION s")
+    p.add_argument("--stall", nargs=2, type=float, metavar=("TENDON", "T"),
+                   help="fault injection (virtual): seize actuator TENDON at T s in the closed-loop run")
+
+    def run(args):
+        from tdcr.calib.robot import load_robot
+        from tdcr.control.compare import compare, table
+        from tdcr.control.session import MODES, Faults, SessionOptions, run_session
+        robot = load_robot(args.robot)
+        faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
+                        stall=(int(args.stall[0]), args.stall[1]) if args.stall else None)
+        opts = SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
+                              controller=args.controller, kind=args.kind, quick=args.quick,
+                              modes=tuple(args.modes) if args.modes else MODES, video=not args.no_video,
+                              rerun=not args.no_rerun, faults=faults)
+        rig = None
+        if args.rig == "hardware":
+            if not args.config:
+                raise _ControlInputError("--rig hardware needs --config RIG.toml")
+            from tdcr.control.hardware import open_hardware_rig
+            rig = open_hardware_rig(robot, args.config, dry_run=args.dry_run)
+        report = run_session(args.out, robot, opts, rig=rig,
+                             rerun_args={"spawn": args.spawn, "connect": args.connect, "serve": args.serve})
+        print(table(compare([args.out])))
+        print(f"session folder: {args.out} (report.md, report.json, trajectories.png, errors.png"
+              + (", session.rrd" if opts.rerun else "") + f"); {report['wall_s']:.0f} s")
+        return 0
+    return run
+
+
+@command("compare", "RMSE table of sessions or recordings (vision-measured and true), with plots")
+def _compare(p: argparse.ArgumentParser):
+    p.add_argument("paths", nargs="+", metavar="SESSION_OR_RECORDING", help="session or recording folders")
+    p.add_argument("--out", metavar="DIR", help="write compare.json, trajectories.png and errors.png here")
+    p.add_argument("--json", action="store_true", help="print the rows as JSON (SI units)")
+
+    def run(args):
+        import json as _json
+        from tdcr.control.compare import compare, find_runs, load_run, plot_runs, table
+        rows = compare(args.paths)
+        print(_json.dumps(rows, indent=2) if args.json else table(rows))
+        if args.out:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+            runs = {r["run"]: load_run(f) for r, f in zip(rows, find_runs(args.paths))}
+            plot_runs(runs, out)
+            (out / "compare.json").write_text(_json.dumps(rows, indent=2))
+            print(f"wrote {out / 'compare.json'}, {out / 'trajectories.png'}, {out / 'errors.png'}")
+        return 0
+    return run
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tdcr",

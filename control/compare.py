@@ -102,7 +102,7 @@ def load_run(folder) -> RunData:
     if truth.exists():
         th, td = _read_table(truth)
         tt = _cols(th, td, truth, ["t_s"])[:, 0]
-        xyz = _cols(th, td, truth, ["tip_x_m", "tip_y_m", "tip_z_m"])
+        xyz = _cols(th, td, truth, ["tip_x", "tip_y", "tip_z"])
         n = min(len(tt), len(t))
         if n and not np.allclose(tt[:n], t[:n], atol=1e-6):
             raise FileFormatError(truth, "t_s", "frame times disagree with track.csv")

@@ -46,16 +46,26 @@ class Limits:
     q_min: np.ndarray
     q_max: np.ndarray
     pretension: float = 0.0
+    speed: float = np.inf
 
     @classmethod
     def from_robot(cls, robot, *, pretension: float = 0.5e-3, centre: float | None = None):
-        """Symmetric stroke about the straight pose: q in [-stroke/2, stroke/2] (m)."""
+        """Symmetric stroke about the straight pose: q in [-stroke/2, stroke/2] (m), the actuators' speed."""
         half = robot.actuators.stroke / 2 if centre is None else centre
         n = robot.n_tendons
-        return cls(np.full(n, -half), np.full(n, robot.actuators.stroke - half), pretension)
+        return cls(np.full(n, -half), np.full(n, robot.actuators.stroke - half), pretension, robot.actuators.speed)
 
     def clamp(self, q):
         return np.clip(q, self.q_min, self.q_max)
+
+    def slew(self, q, q_prev, dt):
+        """Move from ``q_prev`` toward ``q`` no faster than the actuators can (all tendons scaled together,
+        so the direction of motion in tendon space is kept)."""
+        if q_prev is None or not np.isfinite(self.speed):
+            return q
+        step = q - q_prev
+        worst = np.max(np.abs(step)) / (self.speed * dt)
+        return q_prev + step / worst if worst > 1 else q
 
 
 @dataclass
@@ -73,9 +83,10 @@ class ControllerStats:
 class _Controller:
     kind = "base"
 
-    def __init__(self, model, limits: Limits):
+    def __init__(self, model, limits: Limits, dt: float = 1 / 30):
         self.model = model
         self.limits = limits
+        self.dt = float(dt)
         self.stats = ControllerStats()
         self.q = None
 
@@ -84,10 +95,11 @@ class _Controller:
                                   pretension=self.limits.pretension)
 
     def _clamped(self, q):
+        """Inside the stroke and no faster than the actuators; counts saturation."""
         qc = self.limits.clamp(q)
         if np.any(qc != q):
             self.stats.saturated_steps += 1
-        return qc
+        return self.limits.slew(qc, self.q, self.dt)
 
     def reset(self):
         self.q = None
@@ -98,7 +110,7 @@ class OpenLoop(_Controller):
 
     kind = "open_loop"
 
-    def step(self, t_s, target, measured=None, tracking_ok=True):
+    def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
         self.q = self._clamped(self._inverse(target, self.q))
@@ -109,11 +121,11 @@ class _Feedback(_Controller):
     """Shared lost-tracking and integral bookkeeping of the closed-loop controllers."""
 
     def __init__(self, model, limits, *, kp, ki, integral_limit, lost_timeout_s, dt):
-        super().__init__(model, limits)
+        super().__init__(model, limits, dt)
         if not (kp >= 0 and ki >= 0 and dt > 0 and lost_timeout_s > 0):
             raise InputError(f"controller gains must be >= 0 and dt, lost_timeout_s > 0; got kp={kp}, ki={ki}, "
                              f"dt={dt}, lost_timeout_s={lost_timeout_s}")
-        self.kp, self.ki, self.dt = float(kp), float(ki), float(dt)
+        self.kp, self.ki = float(kp), float(ki)
         self.integral_limit = float(integral_limit)
         self.lost_timeout_s = float(lost_timeout_s)
         self.integral = np.zeros(3)
@@ -151,31 +163,76 @@ class _Feedback(_Controller):
 
 
 class TaskSpacePI(_Feedback):
-    """Task-space PI correction around the model's inverse kinematics.
+    """Task-space correction of the model's inverse kinematics by the tracked tip.
 
-    q = inverse(p* + Kp e + Ki int e dt), e = p* - p_measured: the model does the
-    large motion (feedforward), feedback removes what the model gets wrong.
+    The model does the large motion (feedforward); feedback removes what it
+    gets wrong, through the model error at the *measured* actuator positions
+
+        r = p_measured - model.tip(q_encoder),    b <- b + kp (r - b),
+        q = inverse(p* - b + Ki int e dt),        e = p* - p_measured.
+
+    r holds no actuator lag (both are of the same instant), so slewing between
+    targets does not wind b up: b is a disturbance observer, and at its fixed
+    point the tip is on target (p_measured = model.tip(q) + b = p*). The
+    observer is the loop's integrating action, ``kp`` its gain per frame.
+    A separate integral of e (``ki`` > 0) is redundant with it and, worse,
+    becomes an offset that decays only at rate ki (0.45 mm against 0.1-0.2 mm
+    on the virtual rig at 15 fps), so ``ki`` defaults to 0; when used it is
+    taken only once the actuators have arrived (anti-windup), bounded, and
+    reset when the target moves. Without encoder readings the observer falls
+    back to ``b <- b + kp (p_measured - p*)``, the plain task-space integral.
     """
 
     kind = "closed_loop_pi"
 
-    def __init__(self, model, limits, *, kp=0.3, ki=1.0, integral_limit=0.01, lost_timeout_s=3.0, dt=1 / 30):
+    def __init__(self, model, limits, *, kp=0.4, ki=0.0, integral_limit=0.005, lost_timeout_s=3.0, dt=1 / 30,
+                 arrived_m=3e-4):
         super().__init__(model, limits, kp=kp, ki=ki, integral_limit=integral_limit,
                          lost_timeout_s=lost_timeout_s, dt=dt)
+        if not 0 < kp <= 1:
+            raise InputError(f"kp is a per-frame observer gain in (0, 1], got {kp}")
+        self.bias = np.zeros(3)
+        self.arrived_m = float(arrived_m)
+        self.new_target_m = 1e-4
+        self._q_goal = None
 
-    def step(self, t_s, target, measured=None, tracking_ok=True):
+    def reset(self):
+        super().reset()
+        self.bias[:] = 0
+
+    def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
-        if self.q is None or measured is None or not self._tracking(t_s, tracking_ok and measured is not None):
-            if self.q is None or measured is not None:  # first step, or nothing to feed back yet
-                self.q = self._clamped(self._inverse(target, self.q))
+        if self.q is None:
+            self._q_goal = self._inverse(target, None)
+            self.q = self._clamped(self._q_goal)
             return self.q
-        e = target - np.asarray(measured, dtype=float)
-        q_raw = self._inverse(target + self.kp * e + self.ki * self.integral, self.q)
-        q = self._clamped(q_raw)
-        self._integrate(e, saturated=bool(np.any(q != q_raw)))
-        self.q = q
-        return q
+        have = measured is not None and self._tracking(t_s, tracking_ok and measured is not None)
+        if not have:
+            if self._lost_since is not None:
+                return self.q                      # lost: hold the last command
+            # no measurement yet (start-up): feedforward only
+        else:
+            measured = np.asarray(measured, dtype=float)
+            if self._last_target is not None and np.max(np.abs(target - self._last_target)) > self.new_target_m:
+                # the integral holds the residual of one set-point; a new one starts from zero
+                self.integral[:] = 0
+            self._last_target = target
+            if q_measured is not None:
+                r = measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float)))
+            else:
+                r = self.bias + (measured - target)
+            self.bias += self.kp * (r - self.bias)
+            arrived = (q_measured is not None and self._q_goal is not None
+                       and np.max(np.abs(np.asarray(q_measured) - self._q_goal)) < self.arrived_m)
+            if arrived:
+                self._integrate(target - measured, saturated=False)
+            else:
+                self.stats.windup_frozen_steps += 1
+        goal = self._inverse(target - self.bias + self.ki * self.integral, self.q)
+        self._q_goal = self.limits.clamp(goal)
+        self.q = self._clamped(goal)
+        return self.q
 
 
 class ResolvedRate(_Feedback):
@@ -187,8 +244,6 @@ class ResolvedRate(_Feedback):
     ``J += (dp - J dq) dq^T / (dq^T dq)``, applied only when dq is large enough
     to be seen above tracking noise.
     """
-
-    kind = "closed_loop_rr"
 
     def __init__(self, model, limits, *, kp=2.0, ki=0.5, integral_limit=0.01, damping=0.02,
                  lost_timeout_s=3.0, dt=1 / 30, broyden=False, broyden_min_step=2e-4):
@@ -204,7 +259,7 @@ class ResolvedRate(_Feedback):
     def kind(self):
         return "closed_loop_broyden" if self.broyden else "closed_loop_rr"
 
-    def step(self, t_s, target, measured=None, tracking_ok=True):
+    def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
         if self.q is None:
@@ -239,14 +294,16 @@ class ResolvedRate(_Feedback):
         For an inextensible backbone the common mode does not move the robot;
         it only sets tension.
         """
-        seg = getattr(self.model, "tendon_segment", None)
-        if seg is None or self.limits.pretension is None:
+        # Only where the common mode does not move the robot (inextensible model
+        # without compression); on an extensible (spring) backbone it shortens it.
+        if (getattr(self.model, "kind", None) != "inextensible" or np.any(getattr(self.model, "compression", 0))
+                or not self.limits.pretension):
             return q
+        seg = self.model.robot.tendon_segment
         q = np.array(q, dtype=float)
         for j in np.unique(seg):
             own = seg == j
-            rest = self.model.rest_offsets[own] if hasattr(self.model, "rest_offsets") else 0.0
-            q[own] += max(0.0, self.limits.pretension - np.min(q[own] - rest))
+            q[own] += max(0.0, self.limits.pretension - np.min(q[own]))
         return q
 
 

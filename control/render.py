@@ -84,7 +84,6 @@ def planar_cc_pose(robot, kappa: float, n_points: int = 57):
     return markers, frames
 
 
-@dataclass
 def board_pose(rng, board, *, distance=(0.45, 0.7)) -> np.ndarray:
     """A random calibration pose ``board2camera`` (4x4): tilted up to ~30 degrees, centred in view."""
     ang = rng.uniform(-0.5, 0.5, 3)
@@ -98,6 +97,7 @@ def board_pose(rng, board, *, distance=(0.45, 0.7)) -> np.ndarray:
     return T
 
 
+@dataclass
 class _Occlusion:
     name: str
     frames_left: int

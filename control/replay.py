@@ -302,6 +302,7 @@ class MultiCameraTracker:
         else:
             f.miss()
         merged = {n: max((d[n] for d in dets), key=lambda x: x.quality) for n in self.names}
+        self.last_detections = dets  # per camera, for logging (FrameResult carries the merged ones)
         return FrameResult(merged, markers, f.position, f.position_std, f.last)
 
 
@@ -354,27 +355,38 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    reader = VideoReader(video, frames_csv, prefetch=4)  # decoding overlaps tracking (one core each)
-    ft = FrameTracker(camera, robot, sigma_px=sigma_px, plane_std=plane_std)
-    if (reader.width, reader.height) != camera.size:
-        raise InputError(f"the video is {reader.width}x{reader.height} px but the camera file says "
-                         f"{camera.width}x{camera.height}")
+    videos = list(video) if isinstance(video, (list, tuple)) else [video]
+    cameras = list(camera) if isinstance(camera, (list, tuple)) else [camera]
+    if len(videos) != len(cameras):
+        raise InputError(f"{len(videos)} videos but {len(cameras)} cameras")
+    # decoding overlaps tracking (one core each)
+    readers = [VideoReader(v, frames_csv, prefetch=4 if len(videos) == 1 else 2) for v in videos]
+    reader = readers[0]
+    if len(cameras) == 1:
+        ft = FrameTracker(cameras[0], robot, sigma_px=sigma_px, plane_std=plane_std)
+    else:
+        ft = MultiCameraTracker(cameras, robot, sigma_px=sigma_px)
+    for rd, cam, v in zip(readers, cameras, videos):
+        if (rd.width, rd.height) != cam.size:
+            raise InputError(f"{v}: the video is {rd.width}x{rd.height} px but its camera says "
+                             f"{cam.width}x{cam.height}")
     viz = None
     if rrd:
         from tdcr.control.viz import ReplayViz
         viz = ReplayViz(out / "replay.rrd", ft.names, image_every=image_every)
     show = sys.stderr.isatty() if progress is None else progress
-    total = len(reader) or None
+    total = min(len(r) for r in readers) or None
     if max_frames is not None and total:
         total = min(total, max_frames)
     rows = []
     t0 = time.perf_counter()
     bar = tqdm(total=total, disable=not show, unit="frame", desc="replay")
     try:
-        for i, t_s, frame in reader:
+        for items in zip(*readers):
+            i, t_s, frame = items[0]
             if max_frames is not None and i >= max_frames:
                 break
-            r = ft.step(frame, t_s)
+            r = ft.step(frame if len(items) == 1 else [it[2] for it in items], t_s)
             uv = np.array([[r.detections[n].u, r.detections[n].v] for n in ft.names])
             row = [i, t_s]
             for k, n in enumerate(ft.names):
@@ -391,7 +403,8 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
             bar.update(1)
     finally:
         bar.close()
-        reader.close()
+        for rd in readers:
+            rd.close()
         if viz is not None:
             viz.close()
     seconds = time.perf_counter() - t0
@@ -426,8 +439,10 @@ def camera_from_dict(d: dict, path=None) -> Camera:
 def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
     """Replay a recording folder: camera and robot from ``recording.json``, times from ``frames.csv``.
 
-    The lead engineer completes this when the recording format lands; the
-    keys read here are ``camera`` and ``robot`` (a robot TOML table).
+    Keys read: ``robot`` (a robot TOML table), and either ``videos`` with
+    ``cameras`` (one camera table per video: tracked together, triangulated)
+    or ``camera`` with the folder's ``video.*``. Writes into ``REC/replay/``
+    unless ``out_dir`` says otherwise.
     """
     folder = Path(folder)
     meta_path = folder / "recording.json"
@@ -438,13 +453,26 @@ def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
     for key in ("camera", "robot"):
         if key not in meta:
             raise FileFormatError(meta_path, key, "missing")
-    camera = camera_from_dict(meta["camera"], meta_path)
     robot = robot_from_dict(meta["robot"], meta_path)
-    videos = sorted(p for p in folder.glob("video.*"))
-    if not videos:
-        raise FileFormatError(folder, "video.*", "no video file in the recording folder")
+    if meta.get("videos"):
+        # a multi-camera recording: one video per camera, tracked together (triangulated)
+        videos = [folder / v for v in meta["videos"]]
+        missing = [v.name for v in videos if not v.is_file()]
+        if missing:
+            raise FileFormatError(meta_path, "videos", f"listed but missing in the folder: {missing}")
+        cams = meta.get("cameras") or [meta["camera"]]
+        if len(cams) != len(videos):
+            raise FileFormatError(meta_path, "cameras", f"{len(cams)} cameras for {len(videos)} videos")
+        cameras = [camera_from_dict(c, meta_path) for c in cams]
+    else:
+        videos = sorted(p for p in folder.glob("video.*"))
+        if not videos:
+            raise FileFormatError(folder, "video.*", "no video file in the recording folder")
+        videos, cameras = videos[:1], [camera_from_dict(meta["camera"], meta_path)]
     frames_csv = folder / "frames.csv"
-    return replay_video(videos[0], camera, robot, out_dir or folder,
+    # into REC/replay/ by default: a live run's own track.csv is never overwritten
+    return replay_video(videos if len(videos) > 1 else videos[0], cameras if len(cameras) > 1 else cameras[0],
+                        robot, out_dir or folder / "replay",
                         frames_csv=frames_csv if frames_csv.is_file() else None, **kw)
 
 

@@ -25,6 +25,7 @@ import csv
 import json
 import logging
 import math
+import os
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -73,7 +74,10 @@ class SessionOptions:
     seed : int
         The virtual rig's seed (true parameters, noise, occlusions).
     fps : float
-        Camera frame rate (Hz); control runs once per frame.
+        Camera frame rate (Hz); control runs once per frame. 15 by default (the
+        rig's own default is 30): the seed's test holds each sample 2 s, so
+        15 Hz is 30 control updates a hold, and the whole session fits in
+        the 3 minutes a session should take on 2 cores.
     n_cameras : int
         1: the seed's planar measurement (ray-plane); 2: triangulated 3D.
     trajectory : str
@@ -100,10 +104,12 @@ class SessionOptions:
         Injected into the closed-loop run.
     progress : bool or None
         Progress bars (default: when stderr is a terminal).
+    workers : int
+        Processes for the test runs of a virtual session (they are independent given the fit).
     """
 
     seed: int = 0
-    fps: float = 30.0
+    fps: float = 15.0
     n_cameras: int = 2
     trajectory: str = "seed"
     controller: str = "pi"
@@ -117,6 +123,7 @@ class SessionOptions:
     image_every: int = 15
     faults: Faults = field(default_factory=Faults)
     progress: bool | None = None
+    workers: int = 2
 
     def __post_init__(self):
         if self.n_cameras not in (1, 2, 3):
@@ -191,6 +198,7 @@ def calibrate_cameras(rig, robot: Robot, out: Path, *, n_views: int, seed: int) 
         T = extrinsics_from_target(cam, renderer.render_target(target), target)
         cam = cam.with_extrinsics(T)
         save_camera(cam, out / f"camera{k}.yaml")
+        cams.append(cam)
         R_err = true.base2camera[:3, :3].T @ T[:3, :3]
         report.append({
             "camera": k, "views_used": int(rep.n_used) if hasattr(rep, "n_used") else None,
@@ -313,7 +321,8 @@ def _track_header(names, n_cameras):
 
 
 def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: Path, *, cameras, video=True,
-                   viz=None, progress=False, extra_meta=None, stall_detector=True, stall_fault=None) -> RunResult:
+                   viz=None, progress=False, extra_meta=None, stall_detector=True, stall_fault=None,
+                   position=None) -> RunResult:
     """Drive ``traj`` with ``controller`` on ``rig``, tracking every frame; record everything.
 
     The measured tip fed back at frame k is the filter's estimate after frame
@@ -334,7 +343,7 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     from tdcr.control.virtual_rig import camera_to_dict
     meta.update({"trajectory": traj.name, "mode": name, "controller": getattr(controller, "kind", None),
                  "cameras": [camera_to_dict(c) for c in cameras], "camera": camera_to_dict(cameras[0]),
-                 "videos": [f"video_cam{k}.avi" for k in range(len(cameras))] if video else [],
+                 "videos": [f"video_cam{k}.mjpeg" for k in range(len(cameras))] if video else [],
                  "samples_t_s": traj.t_s.tolist(), "samples_tip_m": traj.tip.tolist()})
     meta.update(extra_meta or {})
     has_truth = rig.kind == "virtual"
@@ -347,10 +356,12 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     rows_t, rows_target, rows_tip, rows_std, rows_true, rows_ok, rows_qc, rows_qe = ([] for _ in range(8))
     stall = StallDetector(robot.n_tendons, rig.fps) if stall_detector else None
     fault = None
-    measured, ok = None, False
+    measured, ok, q_meas = None, False, None
     show = sys.stderr.isatty() if progress is None else progress
-    bar = tqdm(total=n_frames, desc=f"{name:>22}", unit="frame", disable=not show, leave=True)
+    bar = tqdm(total=n_frames, desc=f"{name:>22}", unit="frame", disable=not show, leave=True, position=position)
     t_wall = time.perf_counter()
+    if viz is not None:
+        viz.begin_run(name, traj.tip)
     try:
         rig.start()
         for i in range(n_frames):
@@ -358,24 +369,25 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
             target, _ = traj.at(t)
             if stall_fault is not None and t >= stall_fault[1] and hasattr(rig, "actuators"):
                 rig.actuators.jam(stall_fault[0])
-            q = controller.step(t, target, measured, ok)
+            q = controller.step(t, target, measured, ok, q_measured=q_meas)
             rig.command(t, q)
             s = rig.read()
             frames = s.frame if isinstance(s.frame, tuple) else (s.frame,)
             if video and s.frame is not None:
                 if not videos:
-                    videos = [VideoWriter(folder / f"video_cam{k}.avi", rig.fps, (f.shape[1], f.shape[0]),
-                                          threaded=True) for k, f in enumerate(frames)]
+                    videos = [VideoWriter(folder / f"video_cam{k}.mjpeg", rig.fps, (f.shape[1], f.shape[0]),
+                                          "JPEG", threaded=True) for k, f in enumerate(frames)]
                 for vw, f in zip(videos, frames):
                     vw.write(f)
             r = eyes.step(frames if len(cameras) > 1 else frames[0], s.t_s)
             writer.write_sample(s, target)
             fl = r.flags
-            ok = bool(fl.accepted or (fl.coasting and not fl.lost and r.detections[eyes.tip_name].ok))
-            ok = bool(np.all(np.isfinite(r.tip)) and not fl.lost and not fl.coasting) or bool(fl.accepted)
+            # feed back only estimates updated by this frame's measurement: a coasting filter is a guess
+            ok = bool(fl.accepted) and bool(np.all(np.isfinite(r.tip)))
             measured = r.tip if np.all(np.isfinite(r.tip)) else None
+            q_meas = s.q_enc if np.all(np.isfinite(s.q_enc)) else None
             row = [i, s.t_s]
-            dets = getattr(r, "per_camera", None)
+            dets = getattr(eyes, "last_detections", None)
             for k, n in enumerate(names):
                 d = r.detections[n]
                 for c in range(len(cameras)):
@@ -395,7 +407,7 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
             if s.truth is not None:
                 rows_true.append(s.truth["tip"])
             if viz is not None:
-                viz.log_run_frame(name, i, s, frames, r, target, controller)
+                viz.log_run_frame(name, i, s, frames, r, target, controller, per_camera=dets)
             if stall is not None:
                 bad = stall.update(s.q_cmd, s.q_enc)
                 if bad is not None:
@@ -546,7 +558,7 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
 
     # 2. excitation (open loop on nominal displacements)
     exc_rig = fresh_rig()
-    exc_run = run_trajectory("excitation", exc_rig, make_eyes(cameras, robot), OpenLoop(nominal, limits), exc,
+    exc_run = run_trajectory("excitation", exc_rig, make_eyes(cameras, robot), OpenLoop(nominal, limits, 1 / opts.fps), exc,
                              out / "excitation", cameras=cameras, video=opts.video, viz=viz, progress=opts.progress)
     q_fit, tip_fit = settled_pairs(exc_run)
     say(f"excitation: {len(q_fit)} settled samples")
@@ -561,21 +573,19 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     say(f"fit in {report['fit']['seconds']:.2f} s: held-out RMSE "
         f"{fit_eval['held_out']['rmse'] * 1e3:.2f} mm (nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
 
-    # 4. test runs
+    # 4. test runs: independent given the fit, so on a virtual rig they run in parallel processes
     runs = {}
-    for mode in opts.modes:
-        if mode == "open_loop_nominal":
-            ctrl = OpenLoop(nominal, limits)
-        elif mode == "open_loop_calibrated":
-            ctrl = OpenLoop(model, limits)
-        else:
-            ctrl = make_controller(opts.controller, model, limits, dt=1 / opts.fps)
-        faults = opts.faults if mode == "closed_loop" else Faults()
-        r = fresh_rig() if faults == Faults() or not virtual else make_virtual_rig(robot, opts, faults)
-        if virtual:
-            r.camera = cameras[0]
-        run = run_trajectory(mode, r, make_eyes(cameras, robot), ctrl, test_traj, out / mode, cameras=cameras,
-                             video=opts.video, viz=viz, progress=opts.progress, stall_fault=faults.stall)
+    jobs = [(mode, out, robot, opts, cameras, nominal, model, limits, test_traj, viz is not None,
+             viz.recording_id if viz is not None else None, rerun_args) for mode in opts.modes]
+    workers = min(len(jobs), os.cpu_count() or 1, opts.workers) if virtual else 1
+    if workers > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
+            results = list(pool.map(_run_mode, jobs))
+    else:
+        results = [_run_mode(job, rig=None if virtual else rig, viz=viz) for job in jobs]
+    for mode, run in zip(opts.modes, results):
         runs[mode] = run
         report["modes"][mode] = _jsonable(run.summary)
         for t_ev, msg in run.events:
@@ -586,12 +596,18 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
             + (f" [{s['fault']}]" if s.get("fault") else ""))
 
     # 5. report
-    report["wall_s"] = time.perf_counter() - t_start
     from tdcr.control.compare import plot_runs, report_markdown
     plot_runs(runs, out)
     if viz is not None:
         viz.log_summary(runs)
         viz.close()
+        parts = [out / f"{mode}.rrd.part" for mode in opts.modes if (out / f"{mode}.rrd.part").exists()]
+        if parts:
+            from tdcr.control.viz import merge_rrd
+            main_part = out / "session.rrd.part"
+            (out / "session.rrd").replace(main_part)
+            merge_rrd([main_part, *parts], out / "session.rrd")
+    report["wall_s"] = time.perf_counter() - t_start
     report["outputs"] = {"report_md": "report.md", "plots": ["trajectories.png", "errors.png"],
                          "rrd": "session.rrd" if opts.rerun else None, "fit": "fit.json"}
     _write_json_atomic(out / "report.json", _jsonable(report))
@@ -600,6 +616,36 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     tmp.write_text(md, encoding="utf-8")
     tmp.replace(out / "report.md")
     return report
+
+
+def _run_mode(job, rig=None, viz=None) -> RunResult:
+    """One test run (a worker process's job on the virtual rig, or inline)."""
+    mode, out, robot, opts, cameras, nominal, model, limits, traj, log_rrd, recording_id, rerun_args = job
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    if mode == "open_loop_nominal":
+        ctrl = OpenLoop(nominal, limits, 1 / opts.fps)
+    elif mode == "open_loop_calibrated":
+        ctrl = OpenLoop(model, limits, 1 / opts.fps)
+    else:
+        ctrl = make_controller(opts.controller, model, limits, dt=1 / opts.fps)
+    faults = opts.faults if mode == "closed_loop" else Faults()
+    if rig is None:
+        rig = make_virtual_rig(robot, opts, faults)
+        rig.camera = cameras[0]
+    own_viz = None
+    if viz is None and log_rrd:
+        from tdcr.control.viz import SessionViz
+        # live viewers get the worker's stream too; the part file is merged into session.rrd
+        own_viz = viz = SessionViz(out / f"{mode}.rrd.part", robot, recording_id=recording_id,
+                                   rerun_args={k: v for k, v in (rerun_args or {}).items() if k != "serve"},
+                                   image_every=opts.image_every)
+    try:
+        return run_trajectory(mode, rig, make_eyes(cameras, robot), ctrl, traj, out / mode, cameras=cameras,
+                              video=opts.video, viz=viz, progress=opts.progress, stall_fault=faults.stall,
+                              position=list(MODES).index(mode))
+    finally:
+        if own_viz is not None:
+            own_viz.close()
 
 
 def _mm(v):

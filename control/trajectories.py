@@ -9,7 +9,11 @@ uncalibrated open loop would command.
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
+
+from pathlib import Path
 
 import numpy as np
 
@@ -18,7 +22,7 @@ from tdcr.calib.robot import Robot
 
 from .exceptions import InputError
 
-__all__ = ["Trajectory", "seed_bend", "TRAJECTORIES", "trajectory"]
+__all__ = ["Trajectory", "seed_bend", "point_to_point", "circle", "load_trajectory_csv", "TRAJECTORIES", "trajectory"]
 
 
 @dataclass(frozen=True)
@@ -104,7 +108,78 @@ def seed_bend(robot: Robot, kappa_max: float = 1 / 0.14, n_samples: int = 82, du
     return _from_arcs("seed_bend", robot, t, kappa, np.zeros_like(kappa), ell)
 
 
-TRAJECTORIES = {"seed_bend": seed_bend}
+def point_to_point(robot: Robot, n_points: int = 12, hold: float = 6.0, seed: int = 0) -> Trajectory:
+    """Targets spread over the workspace (bends up to the seed's in every direction), each held ``hold`` s.
+
+    Seeded, and ordered nearest-neighbour from straight so the slow actuators
+    are not asked for long traverses.
+    """
+    rng = np.random.default_rng(seed)
+    m = len(robot.segments)
+    theta = np.sqrt(rng.uniform(0, 1, n_points)) * robot.segments[0].length / 0.14
+    phi = rng.uniform(-np.pi, np.pi, n_points)
+    pts = np.stack([theta * np.cos(phi), theta * np.sin(phi)], 1)
+    order, left, cur = [], list(range(n_points)), np.zeros(2)
+    while left:
+        k = min(left, key=lambda j: np.linalg.norm(pts[j] - cur))
+        order.append(k)
+        left.remove(k)
+        cur = pts[k]
+    theta, phi = theta[order], phi[order]
+    ell = np.tile([s.length for s in robot.segments], (n_points, 1))
+    kappa = np.repeat(theta[:, None], m, 1) / ell
+    return _from_arcs("point_to_point", robot, np.arange(n_points) * hold, kappa,
+                      np.repeat(phi[:, None], m, 1), ell)
+
+
+def circle(robot: Robot, n_samples: int = 60, duration: float = 120.0, bend_fraction: float = 0.6) -> Trajectory:
+    """A 3D circle: the tip at a constant bend, the bending plane turning once (needs 2+ cameras)."""
+    m = len(robot.segments)
+    t = np.linspace(0.0, duration, n_samples)
+    phi = np.linspace(-np.pi, np.pi, n_samples, endpoint=False)
+    ell = np.tile([s.length for s in robot.segments], (n_samples, 1))
+    kappa = np.full((n_samples, m), bend_fraction / 0.14)
+    return _from_arcs("circle", robot, t, kappa, np.repeat(phi[:, None], m, 1), ell)
+
+
+def load_trajectory_csv(path, robot: Robot) -> Trajectory:
+    """A user trajectory: CSV with header ``t_s,x_m,y_m,z_m`` (desired tip marker in {B}, held from t_s).
+
+    Displacements for the nominal model come from its inverse kinematics
+    (the controllers compute their own; these are the nominal open-loop ones).
+    """
+    from tdcr.calib.model import CalibratedModel
+    from tdcr.control.exceptions import FileFormatError
+    path = Path(path)
+    try:
+        lines = [l for l in path.read_text(encoding="utf-8").splitlines() if l.strip() and not l.startswith("#")]
+    except FileNotFoundError:
+        raise FileFormatError(path, None, "no such trajectory file") from None
+    if not lines or [c.strip() for c in lines[0].split(",")] != ["t_s", "x_m", "y_m", "z_m"]:
+        raise FileFormatError(path, "header", f"expected 't_s,x_m,y_m,z_m', got {lines[0] if lines else ''!r}", 1)
+    rows = []
+    for k, line in enumerate(lines[1:], start=2):
+        cells = line.split(",")
+        if len(cells) != 4:
+            raise FileFormatError(path, None, f"expected 4 columns, got {len(cells)}", k)
+        try:
+            vals = [float(c) for c in cells]
+        except ValueError:
+            raise FileFormatError(path, None, f"expected numbers, got {line!r}", k) from None
+        if not all(math.isfinite(v) for v in vals):
+            raise FileFormatError(path, None, f"expected finite numbers, got {line!r}", k)
+        rows.append(vals)
+    a = np.array(rows)
+    if len(a) < 1 or np.any(np.diff(a[:, 0]) <= 0) or a[0, 0] != 0:
+        raise FileFormatError(path, "t_s", "expected times starting at 0 s and increasing")
+    tip = a[:, 1:]
+    q = CalibratedModel.nominal(robot, kind="extensible").inverse(tip)
+    kappa, phi, ell = kinematics.arcs_from_displacements(q, robot, tol=None)
+    return Trajectory(name=path.stem, t_s=a[:, 0], kappa=kappa, phi=phi, ell=ell, tip=tip, q=q)
+
+
+TRAJECTORIES = {"seed_bend": seed_bend, "seed": seed_bend, "point_to_point": point_to_point, "p2p": point_to_point,
+                "circle": circle}
 
 
 def trajectory(name: str, robot: Robot) -> Trajectory:

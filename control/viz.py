@@ -116,7 +116,7 @@ class SessionViz:
     """
 
     def __init__(self, path, robot, *, rerun_args=None, image_every: int = 15, image_scale: float = 0.5,
-                 jpeg_quality: int = 70, application_id: str = "tdcr_session"):
+                 jpeg_quality: int = 70, application_id: str = "tdcr_session", recording_id: str | None = None):
         import rerun.blueprint as rrb
         self.path = Path(path)
         self.robot = robot
@@ -133,7 +133,10 @@ class SessionViz:
             ),
             collapse_panels=True,
         )
-        self.rec = rr.RecordingStream(application_id)
+        # runs in worker processes log into parts with the session's recording id; merge_rrd joins them
+        import uuid
+        self.recording_id = recording_id or str(uuid.uuid4())
+        self.rec = rr.RecordingStream(application_id, recording_id=self.recording_id)
         # the .rrd file is always written; a viewer gets the same stream on request
         sinks = [rr.FileSink(str(self.path))]
         opts = rerun_args or {}
@@ -162,14 +165,17 @@ class SessionViz:
             self.rec.log(ent, rr.Pinhole(image_from_camera=cam.camera_matrix, width=cam.width, height=cam.height,
                                          camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.05), static=True)
 
-    def log_run_frame(self, mode: str, frame: int, sample, images, result, target, controller):
+    def begin_run(self, mode: str, desired_tips):
+        """A run starts: its desired trajectory (K, 3) as a static path."""
+        self.rec.log(f"world/{mode}/desired_path", rr.LineStrips3D([np.asarray(desired_tips)], radii=0.0006,
+                                                                    colors=[[220, 0, 0]]), static=True)
+        self.log_event(f"{mode}: started")
+
+    def log_run_frame(self, mode: str, frame: int, sample, images, result, target, controller, per_camera=None):
+        """One frame of a run: images and detections (every n-th), tip, target, model, backbones."""
         rec = self.rec
         rec.set_time("frame", sequence=int(frame))
         rec.set_time("time", duration=float(sample.t_s))
-        if frame == 0:
-            traj = getattr(controller, "_traj_tips", None)
-            if traj is not None:
-                rec.log(f"world/{mode}/desired_path", rr.LineStrips3D([traj], radii=0.0006), static=True)
         s = self.image_scale
         if self.image_every > 0 and frame % self.image_every == 0:
             for k, img in enumerate(images):
@@ -178,7 +184,7 @@ class SessionViz:
                 small = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA) if s != 1 else img
                 rec.log(f"runs/{mode}/cam{k}/image", rr.Image(small, color_model="BGR").compress(
                     jpeg_quality=self.jpeg_quality))
-                dets = result.per_camera[k] if getattr(result, "per_camera", None) else result.detections
+                dets = per_camera[k] if per_camera is not None else result.detections
                 uv = np.array([[d.u, d.v] for d in dets.values()]) * s
                 ok = np.all(np.isfinite(uv), axis=1)
                 rec.log(f"runs/{mode}/cam{k}/detections",
@@ -232,3 +238,18 @@ class SessionViz:
     def close(self):
         self.rec.flush()
         rr.disconnect(self.rec)
+
+
+def merge_rrd(parts, out) -> Path:
+    """Merge .rrd parts (same recording id) into one file with rerun's own ``rerun rrd merge``; parts removed."""
+    import subprocess
+    import sys
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    with tmp.open("wb") as f:
+        subprocess.run([sys.executable, "-m", "rerun", "rrd", "merge", *map(str, parts)], stdout=f, check=True,
+                       stderr=subprocess.PIPE)
+    tmp.replace(out)
+    for p in parts:
+        Path(p).unlink(missing_ok=True)
+    return out

@@ -102,7 +102,7 @@ def test_replay_recording_folder_needs_no_other_argument(rendered, robot):
                    "width": cam.width, "height": cam.height, "base2camera": cam.base2camera.tolist()},
         "robot": robot_to_dict(robot)}))
     assert main(["replay", str(rec), "--max-frames", "5", "--no-rrd"]) == 0
-    rows, col = _read(rec / "track.csv")
+    rows, col = _read(rec / "replay" / "track.csv")  # beside, never over, the run's own track.csv
     assert len(rows) == 5 and col("t_s")[0] == 100.0
 
 
@@ -208,7 +208,7 @@ def test_virtual_rig_recording_replays_with_no_other_argument(tmp_path, robot):
     run_open_loop(rig, seed_bend(robot), w, duration=4.0)
     w.close()
     assert main(["replay", str(tmp_path), "--image-every", "0"]) == 0
-    rows, col = _read(tmp_path / "track.csv")
+    rows, col = _read(tmp_path / "replay" / "track.csv")
     rec = read_recording(tmp_path)
     truth = np.stack([rec.column("truth", k) for k in ("tip_x", "tip_y", "tip_z")], 1)
     assert len(rows) == len(truth)

@@ -17,6 +17,8 @@ tools write (``camera_matrix``, ``distortion_coefficients``, ``image_width``,
 
 from __future__ import annotations
 
+import math
+
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -604,15 +606,22 @@ def default_camera(robot_length: float = 0.22, *, azimuth_deg: float = 0.0, dist
     return Camera(K, np.asarray(dist_coeffs, dtype=np.float64), width, height, look_at(eye, mid))
 
 
-def default_target(robot_length: float = 0.22, plane_y: float = -0.041) -> BoardTarget:
-    """A 9x6-square chessboard (10 mm) fixed below the base, in the markers' plane, facing the camera.
+def default_target(robot_length: float = 0.22, plane_y: float = -0.041, *, tilt_deg: float = 35.0) -> BoardTarget:
+    """A 10x7-square chessboard (12 mm) fixed below the base on a wedge, tilted ``tilt_deg`` back.
 
-    Board x along base +x, board y along base -z (so its z axis points along
-    +y, away from the camera, and OpenCV sees its front).
+    Board x along base +x; board y runs down the wedge, its bottom edge
+    toward the camera, so its z axis points away from the camera (OpenCV sees
+    its front). The tilt is there because PnP on a board seen face-on is at
+    its worst: the rotation about the board's in-plane axes trades against
+    depth and focal length (measured on the virtual rig: 0.75 degree and 8 mm
+    of camera-pose error face-on with a 70 x 40 mm board).
     """
-    board = Chessboard(cols=8, rows=5, square=0.010)
+    board = Chessboard(cols=9, rows=6, square=0.012)
+    a = math.radians(tilt_deg)
     T = np.eye(4)
-    # columns of R are board axes in {B}: x_b -> +x, y_b -> -z, z_b -> +y
-    T[:3, :3] = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-    T[:3, 3] = [-0.5 * (board.cols - 1) * board.square, plane_y, -0.02]
+    # columns of R are board axes in {B}: x_b -> +x, y_b -> down and toward the camera, z_b = x_b x y_b
+    y_b = np.array([0.0, -math.sin(a), -math.cos(a)])
+    x_b = np.array([1.0, 0.0, 0.0])
+    T[:3, :3] = np.stack([x_b, y_b, np.cross(x_b, y_b)], axis=1)
+    T[:3, 3] = [-0.5 * (board.cols - 1) * board.square, plane_y + 0.03, -0.02]
     return BoardTarget(board, T)

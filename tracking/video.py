@@ -15,6 +15,11 @@ MJPG      .avi        intra-frame JPEG (FFMPEG encoder, its default quality)
 MJPG-HQ   .avi        OpenCV's own MJPEG encoder at quality 95
 mp4v      .mp4        MPEG-4 part 2, inter-frame; smallest, least accurate
 VP9       .mp4        rerun-compatible, but ~0.5 s/frame to encode
+JPEG      .mjpeg      a raw MJPEG stream (concatenated JPEGs, libjpeg-turbo via
+                      cv2.imencode, quality 80, 4:4:4 chroma): 3.7 ms/frame and
+                      0.032 px centroid RMS against 6.7 ms and 0.044 px for MJPG
+                      through FFMPEG, at 120 kB against 85 kB a frame; FFMPEG
+                      reads it back. The recordings' default.
 ========  ==========  =====================================================
 """
 
@@ -39,10 +44,11 @@ CODECS: dict[str, tuple[str, str, int, int | None]] = {
     "MJPG-HQ": ("MJPG", ".avi", cv2.CAP_OPENCV_MJPEG, 95),
     "mp4v": ("mp4v", ".mp4", cv2.CAP_FFMPEG, None),
     "VP9": ("vp09", ".mp4", cv2.CAP_FFMPEG, None),
+    "JPEG": ("", ".mjpeg", None, 80),
 }
 
 #: Chosen by measurement (benchmarks/bench_vision.py codec rows): see the module docstring and the report.
-DEFAULT_CODEC = "MJPG"
+DEFAULT_CODEC = "JPEG"
 
 
 def read_frames_csv(path) -> np.ndarray:
@@ -177,6 +183,36 @@ class VideoReader:
         self.close()
 
 
+class _JpegStream:
+    """A raw MJPEG stream: one baseline JPEG per frame, appended (what FFMPEG's mjpeg demuxer reads).
+
+    Each frame is written whole with one ``write`` call, so a killed process
+    leaves every complete frame readable.
+    """
+
+    def __init__(self, path: Path, quality: int):
+        self._f = path.open("wb")
+        # 4:4:4 chroma: the centroid weights are colour, and 4:2:0 subsampling
+        # costs more accuracy than quality buys (bench: 0.032 px at q80 4:4:4,
+        # 0.049 px at q90 4:2:0, 0.044 px for FFMPEG's MJPG)
+        self._params = [cv2.IMWRITE_JPEG_QUALITY, int(quality), cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+                        cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+
+    def isOpened(self):  # noqa: N802 - the cv2.VideoWriter interface
+        return not self._f.closed
+
+    def write(self, frame):
+        ok, buf = cv2.imencode(".jpg", frame, self._params)
+        if not ok:
+            raise FileFormatError(Path(self._f.name), None, "JPEG encoding failed")
+        self._f.write(buf.tobytes())
+        self._f.flush()
+
+    def release(self):
+        if not self._f.closed:
+            self._f.close()
+
+
 class VideoWriter:
     """Write BGR frames with one of :data:`CODECS`.
 
@@ -204,11 +240,14 @@ class VideoWriter:
             raise FileFormatError(self.path, None, f"the folder {self.path.parent} does not exist")
         self.size = (int(size[0]), int(size[1]))
         self.codec = codec
-        self._w = cv2.VideoWriter(str(self.path), backend, cv2.VideoWriter_fourcc(*fourcc), float(fps), self.size)
-        if not self._w.isOpened():
-            raise FileFormatError(self.path, None, f"OpenCV cannot write {codec} here")
-        if quality is not None:
-            self._w.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)
+        if codec == "JPEG":
+            self._w = _JpegStream(self.path, quality)
+        else:
+            self._w = cv2.VideoWriter(str(self.path), backend, cv2.VideoWriter_fourcc(*fourcc), float(fps), self.size)
+            if not self._w.isOpened():
+                raise FileFormatError(self.path, None, f"OpenCV cannot write {codec} here")
+            if quality is not None:
+                self._w.set(cv2.VIDEOWRITER_PROP_QUALITY, quality)
         self.frames = 0
         self._q = None
         self._error: BaseException | None = None
