@@ -89,17 +89,30 @@ class _Controller:
         self.dt = float(dt)
         self.stats = ControllerStats()
         self.q = None
+        self.reach_tol_m = 1e-4     # a model tip this far from its target at a limit counts as saturated
+        self._saturated = False
 
     def _inverse(self, target, q0):
-        return self.model.inverse(target, q0, q_min=self.limits.q_min, q_max=self.limits.q_max,
-                                  pretension=self.limits.pretension)
+        """The model's inverse within the limits; a solution pinned at a limit short of the target is saturation."""
+        q = self.model.inverse(target, q0, q_min=self.limits.q_min, q_max=self.limits.q_max,
+                               pretension=self.limits.pretension)
+        at_limit = (q <= self.limits.q_min + 1e-9) | (q >= self.limits.q_max - 1e-9)
+        saturated = bool(np.any(at_limit)) and np.linalg.norm(self.model.tip(q) - target) > self.reach_tol_m
+        if saturated:
+            self.stats.saturated_steps += 1
+            if not self._saturated:
+                self.stats.events.append((None, f"target out of reach within the actuator limits: tendon(s) "
+                                                f"{np.flatnonzero(at_limit).tolist()} clamped at their limit"))
+        self._saturated = saturated
+        return q
 
     def _clamped(self, q):
         """Inside the stroke and no faster than the actuators; counts saturation."""
         qc = self.limits.clamp(q)
         if np.any(qc != q):
             self.stats.saturated_steps += 1
-        return self.limits.slew(qc, self.q, self.dt)
+        # a rig starts at its homed zero (virtual and hardware alike): the first command slews from there
+        return self.limits.slew(qc, self.q if self.q is not None else np.zeros_like(qc), self.dt)
 
     def reset(self):
         self.q = None

@@ -106,6 +106,8 @@ class SessionOptions:
         Progress bars (default: when stderr is a terminal).
     workers : int
         Processes for the test runs of a virtual session (they are independent given the fit).
+    lead_in_s : float
+        Extra hold of every run's first sample, to reach the start pose (s).
     """
 
     seed: int = 0
@@ -124,6 +126,7 @@ class SessionOptions:
     faults: Faults = field(default_factory=Faults)
     progress: bool | None = None
     workers: int = 2
+    lead_in_s: float = 3.0
 
     def __post_init__(self):
         if self.n_cameras not in (1, 2, 3):
@@ -245,6 +248,18 @@ def quick_trajectory(traj: Trajectory, every: int = 4) -> Trajectory:
     hold = float(np.median(np.diff(traj.t_s)))
     return replace(traj, name=traj.name + "_quick", t_s=np.arange(len(idx)) * hold, kappa=traj.kappa[idx],
                    phi=traj.phi[idx], ell=traj.ell[idx], tip=traj.tip[idx], q=traj.q[idx])
+
+
+def with_lead_in(traj: Trajectory, lead_in_s: float) -> Trajectory:
+    """The first sample held ``lead_in_s`` longer: time to reach the start pose before the motion begins.
+
+    A real experiment moves to its start pose first; without it the first
+    sample scores the approach from the rig's home (10 mm of common-mode travel
+    took a whole 2 s hold at 5.7 mm/s on one virtual robot).
+    """
+    t = traj.t_s + lead_in_s
+    t[0] = 0.0
+    return replace(traj, t_s=t)
 
 
 def test_trajectory(name: str, robot: Robot) -> Trajectory:
@@ -445,6 +460,7 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
         summary.update({"saturated_steps": stats.saturated_steps, "lost_episodes": stats.lost_episodes})
     if hasattr(rig, "actuators") and hasattr(rig.actuators, "clamp_counts"):
         summary["actuator_clamps"] = dict(rig.actuators.clamp_counts)
+    events = [(t_ev if t_ev is not None else float("nan"), msg) for t_ev, msg in events]
     if fault:
         events.append((float(t[-1]) if len(t) else 0.0, fault))
     summary["fault"] = fault
@@ -547,7 +563,9 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     test_traj = test_trajectory(opts.trajectory, robot)
     if opts.quick:
         test_traj = quick_trajectory(test_traj)
-    exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
+    test_traj = with_lead_in(test_traj, opts.lead_in_s)
+    exc = with_lead_in(excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)),
+                                             opts.hold_s), opts.lead_in_s)
 
     def fresh_rig():
         if not virtual:
@@ -640,9 +658,12 @@ def _run_mode(job, rig=None, viz=None) -> RunResult:
                                    rerun_args={k: v for k, v in (rerun_args or {}).items() if k != "serve"},
                                    image_every=opts.image_every)
     try:
-        return run_trajectory(mode, rig, make_eyes(cameras, robot), ctrl, traj, out / mode, cameras=cameras,
-                              video=opts.video, viz=viz, progress=opts.progress, stall_fault=faults.stall,
-                              position=list(MODES).index(mode))
+        run = run_trajectory(mode, rig, make_eyes(cameras, robot), ctrl, traj, out / mode, cameras=cameras,
+                             video=opts.video, viz=viz, progress=opts.progress, stall_fault=faults.stall,
+                             position=list(MODES).index(mode))
+        if own_viz is not None:
+            own_viz.log_summary({mode: run})
+        return run
     finally:
         if own_viz is not None:
             own_viz.close()

@@ -218,10 +218,11 @@ class SessionViz:
                        float(np.linalg.norm(true - target))))
 
     def log_summary(self, runs):
+        """Per run: the error time series (one batch), its RMSE figures and an event line."""
         for mode, run in runs.items():
-            a = np.array(self._series.get(mode, []), dtype=float)
+            a = np.array(self._series.pop(mode, []), dtype=float)
             if not len(a):
-                continue
+                continue  # logged where the run ran (a worker process's part)
             idx = [rr.TimeColumn("frame", sequence=a[:, 0].astype(np.int64)), rr.TimeColumn("time", duration=a[:, 1])]
             self.rec.send_columns(f"runs/{mode}/error/vision_mm", indexes=idx,
                                   columns=rr.Scalars.columns(scalars=a[:, 2] * 1e3))

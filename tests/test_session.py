@@ -1,0 +1,119 @@
+"""The calibration session end to end on the virtual rig (slow: a few quick sessions).
+
+Acceptance of issue 6 at the quick size: the modes' true-tip errors in the
+right order of magnitude, vision agreeing with truth, faults survived with
+nothing lost, and the .rrd read back with rerun's own reader.
+"""
+
+import json
+
+import numpy as np
+import pytest
+import rerun as rr
+
+from tdcr.calib import builtin_robot
+from tdcr.control.compare import compare, load_run
+from tdcr.control.recording import read_recording
+from tdcr.control.session import Faults, SessionOptions, run_session
+
+pytestmark = pytest.mark.slow
+ROBOT = builtin_robot()
+
+
+@pytest.fixture(scope="module")
+def lossy_session(tmp_path_factory):
+    """A quick session whose closed-loop run loses the tip for 2 s mid-run."""
+    out = tmp_path_factory.mktemp("session")
+    opts = SessionOptions(seed=1, quick=True, faults=Faults(lost_tracking=(20.0, 2.0)), progress=False)
+    return out, run_session(out, ROBOT, opts)
+
+
+def test_modes_improve_in_order_and_vision_agrees_with_truth(lossy_session):
+    out, report = lossy_session
+    m = report["modes"]
+    nominal, calibrated, closed = (m[k]["rmse_true_m"] for k in ("open_loop_nominal", "open_loop_calibrated",
+                                                                 "closed_loop"))
+    assert nominal >= 5e-3                     # something to calibrate (the seed's range)
+    assert calibrated < nominal / 3            # the fit bought most of it
+    assert closed < calibrated
+    # away from the 2 s blackout (and the hold after it, spent converging) the loop is on target
+    run = load_run(out / "closed_loop")
+    from tdcr.control.metrics import settled_errors
+    e = settled_errors(run.samples_t, run.samples_tip, run.t_s, run.tip_true)
+    clear = (run.samples_t + 2.0 <= 20.0) | (run.samples_t >= 24.0)
+    assert np.sqrt(np.mean(e.error_m[clear] ** 2)) <= 0.5e-3
+    for k in m:
+        assert abs(m[k]["rmse_vision_m"] - m[k]["rmse_true_m"]) <= 0.2e-3
+    # report.json is the file, compare recomputes the same figures from the recordings on disk
+    on_disk = json.loads((out / "report.json").read_text())
+    rows = {r["run"]: r for r in compare([out])}
+    for k in m:
+        assert on_disk["modes"][k]["rmse_true_m"] == pytest.approx(m[k]["rmse_true_m"])
+        assert rows[k]["rmse_true_m"] == pytest.approx(m[k]["rmse_true_m"], rel=1e-6)
+    for name in ("report.md", "trajectories.png", "errors.png", "fit.json", "cameras/camera0.yaml"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_lost_tracking_holds_resumes_and_is_flagged(lossy_session):
+    out, report = lossy_session
+    s = report["modes"]["closed_loop"]
+    assert s["fault"] is None and s["lost_episodes"] == 1
+    assert s["tracking_lost_frames"] >= int(2.0 * 15) - 2   # 2 s at 15 fps, give or take the gate
+    events = " ".join(msg for _, msg in report["events"])
+    assert "tracking lost" in events and "resuming" in events
+    run = load_run(out / "closed_loop")
+    blind = (run.t_s >= 20.1) & (run.t_s < 21.9)
+    assert not np.any(run.tracking_ok[blind])                 # flagged, not silently guessed
+    rec = read_recording(out / "closed_loop")
+    q = np.stack([rec.column("actuators", f"q_cmd_{i}") for i in range(3)], 1)
+    held = (rec.column("actuators", "t_s") >= 20.2) & (rec.column("actuators", "t_s") < 21.9)
+    assert np.ptp(q[held], axis=0).max() < 1e-12              # held the last command while blind
+    assert rec.complete and len(rec.column("frames", "t_s")) == len(rec.column("truth", "t_s"))
+
+
+def test_session_rrd_holds_every_entity(lossy_session):
+    out, _ = lossy_session
+    chunks = list(rr.chunk.RrdReader(out / "session.rrd").store().stream())
+    entities = {str(c.entity_path) for c in chunks}
+    for mode in ("open_loop_nominal", "open_loop_calibrated", "closed_loop"):
+        for e in (f"/runs/{mode}/cam0/image", f"/runs/{mode}/cam1/detections", f"/world/{mode}/tip",
+                  f"/world/{mode}/tip_3sigma", f"/world/{mode}/target", f"/world/{mode}/desired_path",
+                  f"/world/{mode}/model_tip", f"/world/{mode}/backbone/true", f"/world/{mode}/backbone/model",
+                  f"/world/{mode}/backbone/measured", f"/runs/{mode}/error/true_mm",
+                  f"/runs/{mode}/error/vision_mm"):
+            assert e in entities, e
+    assert {"/log", "/world/cameras/cam0", "/world/cameras/cam1"} <= entities
+    assert not list(out.glob("*.rrd.part"))                   # the workers' parts were merged
+
+
+def test_stalled_actuator_stops_the_run_safely_within_a_second(tmp_path):
+    opts = SessionOptions(seed=2, quick=True, modes=("closed_loop",), video=False, rerun=False, progress=False,
+                          faults=Faults(stall=(2, 9.1)))  # seized while moving toward a new sample
+    report = run_session(tmp_path, ROBOT, opts)
+    s = report["modes"]["closed_loop"]
+    assert s["fault"] and "actuator 2 stalled" in s["fault"]
+    rec = read_recording(tmp_path / "closed_loop")
+    t_stop = rec.column("frames", "t_s")[-1]
+    assert 9.1 < t_stop <= 10.1                               # detected within 1 s of seizing
+    assert not rec.complete and rec.meta["fault"] == s["fault"]
+    n = len(rec.column("frames", "t_s"))                      # every table holds every frame up to the stop
+    assert n == len(rec.column("actuators", "t_s")) == len(rec.column("truth", "t_s"))
+    assert len(load_run(tmp_path / "closed_loop").t_s) == n
+
+
+def test_target_beyond_the_stroke_is_clamped_and_reported(tmp_path):
+    # straight, then a tip that needs more than the actuators' +-75 mm, then straight again
+    csv_path = tmp_path / "far.csv"
+    csv_path.write_text("t_s,x_m,y_m,z_m\n0,0,-0.041,0.22\n4,0.21,-0.041,-0.02\n10,0,-0.041,0.22\n")
+    opts = SessionOptions(seed=0, modes=("closed_loop",), video=False, rerun=False, progress=False,
+                          trajectory=str(csv_path), lead_in_s=0.0, excitation_samples=18)
+    report = run_session(tmp_path / "s", ROBOT, opts)
+    s = report["modes"]["closed_loop"]
+    assert s["fault"] is None and s["saturated_steps"] > 0      # clamped at the stroke, counted
+    rec = read_recording(tmp_path / "s" / "closed_loop")
+    q = np.stack([rec.column("actuators", f"q_cmd_{i}") for i in range(3)], 1)
+    assert np.all(np.abs(q) <= ROBOT.actuators.stroke / 2 + 1e-12)
+    dq = np.abs(np.diff(q, axis=0)).max()
+    assert dq <= ROBOT.actuators.speed / 15 + 1e-12               # and never faster than the actuators go
+    events = " ".join(msg for _, msg in report["events"])
+    assert "out of reach within the actuator limits" in events  # reported, not silent
