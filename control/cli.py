@@ -117,7 +117,10 @@ def _session(p: argparse.ArgumentParser):
                    help="backbone model to fit and control with")
     p.add_argument("--modes", nargs="+", default=None, metavar="MODE",
                    help="subset of open_loop_nominal open_loop_calibrated closed_loop")
-    p.add_argument("--quick", action="store_true", help="a shortened session (a quarter of the samples)")
+    p.add_argument("--quick", type=int, nargs="?", const=4, default=0, metavar="N",
+                   help="a shortened session: every N-th trajectory sample (default N = 4), half the excitation")
+    p.add_argument("--codec", default="JPEG", help="video codec: JPEG (default), MJPG, mp4v, FFV1 "
+                   "(accuracy and size: docs/vision.md)")
     p.add_argument("--no-video", action="store_true", help="do not record videos")
     p.add_argument("--no-rerun", action="store_true", help="do not write session.rrd")
     p.add_argument("--spawn", action="store_true", help="rerun: also stream to a spawned viewer")
@@ -136,7 +139,7 @@ def _session(p: argparse.ArgumentParser):
         faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
                         stall=(int(args.stall[0]), args.stall[1]) if args.stall else None)
         opts = SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
-                              controller=args.controller, kind=args.kind, quick=args.quick,
+                              controller=args.controller, kind=args.kind, quick=args.quick, codec=args.codec,
                               modes=tuple(args.modes) if args.modes else MODES, video=not args.no_video,
                               rerun=not args.no_rerun, faults=faults)
         rig = None

@@ -90,12 +90,15 @@ class SessionOptions:
         Configurations held during the excitation run.
     hold_s : float
         Hold per excitation configuration (s).
-    quick : bool
-        A shortened session (a trajectory of a quarter of the samples, fewer
-        excitation samples, fewer board views): for CI and demonstrations.
+    quick : int
+        0 for the full session; N > 0 for a shortened one (every N-th sample of
+        the trajectory, half the excitation, fewer board views): CI, demos.
     modes : tuple of str
     video : bool
-        Record videos (MJPG, one per camera).
+        Record videos (one per camera).
+    codec : str
+        Video codec (tdcr.tracking.video.CODECS): JPEG by default (see its table
+        for accuracy and size); mp4v is 10x smaller and 2-3x less accurate.
     rerun : bool
         Write ``session.rrd``.
     image_every : int
@@ -118,8 +121,9 @@ class SessionOptions:
     kind: str = "extensible"
     excitation_samples: int = 36
     hold_s: float = 1.2
-    quick: bool = False
+    quick: int = 0
     modes: tuple = MODES
+    codec: str = "JPEG"
     video: bool = True
     rerun: bool = True
     image_every: int = 15
@@ -136,6 +140,11 @@ class SessionOptions:
                 raise InputError(f"unknown mode {m!r}; modes are {MODES}")
         if not self.fps > 0:
             raise InputError(f"--fps must be > 0, got {self.fps}")
+        from tdcr.tracking.video import CODECS
+        if self.codec not in CODECS:
+            raise InputError(f"--codec must be one of {sorted(CODECS)}, got {self.codec!r}")
+        if int(self.quick) != self.quick or self.quick < 0:
+            raise InputError(f"--quick takes a whole number of samples to step by, got {self.quick!r}")
         if self.kind not in ("extensible", "inextensible"):
             raise InputError(f"--kind must be extensible or inextensible, got {self.kind!r}")
 
@@ -337,7 +346,7 @@ def _track_header(names, n_cameras):
 
 def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: Path, *, cameras, video=True,
                    viz=None, progress=False, extra_meta=None, stall_detector=True, stall_fault=None,
-                   position=None) -> RunResult:
+                   position=None, codec="JPEG") -> RunResult:
     """Drive ``traj`` with ``controller`` on ``rig``, tracking every frame; record everything.
 
     The measured tip fed back at frame k is the filter's estimate after frame
@@ -349,7 +358,7 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     """
     from tqdm import tqdm
 
-    from tdcr.tracking.video import VideoWriter
+    from tdcr.tracking.video import CODECS, VideoWriter
     hold = float(np.median(np.diff(traj.t_s))) if len(traj.t_s) > 1 else 1.0
     n_frames = int(math.floor((traj.duration + hold) * rig.fps + 1e-9))
     robot = rig.robot
@@ -358,7 +367,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     from tdcr.control.virtual_rig import camera_to_dict
     meta.update({"trajectory": traj.name, "mode": name, "controller": getattr(controller, "kind", None),
                  "cameras": [camera_to_dict(c) for c in cameras], "camera": camera_to_dict(cameras[0]),
-                 "videos": [f"video_cam{k}.mjpeg" for k in range(len(cameras))] if video else [],
+                 "videos": [f"video_cam{k}{CODECS[codec][1]}" for k in range(len(cameras))] if video else [],
+                 "codec": codec if video else None,
                  "samples_t_s": traj.t_s.tolist(), "samples_tip_m": traj.tip.tolist()})
     meta.update(extra_meta or {})
     has_truth = rig.kind == "virtual"
@@ -390,8 +400,9 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
             frames = s.frame if isinstance(s.frame, tuple) else (s.frame,)
             if video and s.frame is not None:
                 if not videos:
-                    videos = [VideoWriter(folder / f"video_cam{k}.mjpeg", rig.fps, (f.shape[1], f.shape[0]),
-                                          "JPEG", threaded=True) for k, f in enumerate(frames)]
+                    videos = [VideoWriter(folder / f"video_cam{k}{CODECS[codec][1]}", rig.fps,
+                                          (f.shape[1], f.shape[0]), codec, threaded=True)
+                              for k, f in enumerate(frames)]
                 for vw, f in zip(videos, frames):
                     vw.write(f)
             r = eyes.step(frames if len(cameras) > 1 else frames[0], s.t_s)
@@ -479,6 +490,8 @@ def settled_pairs(run: RunResult, window_s=0.3):
     """(q_enc, tip_vision) means over the last ``window_s`` of each hold with valid tracking."""
     traj = run.traj
     ends = np.append(traj.t_s[1:], traj.t_s[-1] + float(np.median(np.diff(traj.t_s))))
+    if len(run.t_s) > 1:
+        window_s = max(window_s, 2.5 * float(np.median(np.diff(run.t_s))))  # >= 2 frames at low frame rates
     q, tip = [], []
     for t0, t1 in zip(traj.t_s, ends):
         sel = (run.t_s >= t1 - window_s) & (run.t_s < t1) & run.tracking_ok
@@ -562,7 +575,7 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     test_traj = test_trajectory(opts.trajectory, robot)
     if opts.quick:
-        test_traj = quick_trajectory(test_traj)
+        test_traj = quick_trajectory(test_traj, int(opts.quick))
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
     exc = with_lead_in(excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)),
                                              opts.hold_s), opts.lead_in_s)
@@ -577,7 +590,8 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     # 2. excitation (open loop on nominal displacements)
     exc_rig = fresh_rig()
     exc_run = run_trajectory("excitation", exc_rig, make_eyes(cameras, robot), OpenLoop(nominal, limits, 1 / opts.fps), exc,
-                             out / "excitation", cameras=cameras, video=opts.video, viz=viz, progress=opts.progress)
+                             out / "excitation", cameras=cameras, video=opts.video, viz=viz, progress=opts.progress,
+                             codec=opts.codec)
     q_fit, tip_fit = settled_pairs(exc_run)
     say(f"excitation: {len(q_fit)} settled samples")
 
@@ -660,7 +674,7 @@ def _run_mode(job, rig=None, viz=None) -> RunResult:
     try:
         run = run_trajectory(mode, rig, make_eyes(cameras, robot), ctrl, traj, out / mode, cameras=cameras,
                              video=opts.video, viz=viz, progress=opts.progress, stall_fault=faults.stall,
-                             position=list(MODES).index(mode))
+                             position=list(MODES).index(mode), codec=opts.codec)
         if own_viz is not None:
             own_viz.log_summary({mode: run})
         return run
