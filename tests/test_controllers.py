@@ -1,0 +1,285 @@
+"""The controllers on real models and a real virtual rig, no mocks.
+
+The controllers' model is the nominal extensible CC model of the built-in robot;
+the "plant" is the same model with perturbed parameters (3 % longer, offsets
+5 % short, the tendon pattern turned 0.05 rad, zero offsets of up to 1 mm),
+stepped as ``p = plant.tip(q)`` each frame, so the mismatch is known and the
+figures are exact. The stall detector runs on the VirtualRig (no renderer).
+"""
+
+import math
+
+import numpy as np
+import pytest
+
+from tdcr.calib import builtin_robot
+from tdcr.calib.model import CalibratedModel
+from tdcr.control.controllers import (CONTROLLERS, Limits, OpenLoop, ResolvedRate, TaskSpacePI,
+                                      make_controller)
+from tdcr.control.exceptions import InputError, RigFault
+from tdcr.control.session import StallDetector
+from tdcr.control.trajectories import seed_bend
+from tdcr.control.virtual_rig import VirtualRig
+
+ROBOT = builtin_robot()
+MODEL = CalibratedModel.nominal(ROBOT, kind="extensible")
+PLANT = MODEL.replace(length=MODEL.length * 1.03, offset=MODEL.offset * 0.95, rotation=[0.05],
+                      zero=[1e-3, -0.5e-3, 0.2e-3])
+LIMITS = Limits.from_robot(ROBOT)
+FPS = 15.0
+DT = 1 / FPS
+SPEED = ROBOT.actuators.speed
+# reachable tendon displacements (m): a small and a large bend
+Q_SMALL = np.array([0.0, 0.001, 0.002])
+Q_LARGE = np.array([0.0, 0.004, 0.020])
+
+
+def _fd_jacobian(model, q, h=1e-6):
+    """Central-difference d tip / d q (3, n) of ``model`` at ``q``."""
+    return np.stack([(model.tip(q + h * e) - model.tip(q - h * e)) / (2 * h) for e in np.eye(len(q))], axis=1)
+
+
+def _drive(ctrl, target, n, *, t0=0.0, q_act=None, actuator_speed=None):
+    """Step ``ctrl`` n frames on PLANT; returns (errors (n,), tips (n, 3), commands (n, n_tendons), q_act).
+
+    With ``actuator_speed`` the plant's actuators follow the command at most
+    speed * DT a frame (they lag the command) and the encoder reading fed back
+    is where they are; without, they are where commanded.
+    """
+    q_act = np.zeros(ROBOT.n_tendons) if q_act is None else np.array(q_act, float)
+    meas = PLANT.tip(q_act)
+    errs, tips, cmds = [], [], []
+    for k in range(n):
+        q = ctrl.step(t0 + k * DT, target, meas, True, q_measured=q_act)
+        if actuator_speed is None:
+            q_act = np.array(q, float)
+        else:
+            q_act = q_act + np.clip(q - q_act, -actuator_speed * DT, actuator_speed * DT)
+        meas = PLANT.tip(q_act)
+        errs.append(np.linalg.norm(meas - target))
+        tips.append(meas)
+        cmds.append(np.array(q, float))
+    return np.array(errs), np.array(tips), np.array(cmds), q_act
+
+
+def _frames_to_travel(q_from, q_to):
+    """Frames the actuators need at full speed to go from q_from to q_to."""
+    return int(math.ceil(np.max(np.abs(np.asarray(q_to) - q_from)) / (SPEED * DT)))
+
+
+# ------------------------------------------------------------------ open loop
+
+def test_open_loop_reproduces_the_models_inverse():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        q_true = rng.uniform(-0.015, 0.015, ROBOT.n_tendons)
+        target = MODEL.tip(q_true)
+        ctrl = OpenLoop(MODEL, LIMITS, DT)
+        q = ctrl.step(0.0, target, measured=target + 0.05, tracking_ok=True)   # the measurement is ignored
+        expected = MODEL.inverse(target, None, q_min=LIMITS.q_min, q_max=LIMITS.q_max, pretension=LIMITS.pretension)
+        np.testing.assert_array_equal(q, expected)
+        assert np.max(np.abs(MODEL.tip(q) - target)) < 1e-9
+        assert ctrl.stats.saturated_steps == 0
+
+
+# ------------------------------------------------------------ task-space PI
+
+def test_pi_converges_on_the_mismatched_plant():
+    target = MODEL.tip(Q_LARGE)
+    # the open loop on this plant misses by millimetres: the mismatch is real
+    assert np.linalg.norm(PLANT.tip(MODEL.inverse(target)) - target) > 3e-3
+    q_need = PLANT.inverse(target)
+    n = _frames_to_travel(np.zeros(3), q_need) + 30
+    errs, *_ = _drive(TaskSpacePI(MODEL, LIMITS, dt=DT), target, n)
+    assert errs[-1] < 1e-4
+
+
+def test_pi_does_not_wind_up_while_the_actuators_slew():
+    """A step the actuators need 50+ frames for settles as cleanly as one they do in 5.
+
+    The controller's own slew limit is off, so its command runs ahead of the
+    actuators; an integrator on the tip error would wind up while they slew
+    and overshoot. The observer (model error at the encoder positions) must not.
+    """
+    free = Limits(LIMITS.q_min, LIMITS.q_max, LIMITS.pretension)          # speed = inf
+    start = PLANT.tip(np.zeros(3))
+    figures = {}
+    for name, q_goal in (("small", Q_SMALL), ("large", Q_LARGE)):
+        target = MODEL.tip(q_goal)
+        n_travel = _frames_to_travel(np.zeros(3), PLANT.inverse(target))
+        errs, tips, _, _ = _drive(TaskSpacePI(MODEL, free, dt=DT), target, n_travel + 120, actuator_speed=SPEED)
+        inside = np.flatnonzero(errs < 1e-4)
+        assert len(inside), f"{name} step never came within 0.1 mm"
+        first = inside[0]
+        assert first <= n_travel + 30, f"{name} step: {first} frames to 0.1 mm, the travel needs {n_travel}"
+        d = (target - start) / np.linalg.norm(target - start)
+        figures[name] = {"after": errs[first:].max(), "final": errs[-1], "overshoot": np.max((tips - target) @ d)}
+    assert figures["large"]["final"] < 1e-6 and figures["small"]["final"] < 1e-6
+    # once in, it stays in: no wound-up integral carries it out again
+    assert figures["large"]["after"] < 1e-4
+    # along the step, the large one overshoots no more than 0.2 mm (5 frames of actuator travel would be 1.9 mm)
+    assert figures["large"]["overshoot"] < 2e-4
+
+
+# ----------------------------------------------------------- lost tracking
+
+@pytest.mark.parametrize("cls", [TaskSpacePI, ResolvedRate])
+def test_lost_tracking_holds_resumes_and_faults_after_the_timeout(cls):
+    ctrl = cls(MODEL, LIMITS, dt=DT, lost_timeout_s=3.0)
+    target = MODEL.tip(Q_SMALL)
+    _, _, cmds, q_act = _drive(ctrl, target, 60)
+    held = cmds[-1].copy()
+    t = 60 * DT
+    # 1 s lost, with a wild measurement that must not be acted on
+    for k in range(15):
+        q = ctrl.step(t, target + 0.01, PLANT.tip(q_act) + 0.02, False, q_measured=q_act)
+        np.testing.assert_array_equal(q, held)
+        t += DT
+    assert ctrl.stats.lost_episodes == 1 and ctrl.stats.lost_steps == 15
+    assert "lost" in ctrl.stats.events[-1][1] and ctrl.stats.events[-1][0] == pytest.approx(60 * DT)
+    # resumes: a new target is reached again
+    target2 = MODEL.tip(Q_SMALL * 1.5)
+    errs, _, cmds, q_act = _drive(ctrl, target2, 150, t0=t, q_act=q_act)
+    assert "back after 1.00 s" in ctrl.stats.events[-1][1]
+    assert errs[-1] < 1e-4
+    t += 150 * DT
+    # lost again, for good (the filter coasts: a stale estimate, flagged): RigFault on the
+    # first frame more than lost_timeout_s after the loss
+    t_lost, held, stale = t, cmds[-1].copy(), PLANT.tip(q_act)
+    with pytest.raises(RigFault, match="tracking lost"):
+        for k in range(200):
+            t_now = t_lost + k * DT
+            q = ctrl.step(t_now, target2, stale, False, q_measured=q_act)
+            np.testing.assert_array_equal(q, held)
+    assert t_now - t_lost > 3.0 and t_now - DT - t_lost <= 3.0
+    assert ctrl.stats.lost_episodes == 2
+
+
+# ------------------------------------------------------------------ limits
+
+def test_slew_never_moves_a_tendon_faster_than_the_speed():
+    rng = np.random.default_rng(1)
+    lim = Limits(np.full(3, -0.075), np.full(3, 0.075), 0.0, 0.0057)
+    for _ in range(200):
+        q_prev = rng.uniform(-0.05, 0.05, 3)
+        q = q_prev + rng.normal(0, 1, 3) * 10 ** rng.uniform(-5, -2)
+        dt = rng.uniform(0.01, 0.2)
+        out = lim.slew(q, q_prev, dt)
+        step = out - q_prev
+        assert np.max(np.abs(step)) <= lim.speed * dt * (1 + 1e-12)
+        if np.max(np.abs(q - q_prev)) <= lim.speed * dt:
+            np.testing.assert_array_equal(out, q)             # within reach: untouched
+        else:
+            # scaled as a whole: the direction in tendon space is kept, the worst tendon at full speed
+            np.testing.assert_allclose(np.cross(step, q - q_prev), 0, atol=1e-15)
+            assert np.max(np.abs(step)) == pytest.approx(lim.speed * dt, rel=1e-12)
+
+
+def test_a_far_target_is_approached_at_the_actuator_speed():
+    ctrl = OpenLoop(MODEL, LIMITS, DT)
+    ctrl.step(0.0, MODEL.tip(np.zeros(3)))
+    target = MODEL.tip(Q_LARGE)
+    prev = ctrl.q.copy()
+    for k in range(1, 80):
+        q = ctrl.step(k * DT, target)
+        assert np.max(np.abs(q - prev)) <= SPEED * DT * (1 + 1e-12)
+        prev = q.copy()
+    assert np.max(np.abs(MODEL.tip(prev) - target)) < 1e-9        # and gets there (travel: 53 frames)
+
+
+def test_clamp_keeps_commands_in_the_stroke_and_counts_saturation():
+    rng = np.random.default_rng(2)
+    lim = Limits(np.full(3, -0.002), np.full(3, 0.003), 0.0)
+    q = rng.uniform(-0.01, 0.01, (500, 3))
+    c = lim.clamp(q)
+    assert np.all(c >= lim.q_min) and np.all(c <= lim.q_max)
+    inside = np.all((q >= lim.q_min) & (q <= lim.q_max), axis=1)
+    np.testing.assert_array_equal(c[inside], q[inside])
+
+    # resolved rate toward a target that needs 20 mm on a 3 mm stroke: pinned at the bound, counted
+    ctrl = ResolvedRate(MODEL, lim, dt=DT)
+    _, _, cmds, _ = _drive(ctrl, MODEL.tip(Q_LARGE), 100)
+    assert np.all(cmds >= lim.q_min) and np.all(cmds <= lim.q_max)
+    assert np.any(np.isclose(cmds[-1], lim.q_max, rtol=0, atol=1e-15))
+    assert ctrl.stats.saturated_steps > 50
+    # and none on a reachable target with the whole stroke
+    ctrl = ResolvedRate(MODEL, LIMITS, dt=DT)
+    _drive(ctrl, MODEL.tip(Q_SMALL), 100)
+    assert ctrl.stats.saturated_steps == 0
+
+
+# ------------------------------------------------------------ resolved rate
+
+def test_resolved_rate_converges_on_the_mismatched_plant():
+    target = MODEL.tip(Q_LARGE)
+    ctrl = ResolvedRate(MODEL, LIMITS, dt=DT)
+    n = _frames_to_travel(np.zeros(3), PLANT.inverse(target)) + 100
+    errs, *_ = _drive(ctrl, target, n)
+    assert errs[-1] < 1e-4
+    assert ctrl.kind == "closed_loop_rr"
+
+
+def test_broyden_converges_from_a_wrong_jacobian_and_learns_the_plants():
+    """The controller's model has tendon offsets 30 % too large (its J is ~25 % off); Broyden's
+    update moves J toward the plant's finite-difference Jacobian as the robot moves."""
+    wrong = MODEL.replace(offset=MODEL.offset * 1.3)
+    ctrl = ResolvedRate(wrong, LIMITS, dt=DT, broyden=True)
+    assert ctrl.kind == "closed_loop_broyden"
+    q_act, t, ratios = None, 0.0, []
+    for q_goal in ([0, 0.004, 0.012], [0.006, 0, 0.003], [0, 0.010, 0]):
+        target = MODEL.tip(np.array(q_goal))
+        errs, _, _, q_act = _drive(ctrl, target, 200, t0=t, q_act=q_act)
+        t += 200 * DT
+        assert errs[-1] < 1e-4
+        J_plant = _fd_jacobian(PLANT, q_act)
+        ratios.append(np.linalg.norm(ctrl.J - J_plant) / np.linalg.norm(wrong.jacobian(q_act) - J_plant))
+    assert all(r < 1 for r in ratios)
+    assert ratios[-1] < 0.9
+
+
+def test_make_controller_by_name_and_rejects_unknown_names():
+    kinds = {"open_loop": "open_loop", "pi": "closed_loop_pi", "resolved_rate": "closed_loop_rr",
+             "broyden": "closed_loop_broyden"}
+    assert set(CONTROLLERS) == set(kinds)
+    for name, kind in kinds.items():
+        assert make_controller(name, MODEL, LIMITS).kind == kind
+    with pytest.raises(InputError, match="'pid'.*broyden"):
+        make_controller("pid", MODEL, LIMITS)
+
+
+# ----------------------------------------------------------- stall detector
+
+def test_stall_detector_flags_a_jammed_actuator_within_a_second():
+    rig = VirtualRig(ROBOT, seed=0, fps=FPS)
+    rig.start()
+    det = StallDetector(ROBOT.n_tendons, FPS)
+    pull = seed_bend(ROBOT).q[40]          # the peak bend: tendon 2 pulled by 44 mm
+    t_jam, found = 1.0, None
+    for i in range(int(3 * FPS)):
+        t = i / FPS
+        if i == int(t_jam * FPS):
+            rig.actuators.jam(2)
+        rig.command(t, np.zeros(3) if t < t_jam else pull)
+        s = rig.read()
+        bad = det.update(s.q_cmd, s.q_enc)
+        if bad is not None:
+            found = (s.t_s, bad)
+            break
+    assert found is not None and found[1] == 2
+    # the detector needs its window of frames (0.5 s) and flags within 1 s
+    assert (det.window - 1) / FPS - 1e-9 <= found[0] - t_jam <= 1.0
+
+
+def test_stall_detector_never_flags_healthy_actuators_over_the_seed_run():
+    rig = VirtualRig(ROBOT, seed=0, fps=FPS)
+    traj = seed_bend(ROBOT)
+    rig.start()
+    det = StallDetector(ROBOT.n_tendons, FPS)
+    moved = 0.0
+    for i in range(int((traj.duration + 2.0) * FPS) + 1):
+        t = i / FPS
+        rig.command(t, traj.at(t)[1])
+        s = rig.read()
+        assert det.update(s.q_cmd, s.q_enc) is None, f"healthy actuator flagged at t = {s.t_s:.2f} s"
+        moved = max(moved, np.max(np.abs(s.q_enc)))
+    assert moved > 0.04                  # the actuators did move (44 mm at the peak), and held between samples
