@@ -152,13 +152,16 @@ def load_trajectory_csv(path, robot: Robot) -> Trajectory:
     from tdcr.control.exceptions import FileFormatError
     path = Path(path)
     try:
-        lines = [l for l in path.read_text(encoding="utf-8").splitlines() if l.strip() and not l.startswith("#")]
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise FileFormatError(path, None, "no such trajectory file") from None
-    if not lines or [c.strip() for c in lines[0].split(",")] != ["t_s", "x_m", "y_m", "z_m"]:
-        raise FileFormatError(path, "header", f"expected 't_s,x_m,y_m,z_m', got {lines[0] if lines else ''!r}", 1)
+    # (line number in the file, text): blank and comment lines are skipped but keep the numbering
+    lines = [(k, l) for k, l in enumerate(text.splitlines(), start=1) if l.strip() and not l.startswith("#")]
+    if not lines or [c.strip() for c in lines[0][1].split(",")] != ["t_s", "x_m", "y_m", "z_m"]:
+        raise FileFormatError(path, "header", f"expected 't_s,x_m,y_m,z_m', got {lines[0][1] if lines else ''!r}",
+                              lines[0][0] if lines else 1)
     rows = []
-    for k, line in enumerate(lines[1:], start=2):
+    for k, line in lines[1:]:
         cells = line.split(",")
         if len(cells) != 4:
             raise FileFormatError(path, None, f"expected 4 columns, got {len(cells)}", k)
@@ -168,10 +171,15 @@ def load_trajectory_csv(path, robot: Robot) -> Trajectory:
             raise FileFormatError(path, None, f"expected numbers, got {line!r}", k) from None
         if not all(math.isfinite(v) for v in vals):
             raise FileFormatError(path, None, f"expected finite numbers, got {line!r}", k)
+        if not rows and vals[0] != 0:
+            raise FileFormatError(path, "t_s", f"expected the first time to be 0 s, got {vals[0]!r}", k)
+        if rows and not vals[0] > rows[-1][0]:
+            raise FileFormatError(path, "t_s", f"expected increasing times, got {vals[0]!r} s after "
+                                  f"{rows[-1][0]!r} s", k)
         rows.append(vals)
+    if not rows:
+        raise FileFormatError(path, None, "expected at least one sample after the header", lines[0][0])
     a = np.array(rows)
-    if len(a) < 1 or np.any(np.diff(a[:, 0]) <= 0) or a[0, 0] != 0:
-        raise FileFormatError(path, "t_s", "expected times starting at 0 s and increasing")
     tip = a[:, 1:]
     q = CalibratedModel.nominal(robot, kind="extensible").inverse(tip)
     kappa, phi, ell = kinematics.arcs_from_displacements(q, robot, tol=None)
