@@ -1,0 +1,150 @@
+"""``tdcr compare`` on recording folders written by hand, with errors known in closed form.
+
+Each run holds 5 samples for 2 s at 15 fps. The tracked tip is off the desired
+one by a constant e_k = k mm (k = 1..5) through sample k's hold, so the settled
+vision error of sample k is k mm and the RMSE (the seed paper's Eq. 8) is
+sqrt((1 + 4 + 9 + 16 + 25) / 5) = sqrt(11) mm; the true tip is 0.5 mm off
+throughout (RMSE 0.5 mm, settled at once inside the 1 mm band).
+"""
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from tdcr.control.compare import MODE_ORDER, compare, find_runs, load_run, plot_runs, table
+from tdcr.control.exceptions import FileFormatError, InputError
+from tdcr.control.session import _track_header
+
+FPS = 15.0
+HOLD = 2.0
+N_SAMPLES = 5
+SAMPLES_T = np.arange(N_SAMPLES) * HOLD
+SAMPLES_TIP = np.stack([0.01 * np.arange(N_SAMPLES), np.full(N_SAMPLES, -0.041), 0.22 - 0.002 * np.arange(N_SAMPLES)],
+                       1)
+VISION_ERR = 1e-3 * np.arange(1, N_SAMPLES + 1)            # per sample, along the direction below
+DIRECTION = np.array([2.0, -1.0, 2.0]) / 3.0                # a unit vector
+TRUE_OFFSET = np.array([0.0, 0.0, 0.5e-3])
+RMSE_VISION = math.sqrt(np.mean(VISION_ERR ** 2))           # sqrt(11) mm
+NAMES = ["disk1", "tip"]
+N_CAMERAS = 2
+
+
+def write_run(folder, mode, *, vision_scale=1.0, lost_frames=(), truncate=False, drop_column=None):
+    """A recording folder: recording.json, track.csv (tracked tip) and truth.csv (true tip).
+
+    ``lost_frames`` are flagged lost and carry a tip 1 m off (they must not count);
+    ``truncate`` appends half a line, as a killed run leaves it.
+    """
+    folder.mkdir(parents=True)
+    (folder / "recording.json").write_text(json.dumps(
+        {"mode": mode, "samples_t_s": SAMPLES_T.tolist(), "samples_tip_m": SAMPLES_TIP.tolist()}), encoding="utf-8")
+    t = np.arange(int(N_SAMPLES * HOLD * FPS)) / FPS
+    k = np.minimum((t / HOLD).astype(int), N_SAMPLES - 1)
+    vision = SAMPLES_TIP[k] + vision_scale * VISION_ERR[k, None] * DIRECTION
+    truth = SAMPLES_TIP[k] + TRUE_OFFSET
+    head = _track_header(NAMES, N_CAMERAS)
+    rows = []
+    for i, ti in enumerate(t):
+        lost = i in lost_frames
+        tip = vision[i] + (1.0 if lost else 0.0)
+        r = dict.fromkeys(head, 0.0)
+        r.update({"frame": i, "t_s": ti, "tip_filt_x_m": tip[0], "tip_filt_y_m": tip[1], "tip_filt_z_m": tip[2],
+                  "tip_filt_sx_m": 1e-4, "tip_filt_sy_m": 1e-4, "tip_filt_sz_m": 1e-4, "detected": int(not lost),
+                  "accepted": int(not lost), "coasting": int(lost), "lost": int(lost), "nis": 1.0,
+                  "target_x_m": SAMPLES_TIP[k[i], 0], "target_y_m": SAMPLES_TIP[k[i], 1],
+                  "target_z_m": SAMPLES_TIP[k[i], 2]})
+        rows.append([repr(float(r[c])) for c in head if c != drop_column])
+    cols = [c for c in head if c != drop_column]
+    text = ",".join(cols) + "\n" + "".join(",".join(r) + "\n" for r in rows)
+    if truncate:
+        text += ",".join(rows[-1][: len(cols) // 2])
+    (folder / "track.csv").write_text(text, encoding="utf-8")
+    lines = ["t_s,tip_x,tip_y,tip_z"] + [",".join(repr(float(v)) for v in (ti, *p)) for ti, p in zip(t, truth)]
+    (folder / "truth.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
+    return folder
+
+
+def test_rmse_of_a_run_is_the_closed_form(tmp_path):
+    run = write_run(tmp_path / "run", "closed_loop")
+    [row] = compare([run])
+    assert row["run"] == "closed_loop" and row["frames"] == N_SAMPLES * HOLD * FPS
+    assert row["samples_vision"] == row["samples_true"] == N_SAMPLES
+    assert row["rmse_vision_m"] == pytest.approx(RMSE_VISION, rel=1e-9)
+    assert row["mean_vision_m"] == pytest.approx(3e-3, rel=1e-9)
+    assert row["max_vision_m"] == pytest.approx(5e-3, rel=1e-9)
+    assert row["rmse_true_m"] == pytest.approx(0.5e-3, rel=1e-9)
+    assert row["max_true_m"] == pytest.approx(0.5e-3, rel=1e-9)
+    assert row["settling_median_true_s"] == 0.0
+    # 1..5 mm off all hold long: never inside the 1 mm band (1 mm is on its edge)
+    assert row["unsettled_vision"] >= N_SAMPLES - 1
+
+
+def test_lost_frames_do_not_count_and_a_truncated_last_line_is_ignored(tmp_path):
+    # the last 3 frames of sample 2's settling window are flagged lost and 1 m off
+    window_end = int(3 * HOLD * FPS)
+    lost = set(range(window_end - 3, window_end))
+    clean = compare([write_run(tmp_path / "clean", "closed_loop")])[0]
+    dirty = compare([write_run(tmp_path / "dirty", "closed_loop", lost_frames=lost, truncate=True)])[0]
+    assert dirty["rmse_vision_m"] == pytest.approx(clean["rmse_vision_m"], rel=1e-12)
+    assert dirty["frames"] == clean["frames"]
+    assert len(load_run(tmp_path / "dirty").t_s) == N_SAMPLES * HOLD * FPS
+
+
+def _session(root, modes=MODE_ORDER, scale=1.0):
+    for m in modes:
+        write_run(root / m, m, vision_scale=scale)
+    write_run(root / "excitation", "excitation")
+    write_run(root / "zz_extra", "zz_extra", vision_scale=scale)
+    return root
+
+
+def test_find_runs_of_a_session_lists_the_modes_in_order(tmp_path):
+    s = _session(tmp_path / "session", modes=("closed_loop", "open_loop_nominal", "open_loop_calibrated"))
+    found = find_runs([s])
+    assert [p.name for p in found] == [*MODE_ORDER, "zz_extra"]   # modes first, in order; excitation left out
+    assert find_runs([s / "excitation"]) == [s / "excitation"]     # asked for by name, it is a recording
+    with pytest.raises(InputError, match="no such session"):
+        find_runs([tmp_path / "nowhere"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(InputError, match="no recording"):
+        find_runs([tmp_path / "empty"])
+
+
+def test_compare_rows_and_table_of_two_sessions(tmp_path):
+    a = _session(tmp_path / "a", scale=1.0)
+    b = _session(tmp_path / "b", scale=2.0)
+    rows = compare([a, b])
+    assert [r["run"] for r in rows] == [f"{s}/{m}" for s in "ab" for m in (*MODE_ORDER, "zz_extra")]
+    for r in rows:
+        scale = 1.0 if r["run"].startswith("a/") else 2.0
+        assert r["rmse_vision_m"] == pytest.approx(scale * RMSE_VISION, rel=1e-9)
+    text = table(rows).splitlines()
+    assert text[0].split()[:3] == ["run", "RMSE", "vision"]
+    line = next(l for l in text if l.startswith("b/closed_loop"))
+    cells = line.split()
+    assert cells[1] == f"{2 * RMSE_VISION * 1e3:.2f}" and cells[2] == "0.50"   # vision, true (mm)
+    assert cells[4] == "0.50" and cells[5] == f"{2 * 5:.2f}"                    # max true, max vision
+    assert cells[-1] == str(N_SAMPLES)
+
+
+def test_a_missing_column_names_the_file_and_the_column(tmp_path):
+    run = write_run(tmp_path / "run", "closed_loop", drop_column="tip_filt_y_m")
+    with pytest.raises(FileFormatError, match="tip_filt_y_m") as e:
+        compare([run])
+    assert e.value.path == run / "track.csv" and e.value.field == "tip_filt_y_m"
+    assert str(e.value).startswith(str(run / "track.csv"))
+
+
+def test_plot_runs_writes_two_images_of_the_figure_size(tmp_path):
+    s = _session(tmp_path / "session")
+    runs = {p.name: load_run(p) for p in find_runs([s]) if p.name in MODE_ORDER}
+    paths = plot_runs(runs, tmp_path)
+    assert [p.name for p in paths] == ["trajectories.png", "errors.png"]
+    # figure sizes in compare.plot_runs: 6.4 x 5.2 in and 7.5 x 3.8 in at 120 dpi; imread gives (rows, cols)
+    for p, (h, w) in zip(paths, [(624, 768), (456, 900)]):
+        img = cv2.imread(str(p))
+        assert img is not None and img.shape == (h, w, 3)
+        assert img.std() > 10            # drawn on, not a blank canvas
