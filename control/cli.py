@@ -131,27 +131,60 @@ def _session(p: argparse.ArgumentParser):
     def run(args):
         from tdcr.calib.robot import load_robot
         from tdcr.control.compare import compare, table
-        from tdcr.control.session import MODES, Faults, SessionOptions, run_session
+        from tdcr.control.session import run_session
         robot = load_robot(args.robot)
-        faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
-                        stall=(int(args.stall[0]), args.stall[1]) if args.stall else None)
-        opts = SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
-                              controller=args.controller, kind=args.kind, quick=args.quick,
-                              modes=tuple(args.modes) if args.modes else MODES, video=not args.no_video,
-                              rerun=not args.no_rerun, faults=faults)
+        opts = session_options_from_args(args)
         rig = None
         if args.rig == "hardware":
             if not args.config:
                 raise _ControlInputError("--rig hardware needs --config RIG.toml")
             from tdcr.control.hardware import open_hardware_rig
             rig = open_hardware_rig(robot, args.config, dry_run=args.dry_run)
-        report = run_session(args.out, robot, opts, rig=rig,
-                             rerun_args={"spawn": args.spawn, "connect": args.connect, "serve": args.serve})
+        report = run_session(args.out, robot, opts, rig=rig, rerun_args=session_rerun_args(args))
         print(table(compare([args.out])))
         print(f"session folder: {args.out} (report.md, report.json, trajectories.png, errors.png"
               + (", session.rrd" if opts.rerun else "") + f"); {report['wall_s']:.0f} s")
         return 0
     return run
+
+
+def session_options_from_args(args: argparse.Namespace):
+    """The :class:`~tdcr.control.session.SessionOptions` that ``tdcr session``'s flags ask for.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``build_parser().parse_args(["session", ...])``.
+
+    Returns
+    -------
+    SessionOptions
+        Validated (an impossible combination raises
+        :class:`~tdcr.control.exceptions.InputError`, exit code 2).
+    """
+    from tdcr.control.session import MODES, Faults, SessionOptions
+    faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
+                    stall=(int(args.stall[0]), args.stall[1]) if args.stall else None)
+    return SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
+                          controller=args.controller, kind=args.kind, quick=args.quick,
+                          modes=tuple(args.modes) if args.modes else MODES, video=not args.no_video,
+                          rerun=not args.no_rerun, faults=faults)
+
+
+def session_rerun_args(args: argparse.Namespace) -> dict:
+    """The rerun sinks ``tdcr session --spawn/--connect/--serve`` ask for (``run_session``'s ``rerun_args``).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``build_parser().parse_args(["session", ...])``.
+
+    Returns
+    -------
+    dict
+        ``{"spawn": bool, "connect": None | True | URL, "serve": bool}``.
+    """
+    return {"spawn": args.spawn, "connect": args.connect, "serve": args.serve}
 
 
 @command("compare", "RMSE table of sessions or recordings (vision-measured and true), with plots")
