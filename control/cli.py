@@ -163,6 +163,8 @@ def session_options_from_args(args: argparse.Namespace):
         :class:`~tdcr.control.exceptions.InputError`, exit code 2).
     """
     from tdcr.control.session import MODES, Faults, SessionOptions
+    if args.stall and args.stall[0] != int(args.stall[0]):
+        raise _ControlInputError(f"--stall TENDON must be a whole tendon index, got {args.stall[0]}")
     faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
                     stall=(int(args.stall[0]), args.stall[1]) if args.stall else None)
     return SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,

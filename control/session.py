@@ -504,6 +504,11 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     rig : Rig, optional
         A rig to drive (hardware); default a virtual rig from ``opts``.
     """
+    stall = opts.faults.stall
+    if stall is not None and not (int(stall[0]) == stall[0] and 0 <= stall[0] < robot.n_tendons):
+        # checked before anything runs: the jam is injected minutes later, in the closed-loop run
+        raise InputError(f"--stall TENDON must be a tendon index 0..{robot.n_tendons - 1} of robot "
+                         f"{robot.name!r}, got {stall[0]}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

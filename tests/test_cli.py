@@ -105,3 +105,13 @@ def test_user_errors_exit_2_with_one_line(capsys, tmp_path):
 def test_modes_default_to_all_three():
     assert _options().modes == MODES == ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
 
+
+def test_a_stall_on_a_tendon_the_robot_does_not_have_is_refused_before_the_session_runs(capsys, tmp_path):
+    """Regression: ``--stall 5 10`` on a 3-tendon robot ran cameras, excitation and fit, then died with an
+    IndexError in the closed-loop worker; ``--stall 1.7 10`` silently jammed tendon 1."""
+    out = tmp_path / "never"
+    line = _one_line_error(capsys, ["session", "--out", str(out), "--stall", "3", "10"])
+    assert line == "tdcr session: error: --stall TENDON must be a tendon index 0..2 of robot 'mosqueda2018', got 3"
+    line = _one_line_error(capsys, ["session", "--out", str(out), "--stall", "1.7", "10"])
+    assert line == "tdcr session: error: --stall TENDON must be a whole tendon index, got 1.7"
+    assert not out.exists()
