@@ -148,3 +148,28 @@ def test_plot_runs_writes_two_images_of_the_figure_size(tmp_path):
         img = cv2.imread(str(p))
         assert img is not None and img.shape == (h, w, 3)
         assert img.std() > 10            # drawn on, not a blank canvas
+
+
+def test_compare_from_disk_reproduces_the_live_run(tmp_path):
+    """A real run (virtual rig, one rendered camera, FrameTracker, open loop on the nominal model):
+    what compare reads back from its recording gives the figures the run computed live."""
+    from tdcr.calib import builtin_robot
+    from tdcr.calib.model import CalibratedModel
+    from tdcr.control.controllers import Limits, OpenLoop
+    from tdcr.control.session import SessionOptions, make_eyes, make_virtual_rig, run_trajectory
+    from tdcr.control.trajectories import seed_bend
+    robot = builtin_robot()
+    rig = make_virtual_rig(robot, SessionOptions(n_cameras=1, fps=FPS, video=False, rerun=False))
+    cams = rig.true_cameras
+    traj = seed_bend(robot, kappa_max=1.5, n_samples=6, duration=15.0)
+    live = run_trajectory("open_loop_nominal", rig, make_eyes(cams, robot),
+                          OpenLoop(CalibratedModel.nominal(robot, kind="extensible"), Limits.from_robot(robot), 1 / FPS),
+                          traj, tmp_path / "open_loop_nominal", cameras=cams, video=False, progress=False)
+    [row] = compare([tmp_path])
+    assert row["run"] == "open_loop_nominal" and row["frames"] == live.summary["frames"] == len(live.t_s)
+    assert row["samples_true"] == row["samples_vision"] == len(traj.t_s)
+    for key, value in live.summary.items():
+        if key in row and isinstance(value, float):
+            assert row[key] == pytest.approx(value, rel=1e-12, abs=1e-15), key
+    # the nominal open loop misses by millimetres on this rig: the figures are not trivially zero
+    assert row["rmse_true_m"] > 1e-3

@@ -283,3 +283,55 @@ def test_stall_detector_never_flags_healthy_actuators_over_the_seed_run():
         assert det.update(s.q_cmd, s.q_enc) is None, f"healthy actuator flagged at t = {s.t_s:.2f} s"
         moved = max(moved, np.max(np.abs(s.q_enc)))
     assert moved > 0.04                  # the actuators did move (44 mm at the peak), and held between samples
+
+
+# ------------------------------------------ in a run: rendered rig, real tracking
+
+def _run(tmp_path, name, *, faults=None, stall=None):
+    """The PI controller on the nominal model driving a short gentle bend (holds of 3 s) on the
+    virtual rig (seed 0, one rendered camera, the tip tracked by FrameTracker); a RunResult."""
+    from tdcr.control.session import Faults, SessionOptions, make_eyes, make_virtual_rig, run_trajectory
+    opts = SessionOptions(n_cameras=1, fps=FPS, video=False, rerun=False)
+    rig = make_virtual_rig(ROBOT, opts, faults or Faults())
+    cams = rig.true_cameras
+    traj = seed_bend(ROBOT, kappa_max=1.5, n_samples=6, duration=15.0)
+    return run_trajectory(name, rig, make_eyes(cams, ROBOT), TaskSpacePI(MODEL, LIMITS, dt=DT), traj,
+                          tmp_path / name, cameras=cams, video=False, progress=False, stall_fault=stall)
+
+
+def test_a_run_rides_out_a_short_loss_of_tracking_and_stops_on_a_long_one(tmp_path):
+    import json
+
+    from tdcr.control.session import Faults
+    clean = _run(tmp_path, "clean")
+    short = _run(tmp_path, "short", faults=Faults(lost_tracking=(4.0, 1.0)))
+    assert clean.fault is None and short.fault is None and clean.events == []
+    # the command for frame k is decided on the estimate after frame k-1: the loss is seen one frame late
+    assert [e[0] for e in short.events] == pytest.approx([4.0 + DT, 5.0 + DT])
+    assert "tracking lost" in short.events[0][1] and "back after 1.00 s" in short.events[1][1]
+    assert short.summary["lost_episodes"] == 1 and short.summary["tracking_lost_frames"] == FPS * 1.0
+    # held through the loss, the run ends as well as the clean one (the loss is inside a 3 s hold)
+    assert short.summary["rmse_true_m"] == pytest.approx(clean.summary["rmse_true_m"], abs=1e-4)
+
+    long = _run(tmp_path, "long", faults=Faults(lost_tracking=(4.0, 5.0)))
+    assert long.fault is not None and "tracking lost" in long.fault
+    # stopped on the first frame more than lost_timeout_s (3 s) after the loss was seen, before its read:
+    # the last frame recorded is the one before
+    t_fault = 4.0 + DT + 3.0 + DT
+    assert f"at t = {t_fault:.2f} s" in long.fault and long.t_s[-1] == pytest.approx(t_fault - DT)
+    meta = json.loads((tmp_path / "long" / "recording.json").read_text())
+    assert meta["complete"] is False and "tracking lost" in meta["fault"]
+
+
+def test_a_run_stops_within_a_second_of_a_jammed_actuator_being_asked_to_move(tmp_path):
+    from tdcr.control.session import StallDetector
+    t_jam = 4.0
+    run = _run(tmp_path, "stall", stall=(2, t_jam))
+    assert run.fault is not None and run.fault.startswith("actuator 2 stalled")
+    after = run.t_s >= t_jam + 0.1                 # past the command latency and the last travel
+    # the jammed motor does not move ...
+    assert np.ptp(run.q_enc[after, 2]) == 0
+    # ... and is flagged within 1 s of being commanded away from where it is stuck
+    asked = np.flatnonzero(after & (np.abs(run.q_cmd[:, 2] - run.q_enc[:, 2]) > StallDetector(3, FPS).min_error))
+    assert len(asked)
+    assert run.t_s[-1] - run.t_s[asked[0]] <= 1.0
