@@ -208,6 +208,30 @@ def test_clamp_keeps_commands_in_the_stroke_and_counts_saturation():
     assert ctrl.stats.saturated_steps == 0
 
 
+@pytest.mark.xfail(strict=True, reason="OpenLoop and TaskSpacePI never count saturation: model.inverse clips to "
+                   "[q_min, q_max] itself, so Limits.clamp in _Controller._clamped never changes the command and "
+                   "stats.saturated_steps stays 0 with every tendon pinned at the stroke")
+@pytest.mark.parametrize("cls", [OpenLoop, TaskSpacePI])
+def test_open_loop_and_pi_count_saturation_at_the_stroke(cls):
+    lim = Limits(np.full(3, -0.002), np.full(3, 0.003), 0.0)
+    ctrl = cls(MODEL, lim, dt=DT)
+    _, _, cmds, _ = _drive(ctrl, MODEL.tip(Q_LARGE), 60)
+    assert np.all(np.isclose(cmds[-1], lim.q_max, rtol=0, atol=1e-15))     # pinned at the stroke ...
+    assert ctrl.stats.saturated_steps > 0                                    # ... and counted
+
+
+@pytest.mark.xfail(strict=True, reason="a lost track reported as measured=None (what eyes that return NaN when "
+                   "lost would give) never reaches _tracking: the `measured is not None and ...` short-circuit "
+                   "skips the lost-tracking bookkeeping, so there is no RigFault and TaskSpacePI keeps commanding")
+@pytest.mark.parametrize("cls", [TaskSpacePI, ResolvedRate])
+def test_a_lost_track_given_as_no_measurement_also_times_out(cls):
+    ctrl = cls(MODEL, LIMITS, dt=DT, lost_timeout_s=1.0)
+    _, _, _, q_act = _drive(ctrl, MODEL.tip(Q_SMALL), 30)
+    with pytest.raises(RigFault):
+        for k in range(60):
+            ctrl.step(30 * DT + k * DT, MODEL.tip(Q_SMALL), None, False, q_measured=q_act)
+
+
 # ------------------------------------------------------------ resolved rate
 
 def test_resolved_rate_converges_on_the_mismatched_plant():
