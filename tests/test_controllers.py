@@ -215,7 +215,7 @@ def test_clamp_keeps_commands_in_the_stroke_and_counts_saturation():
 def test_open_loop_and_pi_count_saturation_at_the_stroke(cls):
     lim = Limits(np.full(3, -0.002), np.full(3, 0.003), 0.0)
     ctrl = cls(MODEL, lim, dt=DT)
-    _, _, cmds, _ = _drive(ctrl, MODEL.tip(Q_LARGE), 60)
+    _, _, cmds, _ = _drive(ctrl, MODEL.tip(Q_LARGE), 5)   # each step a 60-iteration inverse that cannot reach it
     assert np.all(np.isclose(cmds[-1], lim.q_max, rtol=0, atol=1e-15))     # pinned at the stroke ...
     assert ctrl.stats.saturated_steps > 0                                    # ... and counted
 
