@@ -220,11 +220,10 @@ class TaskSpacePI(_Feedback):
             self._q_goal = self._inverse(target, None)
             self.q = self._clamped(self._q_goal)
             return self.q
-        have = measured is not None and self._tracking(t_s, tracking_ok and measured is not None)
+        # no measurement is lost tracking too (not only a flagged one): hold, then time out
+        have = self._tracking(t_s, tracking_ok and measured is not None)
         if not have:
-            if self._lost_since is not None:
-                return self.q                      # lost: hold the last command
-            # no measurement yet (start-up): feedforward only
+            return self.q                          # lost: hold the last command
         else:
             measured = np.asarray(measured, dtype=float)
             if self._last_target is not None and np.max(np.abs(target - self._last_target)) > self.new_target_m:
@@ -252,13 +251,16 @@ class ResolvedRate(_Feedback):
     """Resolved-rate control: dq = J^+_lambda (Kp e + Ki int e) dt.
 
     ``J^+_lambda = J^T (J J^T + lambda^2 I)^-1`` (damped least squares) stays
-    bounded near singular poses. With ``broyden=True`` J starts from the model
+    bounded near singular poses. Commanding a rate is already integral action
+    (q accumulates J^+ Kp e dt), so ``ki`` defaults to 0: an extra task-space
+    integral only added a slow tail (0.12 mm left after 100 frames, against
+    < 1 um without, on a mismatched model in tests/test_controllers.py). With ``broyden=True`` J starts from the model
     and is corrected online from observed motion (Broyden's rank-one update),
     ``J += (dp - J dq) dq^T / (dq^T dq)``, applied only when dq is large enough
     to be seen above tracking noise.
     """
 
-    def __init__(self, model, limits, *, kp=2.0, ki=0.5, integral_limit=0.01, damping=0.02,
+    def __init__(self, model, limits, *, kp=2.0, ki=0.0, integral_limit=0.01, damping=0.02,
                  lost_timeout_s=3.0, dt=1 / 30, broyden=False, broyden_min_step=2e-4):
         super().__init__(model, limits, kp=kp, ki=ki, integral_limit=integral_limit,
                          lost_timeout_s=lost_timeout_s, dt=dt)
@@ -278,7 +280,7 @@ class ResolvedRate(_Feedback):
         if self.q is None:
             self.q = self._clamped(self._inverse(target, None))
             return self.q
-        if measured is None or not self._tracking(t_s, tracking_ok and measured is not None):
+        if not self._tracking(t_s, tracking_ok and measured is not None):
             return self.q
         measured = np.asarray(measured, dtype=float)
         if self.J is None or not self.broyden:

@@ -133,13 +133,28 @@ def point_to_point(robot: Robot, n_points: int = 12, hold: float = 6.0, seed: in
 
 
 def circle(robot: Robot, n_samples: int = 60, duration: float = 120.0, bend_fraction: float = 0.6) -> Trajectory:
-    """A 3D circle: the tip at a constant bend, the bending plane turning once (needs 2+ cameras)."""
+    """A 3D circle of the tip marker (needs 2+ cameras): horizontal, about the base z axis.
+
+    Its radius and height are those of the tip marker at a bend of
+    ``bend_fraction`` of the seed's (phi = 0); the displacements come from the
+    nominal model's inverse. (Sweeping phi at a constant bend would not do:
+    the marker sits off the backbone and turns with the tip frame, so it would
+    trace a 3D curve 66 mm tall, not a circle.)
+    """
+    from tdcr.calib.model import CalibratedModel
     m = len(robot.segments)
+    ell0 = np.array([[s.length for s in robot.segments]])
+    ref = _from_arcs("circle", robot, np.zeros(1), np.full((1, m), bend_fraction / 0.14), np.zeros((1, m)), ell0)
+    radius, height = float(np.hypot(*ref.tip[0, :2])), float(ref.tip[0, 2])
     t = np.linspace(0.0, duration, n_samples)
-    phi = np.linspace(-np.pi, np.pi, n_samples, endpoint=False)
-    ell = np.tile([s.length for s in robot.segments], (n_samples, 1))
-    kappa = np.full((n_samples, m), bend_fraction / 0.14)
-    return _from_arcs("circle", robot, t, kappa, np.repeat(phi[:, None], m, 1), ell)
+    ang = np.linspace(0.0, 2 * np.pi, n_samples, endpoint=False)
+    tip = np.stack([radius * np.cos(ang), radius * np.sin(ang), np.full(n_samples, height)], axis=1)
+    model = CalibratedModel.nominal(robot, kind="extensible")
+    q = model.inverse(tip, np.repeat(ref.q, n_samples, 0))
+    if np.max(np.linalg.norm(model.tip(q) - tip, axis=1)) > 1e-6:
+        raise InputError(f"robot {robot.name!r} cannot reach the circle of radius {radius:.4f} m at z = {height:.4f} m")
+    kappa, phi, ell = kinematics.arcs_from_displacements(q, robot, tol=None)
+    return Trajectory(name="circle", t_s=t, kappa=kappa, phi=phi, ell=ell, tip=tip, q=q)
 
 
 def load_trajectory_csv(path, robot: Robot) -> Trajectory:
@@ -152,13 +167,16 @@ def load_trajectory_csv(path, robot: Robot) -> Trajectory:
     from tdcr.control.exceptions import FileFormatError
     path = Path(path)
     try:
-        lines = [l for l in path.read_text(encoding="utf-8").splitlines() if l.strip() and not l.startswith("#")]
+        text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise FileFormatError(path, None, "no such trajectory file") from None
-    if not lines or [c.strip() for c in lines[0].split(",")] != ["t_s", "x_m", "y_m", "z_m"]:
-        raise FileFormatError(path, "header", f"expected 't_s,x_m,y_m,z_m', got {lines[0] if lines else ''!r}", 1)
+    # (line number in the file, text): blank and comment lines are skipped but keep the numbering
+    lines = [(k, l) for k, l in enumerate(text.splitlines(), start=1) if l.strip() and not l.startswith("#")]
+    if not lines or [c.strip() for c in lines[0][1].split(",")] != ["t_s", "x_m", "y_m", "z_m"]:
+        raise FileFormatError(path, "header", f"expected 't_s,x_m,y_m,z_m', got {lines[0][1] if lines else ''!r}",
+                              lines[0][0] if lines else 1)
     rows = []
-    for k, line in enumerate(lines[1:], start=2):
+    for k, line in lines[1:]:
         cells = line.split(",")
         if len(cells) != 4:
             raise FileFormatError(path, None, f"expected 4 columns, got {len(cells)}", k)
@@ -168,10 +186,15 @@ def load_trajectory_csv(path, robot: Robot) -> Trajectory:
             raise FileFormatError(path, None, f"expected numbers, got {line!r}", k) from None
         if not all(math.isfinite(v) for v in vals):
             raise FileFormatError(path, None, f"expected finite numbers, got {line!r}", k)
+        if not rows and vals[0] != 0:
+            raise FileFormatError(path, "t_s", f"expected the first time to be 0 s, got {vals[0]!r}", k)
+        if rows and not vals[0] > rows[-1][0]:
+            raise FileFormatError(path, "t_s", f"expected increasing times, got {vals[0]!r} s after "
+                                  f"{rows[-1][0]!r} s", k)
         rows.append(vals)
+    if not rows:
+        raise FileFormatError(path, None, "expected at least one sample after the header", lines[0][0])
     a = np.array(rows)
-    if len(a) < 1 or np.any(np.diff(a[:, 0]) <= 0) or a[0, 0] != 0:
-        raise FileFormatError(path, "t_s", "expected times starting at 0 s and increasing")
     tip = a[:, 1:]
     q = CalibratedModel.nominal(robot, kind="extensible").inverse(tip)
     kappa, phi, ell = kinematics.arcs_from_displacements(q, robot, tol=None)
