@@ -111,8 +111,11 @@ class _Controller:
         qc = self.limits.clamp(q)
         if np.any(qc != q):
             self.stats.saturated_steps += 1
-        # a rig starts at its homed zero (virtual and hardware alike): the first command slews from there
-        return self.limits.slew(qc, self.q if self.q is not None else np.zeros_like(qc), self.dt)
+        if self.q is None:
+            # a rig starts at its homed zero (virtual and hardware alike) and a command at t = 0 has had no
+            # time to move: the first command holds home, slewing starts from there on the next frame
+            return np.zeros_like(qc)
+        return self.limits.slew(qc, self.q, self.dt)
 
     def reset(self):
         self.q = None
