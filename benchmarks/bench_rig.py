@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -41,9 +42,28 @@ def rows(quick: bool = False) -> list[dict]:
         samples = run_open_loop(rig, traj, w, duration=duration)
         wall = time.perf_counter() - t0
         w.close()
-    act_log.setLevel(level)
     sim = samples[-1].t_s
     rate = sim / wall
+
+    # the default rig whole: one rendered 1280x720 camera at 30 fps, recorded (truth, CSVs, JPEG video
+    # encoded in the writer's thread), against the same rig without rendering above
+    from tdcr.control.render import SceneRenderer
+    from tdcr.tracking.camera import default_camera
+    from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoWriter
+    cam = default_camera(robot)
+    rig_r = VirtualRig(robot, seed=0, fps=30.0, renderer=SceneRenderer(cam, robot, seed=0).render, camera=cam)
+    dur_r = 10.0 if quick else 30.0
+    with tempfile.TemporaryDirectory() as tmp:
+        video = VideoWriter(Path(tmp) / ("video" + CODECS[DEFAULT_CODEC][1]), 30.0, cam.size, DEFAULT_CODEC,
+                            threaded=True)
+        w = RecordingWriter(tmp, rig_r.meta(), robot.n_tendons, [m.name for m in robot.markers], truth=True,
+                            video_writer=video)
+        t0 = time.perf_counter()
+        samples_r = run_open_loop(rig_r, traj, w, duration=dur_r)
+        w.close()
+        wall_r = time.perf_counter() - t0
+    act_log.setLevel(level)
+    rate_r = samples_r[-1].t_s / wall_r
 
     # plant alone on the true displacements the rig produced, warm vs cold
     q_true = np.array([s.truth["q_true"] for s in samples])
@@ -77,6 +97,8 @@ def rows(quick: bool = False) -> list[dict]:
     n = len(pick)
     warm_ms, wnf_ms, cold_ms = 1e3 * warm_t / n, 1e3 * wnf_t / n, 1e3 * cold_t / len(sub)
     return [
+        {"figure": "default rig: 1 camera 1280x720 at 30 fps rendered and recorded (target >= 5x real time)",
+         "value": rate_r, "unit": "sim s / wall s", "baseline": 5.0, "ratio": rate_r / 5.0},
         {"figure": "virtual rig, seed trajectory, 30 fps, no rendering (target >= 5x real time)",
          "value": rate, "unit": "sim s / wall s", "baseline": 1.0, "ratio": rate},
         {"figure": "plant step per frame, warm start, gravity + friction", "value": warm_ms, "unit": "ms",
