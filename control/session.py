@@ -213,8 +213,8 @@ def calibrate_cameras(rig, robot: Robot, out: Path, *, n_views: int, seed: int) 
         cams.append(cam)
         R_err = true.base2camera[:3, :3].T @ T[:3, :3]
         report.append({
-            "camera": k, "views_used": int(rep.n_used) if hasattr(rep, "n_used") else None,
-            "reprojection_rms_px": float(rep.rms_px) if hasattr(rep, "rms_px") else None,
+            "camera": k, "views_used": len(rep.used), "views_rejected": len(rep.rejected),
+            "reprojection_rms_px": float(rep.rms_px),
             "focal_error_rel": float(cam.focal_px / true.focal_px - 1),
             "rotation_error_deg": float(np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)))),
             "centre_error_m": float(np.linalg.norm(camera_center(cam) - camera_center(true))),
