@@ -40,7 +40,7 @@ import tomli_w
 from .exceptions import FileFormatError, InputError
 
 __all__ = ["Segment", "Actuators", "Marker", "Robot", "load_robot", "save_robot",
-           "robot_from_dict", "robot_to_dict", "builtin_robot", "BUILTIN_ROBOTS"]
+           "robot_from_dict", "robot_to_dict", "builtin_robot", "BUILTIN_ROBOTS", "read_toml"]
 
 _ROBOT_DIR = Path(__file__).with_name("robots")
 
@@ -337,15 +337,20 @@ def load_robot(path) -> Robot:
     p = Path(path)
     if not p.exists() and str(path) in BUILTIN_ROBOTS:
         p = _ROBOT_DIR / f"{path}.toml"
+    return robot_from_dict(read_toml(p, f"no such robot file (built-in robots: {', '.join(BUILTIN_ROBOTS)})"), p)
+
+
+def read_toml(path, missing: str = "no such file") -> dict:
+    """A TOML file's table; a missing, non-UTF-8 or invalid file raises FileFormatError naming it."""
+    p = Path(path)
     if not p.is_file():
-        raise FileFormatError(p, None, f"no such robot file (built-in robots: {', '.join(BUILTIN_ROBOTS)})")
+        raise FileFormatError(p, None, missing)
     try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
+        return tomllib.loads(p.read_text(encoding="utf-8"))
     except tomllib.TOMLDecodeError as e:
         raise FileFormatError(p, None, f"not valid TOML: {e}") from None
     except UnicodeDecodeError as e:
         raise FileFormatError(p, None, f"not a UTF-8 text file: {e}") from None
-    return robot_from_dict(data, p)
 
 
 def save_robot(robot: Robot, path) -> None:

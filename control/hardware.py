@@ -41,7 +41,6 @@ import math
 import signal
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -439,16 +438,9 @@ def load_hardware_config(path, *, stroke: float = 0.150) -> HardwareConfig:
         The file is missing, not TOML, or a field is unknown or out of range
         (the message names the file and the field).
     """
+    from tdcr.calib.robot import read_toml
     p = Path(path)
-    if not p.is_file():
-        raise FileFormatError(p, None, "no such rig file")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as e:
-        raise FileFormatError(p, None, f"not valid TOML: {e}") from None
-    except UnicodeDecodeError as e:
-        raise FileFormatError(p, None, f"not a UTF-8 text file: {e}") from None
-    return hardware_config_from_dict(data, p, stroke=stroke)
+    return hardware_config_from_dict(read_toml(p, "no such rig file"), p, stroke=stroke)
 
 
 # ------------------------------------------------------------- the phidget API
