@@ -237,7 +237,11 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float) -> Trajec
 
     A spiral in (theta, phi) from straight to the seed's bend (so consecutive
     configurations are close: the actuators are slow), with the arc length
-    varied +-4 % (the common mode the extensible model needs).
+    shortened by 0 to 5 % (the common mode the extensible model needs). Only
+    shortened: a spring backbone works in compression, and lengthening past
+    its free length slackens the tendons (on one virtual robot with 4.5 % long
+    tendon paths a +-4 % swing did, and its fit's held-out error went from
+    0.2 mm to 4.4 mm).
     """
     if n_samples < 8:
         raise InputError(f"the excitation needs >= 8 samples, got {n_samples}")
@@ -246,7 +250,7 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float) -> Trajec
     theta_max = np.array([s.length / 0.14 for s in robot.segments])
     theta = np.sqrt(u)[:, None] * theta_max * 1.05
     phi = np.repeat((2 * np.pi * 2.5 * u - np.pi)[:, None], m, 1)
-    ell = np.array([s.length for s in robot.segments]) * (1 + 0.04 * np.sin(2 * np.pi * 3.3 * u))[:, None]
+    ell = np.array([s.length for s in robot.segments]) * (1 - 0.025 * (1 - np.cos(2 * np.pi * 3.3 * u)))[:, None]
     kappa = theta / ell
     return _from_arcs("excitation", robot, np.arange(n_samples) * hold_s, kappa, phi, ell)
 
