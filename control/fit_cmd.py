@@ -10,7 +10,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from tdcr.calib.exceptions import FileFormatError, InputError
 

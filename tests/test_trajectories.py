@@ -6,7 +6,6 @@ tip frame is turned about y, so the tip marker's y offset is kept (Webster &
 Jones 2010, Eq. 1 with phi = 0).
 """
 
-import itertools
 
 import numpy as np
 import pytest
