@@ -79,12 +79,8 @@ def load_run(folder) -> RunData:
     """Read a tracked run (a recording folder with track.csv)."""
     folder = Path(folder)
     meta_path = folder / "recording.json"
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise FileFormatError(meta_path, None, "missing: not a recording folder") from None
-    except json.JSONDecodeError as e:
-        raise FileFormatError(meta_path, None, f"not valid JSON: {e}") from None
+    from tdcr.control.recording import read_meta
+    meta = read_meta(folder)   # checks JSON and format_version
     if "samples_t_s" not in meta or "samples_tip_m" not in meta:
         raise FileFormatError(meta_path, "samples_t_s", "missing: the recording has no trajectory samples to score")
     st = np.asarray(meta["samples_t_s"], float)

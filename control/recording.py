@@ -34,7 +34,7 @@ import numpy as np
 
 from .exceptions import FileFormatError, InputError
 
-__all__ = ["FORMAT_VERSION", "RecordingWriter", "Recording", "read_recording", "software_version"]
+__all__ = ["FORMAT_VERSION", "RecordingWriter", "Recording", "read_meta", "read_recording", "software_version"]
 
 FORMAT_VERSION = 1
 
@@ -258,16 +258,23 @@ def _read_csv(path: Path):
     return cols, data, truncated
 
 
-def read_recording(folder) -> Recording:
-    """Read a recording folder; a run killed halfway reads up to its last complete rows.
+def read_meta(folder) -> dict:
+    """``recording.json`` of a recording folder, checked (what every reader of a recording goes through).
+
+    Parameters
+    ----------
+    folder : path
+
+    Returns
+    -------
+    dict
 
     Raises
     ------
     FileFormatError
-        recording.json missing, not JSON, or with a missing or newer ``format_version``.
+        recording.json missing, not JSON, not an object, or with a missing or newer ``format_version``.
     """
-    folder = Path(folder)
-    jpath = folder / "recording.json"
+    jpath = Path(folder) / "recording.json"
     if not jpath.is_file():
         raise FileFormatError(jpath, None, "no recording.json: not a recording folder")
     try:
@@ -284,6 +291,19 @@ def read_recording(folder) -> Recording:
                               f"version {v} is newer than this tdcr reads ({FORMAT_VERSION}); upgrade tdcr")
     if v < 1:
         raise FileFormatError(jpath, "format_version", f"expected >= 1, got {v}")
+    return meta
+
+
+def read_recording(folder) -> Recording:
+    """Read a recording folder; a run killed halfway reads up to its last complete rows.
+
+    Raises
+    ------
+    FileFormatError
+        recording.json missing, not JSON, or with a missing or newer ``format_version``.
+    """
+    folder = Path(folder)
+    meta = read_meta(folder)
     tables, truncated = {}, {}
     for name in ("frames", "actuators", "targets", "truth"):
         p = folder / f"{name}.csv"

@@ -446,10 +446,8 @@ def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
     """
     folder = Path(folder)
     meta_path = folder / "recording.json"
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as e:
-        raise FileFormatError(meta_path, None, f"not valid JSON: {e}") from None
+    from tdcr.control.recording import read_meta
+    meta = read_meta(folder)   # checks JSON and format_version
     for key in ("camera", "robot"):
         if key not in meta:
             raise FileFormatError(meta_path, key, "missing")

@@ -97,7 +97,7 @@ def test_replay_recording_folder_needs_no_other_argument(rendered, robot):
     rec.mkdir()
     (rec / video.name).symlink_to(video)
     (rec / "frames.csv").write_text((d / "frames.csv").read_text())
-    (rec / "recording.json").write_text(json.dumps({
+    (rec / "recording.json").write_text(json.dumps({"format_version": 1,
         "camera": {"camera_matrix": cam.camera_matrix.tolist(), "dist_coeffs": cam.dist_coeffs.tolist(),
                    "width": cam.width, "height": cam.height, "base2camera": cam.base2camera.tolist()},
         "robot": robot_to_dict(robot)}))
