@@ -378,6 +378,10 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     total = min(len(r) for r in readers) or None
     if max_frames is not None and total:
         total = min(total, max_frames)
+    times = reader._times
+    if times is not None and reader.frame_count and reader.frame_count > len(times):
+        # more frames than timestamps: frames.csv is the earlier writer, so it is the wrong file, not a cut one
+        raise FileFormatError(frames_csv, None, f"{len(times)} rows but {videos[0]} has {reader.frame_count} frames")
     rows = []
     t0 = time.perf_counter()
     bar = tqdm(total=total, disable=not show, unit="frame", desc="replay")
@@ -386,6 +390,9 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
             i, t_s, frame = items[0]
             if max_frames is not None and i >= max_frames:
                 break
+            if times is not None and i >= len(times):
+                raise FileFormatError(frames_csv, None, f"{len(times)} rows but {videos[0]} has more frames "
+                                      f"(at least {i + 1})")
             r = ft.step(frame if len(items) == 1 else [it[2] for it in items], t_s)
             uv = np.array([[r.detections[n].u, r.detections[n].v] for n in ft.names])
             row = [i, t_s]
@@ -408,6 +415,10 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
         if viz is not None:
             viz.close()
     seconds = time.perf_counter() - t0
+    if times is not None and len(rows) < len(times) and (max_frames is None or len(rows) < max_frames):
+        # a run killed mid-frame (or a video cut short): tracked up to the last complete frame
+        print(f"tdcr replay: warning: {frames_csv} has {len(times)} rows but {videos[0]} has {len(rows)} "
+              f"complete frames; tracked those {len(rows)}", file=sys.stderr)
     if rows:
         xs, _ = ft.filter.smoothed()
         col = _header(ft.names).index("tip_smooth_x_m")
