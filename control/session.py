@@ -538,6 +538,8 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
         # checked before anything runs: the jam is injected minutes later, in the closed-loop run
         raise InputError(f"--stall TENDON must be a tendon index 0..{robot.n_tendons - 1} of robot "
                          f"{robot.name!r}, got {stall[0]}")
+    # a bad trajectory file fails now, before any rig starts or anything is written
+    test_traj = test_trajectory(opts.trajectory, robot)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -578,7 +580,6 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
 
     limits = Limits.from_robot(robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
-    test_traj = test_trajectory(opts.trajectory, robot)
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick))
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
@@ -604,7 +605,9 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     t0 = time.perf_counter()
     result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed)
     model = result.model
-    (out / "fit.json").write_text(result.to_json())
+    tmp = out / "fit.json.tmp"
+    tmp.write_text(result.to_json(), encoding="utf-8")
+    tmp.replace(out / "fit.json")   # atomic, like report.json
     report["fit"] = {"seconds": time.perf_counter() - t0, **_jsonable(fit_eval),
                      "parameters": _jsonable(result.to_dict().get("parameters", {}))}
     say(f"fit in {report['fit']['seconds']:.2f} s: held-out RMSE "
