@@ -146,6 +146,13 @@ def load_camera(path) -> Camera:
     p = Path(path)
     if not p.is_file():
         raise FileFormatError(p, None, "no such camera file")
+    raw = p.read_bytes()
+    bad = next((k for k, c in enumerate(raw) if c > 126 or (c < 32 and c not in (9, 10, 13))), None)
+    if bad is not None:
+        # OpenCV's FileStorage parser corrupted its heap (double free) on some non-ASCII bytes (fuzzing,
+        # benchmarks/reliability.py); camera files are ASCII, so nothing else reaches it
+        line = raw[:bad].count(b"\n") + 1
+        raise FileFormatError(p, None, f"expected an ASCII text file, got byte 0x{raw[bad]:02x}", line=line)
     try:
         fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError) as e:
@@ -162,7 +169,10 @@ def load_camera(path) -> Camera:
                 if required:
                     raise FileFormatError(p, key, "missing (expected an opencv-matrix)")
                 return None
-            m = node.mat()
+            try:
+                m = node.mat()
+            except (cv2.error, SystemError):
+                m = None
             if m is None:
                 raise FileFormatError(p, key, "expected an opencv-matrix")
             return np.asarray(m, dtype=np.float64)
@@ -181,6 +191,10 @@ def load_camera(path) -> Camera:
         if T is not None and T.shape != (4, 4):
             raise FileFormatError(p, "base2camera", f"expected 4x4, got {T.shape}")
         w, h = integer("image_width"), integer("image_height")
+    except (cv2.error, SystemError) as e:
+        cause = e.__cause__ if isinstance(e, SystemError) and e.__cause__ is not None else e
+        msg = getattr(cause, "msg", str(cause)).strip().splitlines()[-1]
+        raise FileFormatError(p, None, f"not a camera file (expected a map of camera_matrix, ...): {msg}") from None
     finally:
         fs.release()
     try:
