@@ -55,6 +55,10 @@ def _read_table(path: Path) -> tuple[list[str], np.ndarray]:
             rows = list(csv.reader(f))
     except FileNotFoundError:
         raise FileFormatError(path, None, "missing") from None
+    except UnicodeDecodeError as e:
+        raise FileFormatError(path, None, f"not a UTF-8 text file: {e}") from None
+    except csv.Error as e:
+        raise FileFormatError(path, None, f"not a CSV file: {e}") from None
     if not rows:
         raise FileFormatError(path, None, "empty (expected a header line)")
     head = rows[0]
@@ -83,8 +87,13 @@ def load_run(folder) -> RunData:
     meta = read_meta(folder)   # checks JSON and format_version
     if "samples_t_s" not in meta or "samples_tip_m" not in meta:
         raise FileFormatError(meta_path, "samples_t_s", "missing: the recording has no trajectory samples to score")
-    st = np.asarray(meta["samples_t_s"], float)
-    sx = np.asarray(meta["samples_tip_m"], float).reshape(-1, 3)
+    try:
+        st = np.asarray(meta["samples_t_s"], float).reshape(-1)
+        sx = np.asarray(meta["samples_tip_m"], float).reshape(-1, 3)
+    except (TypeError, ValueError) as e:
+        raise FileFormatError(meta_path, "samples_t_s/samples_tip_m", f"expected numbers (s, m): {e}") from None
+    if len(st) != len(sx):
+        raise FileFormatError(meta_path, "samples_tip_m", f"{len(sx)} tips for {len(st)} sample times")
     track = folder / "track.csv"
     head, data = _read_table(track)
     t = _cols(head, data, track, ["t_s"])[:, 0]

@@ -233,7 +233,10 @@ class Recording:
 
 
 def _read_csv(path: Path):
-    text = path.read_text(encoding="utf-8")
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise FileFormatError(path, None, f"not a UTF-8 text file: {e}") from None
     lines = text.split("\n")
     if not lines or not lines[0]:
         raise FileFormatError(path, "header", "empty file (expected a header row)")

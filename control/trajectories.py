@@ -170,6 +170,8 @@ def load_trajectory_csv(path, robot: Robot) -> Trajectory:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
         raise FileFormatError(path, None, "no such trajectory file") from None
+    except UnicodeDecodeError as e:
+        raise FileFormatError(path, None, f"not a UTF-8 text file: {e}") from None
     # (line number in the file, text): blank and comment lines are skipped but keep the numbering
     lines = [(k, l) for k, l in enumerate(text.splitlines(), start=1) if l.strip() and not l.startswith("#")]
     if not lines or [c.strip() for c in lines[0][1].split(",")] != ["t_s", "x_m", "y_m", "z_m"]:
