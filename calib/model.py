@@ -510,7 +510,23 @@ class CalibratedModel:
 
     @classmethod
     def from_json(cls, text: str) -> "CalibratedModel":
-        return cls.from_dict(json.loads(text))
+        """A model from :meth:`to_json`'s text.
+
+        Raises
+        ------
+        InputError
+            Not JSON, not a model document, or a field missing or malformed (naming it).
+        """
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise InputError(f"not valid JSON: {e}") from None
+        try:
+            return cls.from_dict(d)
+        except KeyError as e:
+            raise InputError(f"model JSON: field {e.args[0]!r} missing") from None
+        except (TypeError, AttributeError) as e:
+            raise InputError(f"model JSON: a field has the wrong type: {e}") from None
 
 
 def energy_rows(w, u, G, k, kappa, beta, c3=None):
