@@ -363,3 +363,56 @@ def test_session_bad_trajectory(tmp_path, capsys, text, names):
                         "--out", str(out)], capsys, names=["bad.csv", *names], out_dir=out)
     assert time.perf_counter() - t0 < 5.0, "the trajectory must be checked before the rig starts"
     assert sorted(p.name for p in out.iterdir()) == ["report.json"]
+
+
+# ------------------------------------------------------------------ found by fuzzing (benchmarks/reliability.py)
+
+@pytest.mark.parametrize("text", [
+    b"%YAML 1.2\n-",                                           # cv2.error from getNode on a non-map root
+    b"%YAML:1.0\n---\ncamera_matrix: !!opencv-matrix\n   rows: 3\n   cols: 3\n   dt: d\n   data:",  # readRaw
+    b"%YAML:1.0\n---\nimage_width: 16\xf0\xaf\x8f\x9c0\n",        # non-ASCII: OpenCV's parser double-freed on such
+])
+def test_camera_yaml_found_by_fuzzing(tmp_path, capsys, small_video, text):
+    cam = tmp_path / "cam.yaml"
+    cam.write_bytes(text)
+    _expect_user_error(["replay", str(small_video), "--camera", str(cam), "--robot", "mosqueda2018", "--no-rrd",
+                        "--out", str(tmp_path / "o")], capsys, names=["cam.yaml"])
+
+
+def test_session_trajectory_not_utf8(tmp_path, capsys):
+    traj = tmp_path / "bad.csv"
+    traj.write_bytes(b"\x80t_s,x_m,y_m,z_m\n0,0,0,0.2\n")
+    _expect_user_error(["session", "--trajectory", str(traj), "--quick", "8", "--no-video", "--no-rerun",
+                        "--out", str(tmp_path / "s")], capsys, names=["bad.csv", "UTF-8"])
+
+
+@pytest.mark.parametrize("table", ["track.csv", "truth.csv"])
+def test_compare_table_not_utf8(recording, tmp_path, capsys, table):
+    rec = _copy_rec(recording, tmp_path)
+    (rec / table).write_bytes(b"\xab\xcd")
+    _expect_user_error(["compare", str(rec)], capsys, names=[table], out_dir=rec)
+
+
+def test_compare_ragged_samples(recording, tmp_path, capsys):
+    rec = _copy_rec(recording, tmp_path)
+    meta = json.loads((rec / "recording.json").read_text())
+    meta["samples_tip_m"][1] = [0.0, [1.0]]
+    (rec / "recording.json").write_text(json.dumps(meta))
+    _expect_user_error(["compare", str(rec)], capsys, names=["recording.json", "samples_"], out_dir=rec)
+
+
+@pytest.mark.parametrize("text", ["", "{", '{"format": "tdcr.calibrated_model"}', "[]", "null"])
+def test_model_from_json_raises_documented_errors(text):
+    from tdcr.calib.exceptions import InputError
+    from tdcr.calib.model import CalibratedModel
+    with pytest.raises(InputError):
+        CalibratedModel.from_json(text)
+
+
+def test_read_recording_table_not_utf8(recording, tmp_path):
+    from tdcr.control.exceptions import FileFormatError
+    from tdcr.control.recording import read_recording
+    rec = _copy_rec(recording, tmp_path)
+    (rec / "actuators.csv").write_bytes(b"t_s\n\xf4\xb7\n")
+    with pytest.raises(FileFormatError, match="actuators.csv"):
+        read_recording(rec)
