@@ -375,7 +375,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     writer = RecordingWriter(folder, meta, robot.n_tendons, [m.name for m in robot.markers], truth=has_truth,
                              overwrite=True)
     videos = []
-    track_f = (folder / "track.csv").open("w", newline="", encoding="utf-8")
+    # line-buffered like the recording's tables: a killed run leaves every complete row on disk
+    track_f = (folder / "track.csv").open("w", buffering=1, newline="", encoding="utf-8")
     track = csv.writer(track_f, lineterminator="\n")
     track.writerow(_track_header(names, len(cameras)))
     rows_t, rows_target, rows_tip, rows_std, rows_true, rows_ok, rows_qc, rows_qe = ([] for _ in range(8))
