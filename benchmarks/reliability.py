@@ -1,0 +1,573 @@
+"""Reliability figures of issue 7, one command::
+
+    python benchmarks/reliability.py            # full: 10,000 fuzz cases, 20 kills, 30 simulated minutes
+    python benchmarks/reliability.py --quick    # CI-sized: 500 cases, 3 kills, 1 simulated minute
+
+Three parts, one table at the end:
+
+fuzz
+    hypothesis feeds mutated and random files to every file reader (robot TOML,
+    camera YAML, tip data CSV, trajectory CSV, a recording's recording.json and
+    CSVs, compare's tracked run, a calibrated model JSON). Any exception that is
+    not a documented user error (tdcr's ``InputError``/``FileFormatError``, both
+    ``ValueError``) counts as a failure; the first few are printed.
+crash
+    A child process runs a closed-loop run on the virtual rig (one rendered
+    640x360 camera at 5 fps, JPEG video, recorded by ``run_trajectory``) and is
+    SIGKILLed at seeded random times. After each kill: ``read_recording`` reads
+    the folder, recording.json is valid JSON, every CSV row on disk equals the
+    same row of an unkilled reference run (the rig is deterministic given its
+    seed, so a complete row that is missing or different is data lost), and
+    ``tdcr replay FOLDER --no-rrd`` exits 0 having tracked every frame up to the
+    last complete one.
+long
+    A child process runs a closed-loop (PI) run of the seed's bend stretched to
+    30 simulated minutes, one rendered 640x360 camera at 5 fps, tracked live,
+    recording written (no video: the encoder is not what is being measured), as
+    fast as it goes. Peak RSS (VmHWM) at 5 and 30 simulated minutes and the
+    median wall time per frame in the first and last simulated minute.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+FPS = 5.0
+SIZE = (640, 360)
+
+
+# ------------------------------------------------------------------ shared: a small closed-loop run
+
+def _rig_and_eyes(seed: int = 1):
+    """A virtual rig with one rendered 640x360 camera, its tracker and the camera."""
+    from tdcr.calib.robot import load_robot
+    from tdcr.control.render import SceneRenderer
+    from tdcr.control.session import Faults, _MultiRenderer, make_eyes
+    from tdcr.control.virtual_rig import VirtualRig
+    from tdcr.tracking.camera import default_camera
+    robot = load_robot("mosqueda2018")
+    cam = default_camera(robot.length, focal_px=525.0, width=SIZE[0], height=SIZE[1])
+    rig = VirtualRig(robot, seed=seed, fps=FPS, camera=cam,
+                     renderer=_MultiRenderer([SceneRenderer(cam, robot, seed=seed * 100)], robot, Faults()))
+    return robot, rig, make_eyes([cam], robot), cam
+
+
+def _closed_loop(robot):
+    from tdcr.calib.model import CalibratedModel
+    from tdcr.control.controllers import Limits, make_controller
+    return make_controller("pi", CalibratedModel.nominal(robot, kind="extensible"), Limits.from_robot(robot),
+                           dt=1 / FPS)
+
+
+def _short_trajectory(robot):
+    from tdcr.control.session import quick_trajectory, test_trajectory, with_lead_in
+    return with_lead_in(quick_trajectory(test_trajectory("seed", robot), 8), 1.0)
+
+
+def run_small(folder: Path, *, video: bool = True, ready=None):
+    """The crash test's child run: closed loop on the short seed bend, recorded into ``folder``.
+
+    Parameters
+    ----------
+    folder : Path
+    video : bool
+        Record the JPEG video.
+    ready : callable, optional
+        Called once the rig is built, just before the run starts.
+
+    Returns
+    -------
+    RunResult
+    """
+    from tdcr.control.session import run_trajectory
+    robot, rig, eyes, cam = _rig_and_eyes()
+    ctrl = _closed_loop(robot)
+    traj = _short_trajectory(robot)
+    if ready is not None:
+        ready()
+    return run_trajectory("crash", rig, eyes, ctrl, traj, folder, cameras=[cam], video=video, progress=False,
+                          codec="JPEG")
+
+
+# ------------------------------------------------------------------ fuzz
+
+def _documented():
+    from tdcr.calib.exceptions import InputError as CalibInputError
+    from tdcr.tracking.exceptions import InputError as TrackingInputError
+    return (CalibInputError, TrackingInputError)
+
+
+TOKENS = ["nan", "inf", "-inf", "-1", "0", "-0.0", "1e308", "1e-320", "abc", "", "[]", '"x"', "true", "{", ",",
+          "\n", "=", ":", "#", "\x00", "é", "1,2", "9" * 40]
+
+
+def _mutations():
+    from hypothesis import strategies as st
+    op = st.one_of(
+        st.tuples(st.just("truncate"), st.floats(0, 1)),
+        st.tuples(st.just("delete"), st.floats(0, 1), st.integers(1, 40)),
+        st.tuples(st.just("insert"), st.floats(0, 1), st.one_of(st.sampled_from(TOKENS), st.text(max_size=8))),
+        st.tuples(st.just("token"), st.integers(0, 10_000), st.sampled_from(TOKENS)),
+        st.tuples(st.just("drop_line"), st.integers(0, 10_000)),
+        st.tuples(st.just("dup_line"), st.integers(0, 10_000)),
+        st.tuples(st.just("bytes"), st.floats(0, 1), st.binary(min_size=1, max_size=8)),
+    )
+    return st.lists(op, min_size=1, max_size=4)
+
+
+def _apply(base: str, ops) -> bytes:
+    import re
+    s = base
+    raw = None
+    for o in ops:
+        kind = o[0]
+        if kind == "truncate":
+            s = s[:int(o[1] * len(s))]
+        elif kind == "delete":
+            i = int(o[1] * len(s))
+            s = s[:i] + s[i + o[2]:]
+        elif kind == "insert":
+            i = int(o[1] * len(s))
+            s = s[:i] + o[2] + s[i:]
+        elif kind == "token":
+            nums = list(re.finditer(r"-?\d+(\.\d+)?(e-?\d+)?|[A-Za-z_]+", s))
+            if nums:
+                m = nums[o[1] % len(nums)]
+                s = s[:m.start()] + o[2] + s[m.end():]
+        elif kind in ("drop_line", "dup_line"):
+            lines = s.split("\n")
+            k = o[1] % len(lines)
+            lines[k:k + 1] = [] if kind == "drop_line" else [lines[k], lines[k]]
+            s = "\n".join(lines)
+        elif kind == "bytes":
+            b = s.encode("utf-8", "surrogatepass")
+            i = int(o[1] * len(b))
+            raw = b[:i] + o[2] + b[i:]
+            s = raw.decode("utf-8", "replace")
+    return raw if raw is not None else s.encode("utf-8", "surrogatepass")
+
+
+def _fuzz_bases(work: Path) -> dict:
+    """Valid files of every format, from the real writers; the fuzzer mutates them."""
+    from tdcr.calib.model import CalibratedModel
+    from tdcr.calib.robot import load_robot
+    from tdcr.tracking.camera import default_camera, save_camera
+    robot = load_robot("mosqueda2018")
+    rec = work / "base_rec"
+    run_small(rec, video=False)
+    cam = work / "cam.yaml"
+    save_camera(default_camera(), cam)
+    from tdcr.calib import kinematics
+    traj_rows = ["t_s,x_m,y_m,z_m"]
+    for k, kap in enumerate(np.linspace(0, 5, 6)):
+        q = np.array([1.0, -0.5, -0.5]) * kap * 2e-3
+        tip = kinematics.tip_from_displacements(q, robot)
+        traj_rows.append(",".join(repr(float(v)) for v in (2.0 * k, *tip)))
+    tips = ["q0_m,q1_m,q2_m,x_m,y_m,z_m"] + [f"{0.001 * k},{-0.0005 * k},{-0.0005 * k},{0.001 * k},0.0,0.1"
+                                             for k in range(8)]
+    head = lambda p, n=12: "\n".join(p.read_text().split("\n")[:n]) + "\n"  # noqa: E731
+    return {
+        "robot": (ROOT / "calib" / "robots" / "mosqueda2018.toml").read_text(),
+        "camera": cam.read_text(),
+        "tipdata": "\n".join(tips) + "\n",
+        "trajectory": "\n".join(traj_rows) + "\n",
+        "model": CalibratedModel.nominal(robot, kind="extensible").to_json(),
+        "rec_json": (rec / "recording.json").read_text(),
+        "rec_tables": {n: head(rec / f"{n}.csv") for n in ("frames", "actuators", "targets", "truth")},
+        "track": head(rec / "track.csv", 40),
+        "robot_obj": robot,
+    }
+
+
+def fuzz(n_cases: int, seed: int = 0, show: int = 8) -> dict:
+    """Fuzz every file reader with ``n_cases`` hypothesis cases in total.
+
+    Parameters
+    ----------
+    n_cases : int
+        Split evenly over the readers.
+    seed : int
+        Hypothesis seed (the cases are reproducible).
+    show : int
+        Failures kept for printing.
+
+    Returns
+    -------
+    dict
+        ``cases``, ``documented_errors``, ``accepted``, ``failures`` (count), ``examples``, ``per_reader``.
+    """
+    from hypothesis import HealthCheck, Phase, given, settings
+    from hypothesis import seed as hseed
+    from hypothesis import strategies as st
+
+    from tdcr.calib.model import CalibratedModel
+    from tdcr.calib.robot import load_robot
+    from tdcr.calib.tipdata import load_any
+    from tdcr.control.compare import load_run
+    from tdcr.control.recording import read_recording
+    from tdcr.control.trajectories import load_trajectory_csv
+    from tdcr.tracking.camera import load_camera
+
+    documented = _documented()
+    work = Path(tempfile.mkdtemp(prefix="tdcr_fuzz_"))
+    try:
+        b = _fuzz_bases(work)
+        robot = b["robot_obj"]
+
+        def file_reader(name, fn):
+            def run(data: bytes):
+                p = work / name
+                p.write_bytes(data)
+                fn(p)
+            return run
+
+        def folder_reader(fn, with_track):
+            names = ["recording.json", "frames.csv", "actuators.csv", "targets.csv", "truth.csv"] + (
+                ["track.csv"] if with_track else [])
+            bases = {"recording.json": b["rec_json"], "track.csv": b["track"],
+                     **{f"{n}.csv": t for n, t in b["rec_tables"].items()}}
+
+            def run(data: bytes, which: int):
+                d = work / ("run" if with_track else "rec")
+                d.mkdir(exist_ok=True)
+                target = names[which % len(names)]
+                for n in names:
+                    (d / n).write_bytes(data if n == target else bases[n].encode())
+                fn(d)
+            return run, lambda which: bases[names[which % len(names)]]
+
+        readers = {
+            "robot TOML (load_robot)": (file_reader("r.toml", load_robot), b["robot"]),
+            "camera YAML (load_camera)": (file_reader("c.yaml", load_camera), b["camera"]),
+            "tip data CSV (load_any)": (file_reader("tips.csv", load_any), b["tipdata"]),
+            "trajectory CSV (load_trajectory_csv)": (file_reader("t.csv", lambda p: load_trajectory_csv(p, robot)),
+                                                     b["trajectory"]),
+            "model JSON (CalibratedModel.from_json)": (lambda data: CalibratedModel.from_json(
+                data.decode("utf-8", "replace")), b["model"]),
+        }
+        rec_run, rec_base = folder_reader(read_recording, False)
+        run_run, run_base = folder_reader(load_run, True)
+        folder_readers = {"recording (read_recording)": (rec_run, rec_base),
+                          "tracked run (compare.load_run)": (run_run, run_base)}
+
+        per = max(1, n_cases // (len(readers) + len(folder_readers)))
+        stats = {"cases": 0, "documented_errors": 0, "accepted": 0, "failures": 0, "examples": [], "per_reader": {}}
+
+        seen = set()
+
+        def record(name, fn, data):
+            stats["cases"] += 1
+            try:
+                fn()
+                stats["accepted"] += 1
+            except documented:
+                stats["documented_errors"] += 1
+            except Exception as e:   # noqa: BLE001 - the point: anything else is a failure
+                stats["failures"] += 1
+                stats["per_reader"][name] = stats["per_reader"].get(name, 0) + 1
+                key = (name, type(e).__name__)
+                if len(stats["examples"]) < show and key not in seen:
+                    seen.add(key)
+                    stats["examples"].append(f"{name}: {type(e).__name__}: {e} <- {data[:120]!r}")
+
+        contents = lambda base: st.one_of(st.binary(max_size=200), _mutations().map(lambda ops: _apply(base, ops)))  # noqa: E731
+        cfg = settings(max_examples=per, database=None, deadline=None, phases=[Phase.generate],
+                       suppress_health_check=list(HealthCheck))
+        def file_case(name, fn, base):
+            @hseed(seed)
+            @cfg
+            @given(contents(base))
+            def case(data):
+                record(name, lambda: fn(data), data)
+            return case
+
+        def folder_case(name, fn, base_of):
+            @hseed(seed)
+            @cfg
+            @given(st.integers(0, 5).flatmap(lambda w: st.tuples(st.just(w), contents(base_of(w)))))
+            def case(arg):
+                which, data = arg
+                record(name, lambda: fn(data, which), data)
+            return case
+
+        for name, (fn, base) in readers.items():
+            file_case(name, fn, base)()
+        for name, (fn, base_of) in folder_readers.items():
+            folder_case(name, fn, base_of)()
+        return stats
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ crash safety
+
+def _csv_lines(path: Path) -> list[str]:
+    return path.read_text(encoding="utf-8").split("\n") if path.is_file() else []
+
+
+def _count_video_frames(path: Path) -> int:
+    from tdcr.tracking.exceptions import InputError
+    from tdcr.tracking.video import VideoReader
+    try:
+        return sum(1 for _ in VideoReader(path))
+    except InputError:
+        return 0
+
+
+def crash(n_kills: int, seed: int = 0) -> dict:
+    """SIGKILL the small closed-loop run ``n_kills`` times at seeded random moments; check what is left.
+
+    Parameters
+    ----------
+    n_kills : int
+    seed : int
+        Seeds the kill times (uniform over the reference run's wall time).
+
+    Returns
+    -------
+    dict
+        ``kills``, ``readable`` (read_recording and ``tdcr replay`` both fine), ``rows_lost`` (complete CSV rows
+        missing or different from the reference run), ``json_invalid``, ``max_video_lag`` (frames.csv rows
+        beyond the last decodable video frame: frames in the writer's queue at the kill), ``problems``.
+    """
+    from tdcr.control.recording import read_recording
+    work = Path(tempfile.mkdtemp(prefix="tdcr_crash_"))
+    try:
+        ref = work / "reference"
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, __file__, "--_crash-child", str(ref)], capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise RuntimeError(f"reference run failed: {proc.stderr[-2000:]}")
+        run_wall = float(proc.stdout.strip().splitlines()[-1])
+        ref_lines = {n: _csv_lines(ref / n) for n in ("frames.csv", "actuators.csv", "targets.csv", "truth.csv",
+                                                      "track.csv")}
+        rng = random.Random(seed)
+        out = {"kills": 0, "readable": 0, "rows_checked": 0, "rows_lost": 0, "json_invalid": 0, "max_video_lag": 0,
+               "frames_at_kill": [], "problems": [], "reference_frames": len(ref_lines["frames.csv"]) - 2,
+               "reference_wall_s": time.perf_counter() - t0}
+        for k in range(n_kills):
+            folder = work / f"kill{k:02d}"
+            delay = rng.uniform(0.0, run_wall)
+            p = subprocess.Popen([sys.executable, __file__, "--_crash-child", str(folder)], stdout=subprocess.PIPE,
+                                 stderr=subprocess.DEVNULL, text=True)
+            assert p.stdout.readline().strip() == "ready"
+            time.sleep(delay)
+            p.send_signal(signal.SIGKILL)
+            p.wait()
+            out["kills"] += 1
+            problems = []
+            if not (folder / "recording.json").exists():
+                # killed before the recording was opened: nothing to read, nothing lost
+                out["readable"] += 1
+                out["frames_at_kill"].append(0)
+                continue
+            try:
+                json.loads((folder / "recording.json").read_text())
+            except ValueError as e:
+                out["json_invalid"] += 1
+                problems.append(f"recording.json: {e}")
+            try:
+                rec = read_recording(folder)
+                n_frames = rec.tables["frames"][1].shape[0]
+            except Exception as e:   # noqa: BLE001
+                problems.append(f"read_recording: {type(e).__name__}: {e}")
+                n_frames = -1
+            out["frames_at_kill"].append(n_frames)
+            for name, ref_l in ref_lines.items():
+                got = _csv_lines(folder / name)
+                complete = got[:-1]          # the text after the last newline is an unfinished row
+                out["rows_checked"] += len(complete)
+                lost = sum(1 for i, ln in enumerate(complete) if i >= len(ref_l) or ln != ref_l[i])
+                if lost:
+                    problems.append(f"{name}: {lost} complete rows differ from the reference")
+                out["rows_lost"] += lost
+                if name != "frames.csv" and n_frames >= 0 and len(complete) - 1 < n_frames - 1:
+                    # a table more than one row behind frames.csv lost rows that were written
+                    problems.append(f"{name}: {len(complete) - 1} rows for {n_frames} frames")
+                    out["rows_lost"] += n_frames - 1 - (len(complete) - 1)
+            videos = sorted(folder.glob("video_cam*"))
+            n_video = _count_video_frames(videos[0]) if videos else 0
+            if n_frames > 0:
+                out["max_video_lag"] = max(out["max_video_lag"], n_frames - n_video)
+            if n_video > 0:
+                r = subprocess.run([sys.executable, "-m", "tdcr.control.cli", "replay", str(folder), "--no-rrd"],
+                                   capture_output=True, text=True)
+                track = folder / "replay" / "track.csv"
+                n_track = len(_csv_lines(track)) - 2 if track.is_file() else -1
+                if r.returncode != 0 or n_track != min(n_video, n_frames):
+                    problems.append(f"tdcr replay: exit {r.returncode}, {n_track} rows for {n_video} video frames "
+                                    f"and {n_frames} frames.csv rows: {r.stderr.strip()[-300:]}")
+            if problems:
+                out["problems"].append(f"kill {k} at {delay:.2f} s: " + "; ".join(problems))
+            else:
+                out["readable"] += 1
+        return out
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _crash_child(folder: str) -> None:
+    t = {}
+
+    def ready():
+        print("ready", flush=True)
+        t["t0"] = time.perf_counter()
+    run_small(Path(folder), ready=ready)
+    print(f"{time.perf_counter() - t['t0']:.3f}", flush=True)
+
+
+# ------------------------------------------------------------------ long run
+
+def _vm(field: str) -> float:
+    """A /proc/self/status field (VmHWM, VmRSS) in MiB."""
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+class _Probe:
+    """A real controller with a stopwatch: per-frame wall time, RSS at chosen simulated times."""
+
+    def __init__(self, inner, marks_s):
+        self.inner = inner
+        self.marks = sorted(marks_s)
+        self.t, self.wall, self.rss = [], [], {}
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+    def step(self, t, *a, **kw):
+        self.t.append(t)
+        self.wall.append(time.perf_counter())
+        while self.marks and t >= self.marks[0]:
+            self.rss[self.marks.pop(0)] = (_vm("VmHWM"), _vm("VmRSS"))
+        return self.inner.step(t, *a, **kw)
+
+
+def _long_child(minutes: float, folder: str) -> None:
+    from tdcr.control.session import run_trajectory, with_lead_in
+    from tdcr.control.trajectories import seed_bend
+    robot, rig, eyes, cam = _rig_and_eyes()
+    duration = minutes * 60.0
+    n = max(4, int(round(duration / 2.0)) // 2 * 2)      # the seed's 2 s hold per sample
+    traj = with_lead_in(seed_bend(robot, n_samples=n, duration=duration - 2.0 - 1.0), 1.0)
+    marks = [m for m in (60.0, 300.0) if m < duration]
+    probe = _Probe(_closed_loop(robot), marks)
+    t0 = time.perf_counter()
+    run = run_trajectory("long", rig, eyes, probe, traj, Path(folder), cameras=[cam], video=False, progress=False)
+    wall = time.perf_counter() - t0
+    probe.rss[duration] = (_vm("VmHWM"), _vm("VmRSS"))
+    t = np.array(probe.t)
+    dt = np.diff(np.array(probe.wall))
+    first = dt[t[1:] < 60.0]
+    last = dt[t[1:] >= t[-1] - 60.0]
+    print(json.dumps({"sim_s": float(t[-1] + 1 / FPS), "frames": len(t), "wall_s": wall,
+                      "rss": {str(k): v for k, v in probe.rss.items()},
+                      "frame_ms_first_min": 1e3 * float(np.median(first)),
+                      "frame_ms_last_min": 1e3 * float(np.median(last)),
+                      "rmse_true_mm": 1e3 * float(run.summary.get("rmse_true_m") or float("nan")),
+                      "fault": run.summary.get("fault")}))
+
+
+def long_run(minutes: float) -> dict:
+    """Run the long closed-loop session in a child process (its own RSS) and return its figures."""
+    work = Path(tempfile.mkdtemp(prefix="tdcr_long_"))
+    try:
+        p = subprocess.run([sys.executable, __file__, "--_long-child", str(minutes), str(work / "long")],
+                           capture_output=True, text=True)
+        if p.returncode != 0:
+            raise RuntimeError(f"long run failed: {p.stderr[-2000:]}")
+        return json.loads(p.stdout.strip().splitlines()[-1])
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ main
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="500 fuzz cases, 3 kills, 1 simulated minute")
+    ap.add_argument("--cases", type=int, help="fuzz cases in total (default 10000; --quick 500)")
+    ap.add_argument("--kills", type=int, help="SIGKILLs (default 20; --quick 3)")
+    ap.add_argument("--minutes", type=float, help="simulated minutes of the long run (default 30; --quick 1)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--_crash-child", dest="crash_child", help=argparse.SUPPRESS)
+    ap.add_argument("--_long-child", dest="long_child", nargs=2, help=argparse.SUPPRESS)
+    a = ap.parse_args(argv)
+    if a.crash_child:
+        _crash_child(a.crash_child)
+        return 0
+    if a.long_child:
+        _long_child(float(a.long_child[0]), a.long_child[1])
+        return 0
+    cases = a.cases or (500 if a.quick else 10_000)
+    kills = a.kills if a.kills is not None else (3 if a.quick else 20)
+    minutes = a.minutes or (1.0 if a.quick else 30.0)
+
+    t0 = time.perf_counter()
+    fz = fuzz(cases, seed=a.seed)
+    t_fuzz = time.perf_counter() - t0
+    for ex in fz["examples"]:
+        print("fuzz failure:", ex)
+    t0 = time.perf_counter()
+    cr = crash(kills, seed=a.seed)
+    t_crash = time.perf_counter() - t0
+    for pr in cr["problems"]:
+        print("crash problem:", pr)
+    t0 = time.perf_counter()
+    lr = long_run(minutes)
+    t_long = time.perf_counter() - t0
+    rss = lr["rss"]
+    mark5 = "300.0" if "300.0" in rss else min(rss, key=float)
+    end = max(rss, key=float)
+    rows = [
+        ("fuzz cases tried (7 readers)", f"{fz['cases']}", f"{t_fuzz:.0f} s"),
+        ("  rejected with a documented error", f"{fz['documented_errors']}", ""),
+        ("  read as valid", f"{fz['accepted']}", ""),
+        ("  undocumented exceptions", f"{fz['failures']}", ", ".join(f"{k}: {v}" for k, v in fz["per_reader"].items())),
+        ("faults injected (SIGKILL)", f"{cr['kills']}", f"{t_crash:.0f} s; reference run "
+                                                         f"{cr['reference_frames']} frames"),
+        ("recordings readable after a kill", f"{cr['readable']}/{cr['kills']}",
+         "read_recording + tdcr replay up to the last complete frame"),
+        ("  frames recorded at the kills", f"{min(cr['frames_at_kill'])}..{max(cr['frames_at_kill'])}", ""),
+        ("  complete CSV rows checked / lost", f"{cr['rows_checked']} / {cr['rows_lost']}",
+         "vs the unkilled reference run, byte for byte"),
+        ("  invalid recording.json", f"{cr['json_invalid']}", "atomic replace"),
+        ("  video frames in flight at a kill, max", f"{cr['max_video_lag']}", "queued, not yet on disk"),
+        ("long run: simulated / wall", f"{lr['sim_s'] / 60:.1f} min / {lr['wall_s'] / 60:.1f} min",
+         f"{lr['sim_s'] / lr['wall_s']:.1f}x real time, {lr['frames']} frames, 1 camera 640x360 @ 5 fps, PI"),
+        (f"  peak RSS at {float(mark5) / 60:.0f} min", f"{rss[mark5][0]:.1f} MiB", f"RSS {rss[mark5][1]:.1f} MiB"),
+        (f"  peak RSS at {float(end) / 60:.0f} min", f"{rss[end][0]:.1f} MiB", f"RSS {rss[end][1]:.1f} MiB"),
+        ("  wall per frame, first / last minute", f"{lr['frame_ms_first_min']:.2f} / {lr['frame_ms_last_min']:.2f} ms",
+         "median"),
+        ("  true tip RMSE / fault", f"{lr['rmse_true_mm']:.2f} mm / {lr['fault']}", ""),
+    ]
+    w0 = max(len(r[0]) for r in rows)
+    w1 = max(len(r[1]) for r in rows)
+    print(f"{'figure':<{w0}}  {'value':>{w1}}  note")
+    for r in rows:
+        print(f"{r[0]:<{w0}}  {r[1]:>{w1}}  {r[2]}")
+    ok = fz["failures"] == 0 and cr["readable"] == cr["kills"] and cr["rows_lost"] == 0 and cr["json_invalid"] == 0
+    print(f"total {t_fuzz + t_crash + t_long:.0f} s; " + ("all checks passed" if ok else "CHECKS FAILED"))
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,44 @@
+"""The quick path of benchmarks/reliability.py (issue 7): fuzz, SIGKILL, long run, each small enough for CI."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "reliability.py"
+
+
+@pytest.fixture(scope="module")
+def rel():
+    spec = importlib.util.spec_from_file_location("tdcr_reliability", _PATH)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fuzz_readers_raise_only_documented_errors(rel):
+    s = rel.fuzz(210, seed=3)
+    assert s["cases"] >= 210
+    assert s["failures"] == 0, s["examples"]
+    assert s["documented_errors"] > 0 and s["accepted"] > 0     # the cases reach both outcomes
+
+
+def test_sigkill_leaves_readable_recordings_and_loses_no_row(rel):
+    s = rel.crash(3, seed=1)
+    assert s["kills"] == 3
+    assert s["problems"] == []
+    assert s["readable"] == 3 and s["rows_lost"] == 0 and s["json_invalid"] == 0
+    assert s["rows_checked"] > 0
+
+
+def test_long_run_reports_rss_and_frame_times(rel):
+    s = rel.long_run(1.0)
+    assert s["fault"] is None
+    assert abs(s["sim_s"] - 60.0) < 1.0
+    assert s["frames"] == pytest.approx(300, abs=2)
+    assert all(v[0] > 0 for v in s["rss"].values())
+    assert s["frame_ms_first_min"] > 0 and s["frame_ms_last_min"] > 0
