@@ -399,6 +399,9 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
             rig.command(t, q)
             s = rig.read()
             frames = s.frame if isinstance(s.frame, tuple) else (s.frame,)
+            # the frame's rows first, then its images: a run killed in between leaves a video no longer than
+            # frames.csv (replay tracks up to the last complete frame), never a frame without a timestamp
+            writer.write_sample(s, target)
             if video and s.frame is not None:
                 if not videos:
                     videos = [VideoWriter(folder / f"video_cam{k}{CODECS[codec][1]}", rig.fps,
@@ -407,7 +410,6 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
                 for vw, f in zip(videos, frames):
                     vw.write(f)
             r = eyes.step(frames if len(cameras) > 1 else frames[0], s.t_s)
-            writer.write_sample(s, target)
             fl = r.flags
             # feed back only estimates updated by this frame's measurement: a coasting filter is a guess
             ok = bool(fl.accepted) and bool(np.all(np.isfinite(r.tip)))
