@@ -266,7 +266,7 @@ def fuzz(n_cases: int, seed: int = 0, show: int = 8) -> dict:
         folder_readers = {"recording (read_recording)": (rec_run, rec_base),
                           "tracked run (compare.load_run)": (run_run, run_base)}
 
-        per = max(1, n_cases // (len(readers) + len(folder_readers)))
+        per = max(1, -(-n_cases // (len(readers) + len(folder_readers))))   # at least n_cases in total
         stats = {"cases": 0, "documented_errors": 0, "accepted": 0, "failures": 0, "examples": [], "per_reader": {}}
 
         seen = set()
@@ -551,10 +551,10 @@ def main(argv=None) -> int:
          "vs the unkilled reference run, byte for byte"),
         ("  invalid recording.json", f"{cr['json_invalid']}", "atomic replace"),
         ("  video frames in flight at a kill, max", f"{cr['max_video_lag']}", "queued, not yet on disk"),
-        ("long run: simulated / wall", f"{lr['sim_s'] / 60:.1f} min / {lr['wall_s'] / 60:.1f} min",
+        ("long run: simulated / wall", f"{lr['sim_s']:.0f} s / {lr['wall_s']:.0f} s",
          f"{lr['sim_s'] / lr['wall_s']:.1f}x real time, {lr['frames']} frames, 1 camera 640x360 @ 5 fps, PI"),
-        (f"  peak RSS at {float(mark5) / 60:.0f} min", f"{rss[mark5][0]:.1f} MiB", f"RSS {rss[mark5][1]:.1f} MiB"),
-        (f"  peak RSS at {float(end) / 60:.0f} min", f"{rss[end][0]:.1f} MiB", f"RSS {rss[end][1]:.1f} MiB"),
+        *[(f"  peak RSS (VmHWM) at {float(m) / 60:.0f} simulated min", f"{rss[m][0]:.1f} MiB",
+            f"current RSS {rss[m][1]:.1f} MiB") for m in sorted({mark5, end}, key=float)],
         ("  wall per frame, first / last minute", f"{lr['frame_ms_first_min']:.2f} / {lr['frame_ms_last_min']:.2f} ms",
          "median"),
         ("  true tip RMSE / fault", f"{lr['rmse_true_mm']:.2f} mm / {lr['fault']}", ""),
