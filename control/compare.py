@@ -55,6 +55,10 @@ def _read_table(path: Path) -> tuple[list[str], np.ndarray]:
             rows = list(csv.reader(f))
     except FileNotFoundError:
         raise FileFormatError(path, None, "missing") from None
+    except UnicodeDecodeError as e:
+        raise FileFormatError(path, None, f"not a UTF-8 text file: {e}") from None
+    except csv.Error as e:
+        raise FileFormatError(path, None, f"not a CSV file: {e}") from None
     if not rows:
         raise FileFormatError(path, None, "empty (expected a header line)")
     head = rows[0]
@@ -79,16 +83,17 @@ def load_run(folder) -> RunData:
     """Read a tracked run (a recording folder with track.csv)."""
     folder = Path(folder)
     meta_path = folder / "recording.json"
-    try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise FileFormatError(meta_path, None, "missing: not a recording folder") from None
-    except json.JSONDecodeError as e:
-        raise FileFormatError(meta_path, None, f"not valid JSON: {e}") from None
+    from tdcr.control.recording import read_meta
+    meta = read_meta(folder)   # checks JSON and format_version
     if "samples_t_s" not in meta or "samples_tip_m" not in meta:
         raise FileFormatError(meta_path, "samples_t_s", "missing: the recording has no trajectory samples to score")
-    st = np.asarray(meta["samples_t_s"], float)
-    sx = np.asarray(meta["samples_tip_m"], float).reshape(-1, 3)
+    try:
+        st = np.asarray(meta["samples_t_s"], float).reshape(-1)
+        sx = np.asarray(meta["samples_tip_m"], float).reshape(-1, 3)
+    except (TypeError, ValueError) as e:
+        raise FileFormatError(meta_path, "samples_t_s/samples_tip_m", f"expected numbers (s, m): {e}") from None
+    if len(st) != len(sx):
+        raise FileFormatError(meta_path, "samples_tip_m", f"{len(sx)} tips for {len(st)} sample times")
     track = folder / "track.csv"
     head, data = _read_table(track)
     t = _cols(head, data, track, ["t_s"])[:, 0]

@@ -379,7 +379,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     writer = RecordingWriter(folder, meta, robot.n_tendons, [m.name for m in robot.markers], truth=has_truth,
                              overwrite=True)
     videos = []
-    track_f = (folder / "track.csv").open("w", newline="", encoding="utf-8")
+    # line-buffered like the recording's tables: a killed run leaves every complete row on disk
+    track_f = (folder / "track.csv").open("w", buffering=1, newline="", encoding="utf-8")
     track = csv.writer(track_f, lineterminator="\n")
     track.writerow(_track_header(names, len(cameras)))
     rows_t, rows_target, rows_tip, rows_std, rows_true, rows_ok, rows_qc, rows_qe = ([] for _ in range(8))
@@ -402,6 +403,9 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
             rig.command(t, q)
             s = rig.read()
             frames = s.frame if isinstance(s.frame, tuple) else (s.frame,)
+            # the frame's rows first, then its images: a run killed in between leaves a video no longer than
+            # frames.csv (replay tracks up to the last complete frame), never a frame without a timestamp
+            writer.write_sample(s, target)
             if video and s.frame is not None:
                 if not videos:
                     videos = [VideoWriter(folder / f"video_cam{k}{CODECS[codec][1]}", rig.fps,
@@ -410,7 +414,6 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
                 for vw, f in zip(videos, frames):
                     vw.write(f)
             r = eyes.step(frames if len(cameras) > 1 else frames[0], s.t_s)
-            writer.write_sample(s, target)
             fl = r.flags
             # feed back only estimates updated by this frame's measurement: a coasting filter is a guess
             ok = bool(fl.accepted) and bool(np.all(np.isfinite(r.tip)))
@@ -542,6 +545,8 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
         # checked before anything runs: the jam is injected minutes later, in the closed-loop run
         raise InputError(f"--stall TENDON must be a tendon index 0..{robot.n_tendons - 1} of robot "
                          f"{robot.name!r}, got {stall[0]}")
+    # a bad trajectory file fails now, before any rig starts or anything is written
+    test_traj = test_trajectory(opts.trajectory, robot)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -582,7 +587,6 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
 
     limits = Limits.from_robot(robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
-    test_traj = test_trajectory(opts.trajectory, robot)
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick))
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
@@ -608,7 +612,9 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     t0 = time.perf_counter()
     result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed)
     model = result.model
-    (out / "fit.json").write_text(result.to_json())
+    tmp = out / "fit.json.tmp"
+    tmp.write_text(result.to_json(), encoding="utf-8")
+    tmp.replace(out / "fit.json")   # atomic, like report.json
     report["fit"] = {"seconds": time.perf_counter() - t0, **_jsonable(fit_eval),
                      "parameters": _jsonable(result.to_dict().get("parameters", {}))}
     say(f"fit in {report['fit']['seconds']:.2f} s: held-out RMSE "
