@@ -76,8 +76,8 @@ def _closed_loop(robot):
 
 
 def _short_trajectory(robot):
-    from tdcr.control.session import quick_trajectory, test_trajectory, with_lead_in
-    return with_lead_in(quick_trajectory(test_trajectory("seed", robot), 8), 1.0)
+    from tdcr.control.session import quick_trajectory, load_test_trajectory, with_lead_in
+    return with_lead_in(quick_trajectory(load_test_trajectory("seed", robot), 8), 1.0)
 
 
 def run_small(folder: Path, *, video: bool = True, ready=None):

@@ -11,7 +11,6 @@ the true RMSE where known, mean, max and settling.
 from __future__ import annotations
 
 import csv
-import json
 from pathlib import Path
 
 import numpy as np

@@ -147,6 +147,7 @@ class _Feedback(_Controller):
         self.integral = np.zeros(3)
         self._lost_since = None
         self._last_target = None
+        self._seen = False
 
     def reset(self):
         super().reset()
@@ -154,12 +155,18 @@ class _Feedback(_Controller):
         self._lost_since = None
 
     def _tracking(self, t_s, tracking_ok):
-        """True to act on the measurement; hold while lost; raise after the timeout."""
+        """True to act on the measurement; hold while lost; raise after the timeout.
+
+        Before the first measurement (the filter's start-up) nothing is lost yet.
+        """
         if tracking_ok:
+            self._seen = True
             if self._lost_since is not None:
                 self.stats.events.append((t_s, f"tracking back after {t_s - self._lost_since:.2f} s; resuming"))
                 self._lost_since = None
             return True
+        if not self._seen:
+            return False
         self.stats.lost_steps += 1
         if self._lost_since is None:
             self._lost_since = t_s

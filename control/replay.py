@@ -15,7 +15,6 @@ itself for oy = 0).
 from __future__ import annotations
 
 import csv
-import json
 import sys
 import time
 from dataclasses import dataclass
@@ -361,7 +360,6 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
         raise InputError(f"{len(videos)} videos but {len(cameras)} cameras")
     # decoding overlaps tracking (one core each)
     readers = [VideoReader(v, frames_csv, prefetch=4 if len(videos) == 1 else 2) for v in videos]
-    reader = readers[0]
     if len(cameras) == 1:
         ft = FrameTracker(cameras[0], robot, sigma_px=sigma_px, plane_std=plane_std)
     else:
@@ -378,10 +376,11 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     total = min(len(r) for r in readers) or None
     if max_frames is not None and total:
         total = min(total, max_frames)
-    times = reader._times
-    if times is not None and reader.frame_count and reader.frame_count > len(times):
-        # more frames than timestamps: frames.csv is the earlier writer, so it is the wrong file, not a cut one
-        raise FileFormatError(frames_csv, None, f"{len(times)} rows but {videos[0]} has {reader.frame_count} frames")
+    for reader, v in zip(readers, videos):
+        times = reader._times
+        if times is not None and reader.frame_count and reader.frame_count > len(times):
+            # more frames than timestamps: frames.csv is the earlier writer, so it is the wrong file, not a cut one
+            raise FileFormatError(frames_csv, None, f"{len(times)} rows but {v} has {reader.frame_count} frames")
     rows = []
     t0 = time.perf_counter()
     bar = tqdm(total=total, disable=not show, unit="frame", desc="replay")

@@ -33,7 +33,6 @@ from pathlib import Path
 
 import numpy as np
 
-from tdcr.calib import kinematics
 from tdcr.calib.fit import FitSpec, evaluate, fit, split
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
@@ -275,7 +274,7 @@ def with_lead_in(traj: Trajectory, lead_in_s: float) -> Trajectory:
     return replace(traj, t_s=t)
 
 
-def test_trajectory(name: str, robot: Robot) -> Trajectory:
+def load_test_trajectory(name: str, robot: Robot) -> Trajectory:
     path = Path(name)
     if path.suffix.lower() == ".csv" or path.exists():
         from tdcr.control.trajectories import load_trajectory_csv
@@ -546,7 +545,7 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
         raise InputError(f"--stall TENDON must be a tendon index 0..{robot.n_tendons - 1} of robot "
                          f"{robot.name!r}, got {stall[0]}")
     # a bad trajectory file fails now, before any rig starts or anything is written
-    test_traj = test_trajectory(opts.trajectory, robot)
+    test_traj = load_test_trajectory(opts.trajectory, robot)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()

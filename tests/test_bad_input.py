@@ -62,12 +62,12 @@ def recording(tmp_path_factory):
     from tdcr.calib.robot import load_robot
     from tdcr.control.controllers import Limits, OpenLoop
     from tdcr.control.session import (SessionOptions, make_eyes, make_virtual_rig, quick_trajectory,
-                                      run_trajectory, test_trajectory)
+                                      run_trajectory, load_test_trajectory)
     robot = load_robot("mosqueda2018")
     opts = SessionOptions(fps=5.0, n_cameras=1, seed=1)
     rig = make_virtual_rig(robot, opts)
     cams = rig.true_cameras
-    traj = quick_trajectory(test_trajectory("seed", robot), 20)
+    traj = quick_trajectory(load_test_trajectory("seed", robot), 20)
     folder = tmp_path_factory.mktemp("rec") / "run"
     lim = Limits.from_robot(robot)
     run_trajectory("bad_input", rig, make_eyes(cams, robot), OpenLoop(CalibratedModel.nominal(robot), lim, 0.2),
@@ -166,7 +166,6 @@ def test_replay_video_more_frames_than_frames_csv(recording, tmp_path, capsys):
     """frames.csv shorter than the video (the video is the later writer): a clear error naming both counts."""
     rec = _copy_rec(recording, tmp_path)
     lines = (rec / "frames.csv").read_text().splitlines()
-    n_video = len(lines) - 1
     (rec / "frames.csv").write_text("\n".join(lines[:4]) + "\n")
     _expect_user_error(["replay", str(rec), "--no-rrd"], capsys,
                        names=["frames.csv", "3 rows", "more frames"], out_dir=rec)

@@ -57,10 +57,14 @@ def test_modes_improve_in_order_and_vision_agrees_with_truth(lossy_session):
 def test_lost_tracking_holds_resumes_and_is_flagged(lossy_session):
     out, report = lossy_session
     s = report["modes"]["closed_loop"]
-    assert s["fault"] is None and s["lost_episodes"] == 1
+    assert s["fault"] is None and s["lost_episodes"] >= 1
     assert s["tracking_lost_frames"] >= int(2.0 * 15) - 2   # 2 s at 15 fps, give or take the gate
-    events = " ".join(msg for _, msg in report["events"])
-    assert "tracking lost" in events and "resuming" in events
+    # the injected 2 s blackout is one episode; any other is one of the rig's random occlusions (short)
+    import re
+    backs = [float(m.group(1)) for _, msg in report["events"]
+             if (m := re.search(r"closed_loop t=[\d.]+ s: tracking back after ([\d.]+) s", msg))]
+    assert len(backs) == s["lost_episodes"]
+    assert sum(1.9 <= b <= 2.2 for b in backs) == 1 and all(b < 1.0 for b in backs if not 1.9 <= b <= 2.2)
     run = load_run(out / "closed_loop")
     blind = (run.t_s >= 20.1) & (run.t_s < 21.9)
     assert not np.any(run.tracking_ok[blind])                 # flagged, not silently guessed
