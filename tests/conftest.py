@@ -1,7 +1,8 @@
 """Shared test fixtures: where the real datasets live.
 
 CI has ``../shared/data`` beside the checkout; a git worktree nested one level
-deeper (``/work/wt/calib``) finds it one parent up, so the parents are searched.
+deeper (``WORKSPACE/wt/NAME``) finds it one parent further up, so the parents
+are searched.
 """
 
 from pathlib import Path
