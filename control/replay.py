@@ -105,6 +105,8 @@ class FrameTracker:
         Filter process noise density (m^2/s^3); default from :func:`tip_speed_bound`.
     max_marker_misses : int
         Frames a non-tip marker is searched around its last position before a full-frame search.
+    history : bool
+        Keep the filter's per-frame history for the RTS smoother (replay); live runs pass False.
     max_coast : int
         Frames without a tip measurement before the filter's track is lost.
     plane_std : float
@@ -119,7 +121,7 @@ class FrameTracker:
 
     def __init__(self, camera: Camera, robot: Robot, *, sigma_px: float = 0.05, q: float | None = None,
                  max_marker_misses: int = 5, max_coast: int = 30, plane_std: float = 2e-3,
-                 min_update_quality: float = 0.8):
+                 min_update_quality: float = 0.8, history: bool = True):
         if camera.base2camera is None:
             raise InputError("replay needs a camera file with base2camera (run the extrinsics calibration)")
         if not robot.markers:
@@ -143,7 +145,7 @@ class FrameTracker:
         self.min_update_quality = float(min_update_quality)
         self._center = camera_center(camera)
         q = q if q is not None else process_noise_from_speed(tip_speed_bound(robot), 1.0)
-        self.filter = TipFilter(q, max_coast=max_coast)
+        self.filter = TipFilter(q, max_coast=max_coast, history=history)
         self.max_marker_misses = int(max_marker_misses)
         self._last = {n: None for n in self.names}
         self._misses = {n: 0 for n in self.names}
@@ -241,13 +243,13 @@ class MultiCameraTracker:
     """
 
     def __init__(self, cameras, robot: Robot, *, sigma_px: float = 0.05, q: float | None = None,
-                 max_marker_misses: int = 5, max_coast: int = 30):
+                 max_marker_misses: int = 5, max_coast: int = 30, history: bool = True):
         self.cameras = list(cameras)
         if len(self.cameras) < 2:
             raise InputError("MultiCameraTracker needs >= 2 cameras; use FrameTracker for one")
         # one FrameTracker per camera for detection and its per-camera bookkeeping; the filter is shared
         self.views = [FrameTracker(c, robot, sigma_px=sigma_px, q=q, max_marker_misses=max_marker_misses,
-                                   max_coast=max_coast) for c in self.cameras]
+                                   max_coast=max_coast, history=history) for c in self.cameras]
         self.names = self.views[0].names
         self.tip_name, self.tip_index = self.views[0].tip_name, self.views[0].tip_index
         self.filter = self.views[0].filter

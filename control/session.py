@@ -222,11 +222,14 @@ def calibrate_cameras(rig, robot: Robot, out: Path, *, n_views: int, seed: int) 
 
 
 def make_eyes(cameras, robot: Robot):
-    """The per-frame tracker: ray-plane for one camera, triangulation for more."""
+    """The live per-frame tracker: ray-plane for one camera, triangulation for more.
+
+    Live runs never smooth, so the filter keeps no per-frame history.
+    """
     from tdcr.control.replay import FrameTracker, MultiCameraTracker
     if len(cameras) == 1:
-        return FrameTracker(cameras[0], robot)
-    return MultiCameraTracker(cameras, robot)
+        return FrameTracker(cameras[0], robot, history=False)
+    return MultiCameraTracker(cameras, robot, history=False)
 
 
 # ------------------------------------------------------------ trajectories
@@ -382,7 +385,14 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     track_f = (folder / "track.csv").open("w", buffering=1, newline="", encoding="utf-8")
     track = csv.writer(track_f, lineterminator="\n")
     track.writerow(_track_header(names, len(cameras)))
-    rows_t, rows_target, rows_tip, rows_std, rows_true, rows_ok, rows_qc, rows_qe = ([] for _ in range(8))
+    # per-frame results in buffers sized once (the frame count is known): a long run's memory stays
+    # flat, where lists of small arrays grew by about a kilobyte a frame
+    n_t = robot.n_tendons
+    buf_t = np.full(n_frames, np.nan)
+    buf_target, buf_tip, buf_std, buf_true = (np.full((n_frames, 3), np.nan) for _ in range(4))
+    buf_ok = np.zeros(n_frames, bool)
+    buf_qc, buf_qe = np.full((n_frames, n_t), np.nan), np.full((n_frames, n_t), np.nan)
+    done = 0
     stall = StallDetector(robot.n_tendons, rig.fps) if stall_detector else None
     fault = None
     measured, ok, q_meas = None, False, None
@@ -429,15 +439,11 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
             row += [*r.tip, *r.tip_std, int(r.detections[eyes.tip_name].ok), int(fl.accepted), int(fl.gated),
                     int(fl.coasting), int(fl.lost), int(fl.reacquired), fl.nis, *target]
             track.writerow([repr(float(v)) if isinstance(v, (float, np.floating)) else v for v in row])
-            rows_t.append(s.t_s)
-            rows_target.append(target)
-            rows_tip.append(r.tip)
-            rows_std.append(r.tip_std)
-            rows_ok.append(ok)
-            rows_qc.append(s.q_cmd)
-            rows_qe.append(s.q_enc)
+            buf_t[i], buf_target[i], buf_tip[i], buf_std[i], buf_ok[i] = s.t_s, target, r.tip, r.tip_std, ok
+            buf_qc[i], buf_qe[i] = s.q_cmd, s.q_enc
             if s.truth is not None:
-                rows_true.append(s.truth["tip"])
+                buf_true[i] = s.truth["tip"]
+            done = i + 1
             if viz is not None:
                 viz.log_run_frame(name, i, s, frames, r, target, controller, per_camera=dets)
             if stall is not None:
@@ -457,10 +463,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
         for vw in videos:
             vw.close()
     wall = time.perf_counter() - t_wall
-    t = np.array(rows_t)
-    tip = np.array(rows_tip).reshape(-1, 3)
-    tip_true = np.array(rows_true).reshape(-1, 3) if rows_true else None
-    ok = np.array(rows_ok, bool)
+    t, tip, ok = buf_t[:done], buf_tip[:done], buf_ok[:done]
+    tip_true = buf_true[:done] if has_truth else None
     summary = {"frames": int(len(t)), "wall_s": wall, "realtime_factor": (len(t) / rig.fps) / max(wall, 1e-9),
                "tracking_lost_frames": int(np.sum(~ok))}
     n_done = traj.index(t[-1]) + 1 if len(t) else 0
@@ -482,8 +486,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
         events.append((float(t[-1]) if len(t) else 0.0, fault))
     summary["fault"] = fault
     writer.close(complete=fault is None, summary=_jsonable(summary), fault=fault)
-    return RunResult(name, folder, t, np.array(rows_target).reshape(-1, 3), tip, np.array(rows_std).reshape(-1, 3),
-                     tip_true, ok, np.array(rows_qc), np.array(rows_qe), traj, summary, events, fault)
+    return RunResult(name, folder, t, buf_target[:done], tip, buf_std[:done], tip_true, ok, buf_qc[:done],
+                     buf_qe[:done], traj, summary, events, fault)
 
 
 def _jsonable(d):

@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from tdcr.tracking.filter import TipFilter, cv_model, nees_band, process_noise_from_speed, rts_smooth
+from tdcr.tracking.exceptions import InputError
 
 DT = 1 / 30
 Q_DENSITY = process_noise_from_speed(0.039, 1.0)  # the seed robot: ell/d * 5.7 mm/s, tau = 1 s
@@ -105,3 +106,23 @@ def test_rts_smoother_beats_filter_and_matches_function_form():
     F, Q = cv_model(DT, Q_DENSITY)
     x2, _ = rts_smooth(xf, np.array([o[1] for o in out]), [F] * len(xf), [Q] * len(xf))
     np.testing.assert_allclose(x2[1:], xsm[1:], atol=1e-12)
+
+
+def test_a_filter_without_history_estimates_the_same_and_refuses_to_smooth():
+    """A live tracker keeps no per-frame history (flat memory over long runs); its estimates are unchanged."""
+    rng = np.random.default_rng(3)
+    kept, live = TipFilter(1e-3), TipFilter(1e-3, history=False)
+    R = np.eye(3) * 1e-8
+    for k in range(300):
+        z = np.array([0.01 * np.sin(k / 30), 0.0, 0.2]) + rng.normal(0, 1e-4, 3)
+        for f in (kept, live):
+            f.predict(1 / 30)
+            if k % 17:
+                f.update(z, R)
+            else:
+                f.miss()
+        np.testing.assert_array_equal(live.position, kept.position)
+        np.testing.assert_array_equal(live.P, kept.P)
+    assert kept.smoothed()[0].shape == (300, 6)
+    with pytest.raises(InputError, match="no history"):
+        live.smoothed()

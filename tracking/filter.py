@@ -116,10 +116,13 @@ class TipFilter:
         Frames without an accepted measurement before the track is lost.
     init_velocity_std : float
         Velocity standard deviation (m/s) at (re-)initialisation.
+    history : bool
+        Keep every frame's state for :meth:`smoothed` (offline replay); a live
+        tracker passes False.
     """
 
     def __init__(self, q: float, *, gate_probability: float = 0.997, max_coast: int = 30,
-                 init_velocity_std: float = 0.05):
+                 init_velocity_std: float = 0.05, history: bool = True):
         if not q > 0:
             raise InputError(f"q must be > 0, got {q}")
         if not 0 < gate_probability < 1:
@@ -135,7 +138,9 @@ class TipFilter:
         self.last = StepFlags(coasting=True, lost=True)
         self._pending = None  # (F, Q) of the last predict, for the smoother
         self._model_dt, self._model = None, None
-        # history for the RTS smoother: one entry per finished frame
+        # history for the RTS smoother: one entry per finished frame (about 2 kB); a live
+        # tracker that never smooths keeps none, so a long run's memory stays flat
+        self.history = bool(history)
         self._xs, self._Ps, self._Fs, self._Qs, self._seg = [], [], [], [], []
         self._segment = -1
 
@@ -250,6 +255,9 @@ class TipFilter:
         return False
 
     def _record(self):
+        if not self.history:
+            self._pending = None
+            return
         F, Q = self._pending if self._pending is not None else cv_model(0.0, self.q)
         self._pending = None
         self._Fs.append(F)
@@ -275,6 +283,8 @@ class TipFilter:
         Ps : ndarray, shape (n, 6, 6)
             NaN for frames before the first measurement.
         """
+        if not self.history:
+            raise InputError("this filter keeps no history (history=False): nothing to smooth")
         xs, Ps = np.array(self._xs), np.array(self._Ps)
         seg = np.array(self._seg)
         Fs = np.array(self._Fs)
