@@ -144,3 +144,40 @@ def test_extrinsics_from_base_target(robot):
     assert ang < 0.2 and dc < 3e-3
     with pytest.raises(InputError, match="not found"):
         extrinsics_from_target(cam, np.zeros((720, 1280, 3), np.uint8), target)
+
+
+def test_mutated_camera_files_never_crash_the_process(tmp_path, robot):
+    """Regression: OpenCV's FileStorage parser aborted the process (heap corruption) on a few mutated
+    bytes of a valid camera file; load_camera now reads it in Python. Run in a subprocess so an abort
+    fails this test instead of killing pytest."""
+    import subprocess
+    import sys
+    save_camera(default_camera(robot), tmp_path / "base.yaml")
+    code = f"""
+import random
+from tdcr.tracking.camera import load_camera
+from tdcr.tracking.exceptions import InputError
+base = open({str(tmp_path / "base.yaml")!r}, "rb").read()
+rng = random.Random(0)
+chars = bytes(range(32, 127)) + b"\\n\\t"
+bad = 0
+for k in range(1500):
+    b = bytearray(base)
+    for _ in range(rng.randint(1, 6)):
+        i, op = rng.randrange(len(b)), rng.random()
+        if op < 0.4: b[i] = rng.choice(chars)
+        elif op < 0.7: del b[i:i + rng.randint(1, 20)]
+        else: b[i:i] = bytes(rng.choice(chars) for _ in range(rng.randint(1, 10)))
+    open({str(tmp_path / "c.yaml")!r}, "wb").write(b)
+    try:
+        load_camera({str(tmp_path / "c.yaml")!r})
+    except InputError:
+        pass
+    except Exception as e:
+        bad += 1
+        print(type(e).__name__, e)
+print("undocumented", bad)
+"""
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-500:]
+    assert r.stdout.strip().endswith("undocumented 0"), r.stdout[-500:]

@@ -18,6 +18,7 @@ tools write (``camera_matrix``, ``distortion_coefficients``, ``image_width``,
 from __future__ import annotations
 
 import math
+import re
 
 from dataclasses import dataclass
 from pathlib import Path
@@ -135,68 +136,141 @@ def save_camera(camera: Camera, path) -> None:
     fs.release()
 
 
+_KEY = re.compile(r"([A-Za-z_]\w*)\s*:(.*)")
+_FIELD = re.compile(r"(rows|cols|dt|data)\s*:(.*)")
+
+
+def _scalar(text):
+    """A FileStorage scalar: int, float, or (quoted or bare) string."""
+    t = text.strip()
+    if re.fullmatch(r"[+-]?\d+", t):
+        return int(t)
+    try:
+        return float(t)
+    except ValueError:
+        return t[1:-1] if len(t) >= 2 and t[0] == t[-1] == '"' else t
+
+
+def read_filestorage_yaml(path) -> dict:
+    """The top-level keys of an OpenCV FileStorage YAML file: scalars and ``!!opencv-matrix`` arrays.
+
+    A pure-Python reader of the subset camera files use (what ``cv2.FileStorage``
+    and OpenCV's calibration tools write: ``%YAML:1.0``, ``key: scalar``,
+    ``key: !!opencv-matrix`` with ``rows``, ``cols``, ``dt``, ``data: [...]``).
+    OpenCV's own parser is not given untrusted text: fuzzing showed a few
+    mutated bytes of a valid camera file abort the process in it (heap
+    corruption in 3,000 ASCII mutations, every seed tried).
+
+    Raises
+    ------
+    FileFormatError
+        Naming the file, the line and what was expected.
+    """
+    p = Path(path)
+    try:
+        lines = p.read_text(encoding="utf-8").splitlines()
+    except UnicodeDecodeError as e:
+        raise FileFormatError(p, None, f"not a UTF-8 text file: {e}") from None
+    out, i = {}, 0
+    while i < len(lines):
+        line, s = lines[i], lines[i].strip()
+        if not s or s.startswith("#") or s.startswith("%YAML") or s == "---":
+            i += 1
+            continue
+        m = _KEY.fullmatch(line)
+        if m is None:
+            raise FileFormatError(p, None, f"expected 'key: value' at the top level, got {s[:40]!r}", line=i + 1)
+        key, rest = m.group(1), m.group(2).strip()
+        if key in out:
+            raise FileFormatError(p, key, "given twice", line=i + 1)
+        start, i = i + 1, i + 1
+        if not rest.startswith("!!opencv-matrix"):
+            if rest.startswith(("!!", "{", "[")) or not rest:
+                raise FileFormatError(p, key, "expected a scalar or an !!opencv-matrix", line=start)
+            out[key] = _scalar(rest)
+            continue
+        fields = {}
+        while i < len(lines) and lines[i][:1].isspace():
+            sub = lines[i].strip()
+            if not sub or sub.startswith("#"):
+                i += 1
+                continue
+            f = _FIELD.fullmatch(sub)
+            if f is None or f.group(1) in fields:
+                raise FileFormatError(p, key, f"expected rows, cols, dt and data once each, got {sub[:40]!r}",
+                                      line=i + 1)
+            name, val = f.group(1), f.group(2).strip()
+            if name == "data":
+                first = i
+                while "]" not in val:
+                    i += 1
+                    if i >= len(lines):
+                        raise FileFormatError(p, key, "data: '[' without its ']'", line=first + 1)
+                    val += " " + lines[i].strip()
+                inner, _, tail = val.partition("]")
+                if not inner.lstrip().startswith("[") or tail.strip():
+                    raise FileFormatError(p, key, "expected data: [ numbers ]", line=first + 1)
+                try:
+                    nums = [float(v) for v in inner.lstrip()[1:].split(",") if v.strip()]
+                except ValueError:
+                    raise FileFormatError(p, key, "data: expected numbers", line=first + 1) from None
+                fields["data"] = nums
+            else:
+                fields[name] = val
+            i += 1
+        try:
+            rows, cols = int(fields["rows"]), int(fields["cols"])
+            dt = fields["dt"].strip('"')
+            data = fields["data"]
+        except (KeyError, ValueError):
+            raise FileFormatError(p, key, "an !!opencv-matrix needs integer rows, cols, a dt and data",
+                                  line=start) from None
+        channels = int(dt[:-1]) if len(dt) > 1 and dt[:-1].isdigit() else 1
+        if rows < 0 or cols < 0 or len(data) != rows * cols * channels:
+            raise FileFormatError(p, key, f"{rows}x{cols}x{channels} matrix but {len(data)} numbers", line=start)
+        out[key] = np.array(data, dtype=np.float64).reshape((rows, cols, channels) if channels > 1 else (rows, cols))
+    return out
+
+
 def load_camera(path) -> Camera:
     """Read a camera file written by OpenCV's calibration tools or :func:`save_camera`.
 
     Raises
     ------
     FileFormatError
-        Missing file, not FileStorage, or a key missing or of the wrong shape.
+        Missing file, not FileStorage YAML, or a key missing or of the wrong shape.
     """
     p = Path(path)
     if not p.is_file():
         raise FileFormatError(p, None, "no such camera file")
-    raw = p.read_bytes()
-    bad = next((k for k, c in enumerate(raw) if c > 126 or (c < 32 and c not in (9, 10, 13))), None)
-    if bad is not None:
-        # OpenCV's FileStorage parser corrupted its heap (double free) on some non-ASCII bytes (fuzzing,
-        # benchmarks/reliability.py); camera files are ASCII, so nothing else reaches it
-        line = raw[:bad].count(b"\n") + 1
-        raise FileFormatError(p, None, f"expected an ASCII text file, got byte 0x{raw[bad]:02x}", line=line)
-    try:
-        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as e:
-        # OpenCV 5's binding re-raises a parse error as SystemError with the cv2.error as its cause
-        cause = e.__cause__ if isinstance(e, SystemError) and e.__cause__ is not None else e
-        msg = getattr(cause, "msg", str(cause)).strip().splitlines()[-1]
-        raise FileFormatError(p, None, f"not an OpenCV FileStorage file: {msg}") from None
-    if not fs.isOpened():
-        raise FileFormatError(p, None, "not an OpenCV FileStorage file")
-    try:
-        def mat(key, required=True):
-            node = fs.getNode(key)
-            if node.empty() or node.isNone():
-                if required:
-                    raise FileFormatError(p, key, "missing (expected an opencv-matrix)")
-                return None
-            try:
-                m = node.mat()
-            except (cv2.error, SystemError):
-                m = None
-            if m is None:
-                raise FileFormatError(p, key, "expected an opencv-matrix")
-            return np.asarray(m, dtype=np.float64)
+    data = read_filestorage_yaml(p)
 
-        def integer(key):
-            node = fs.getNode(key)
-            if node.empty() or not node.isInt():
-                raise FileFormatError(p, key, "missing or not an integer (px)")
-            return int(node.real())
+    def mat(key, required=True):
+        if key not in data:
+            if required:
+                raise FileFormatError(p, key, "missing (expected an opencv-matrix)")
+            return None
+        m = data[key]
+        if not isinstance(m, np.ndarray):
+            raise FileFormatError(p, key, "expected an opencv-matrix")
+        if not np.all(np.isfinite(m)):
+            raise FileFormatError(p, key, "expected finite numbers")
+        return m
 
-        K = mat("camera_matrix")
-        if K.shape != (3, 3):
-            raise FileFormatError(p, "camera_matrix", f"expected 3x3, got {K.shape}")
-        d = mat("distortion_coefficients").reshape(-1)
-        T = mat("base2camera", required=False)
-        if T is not None and T.shape != (4, 4):
-            raise FileFormatError(p, "base2camera", f"expected 4x4, got {T.shape}")
-        w, h = integer("image_width"), integer("image_height")
-    except (cv2.error, SystemError) as e:
-        cause = e.__cause__ if isinstance(e, SystemError) and e.__cause__ is not None else e
-        msg = getattr(cause, "msg", str(cause)).strip().splitlines()[-1]
-        raise FileFormatError(p, None, f"not a camera file (expected a map of camera_matrix, ...): {msg}") from None
-    finally:
-        fs.release()
+    def integer(key):
+        v = data.get(key)
+        if not isinstance(v, int):
+            raise FileFormatError(p, key, "missing or not an integer (px)")
+        return v
+
+    K = mat("camera_matrix")
+    if K.shape != (3, 3):
+        raise FileFormatError(p, "camera_matrix", f"expected 3x3, got {K.shape}")
+    d = mat("distortion_coefficients").reshape(-1)
+    T = mat("base2camera", required=False)
+    if T is not None and T.shape != (4, 4):
+        raise FileFormatError(p, "base2camera", f"expected 4x4, got {T.shape}")
+    w, h = integer("image_width"), integer("image_height")
     try:
         return Camera(K, d, w, h, T)
     except InputError as e:
