@@ -15,7 +15,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from tdcr.calib import builtin_robot
 from tdcr.calib.fit import FitSpec, evaluate, fit, split
 from tdcr.calib.model import CalibratedModel

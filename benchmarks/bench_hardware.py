@@ -18,9 +18,8 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from tdcr.calib import builtin_robot
-from tdcr.control.hardware import HardwareRig, hardware_config_from_dict
+from tdcr.control.rigs.hardware import HardwareRig, hardware_config_from_dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 import fake_phidget22 as fake  # noqa: E402

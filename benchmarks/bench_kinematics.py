@@ -10,7 +10,6 @@ import math
 import time
 
 import numpy as np
-
 from tdcr.calib import builtin_robot
 from tdcr.calib import kinematics as K
 

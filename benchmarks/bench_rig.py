@@ -18,12 +18,11 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.plant import Plant
 from tdcr.control.recording import RecordingWriter
+from tdcr.control.rigs.virtual import VirtualRig, run_open_loop
+from tdcr.control.sim.plant import Plant
 from tdcr.control.trajectories import seed_bend
-from tdcr.control.virtual_rig import VirtualRig, run_open_loop
 
 
 def rows(quick: bool = False) -> list[dict]:
@@ -33,7 +32,7 @@ def rows(quick: bool = False) -> list[dict]:
     rig = VirtualRig(robot, seed=0, fps=30.0)
     # held samples make the actuators ramp at their speed limit once a sample; those
     # (expected) speed-clamp warnings would flood the benchmark table's terminal
-    act_log = logging.getLogger("tdcr.control.actuators")
+    act_log = logging.getLogger("tdcr.control.sim.actuators")
     level = act_log.level
     act_log.setLevel(logging.ERROR)
     with tempfile.TemporaryDirectory() as tmp:
@@ -47,7 +46,7 @@ def rows(quick: bool = False) -> list[dict]:
 
     # the default rig whole: one rendered 1280x720 camera at 30 fps, recorded (truth, CSVs, JPEG video
     # encoded in the writer's thread), against the same rig without rendering above
-    from tdcr.control.render import SceneRenderer
+    from tdcr.control.sim.render import SceneRenderer
     from tdcr.tracking.camera import default_camera
     from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoWriter
     cam = default_camera(robot)

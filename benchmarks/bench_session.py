@@ -27,7 +27,6 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-
 from tdcr.calib.robot import builtin_robot
 from tdcr.control.session import MODES, SessionOptions, run_session
 
@@ -60,7 +59,7 @@ def rows(quick: bool = False) -> list[dict]:
     seeds = range(2) if quick else range(5)
     base = SessionOptions(quick=True, video=False, rerun=False) if quick else SessionOptions()
     # held samples make the actuators ramp at their speed limit: expected warnings, not figures
-    act_log = logging.getLogger("tdcr.control.actuators")
+    act_log = logging.getLogger("tdcr.control.sim.actuators")
     level = act_log.level
     act_log.setLevel(logging.ERROR)
     true = {m: [] for m in MODES}

@@ -21,10 +21,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.render import SceneRenderer, planar_cc_pose
-from tdcr.control.replay import FrameTracker, marker_specs
+from tdcr.control.eyes import FrameTracker, marker_specs
+from tdcr.control.sim.render import SceneRenderer, planar_cc_pose
 from tdcr.tracking.camera import default_camera
 from tdcr.tracking.markers import MarkerTracker, hsv_mask
 from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoReader, VideoWriter
@@ -85,7 +84,7 @@ def rows(quick: bool = True) -> list[dict]:
         enc_ms = (time.perf_counter() - t0) / m * 1e3
         size = p.stat().st_size / m
         errs = []
-        for (i, _, f), truth in zip(VideoReader(p), truths[:m]):
+        for (_i, _, f), truth in zip(VideoReader(p), truths[:m]):
             det = tracker.detect(f, {k: truth[k] for k in truth})
             errs += [np.hypot(*(det[k].uv - truth[k])) if det[k].ok else np.nan for k in truth]
         errs = np.array(errs)
@@ -114,7 +113,7 @@ def rows(quick: bool = True) -> list[dict]:
     def timed(fn, prefetch=0):
         t0 = time.perf_counter()
         k = 0
-        for i, t_s, f in VideoReader(p, prefetch=prefetch):
+        for _i, t_s, f in VideoReader(p, prefetch=prefetch):
             fn(f, t_s)
             k += 1
         return k / (time.perf_counter() - t0)

@@ -57,14 +57,12 @@ SIZE = (640, 360)
 def _rig_and_eyes(seed: int = 1):
     """A virtual rig with one rendered 640x360 camera, its tracker and the camera."""
     from tdcr.calib.robot import load_robot
-    from tdcr.control.render import SceneRenderer
-    from tdcr.control.session import Faults, _MultiRenderer, make_eyes
-    from tdcr.control.virtual_rig import VirtualRig
+    from tdcr.control.eyes import make_eyes
+    from tdcr.control.rigs.virtual import VirtualRig
     from tdcr.tracking.camera import default_camera
     robot = load_robot("mosqueda2018")
     cam = default_camera(robot.length, focal_px=525.0, width=SIZE[0], height=SIZE[1])
-    rig = VirtualRig(robot, seed=seed, fps=FPS, camera=cam,
-                     renderer=_MultiRenderer([SceneRenderer(cam, robot, seed=seed * 100)], robot, Faults()))
+    rig = VirtualRig(robot, seed=seed, fps=FPS, cameras=[cam])
     return robot, rig, make_eyes([cam], robot), cam
 
 
@@ -76,7 +74,7 @@ def _closed_loop(robot):
 
 
 def _short_trajectory(robot):
-    from tdcr.control.session import quick_trajectory, load_test_trajectory, with_lead_in
+    from tdcr.control.trajectories import load_test_trajectory, quick_trajectory, with_lead_in
     return with_lead_in(quick_trajectory(load_test_trajectory("seed", robot), 8), 1.0)
 
 
@@ -95,7 +93,7 @@ def run_small(folder: Path, *, video: bool = True, ready=None):
     -------
     RunResult
     """
-    from tdcr.control.session import run_trajectory
+    from tdcr.control.run import run_trajectory
     robot, rig, eyes, cam = _rig_and_eyes()
     ctrl = _closed_loop(robot)
     traj = _short_trajectory(robot)
@@ -215,7 +213,6 @@ def fuzz(n_cases: int, seed: int = 0, show: int = 8) -> dict:
     from hypothesis import HealthCheck, Phase, given, settings
     from hypothesis import seed as hseed
     from hypothesis import strategies as st
-
     from tdcr.calib.model import CalibratedModel
     from tdcr.calib.robot import load_robot
     from tdcr.calib.tipdata import load_any
@@ -462,8 +459,8 @@ class _Probe:
 
 
 def _long_child(minutes: float, folder: str) -> None:
-    from tdcr.control.session import run_trajectory, with_lead_in
-    from tdcr.control.trajectories import seed_bend
+    from tdcr.control.run import run_trajectory
+    from tdcr.control.trajectories import seed_bend, with_lead_in
     robot, rig, eyes, cam = _rig_and_eyes()
     duration = minutes * 60.0
     n = max(4, int(round(duration / 2.0)) // 2 * 2)      # the seed's 2 s hold per sample

@@ -4,8 +4,18 @@ Knows nothing of cameras (tdcr.tracking) or of rigs and sessions (tdcr.control).
 """
 
 from .exceptions import FileFormatError, InputError
-from .robot import (BUILTIN_ROBOTS, Actuators, Marker, Robot, Segment, builtin_robot,
-                    load_robot, robot_from_dict, robot_to_dict, save_robot)
+from .robot import (
+                    BUILTIN_ROBOTS,
+                    Actuators,
+                    Marker,
+                    Robot,
+                    Segment,
+                    builtin_robot,
+                    load_robot,
+                    robot_from_dict,
+                    robot_to_dict,
+                    save_robot,
+)
 
 __all__ = ["FileFormatError", "InputError", "BUILTIN_ROBOTS", "Actuators", "Marker", "Robot", "Segment",
            "builtin_robot", "load_robot", "robot_from_dict", "robot_to_dict", "save_robot"]

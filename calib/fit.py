@@ -288,7 +288,7 @@ class FitResult:
     test: dict | None = None
     test_before: dict | None = None
 
-    def with_test(self, q, tip, direction=None, start: CalibratedModel | None = None) -> "FitResult":
+    def with_test(self, q, tip, direction=None, start: CalibratedModel | None = None) -> FitResult:
         """A copy with held-out statistics of the fitted (and the start) model."""
         from dataclasses import replace
         tb = None if start is None else evaluate(start, q, tip, direction)
@@ -591,7 +591,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         involved = [names[i] for i in np.argsort(-np.abs(v))[:3] if abs(v[i]) > 0.2]
         warnings.append(f"ill-conditioned (condition {cond:.2g}): weakly identified combination of "
                         f"{', '.join(involved)}")
-    for k, (g, i) in enumerate(pk.entries):
+    for k, (g, _i) in enumerate(pk.entries):
         lo, hi = pk.lo[k], pk.hi[k]
         x = pk.x_of(model)[k]
         if np.isfinite(lo) and np.isfinite(hi) and (x - lo < 1e-6 * (hi - lo) or hi - x < 1e-6 * (hi - lo)):
@@ -599,7 +599,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
             warnings.append(f"{names[k]} is at its bound: the fit wants it beyond [{blo:.4g}, {bhi:.4g}]")
     # Poorly determined: a standard error larger than a quarter of the parameter's
     # plausible range (its bounds, or its own size for scale-like groups).
-    for k, (g, i) in enumerate(pk.entries):
+    for k, (g, _i) in enumerate(pk.entries):
         lo, hi = pk.lo[k], pk.hi[k]
         span = (hi - lo) if np.isfinite(hi - lo) and g != "stiffness" else abs(values[k]) * 4
         if span > 0 and se[k] > span / 4 and not any(names[k] in w for w in warnings):

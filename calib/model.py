@@ -184,11 +184,11 @@ class CalibratedModel:
     # ------------------------------------------------------------ construction
 
     @classmethod
-    def nominal(cls, robot: Robot, kind: str = "inextensible", **values) -> "CalibratedModel":
+    def nominal(cls, robot: Robot, kind: str = "inextensible", **values) -> CalibratedModel:
         """The robot's nominal model (identity base pose unless given), any group overridden by ``values``."""
         return cls(robot=robot, kind=kind, **values)
 
-    def replace(self, **changes) -> "CalibratedModel":
+    def replace(self, **changes) -> CalibratedModel:
         """A copy with some fields changed (``base`` is accepted for ``base2sensor``)."""
         if "base" in changes:
             changes["base2sensor"] = changes.pop("base")
@@ -497,7 +497,7 @@ class CalibratedModel:
         return json.dumps(self.to_dict(), **kw)
 
     @classmethod
-    def from_dict(cls, d: dict) -> "CalibratedModel":
+    def from_dict(cls, d: dict) -> CalibratedModel:
         if not isinstance(d, dict) or d.get("format") != _FORMAT:
             raise InputError(f"not a {_FORMAT} JSON document (format = {d.get('format') if isinstance(d, dict) else d!r})")
         p = d["params"]
@@ -509,7 +509,7 @@ class CalibratedModel:
                    slack_width=float(d.get("slack_width_m", 2e-4)), **vals)
 
     @classmethod
-    def from_json(cls, text: str) -> "CalibratedModel":
+    def from_json(cls, text: str) -> CalibratedModel:
         """A model from :meth:`to_json`'s text.
 
         Raises

@@ -109,7 +109,7 @@ class TipData:
     def n_tendons(self) -> int:
         return self.q.shape[1]
 
-    def subset(self, index) -> "TipData":
+    def subset(self, index) -> TipData:
         """The samples at ``index`` (integer array or boolean mask), in recording order."""
         idx = np.unique(np.arange(len(self))[index])
         labels = None if self.labels is None else tuple(self.labels[i] for i in idx)

@@ -101,7 +101,10 @@ def _evaluate(p: argparse.ArgumentParser):
 def _session(p: argparse.ArgumentParser):
     p.add_argument("--out", metavar="DIR", default="tdcr_session", help="session folder (default: tdcr_session)")
     p.add_argument("--robot", default="mosqueda2018", help="robot TOML file or built-in name")
-    p.add_argument("--rig", choices=("virtual", "hardware"), default="virtual", help="which rig to drive")
+    p.add_argument("--rig", default="virtual", metavar="RIG",
+                   help="which rig to drive: virtual (default), hardware, an installed rig, or MODULE:FACTORY")
+    p.add_argument("--plant", default="spring", metavar="PLANT",
+                   help="the virtual rig's plant: spring (default), rod, an installed plant, or MODULE:FACTORY")
     p.add_argument("--config", metavar="RIG.toml", help="hardware rig file (--rig hardware)")
     p.add_argument("--dry-run", action="store_true", help="hardware: print the commands, open nothing")
     p.add_argument("--seed", type=int, default=0, help="virtual rig seed (true parameters, noise)")
@@ -111,8 +114,10 @@ def _session(p: argparse.ArgumentParser):
     p.add_argument("--cameras", type=int, default=2, choices=(1, 2, 3),
                    help="virtual cameras: 1 = the seed's planar measurement, 2+ = triangulated 3D (default 2)")
     p.add_argument("--trajectory", default="seed", help="seed, p2p, circle, or a CSV file (t_s,x_m,y_m,z_m)")
-    p.add_argument("--controller", default="pi", choices=("pi", "resolved_rate", "broyden"),
+    p.add_argument("--controller", default="pi", choices=_closed_loop_controllers(),
                    help="closed-loop controller (default pi)")
+    p.add_argument("--gain", action="append", default=[], metavar="NAME=VALUE",
+                   help="a setting of the controller, e.g. kp=0.5 (repeatable; names: docs/extending.md)")
     p.add_argument("--kind", default="extensible", choices=("extensible", "inextensible"),
                    help="backbone model to fit and control with")
     p.add_argument("--modes", nargs="+", default=None, metavar="MODE",
@@ -137,13 +142,9 @@ def _session(p: argparse.ArgumentParser):
         from tdcr.control.session import run_session
         robot = load_robot(args.robot)
         opts = session_options_from_args(args)
-        rig = None
-        if args.rig == "hardware":
-            if not args.config:
-                raise _ControlInputError("--rig hardware needs --config RIG.toml")
-            from tdcr.control.hardware import open_hardware_rig
-            rig = open_hardware_rig(robot, args.config, dry_run=args.dry_run)
-        report = run_session(args.out, robot, opts, rig=rig, rerun_args=session_rerun_args(args))
+        report = run_session(args.out, robot, opts, rerun_args=session_rerun_args(args))
+        if report.get("dry_run"):
+            return 0
         print(table(compare([args.out])))
         print(f"session folder: {args.out} (report.md, report.json, trajectories.png, errors.png"
               + (", session.rrd" if opts.rerun else "") + f"); {report['wall_s']:.0f} s")
@@ -170,10 +171,25 @@ def session_options_from_args(args: argparse.Namespace):
         raise _ControlInputError(f"--stall TENDON must be a whole tendon index, got {args.stall[0]}")
     faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
                     stall=(int(args.stall[0]), args.stall[1]) if args.stall else None)
+    gains = []
+    for g in args.gain:
+        name, eq, value = g.partition("=")
+        try:
+            gains.append((name.strip(), float(value)))
+        except ValueError:
+            raise _ControlInputError(f"--gain {g!r}: expected NAME=VALUE with a number") from None
+        if not eq or not name.strip():
+            raise _ControlInputError(f"--gain {g!r}: expected NAME=VALUE")
     return SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
-                          controller=args.controller, kind=args.kind, quick=args.quick, codec=args.codec,
-                          modes=tuple(args.modes) if args.modes else MODES, video=not args.no_video,
-                          rerun=not args.no_rerun, faults=faults)
+                          controller=args.controller, gains=tuple(gains), kind=args.kind, quick=args.quick,
+                          codec=args.codec, modes=tuple(args.modes) if args.modes else MODES,
+                          video=not args.no_video, rerun=not args.no_rerun, faults=faults, rig=args.rig,
+                          plant=args.plant, config=args.config, dry_run=args.dry_run)
+
+
+def _closed_loop_controllers():
+    from tdcr.control.controllers import CONTROLLERS
+    return tuple(sorted(set(CONTROLLERS) - {"open_loop"}))
 
 
 def session_rerun_args(args: argparse.Namespace) -> dict:
@@ -200,6 +216,7 @@ def _compare(p: argparse.ArgumentParser):
 
     def run(args):
         import json as _json
+
         from tdcr.control.compare import compare, find_runs, load_run, plot_runs, table
         rows = compare(args.paths)
         print(_json.dumps(rows, indent=2) if args.json else table(rows))

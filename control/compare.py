@@ -14,13 +14,11 @@ import csv
 from pathlib import Path
 
 import numpy as np
-
 from tdcr.control.exceptions import FileFormatError, InputError
 from tdcr.control.metrics import settled_errors, summarise
+from tdcr.control.session import MODES as MODE_ORDER
 
 __all__ = ["RunData", "load_run", "find_runs", "compare", "table", "plot_runs", "report_markdown"]
-
-MODE_ORDER = ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
 
 
 class RunData:

@@ -8,7 +8,7 @@ with the interface of :class:`tdcr.calib.model.CalibratedModel`:
 - ``tip(q) -> (..., 3)``, ``jacobian(q) -> (..., 3, n)``,
 - ``inverse(target, q0=None, *, q_min, q_max, pretension) -> q``.
 
-Three kinds, simplest first (DESIGN.md, "Closed-loop options"):
+Three kinds, simplest first:
 
 - :class:`OpenLoop`: the model's inverse kinematics, nothing fed back;
 - :class:`TaskSpacePI`: the inverse of a corrected target ``p* + Kp e + Ki int e``,
@@ -22,17 +22,72 @@ raise :class:`~tdcr.control.exceptions.RigFault` after ``lost_timeout_s``), tend
 slack (a minimum pretension on each segment's least-pulled tendon, applied by
 the model's inverse or by shifting each segment's common mode) and actuator
 limits (commands clamped to [q_min, q_max]; clamping counted).
+
+A new controller is one class with the :class:`Controller` interface,
+registered in one place with :func:`register_controller`; the CLI's
+``--controller`` choices are :data:`CONTROLLERS`, and ``--gain NAME=VALUE``
+sets any keyword argument of its constructor.
 """
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
-
 from tdcr.control.exceptions import InputError, RigFault
 
-__all__ = ["Limits", "OpenLoop", "TaskSpacePI", "ResolvedRate", "make_controller", "CONTROLLERS"]
+__all__ = ["Controller", "Limits", "ControllerStats", "OpenLoop", "TaskSpacePI", "ResolvedRate", "Broyden",
+           "make_controller", "register_controller", "controller_gains", "CONTROLLERS"]
+
+#: Closed-loop controllers by name: name -> class (filled by :func:`register_controller`).
+CONTROLLERS: dict = {}
+
+
+def register_controller(name: str):
+    """Class decorator: make a controller available as ``--controller NAME``.
+
+    Parameters
+    ----------
+    name : str
+
+    Returns
+    -------
+    callable
+        The decorator (returns the class unchanged).
+    """
+    def deco(cls):
+        if name in CONTROLLERS:
+            raise ValueError(f"controller {name!r} is registered twice")
+        CONTROLLERS[name] = cls
+        return cls
+    return deco
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """What a run needs of a controller (tdcr.control.run).
+
+    Attributes
+    ----------
+    kind : str
+        Recorded in recording.json.
+    model : object
+        The model it inverts (tip, jacobian, inverse); the rerun layer draws its prediction.
+    stats : ControllerStats
+        Steps, saturation, lost-tracking episodes and events, read at the end of a run.
+    """
+
+    kind: str
+    model: object
+    stats: ControllerStats
+
+    def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """The command for this frame (m, (n_tendons,)), given the desired and the measured tip (m, base frame)."""
+
+    def reset(self) -> None:
+        """Forget the state of the last run."""
 
 
 @dataclass(frozen=True)
@@ -118,15 +173,18 @@ class _Controller:
         return self.limits.slew(qc, self.q, self.dt)
 
     def reset(self):
+        """Forget the last command (the next step starts from the homed zero)."""
         self.q = None
 
 
+@register_controller("open_loop")
 class OpenLoop(_Controller):
     """Open loop: q = model.inverse(target). Measurements are ignored."""
 
     kind = "open_loop"
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """q = model.inverse(target), clamped and slewed; the measurements are ignored."""
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
         self.q = self._clamped(self._inverse(target, self.q))
@@ -185,6 +243,7 @@ class _Feedback(_Controller):
         self.integral = np.clip(self.integral + e * self.dt, -self.integral_limit, self.integral_limit)
 
 
+@register_controller("pi")
 class TaskSpacePI(_Feedback):
     """Task-space correction of the model's inverse kinematics by the tracked tip.
 
@@ -257,6 +316,7 @@ class TaskSpacePI(_Feedback):
         return self.q
 
 
+@register_controller("resolved_rate")
 class ResolvedRate(_Feedback):
     """Resolved-rate control: dq = J^+_lambda (Kp e + Ki int e) dt.
 
@@ -332,18 +392,61 @@ class ResolvedRate(_Feedback):
         return q
 
 
-CONTROLLERS = {
-    "open_loop": OpenLoop,
-    "pi": TaskSpacePI,
-    "resolved_rate": ResolvedRate,
-    "broyden": lambda model, limits, **kw: ResolvedRate(model, limits, broyden=True, **kw),
-}
+@register_controller("broyden")
+class Broyden(ResolvedRate):
+    """Resolved rate with the Jacobian estimated online by Broyden's update (see :class:`ResolvedRate`)."""
+
+    def __init__(self, model, limits, **options):
+        super().__init__(model, limits, broyden=True, **options)
+
+
+def controller_gains(name: str) -> dict:
+    """The settable keyword arguments (gains and limits) of controller ``name`` and their defaults.
+
+    Parameters
+    ----------
+    name : str
+
+    Returns
+    -------
+    dict
+    """
+    cls = CONTROLLERS[name]
+    sig = inspect.signature(cls.__init__)
+    if cls is Broyden:
+        sig = inspect.signature(ResolvedRate.__init__)
+    return {k: p.default for k, p in sig.parameters.items()
+            if p.kind == p.KEYWORD_ONLY and k not in ("dt", "broyden") and p.default is not inspect.Parameter.empty}
 
 
 def make_controller(name: str, model, limits: Limits, **options):
-    """A controller by name: ``open_loop``, ``pi``, ``resolved_rate`` or ``broyden``."""
+    """A controller by its registered name (:data:`CONTROLLERS`).
+
+    Parameters
+    ----------
+    name : str
+    model : object
+        The model it inverts.
+    limits : Limits
+    **options
+        Constructor keywords: ``dt`` and the gains of :func:`controller_gains`.
+
+    Returns
+    -------
+    Controller
+
+    Raises
+    ------
+    InputError
+        Unknown name or gain.
+    """
     try:
         cls = CONTROLLERS[name]
     except KeyError:
         raise InputError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}") from None
+    known = set(controller_gains(name)) | {"dt"} if name != "open_loop" else {"dt"}
+    bad = sorted(set(options) - known)
+    if bad:
+        raise InputError(f"--gain {bad[0]}: controller {name!r} has no such setting; it takes "
+                         f"{sorted(known - {'dt'})}")
     return cls(model, limits, **options)

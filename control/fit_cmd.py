@@ -10,7 +10,6 @@ import json
 import sys
 from pathlib import Path
 
-
 from tdcr.calib.exceptions import FileFormatError, InputError
 
 __all__ = ["add_fit_arguments", "add_evaluate_arguments", "run_fit", "run_evaluate", "spec_from_args",

@@ -17,7 +17,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-
 from tdcr.control.exceptions import InputError
 
 __all__ = ["SampleErrors", "settled_errors", "summarise"]

@@ -8,7 +8,6 @@ paper's test bend (phi = 0, kappa = 1/0.14 1/m on its 0.22 m segment).
 from __future__ import annotations
 
 import numpy as np
-
 from tdcr.calib import kinematics as K
 from tdcr.calib.robot import load_robot
 from tdcr.control.exceptions import InputError

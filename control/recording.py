@@ -34,12 +34,15 @@ import numpy as np
 
 from .exceptions import FileFormatError, InputError
 
-__all__ = ["FORMAT_VERSION", "RecordingWriter", "Recording", "read_meta", "read_recording", "software_version"]
+__all__ = ["FORMAT_VERSION", "RecordingWriter", "Recording", "read_meta", "read_recording", "read_csv_table",
+           "software_version", "write_text_atomic", "write_json_atomic", "jsonable", "camera_to_dict",
+           "camera_from_dict", "TrackWriter", "track_columns"]
 
 FORMAT_VERSION = 1
 
 
 def software_version() -> str:
+    """The installed tdcr version, or ``unknown`` when run from a checkout without installing."""
     try:
         from importlib.metadata import version
         return version("tdcr")
@@ -54,23 +57,64 @@ def _num(v) -> str:
     return repr(v)
 
 
-def _write_json_atomic(path: Path, data: dict) -> None:
+def write_text_atomic(path, text: str) -> None:
+    """Write ``text`` to ``path`` through a temporary file and an atomic rename.
+
+    A reader sees the old file or the new one, never a part (a kill mid-write
+    leaves only ``PATH.tmp`` behind).
+
+    Parameters
+    ----------
+    path : path
+    text : str
+        Written as UTF-8.
+    """
+    path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=False, allow_nan=False) + "\n", encoding="utf-8")
+    tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, path)
 
 
-def _jsonable(v):
-    """numpy scalars and arrays -> plain Python for json."""
+def write_json_atomic(path, data) -> None:
+    """Write ``data`` as indented JSON, atomically (:func:`write_text_atomic`).
+
+    Parameters
+    ----------
+    path : path
+    data : object
+        Passed through :func:`jsonable` first; NaN and infinity become null.
+    """
+    write_text_atomic(path, json.dumps(jsonable(data), indent=2, sort_keys=False, allow_nan=False) + "\n")
+
+
+def jsonable(v):
+    """numpy scalars and arrays to plain Python for ``json``; NaN and infinity to None.
+
+    Parameters
+    ----------
+    v : object
+        Nested dicts, lists, tuples, numpy arrays and scalars; anything else
+        without a JSON form becomes its ``str``.
+
+    Returns
+    -------
+    object
+    """
     if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
+        return {str(k): jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
+        return [jsonable(x) for x in v]
     if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
+        return jsonable(v.tolist())
     if isinstance(v, np.generic):
-        return v.item()
-    return v
+        v = v.item()
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    if hasattr(v, "to_dict"):
+        return jsonable(v.to_dict())
+    return str(v)
 
 
 class RecordingWriter:
@@ -107,10 +151,10 @@ class RecordingWriter:
         self.n_tendons = int(n_tendons)
         self.marker_names = tuple(marker_names)
         self.video_writer = video_writer
-        self.meta = {"format_version": FORMAT_VERSION, "complete": False, **_jsonable(meta)}
+        self.meta = {"format_version": FORMAT_VERSION, "complete": False, **jsonable(meta)}
         self.meta.setdefault("software_version", software_version())
         self._json = self.folder / "recording.json"
-        _write_json_atomic(self._json, self.meta)
+        write_json_atomic(self._json, self.meta)
         self._files = {}
         n = self.n_tendons
         self._open("frames", ["frame", "t_s"])
@@ -162,7 +206,7 @@ class RecordingWriter:
         self._row("truth", vals)
 
     def write_sample(self, sample, target=None) -> None:
-        """Write one :class:`tdcr.control.rig.RigSample` (and its desired tip, if given) to every file."""
+        """Write one :class:`tdcr.control.rigs.base.RigSample` (and its desired tip, if given) to every file."""
         self._row("frames", [str(self.n_frames), _num(sample.t_s)])
         self.n_frames += 1
         self.add_frame(sample.frame)
@@ -174,8 +218,8 @@ class RecordingWriter:
 
     def update_meta(self, **fields) -> None:
         """Add fields to recording.json (rewritten atomically)."""
-        self.meta.update(_jsonable(fields))
-        _write_json_atomic(self._json, self.meta)
+        self.meta.update(jsonable(fields))
+        write_json_atomic(self._json, self.meta)
 
     def close(self, complete: bool = True, **fields) -> None:
         """Close the files and mark recording.json complete (plus any summary ``fields``)."""
@@ -185,10 +229,10 @@ class RecordingWriter:
             f.close()
         if self.video_writer is not None:
             self.video_writer.close()
-        self.meta.update(_jsonable(fields))
+        self.meta.update(jsonable(fields))
         self.meta["complete"] = bool(complete)
         self.meta["n_frames"] = self.n_frames
-        _write_json_atomic(self._json, self.meta)
+        write_json_atomic(self._json, self.meta)
         self.closed = True
 
     def __enter__(self):
@@ -232,7 +276,25 @@ class Recording:
         return bool(self.meta.get("complete", False))
 
 
-def _read_csv(path: Path):
+def read_csv_table(path: Path):
+    """A numeric CSV table: its columns, the rows as floats, and whether the last row was cut.
+
+    Parameters
+    ----------
+    path : Path
+
+    Returns
+    -------
+    cols : list of str
+    data : ndarray, (n_rows, n_cols)
+    truncated : bool
+        The file did not end with a newline (a writer killed mid-row); that row was dropped.
+
+    Raises
+    ------
+    FileFormatError
+        Not UTF-8, empty, ragged or non-numeric (with the line).
+    """
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
@@ -311,7 +373,181 @@ def read_recording(folder) -> Recording:
     for name in ("frames", "actuators", "targets", "truth"):
         p = folder / f"{name}.csv"
         if p.is_file():
-            cols, data, trunc = _read_csv(p)
+            cols, data, trunc = read_csv_table(p)
             tables[name] = (cols, data)
             truncated[name] = trunc
     return Recording(folder=folder, meta=meta, tables=tables, truncated=truncated)
+
+
+# ------------------------------------------------------------------ cameras
+
+def camera_to_dict(camera) -> dict | None:
+    """recording.json's ``camera`` table from a camera object, or None.
+
+    Parameters
+    ----------
+    camera : tdcr.tracking.camera.Camera or dict or None
+        A dict is returned as it is.
+
+    Returns
+    -------
+    dict or None
+        Keys camera_matrix (3x3), dist_coeffs, width, height, base2camera
+        (4x4 or null): what :func:`camera_from_dict` reads.
+    """
+    if camera is None:
+        return None
+    if isinstance(camera, dict):
+        return camera
+    b2c = getattr(camera, "base2camera", None)
+    return {"camera_matrix": np.asarray(camera.camera_matrix, float).tolist(),
+            "dist_coeffs": np.asarray(camera.dist_coeffs, float).ravel().tolist(),
+            "width": int(camera.width), "height": int(camera.height),
+            "base2camera": None if b2c is None else np.asarray(b2c, float).tolist()}
+
+
+def camera_from_dict(d: dict, path=None):
+    """A Camera from recording.json's ``camera`` table (the inverse of :func:`camera_to_dict`).
+
+    Parameters
+    ----------
+    d : dict
+    path : path, optional
+        Named in errors.
+
+    Returns
+    -------
+    tdcr.tracking.camera.Camera
+
+    Raises
+    ------
+    FileFormatError
+        A key missing or a value of the wrong shape.
+    """
+    from tdcr.tracking.camera import Camera
+    if not isinstance(d, dict):
+        raise FileFormatError(path, "camera", f"expected a table, got {type(d).__name__}")
+    try:
+        return Camera(np.asarray(d["camera_matrix"], float), np.asarray(d["dist_coeffs"], float),
+                      int(d["width"]), int(d["height"]),
+                      None if d.get("base2camera") is None else np.asarray(d["base2camera"], float))
+    except KeyError as e:
+        raise FileFormatError(path, f"camera.{e.args[0]}", "missing") from None
+    except (TypeError, ValueError) as e:
+        raise FileFormatError(path, "camera", str(e)) from None
+
+
+# ---------------------------------------------------------------- track.csv
+
+_FLAGS = ("detected", "accepted", "gated", "coasting", "lost", "reacquired")
+
+
+def track_columns(marker_names, n_cameras: int) -> list[str]:
+    """The one ``track.csv`` schema, live runs and replays alike.
+
+    ``frame, t_s``; per marker: ``{name}_u{c}_px, {name}_v{c}_px`` per camera
+    c (pixel centroid, NaN when not detected), ``{name}_quality`` (0..1),
+    ``{name}_x_m, _y_m, _z_m`` (metric position in the base frame); the
+    filtered tip ``tip_filt_{x,y,z}_m`` and its standard deviation
+    ``tip_filt_s{x,y,z}_m``; the RTS-smoothed tip ``tip_smooth_{x,y,z}_m``
+    (replay only, NaN in a live run, which cannot look ahead); the flags
+    detected, accepted, gated, coasting, lost, reacquired (0/1); ``nis`` (the
+    normalised innovation squared); the desired tip ``target_{x,y,z}_m`` (NaN
+    where none was recorded).
+
+    Parameters
+    ----------
+    marker_names : sequence of str
+    n_cameras : int
+
+    Returns
+    -------
+    list of str
+    """
+    cols = ["frame", "t_s"]
+    for n in marker_names:
+        for c in range(n_cameras):
+            cols += [f"{n}_u{c}_px", f"{n}_v{c}_px"]
+        cols += [f"{n}_quality", f"{n}_x_m", f"{n}_y_m", f"{n}_z_m"]
+    cols += [f"tip_filt_{a}_m" for a in "xyz"] + [f"tip_filt_s{a}_m" for a in "xyz"]
+    cols += [f"tip_smooth_{a}_m" for a in "xyz"]
+    cols += [*_FLAGS, "nis"] + [f"target_{a}_m" for a in "xyz"]
+    return cols
+
+
+class TrackWriter:
+    """Writes ``track.csv`` (:func:`track_columns`) one frame a row, line-buffered.
+
+    A killed run leaves every complete row on disk, like the recording's
+    tables. Numbers are written as ``repr(float)``.
+
+    Parameters
+    ----------
+    path : path
+    marker_names : sequence of str
+    n_cameras : int
+    tip_name : str
+        The tip marker (its detection is the ``detected`` flag).
+    """
+
+    def __init__(self, path, marker_names, n_cameras: int, tip_name: str):
+        self.path = Path(path)
+        self.names = list(marker_names)
+        self.tip_name = tip_name
+        self.n_cameras = int(n_cameras)
+        self.columns = track_columns(self.names, self.n_cameras)
+        self._f = self.path.open("w", buffering=1, newline="", encoding="utf-8")
+        self._f.write(",".join(self.columns) + "\n")
+
+    def row(self, frame: int, t_s: float, result, per_camera=None, target=None, smooth=None) -> list:
+        """One frame's row (values, not yet written).
+
+        Parameters
+        ----------
+        frame : int
+        t_s : float
+        result : tdcr.control.eyes.FrameResult
+        per_camera : list of dict, optional
+            Each camera's detections by marker name (multi-camera trackers);
+            default the result's merged detections for every camera.
+        target : array_like (3,), optional
+        smooth : array_like (3,), optional
+
+        Returns
+        -------
+        list
+        """
+        row = [int(frame), float(t_s)]
+        for k, n in enumerate(self.names):
+            d = result.detections[n]
+            for c in range(self.n_cameras):
+                dc = per_camera[c][n] if per_camera is not None else d
+                row += [dc.u, dc.v]
+            row += [d.quality, *result.markers_base[k]]
+        fl = result.flags
+        nan3 = [math.nan] * 3
+        row += [*result.tip, *result.tip_std, *(nan3 if smooth is None else smooth)]
+        row += [int(result.detections[self.tip_name].ok), int(fl.accepted), int(fl.gated), int(fl.coasting), int(fl.lost), int(fl.reacquired), fl.nis]
+        row += list(nan3 if target is None else target)
+        return row
+
+    def write_row(self, row) -> None:
+        """Write a row from :meth:`row`, as one line."""
+        self._f.write(",".join(_num(v) if not isinstance(v, (int, np.integer)) or isinstance(v, bool)
+                               else str(int(v)) for v in row) + "\n")
+
+    def write(self, *args, **kwargs) -> None:
+        """:meth:`row` then :meth:`write_row`."""
+        self.write_row(self.row(*args, **kwargs))
+
+    def close(self) -> None:
+        """Close the file; safe to call twice."""
+        if not self._f.closed:
+            self._f.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False

@@ -10,19 +10,17 @@ uncalibrated open loop would command.
 from __future__ import annotations
 
 import math
-
-from dataclasses import dataclass
-
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
-
 from tdcr.calib import kinematics
 from tdcr.calib.robot import Robot
 
-from .exceptions import InputError
+from .exceptions import FileFormatError, InputError
 
-__all__ = ["Trajectory", "seed_bend", "point_to_point", "circle", "load_trajectory_csv", "TRAJECTORIES", "trajectory"]
+__all__ = ["Trajectory", "seed_bend", "point_to_point", "circle", "load_trajectory_csv", "TRAJECTORIES", "trajectory",
+           "from_arcs", "excitation_trajectory", "quick_trajectory", "with_lead_in", "load_test_trajectory"]
 
 
 @dataclass(frozen=True)
@@ -76,7 +74,22 @@ class Trajectory:
         return tip, q
 
 
-def _from_arcs(name, robot, t_s, kappa, phi, ell):
+def from_arcs(name, robot, t_s, kappa, phi, ell):
+    """A trajectory through arc parameters: nominal displacements and desired tips from the CC model.
+
+    Parameters
+    ----------
+    name : str
+    robot : Robot
+    t_s : ndarray, (k,)
+        Sample times (s).
+    kappa, phi, ell : ndarray, (k, n_segments)
+        Curvature (1/m), bending direction (rad), arc length (m).
+
+    Returns
+    -------
+    Trajectory
+    """
     q = kinematics.displacements_from_arcs(kappa, phi, ell, robot)
     tm = robot.tip_marker
     if tm is not None:
@@ -105,7 +118,7 @@ def seed_bend(robot: Robot, kappa_max: float = 1 / 0.14, n_samples: int = 82, du
     m = len(robot.segments)
     kappa = np.repeat(kap[:, None], m, 1)
     ell = np.tile([s.length for s in robot.segments], (n_samples, 1))
-    return _from_arcs("seed_bend", robot, t, kappa, np.zeros_like(kappa), ell)
+    return from_arcs("seed_bend", robot, t, kappa, np.zeros_like(kappa), ell)
 
 
 def point_to_point(robot: Robot, n_points: int = 12, hold: float = 6.0, seed: int = 0) -> Trajectory:
@@ -128,7 +141,7 @@ def point_to_point(robot: Robot, n_points: int = 12, hold: float = 6.0, seed: in
     theta, phi = theta[order], phi[order]
     ell = np.tile([s.length for s in robot.segments], (n_points, 1))
     kappa = np.repeat(theta[:, None], m, 1) / ell
-    return _from_arcs("point_to_point", robot, np.arange(n_points) * hold, kappa,
+    return from_arcs("point_to_point", robot, np.arange(n_points) * hold, kappa,
                       np.repeat(phi[:, None], m, 1), ell)
 
 
@@ -144,7 +157,7 @@ def circle(robot: Robot, n_samples: int = 60, duration: float = 120.0, bend_frac
     from tdcr.calib.model import CalibratedModel
     m = len(robot.segments)
     ell0 = np.array([[s.length for s in robot.segments]])
-    ref = _from_arcs("circle", robot, np.zeros(1), np.full((1, m), bend_fraction / 0.14), np.zeros((1, m)), ell0)
+    ref = from_arcs("circle", robot, np.zeros(1), np.full((1, m), bend_fraction / 0.14), np.zeros((1, m)), ell0)
     radius, height = float(np.hypot(*ref.tip[0, :2])), float(ref.tip[0, 2])
     t = np.linspace(0.0, duration, n_samples)
     ang = np.linspace(0.0, 2 * np.pi, n_samples, endpoint=False)
@@ -164,7 +177,6 @@ def load_trajectory_csv(path, robot: Robot) -> Trajectory:
     (the controllers compute their own; these are the nominal open-loop ones).
     """
     from tdcr.calib.model import CalibratedModel
-    from tdcr.control.exceptions import FileFormatError
     path = Path(path)
     try:
         text = path.read_text(encoding="utf-8")
@@ -212,3 +224,65 @@ def trajectory(name: str, robot: Robot) -> Trajectory:
     if name not in TRAJECTORIES:
         raise InputError(f"unknown trajectory {name!r}; known: {sorted(TRAJECTORIES)}")
     return TRAJECTORIES[name](robot)
+
+
+def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float) -> Trajectory:
+    """Configurations that excite every parameter: bends in all directions and lengths.
+
+    A spiral in (theta, phi) from straight to the seed's bend (so consecutive
+    configurations are close: the actuators are slow), with the arc length
+    shortened by 0 to 5 % (the common mode the extensible model needs). Only
+    shortened: a spring backbone works in compression, and lengthening past
+    its free length slackens the tendons (on one virtual robot with 4.5 % long
+    tendon paths a +-4 % swing did, and its fit's held-out error went from
+    0.2 mm to 4.4 mm).
+    """
+    if n_samples < 8:
+        raise InputError(f"the excitation needs >= 8 samples, got {n_samples}")
+    m = len(robot.segments)
+    u = np.linspace(0, 1, n_samples)
+    theta_max = np.array([s.length / 0.14 for s in robot.segments])
+    theta = np.sqrt(u)[:, None] * theta_max * 1.05
+    phi = np.repeat((2 * np.pi * 2.5 * u - np.pi)[:, None], m, 1)
+    ell = np.array([s.length for s in robot.segments]) * (1 - 0.025 * (1 - np.cos(2 * np.pi * 3.3 * u)))[:, None]
+    kappa = theta / ell
+    return from_arcs("excitation", robot, np.arange(n_samples) * hold_s, kappa, phi, ell)
+
+
+def quick_trajectory(traj: Trajectory, every: int = 4) -> Trajectory:
+    """Every ``every``-th sample at the same hold time (a shorter run of the same motion)."""
+    idx = np.arange(0, len(traj.t_s), every)
+    hold = float(np.median(np.diff(traj.t_s)))
+    return replace(traj, name=traj.name + "_quick", t_s=np.arange(len(idx)) * hold, kappa=traj.kappa[idx],
+                   phi=traj.phi[idx], ell=traj.ell[idx], tip=traj.tip[idx], q=traj.q[idx])
+
+
+def with_lead_in(traj: Trajectory, lead_in_s: float) -> Trajectory:
+    """The first sample held ``lead_in_s`` longer: time to reach the start pose before the motion begins.
+
+    A real experiment moves to its start pose first; without it the first
+    sample scores the approach from the rig's home (10 mm of common-mode travel
+    took a whole 2 s hold at 5.7 mm/s on one virtual robot).
+    """
+    t = traj.t_s + lead_in_s
+    t[0] = 0.0
+    return replace(traj, t_s=t)
+
+
+def load_test_trajectory(name: str, robot: Robot) -> Trajectory:
+    """A named trajectory (:data:`TRAJECTORIES`) or a trajectory CSV file.
+
+    Parameters
+    ----------
+    name : str
+        A name, or a path (a ``.csv`` suffix or an existing file).
+    robot : Robot
+
+    Returns
+    -------
+    Trajectory
+    """
+    path = Path(name)
+    if path.suffix.lower() == ".csv" or path.exists():
+        return load_trajectory_csv(path, robot)
+    return trajectory(name, robot)

@@ -2,7 +2,7 @@
 
 This is a stand-in, not the real library: the Phidget 1065 boards and their
 actuators cannot be here (and the real package's native libphidget22 needs
-libusb, absent here). It exists so that ``tdcr.control.hardware`` is tested
+libusb, absent here). It exists so that ``tdcr.control.rigs.hardware`` is tested
 against the same API surface it uses on the real rig.
 
 What of the real API it reproduces (checked against the sources of
@@ -134,7 +134,7 @@ class PhidgetException(Exception):
         self.details = ""
 
     def __str__(self):
-        return "PhidgetException 0x%02x (%s)\n%s" % (self.code, self.description, self.details)
+        return f"PhidgetException 0x{self.code:02x} ({self.description})\n{self.details}"
 
 
 def _raise(code, details=""):

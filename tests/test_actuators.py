@@ -5,9 +5,8 @@ import logging
 
 import numpy as np
 import pytest
-
-from tdcr.control.actuators import ActuatorParams, Actuators
 from tdcr.control.exceptions import InputError
+from tdcr.control.sim.actuators import ActuatorParams, Actuators
 
 P = ActuatorParams()       # stroke 150 mm, 5.7 mm/s, home mid-stroke
 FPS = 30.0
@@ -23,7 +22,7 @@ def run(act, t_end, q, t_start=None, fps=FPS):
 
 def test_speed_limit_clamps_and_warns(caplog):
     act = Actuators(P, 3)
-    with caplog.at_level(logging.WARNING, logger="tdcr.control.actuators"):
+    with caplog.at_level(logging.WARNING, logger="tdcr.control.sim.actuators"):
         ts, true_q, enc = run(act, 2.0, [0.020, 0.0, 0.0])
     v = np.diff(true_q[:, 0]) * FPS
     assert v.max() <= P.speed * (1 + 1e-9)
@@ -37,7 +36,7 @@ def test_speed_limit_clamps_and_warns(caplog):
 
 def test_stroke_clamps_and_warns(caplog):
     act = Actuators(P, 3)
-    with caplog.at_level(logging.WARNING, logger="tdcr.control.actuators"):
+    with caplog.at_level(logging.WARNING, logger="tdcr.control.sim.actuators"):
         act.step(0.0, [0.100, -0.200, 0.0])                # home + q outside [0, 150] mm
     assert act.clamp_counts["stroke"] == 2
     msgs = [r.message for r in caplog.records if "stroke-clamped" in r.message]
@@ -47,7 +46,7 @@ def test_stroke_clamps_and_warns(caplog):
 
 def test_clamp_warnings_are_rate_limited_but_counted(caplog):
     act = Actuators(ActuatorParams(warn_interval=1.0), 3)
-    with caplog.at_level(logging.WARNING, logger="tdcr.control.actuators"):
+    with caplog.at_level(logging.WARNING, logger="tdcr.control.sim.actuators"):
         run(act, 5.0, [0.2, 0.0, 0.0])                      # every command outside the stroke
     n_cmds = int(round(5.0 * FPS)) + 1
     assert act.clamp_counts["stroke"] == n_cmds
@@ -113,7 +112,7 @@ def test_bad_input():
 def test_stall_force_stops_pulling_but_not_releasing(caplog):
     act = Actuators(P, 3)
     act.step(0.0, [0.0, 0.0, 0.0])
-    with caplog.at_level(logging.WARNING, logger="tdcr.control.actuators"):
+    with caplog.at_level(logging.WARNING, logger="tdcr.control.sim.actuators"):
         run(act, 1.0, [0.010, 0.0, 0.0])          # 10 mm: still on its way after 1 s
         pos = act.motor[0]
         assert pos > P.home                                  # it moved while unloaded

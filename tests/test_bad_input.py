@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from tdcr.control.cli import main
 
 GOOD_CSV = "q0_m,q1_m,q2_m,x_m,y_m,z_m\n" + "".join(
@@ -61,11 +60,12 @@ def recording(tmp_path_factory):
     from tdcr.calib.model import CalibratedModel
     from tdcr.calib.robot import load_robot
     from tdcr.control.controllers import Limits, OpenLoop
-    from tdcr.control.session import (SessionOptions, make_eyes, make_virtual_rig, quick_trajectory,
-                                      run_trajectory, load_test_trajectory)
+    from tdcr.control.eyes import make_eyes
+    from tdcr.control.rigs import RigOptions, open_rig
+    from tdcr.control.run import run_trajectory
+    from tdcr.control.trajectories import load_test_trajectory, quick_trajectory
     robot = load_robot("mosqueda2018")
-    opts = SessionOptions(fps=5.0, n_cameras=1, seed=1)
-    rig = make_virtual_rig(robot, opts)
+    rig = open_rig("virtual", robot, RigOptions(fps=5.0, n_cameras=1, seed=1))
     cams = rig.true_cameras
     traj = quick_trajectory(load_test_trajectory("seed", robot), 20)
     folder = tmp_path_factory.mktemp("rec") / "run"

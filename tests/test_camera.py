@@ -3,12 +3,23 @@
 import cv2
 import numpy as np
 import pytest
-
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.render import SceneRenderer
-from tdcr.tracking.camera import (Camera, Chessboard, calibrate_intrinsics, camera_center, default_camera,
-                                  default_target, extrinsics_from_target, load_camera, plane_from_pixels, project,
-                                  save_camera, triangulate, undistort_pixels)
+from tdcr.control.sim.render import SceneRenderer
+from tdcr.tracking.camera import (
+    Camera,
+    Chessboard,
+    calibrate_intrinsics,
+    camera_center,
+    default_camera,
+    default_target,
+    extrinsics_from_target,
+    load_camera,
+    plane_from_pixels,
+    project,
+    save_camera,
+    triangulate,
+    undistort_pixels,
+)
 from tdcr.tracking.exceptions import FileFormatError, InputError
 
 DIST = (-0.12, 0.05, 0.0005, -0.0003, 0.0)

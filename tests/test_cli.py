@@ -8,7 +8,6 @@ function the command runs (``session_options_from_args``); nothing is replaced.
 import dataclasses
 
 import pytest
-
 from tdcr.control.cli import build_parser, main, session_options_from_args, session_rerun_args
 from tdcr.control.exceptions import InputError
 from tdcr.control.session import MODES, Faults, SessionOptions

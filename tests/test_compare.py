@@ -13,10 +13,9 @@ import math
 import cv2
 import numpy as np
 import pytest
-
 from tdcr.control.compare import MODE_ORDER, compare, find_runs, load_run, plot_runs, table
 from tdcr.control.exceptions import FileFormatError, InputError
-from tdcr.control.session import _track_header
+from tdcr.control.recording import track_columns
 
 FPS = 15.0
 HOLD = 2.0
@@ -45,7 +44,7 @@ def write_run(folder, mode, *, vision_scale=1.0, lost_frames=(), truncate=False,
     k = np.minimum((t / HOLD).astype(int), N_SAMPLES - 1)
     vision = SAMPLES_TIP[k] + vision_scale * VISION_ERR[k, None] * DIRECTION
     truth = SAMPLES_TIP[k] + TRUE_OFFSET
-    head = _track_header(NAMES, N_CAMERAS)
+    head = track_columns(NAMES, N_CAMERAS)
     rows = []
     for i, ti in enumerate(t):
         lost = i in lost_frames
@@ -156,10 +155,12 @@ def test_compare_from_disk_reproduces_the_live_run(tmp_path):
     from tdcr.calib import builtin_robot
     from tdcr.calib.model import CalibratedModel
     from tdcr.control.controllers import Limits, OpenLoop
-    from tdcr.control.session import SessionOptions, make_eyes, make_virtual_rig, run_trajectory
+    from tdcr.control.eyes import make_eyes
+    from tdcr.control.rigs import RigOptions, open_rig
+    from tdcr.control.run import run_trajectory
     from tdcr.control.trajectories import seed_bend
     robot = builtin_robot()
-    rig = make_virtual_rig(robot, SessionOptions(n_cameras=1, fps=FPS, video=False, rerun=False))
+    rig = open_rig("virtual", robot, RigOptions(n_cameras=1, fps=FPS))
     cams = rig.true_cameras
     traj = seed_bend(robot, kappa_max=1.5, n_samples=6, duration=15.0)
     live = run_trajectory("open_loop_nominal", rig, make_eyes(cams, robot),

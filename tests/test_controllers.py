@@ -11,15 +11,13 @@ import math
 
 import numpy as np
 import pytest
-
 from tdcr.calib import builtin_robot
 from tdcr.calib.model import CalibratedModel
-from tdcr.control.controllers import (CONTROLLERS, Limits, OpenLoop, ResolvedRate, TaskSpacePI,
-                                      make_controller)
+from tdcr.control.controllers import CONTROLLERS, Limits, OpenLoop, ResolvedRate, TaskSpacePI, make_controller
 from tdcr.control.exceptions import InputError, RigFault
-from tdcr.control.session import StallDetector
+from tdcr.control.rigs.virtual import VirtualRig
+from tdcr.control.run import StallDetector
 from tdcr.control.trajectories import seed_bend
-from tdcr.control.virtual_rig import VirtualRig
 
 ROBOT = builtin_robot()
 MODEL = CalibratedModel.nominal(ROBOT, kind="extensible")
@@ -134,7 +132,7 @@ def test_lost_tracking_holds_resumes_and_faults_after_the_timeout(cls):
     held = cmds[-1].copy()
     t = 60 * DT
     # 1 s lost, with a wild measurement that must not be acted on
-    for k in range(15):
+    for _k in range(15):
         q = ctrl.step(t, target + 0.01, PLANT.tip(q_act) + 0.02, False, q_measured=q_act)
         np.testing.assert_array_equal(q, held)
         t += DT
@@ -311,19 +309,21 @@ def test_stall_detector_never_flags_healthy_actuators_over_the_seed_run():
 def _run(tmp_path, name, *, faults=None, stall=None):
     """The PI controller on the nominal model driving a short gentle bend (holds of 3 s) on the
     virtual rig (seed 0, one rendered camera, the tip tracked by FrameTracker); a RunResult."""
-    from tdcr.control.session import Faults, SessionOptions, make_eyes, make_virtual_rig, run_trajectory
-    opts = SessionOptions(n_cameras=1, fps=FPS, video=False, rerun=False)
-    rig = make_virtual_rig(ROBOT, opts, faults or Faults())
+    from tdcr.control.eyes import make_eyes
+    from tdcr.control.rigs import Faults, RigOptions, open_rig
+    from tdcr.control.run import run_trajectory
+    rig = open_rig("virtual", ROBOT, RigOptions(n_cameras=1, fps=FPS))
+    rig.inject(Faults(lost_tracking=(faults or Faults()).lost_tracking, stall=stall))
     cams = rig.true_cameras
     traj = seed_bend(ROBOT, kappa_max=1.5, n_samples=6, duration=15.0)
     return run_trajectory(name, rig, make_eyes(cams, ROBOT), TaskSpacePI(MODEL, LIMITS, dt=DT), traj,
-                          tmp_path / name, cameras=cams, video=False, progress=False, stall_fault=stall)
+                          tmp_path / name, cameras=cams, video=False, progress=False)
 
 
 def test_a_run_rides_out_a_short_loss_of_tracking_and_stops_on_a_long_one(tmp_path):
     import json
 
-    from tdcr.control.session import Faults
+    from tdcr.control.rigs import Faults
     clean = _run(tmp_path, "clean")
     short = _run(tmp_path, "short", faults=Faults(lost_tracking=(4.0, 1.0)))
     assert clean.fault is None and short.fault is None and clean.events == []
@@ -345,7 +345,7 @@ def test_a_run_rides_out_a_short_loss_of_tracking_and_stops_on_a_long_one(tmp_pa
 
 
 def test_a_run_stops_within_a_second_of_a_jammed_actuator_being_asked_to_move(tmp_path):
-    from tdcr.control.session import StallDetector
+    from tdcr.control.run import StallDetector
     t_jam = 4.0
     run = _run(tmp_path, "stall", stall=(2, t_jam))
     assert run.fault is not None and run.fault.startswith("actuator 2 stalled")

@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from tdcr.control.cli import main
 from tdcr.control.compare import compare, load_run
 

@@ -2,9 +2,8 @@
 
 import numpy as np
 import pytest
-
-from tdcr.tracking.filter import TipFilter, cv_model, nees_band, process_noise_from_speed, rts_smooth
 from tdcr.tracking.exceptions import InputError
+from tdcr.tracking.filter import TipFilter, cv_model, nees_band, process_noise_from_speed, rts_smooth
 
 DT = 1 / 30
 Q_DENSITY = process_noise_from_speed(0.039, 1.0)  # the seed robot: ell/d * 5.7 mm/s, tau = 1 s

@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from conftest import DATA
 from tdcr.calib import builtin_robot
 from tdcr.calib.fit import FitSpec, evaluate, fit, kabsch, split

@@ -22,12 +22,16 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-
 from tdcr.calib import builtin_robot
-from tdcr.control.camera_live import LiveCamera
 from tdcr.control.exceptions import FileFormatError, RigFault
-from tdcr.control.hardware import (HardwareRig, duty_from_error, hardware_config_from_dict, load_hardware_config,
-                                   open_hardware_rig)
+from tdcr.control.rigs.hardware import (
+    HardwareRig,
+    duty_from_error,
+    hardware_config_from_dict,
+    load_hardware_config,
+    open_hardware_rig,
+)
+from tdcr.control.rigs.hardware.camera import LiveCamera
 
 sys.path.insert(0, str(Path(__file__).parent))
 import fake_phidget22 as fake  # noqa: E402
@@ -218,7 +222,7 @@ def test_soft_limits_clamp_with_a_warning_and_hold(bench, caplog):
     x0 = bench.boards[0].x
     with HardwareRig(ROBOT, cfg, api=bench.api) as rig:
         rig.start()
-        with caplog.at_level(logging.WARNING, logger="tdcr.control.hardware"):
+        with caplog.at_level(logging.WARNING, logger="tdcr.control.rigs.hardware"):
             for k in range(60):  # 0.6 s: the 4 mm limit is 0.7 s away at full speed, 3 mm 0.53 s
                 sent = rig.command(k * 0.01, np.array([0.010, 0.003, -0.010]))
                 time.sleep(0.01)
@@ -232,7 +236,7 @@ def test_soft_limits_clamp_with_a_warning_and_hold(bench, caplog):
             time.sleep(0.01)
         s = rig.read()
         assert s.q_enc[0] <= 0.004 + 1e-4 and s.q_enc[2] >= -0.002 - 1e-4
-        # the sample keeps the command as given (tdcr.control.rig); the loop's target is clamped
+        # the sample keeps the command as given (tdcr.control.rigs.base); the loop's target is clamped
         np.testing.assert_allclose(s.q_cmd, [0.010, 0.003, -0.010])
         np.testing.assert_allclose(rig.q_target, [0.004, 0.003, -0.002])
         assert bench.boards[2].x >= x0 - 0.002 - 1e-4  # physically never past the limit
@@ -249,7 +253,7 @@ def test_exception_inside_with_stops_every_motor_and_closes(bench):
             rig.start()
             rig.command(0.0, np.array([0.004, -0.002, 0.004]))
             assert wait_until(lambda: all(abs(b.duty_target) > 0.5 for b in bench.boards))
-            1 / 0
+            1 / 0  # noqa: B018  (the exception under test)
     assert all_stopped_and_closed(bench)
 
 
@@ -441,7 +445,7 @@ def test_without_phidget22_or_its_native_library_the_error_says_what_to_install(
 
 def test_dry_run_opens_nothing_and_logs_each_command(bench, caplog):
     cfg = hardware_config_from_dict(rig_dict(homing={"method": "end_stop"}))
-    with caplog.at_level(logging.INFO, logger="tdcr.control.hardware"):
+    with caplog.at_level(logging.INFO, logger="tdcr.control.rigs.hardware"):
         with HardwareRig(ROBOT, cfg, api=bench.api, dry_run=True) as rig:
             rig.start()
             rig.command(0.25, np.array([0.001, 0.002, 0.009]))
@@ -525,7 +529,7 @@ def test_the_example_rig_file_is_valid():
 def test_live_camera_checks_each_setting_on_a_real_backend(tmp_path, caplog):
     video = tmp_path / "v.avi"
     write_video(video, 20, 50)
-    with caplog.at_level(logging.WARNING, logger="tdcr.control.camera_live"):
+    with caplog.at_level(logging.WARNING, logger="tdcr.control.rigs.hardware.camera"):
         with LiveCamera(str(video), 160, 120, 50, exposure=100, white_balance=4500) as cam:
             got = {c.name: c for c in cam.checks}
     # a file has its own resolution and rate (accepted), and no exposure or white balance

@@ -3,7 +3,6 @@ independent formulation (rotation products and a quadrature of the tangent)."""
 
 import numpy as np
 import pytest
-
 from tdcr.calib import InputError, Robot, Segment, builtin_robot
 from tdcr.calib import kinematics as K
 

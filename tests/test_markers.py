@@ -3,10 +3,9 @@
 import cv2
 import numpy as np
 import pytest
-
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.render import SceneRenderer, planar_cc_pose
-from tdcr.control.replay import marker_specs
+from tdcr.control.eyes import marker_specs
+from tdcr.control.sim.render import SceneRenderer, planar_cc_pose
 from tdcr.tracking.camera import default_camera, project
 from tdcr.tracking.markers import MarkerSpec, MarkerTracker, hsv_mask, propose_hsv_range
 

@@ -2,7 +2,6 @@
 
 import numpy as np
 import pytest
-
 from tdcr.control.metrics import settled_errors, summarise
 
 

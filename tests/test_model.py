@@ -6,7 +6,6 @@ import json
 
 import numpy as np
 import pytest
-
 from tdcr.calib import builtin_robot, robot_to_dict
 from tdcr.calib import kinematics as K
 from tdcr.calib.model import GROUPS, CalibratedModel, energy_rows

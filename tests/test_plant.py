@@ -14,11 +14,10 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
-
 from tdcr.calib import kinematics as K
 from tdcr.calib.robot import builtin_robot
 from tdcr.control.exceptions import InputError
-from tdcr.control.plant import DEFAULT_RANGES, Plant, draw_true_params, nominal_params
+from tdcr.control.sim.plant import DEFAULT_RANGES, Plant, draw_true_params, nominal_params
 
 ROBOT = builtin_robot()
 KAPPA_SEED = 1 / 0.14     # the seed's test bend (1/m)
@@ -522,7 +521,7 @@ def test_every_seed_bend_target_is_reachable_by_the_true_robot(seed):
     (With the inextensible backbone this floor was 4.3, 9.6 and 3.9 mm RMS for seeds 0-2: a
     3-tendon segment then has 2 DOF, and a +-5 % length mismatch puts the targets off its surface.)
     """
-    from tdcr.control.actuators import ActuatorParams
+    from tdcr.control.sim.actuators import ActuatorParams
     from tdcr.control.trajectories import seed_bend
     traj = seed_bend(ROBOT)
     half_stroke = ActuatorParams.from_robot(ROBOT).stroke / 2
@@ -537,7 +536,7 @@ def test_every_seed_bend_target_is_reachable_by_the_true_robot(seed):
     q = traj.q[0].copy()
     dist, qs, t_min = [], [], np.inf
     for k in range(half):
-        sol = least_squares(lambda v: (tip(v) - traj.tip[k]) * 1e3, q, diff_step=1e-4, x_scale=0.01,
+        sol = least_squares(lambda v, k=k: (tip(v) - traj.tip[k]) * 1e3, q, diff_step=1e-4, x_scale=0.01,
                             xtol=1e-12, ftol=1e-12, gtol=1e-12)
         q = sol.x
         dist.append(float(np.linalg.norm(tip(q) - traj.tip[k])))

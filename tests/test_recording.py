@@ -10,12 +10,11 @@ import time
 
 import numpy as np
 import pytest
-
 from tdcr.calib.robot import builtin_robot, robot_from_dict, robot_to_dict
 from tdcr.control.exceptions import FileFormatError, InputError
 from tdcr.control.recording import FORMAT_VERSION, RecordingWriter, read_recording
+from tdcr.control.rigs.virtual import VirtualRig, run_open_loop
 from tdcr.control.trajectories import seed_bend
-from tdcr.control.virtual_rig import VirtualRig, run_open_loop
 
 ROBOT = builtin_robot()
 
@@ -57,7 +56,7 @@ def test_run_killed_halfway_leaves_a_readable_recording(tmp_path):
         from tdcr.calib.robot import builtin_robot
         from tdcr.control.recording import RecordingWriter
         from tdcr.control.trajectories import seed_bend
-        from tdcr.control.virtual_rig import VirtualRig, run_open_loop
+        from tdcr.control.rigs.virtual import VirtualRig, run_open_loop
         robot = builtin_robot()
         rig = VirtualRig(robot, seed=0, fps=30.0)
         w = RecordingWriter({str(out)!r}, rig.meta(), robot.n_tendons, [m.name for m in robot.markers], truth=True)

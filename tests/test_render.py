@@ -4,9 +4,8 @@ import time
 
 import numpy as np
 import pytest
-
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.render import SceneRenderer, marker_bgr, planar_cc_pose
+from tdcr.control.sim.render import SceneRenderer, marker_bgr, planar_cc_pose
 from tdcr.tracking.camera import Camera, default_camera, project
 from tdcr.tracking.exceptions import InputError
 
@@ -104,7 +103,7 @@ def test_planar_pose_agrees_with_the_kinematics_module(robot):
 
 
 def test_second_camera_gives_3d_by_triangulation(robot):
-    from tdcr.control.replay import marker_specs
+    from tdcr.control.eyes import marker_specs
     from tdcr.tracking.camera import triangulate
     from tdcr.tracking.markers import MarkerTracker
 

@@ -6,11 +6,10 @@ import json
 import numpy as np
 import pytest
 import rerun as rr
-
 from tdcr.calib.robot import builtin_robot, robot_to_dict
 from tdcr.control.cli import main
-from tdcr.control.render import SceneRenderer, planar_cc_pose
-from tdcr.control.replay import FrameTracker
+from tdcr.control.eyes import FrameTracker
+from tdcr.control.sim.render import SceneRenderer, planar_cc_pose
 from tdcr.tracking.camera import default_camera, save_camera
 from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoWriter
 
@@ -59,7 +58,7 @@ def test_replay_plain_video_writes_track_and_rrd(rendered, robot):
                  "--out", str(out), "--image-every", "20"]) == 0
     rows, col = _read(out / "track.csv")
     assert len(rows) == 60
-    for key in ("frame", "t_s", "disk1_u_px", "disk1_v_px", "tip_x_m", "tip_y_m", "tip_z_m", "tip_filt_x_m",
+    for key in ("frame", "t_s", "disk1_u0_px", "disk1_v0_px", "tip_x_m", "tip_y_m", "tip_z_m", "tip_filt_x_m",
                 "tip_filt_sx_m", "tip_smooth_x_m", "coasting", "gated", "lost"):
         assert key in rows[0]
     tip = np.stack([col("tip_filt_x_m"), col("tip_filt_y_m"), col("tip_filt_z_m")], 1)
@@ -174,7 +173,7 @@ def test_plane_std_flag_reaches_the_filter(rendered):
 
 
 def test_two_cameras_track_the_tip_in_3d(robot):
-    from tdcr.control.replay import MultiCameraTracker
+    from tdcr.control.eyes import MultiCameraTracker
 
     cams = [default_camera(robot), default_camera(robot, azimuth_deg=40.0)]
     rs = [SceneRenderer(c, robot, seed=40 + k, occlusion_rate=0.0) for k, c in enumerate(cams)]
@@ -196,8 +195,8 @@ def test_two_cameras_track_the_tip_in_3d(robot):
 def test_virtual_rig_recording_replays_with_no_other_argument(tmp_path, robot):
     """End to end with the rig: VirtualRig + SceneRenderer -> recording (default codec) -> tdcr replay FOLDER."""
     from tdcr.control.recording import RecordingWriter, read_recording
+    from tdcr.control.rigs.virtual import VirtualRig, run_open_loop
     from tdcr.control.trajectories import seed_bend
-    from tdcr.control.virtual_rig import VirtualRig, run_open_loop
 
     cam = default_camera(robot)
     renderer = SceneRenderer(cam, robot, seed=0)  # default occlusion rate: on, low

@@ -4,7 +4,6 @@ import math
 
 import numpy as np
 import pytest
-
 from tdcr.calib import FileFormatError, InputError, Robot, Segment, builtin_robot, load_robot, save_robot
 from tdcr.calib import kinematics as K
 

@@ -6,7 +6,6 @@ Source of the numbers: its Table 1 (cable lengths and curvature) and Table 2
 
 import numpy as np
 import pytest
-
 from tdcr.calib import kinematics as K
 
 SIGMA = np.radians([90, 210, 330])

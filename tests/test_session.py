@@ -10,7 +10,6 @@ import json
 import numpy as np
 import pytest
 import rerun as rr
-
 from tdcr.calib import builtin_robot
 from tdcr.control.compare import compare, load_run
 from tdcr.control.recording import read_recording

@@ -6,12 +6,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from tdcr.calib.exceptions import FileFormatError
-from tdcr.calib.tipdata import (TipData, directions_from_sequence, load_any, load_armlab, load_csv,
-                                load_opencr, save_csv)
-
 from conftest import DATA
+from tdcr.calib.exceptions import FileFormatError
+from tdcr.calib.tipdata import TipData, directions_from_sequence, load_any, load_armlab, load_csv, load_opencr, save_csv
+
 ARMLAB = DATA / "armlab-tdcr" / "Dataset.txt"
 OPENCR = DATA / "opencr-ftdcr" / "ftdcr_v4" / "tdcr_sysid_20260511-183002_{}.csv"
 needs_data = pytest.mark.skipif(not ARMLAB.is_file() or not Path(str(OPENCR).format("train")).is_file(),

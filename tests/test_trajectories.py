@@ -9,7 +9,6 @@ Jones 2010, Eq. 1 with phi = 0).
 
 import numpy as np
 import pytest
-
 from tdcr.calib import builtin_robot, kinematics
 from tdcr.calib.model import CalibratedModel
 from tdcr.control.exceptions import FileFormatError

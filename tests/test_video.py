@@ -2,10 +2,9 @@
 
 import numpy as np
 import pytest
-
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.render import SceneRenderer, planar_cc_pose
-from tdcr.control.replay import marker_specs
+from tdcr.control.eyes import marker_specs
+from tdcr.control.sim.render import SceneRenderer, planar_cc_pose
 from tdcr.tracking.camera import default_camera
 from tdcr.tracking.exceptions import FileFormatError, InputError
 from tdcr.tracking.markers import MarkerTracker
@@ -76,7 +75,7 @@ def test_recording_codec_centroid_error(tmp_path):
             truths.append(truth)
     tracker = MarkerTracker(marker_specs(robot, cam))
     errs = []
-    for (i, _, frame), truth in zip(VideoReader(p), truths):
+    for (_i, _, frame), truth in zip(VideoReader(p), truths):
         det = tracker.detect(frame, {n: truth[n] for n in truth})
         errs += [np.hypot(*(det[n].uv - truth[n])) for n in truth]
     rms = float(np.sqrt(np.mean(np.square(errs))))

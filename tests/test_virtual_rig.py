@@ -9,14 +9,13 @@ import sys
 import cv2
 import numpy as np
 import pytest
-
 from tdcr.calib.robot import builtin_robot
 from tdcr.control.exceptions import InputError
 from tdcr.control.metrics import settled_errors, summarise
 from tdcr.control.recording import RecordingWriter
-from tdcr.control.rig import Rig, RigSample
+from tdcr.control.rigs.base import Rig, RigSample
+from tdcr.control.rigs.virtual import VirtualRig, run_open_loop
 from tdcr.control.trajectories import seed_bend
-from tdcr.control.virtual_rig import VirtualRig, run_open_loop
 
 ROBOT = builtin_robot()
 TRAJ = seed_bend(ROBOT)
@@ -57,7 +56,7 @@ import sys
 from tdcr.calib.robot import builtin_robot
 from tdcr.control.recording import RecordingWriter
 from tdcr.control.trajectories import seed_bend
-from tdcr.control.virtual_rig import VirtualRig, run_open_loop
+from tdcr.control.rigs.virtual import VirtualRig, run_open_loop
 robot = builtin_robot()
 rig = VirtualRig(robot, seed=int(sys.argv[1]), fps=10.0)
 w = RecordingWriter(sys.argv[2], rig.meta(), robot.n_tendons, [m.name for m in robot.markers], truth=True)
@@ -134,7 +133,7 @@ def test_rig_without_renderer_has_no_frames_and_follows_commands():
 def test_out_of_stroke_command_is_clamped_and_reported(caplog):
     rig = VirtualRig(ROBOT, seed=0, fps=10.0)
     rig.start()
-    with caplog.at_level(logging.WARNING, logger="tdcr.control.actuators"):
+    with caplog.at_level(logging.WARNING, logger="tdcr.control.sim.actuators"):
         for i in range(3):
             rig.command(i / 10, [0.0, 0.0, 0.2])
             rig.read()
@@ -160,7 +159,7 @@ def test_meta_records_the_true_parameters():
 
 
 def test_recorded_rig_replays_what_the_virtual_rig_recorded(tmp_path, caplog):
-    from tdcr.control.recorded_rig import RecordedRig
+    from tdcr.control.rigs.recorded import RecordedRig
     rig = VirtualRig(ROBOT, seed=2, fps=10.0)
     w = RecordingWriter(tmp_path, rig.meta(), ROBOT.n_tendons, [m.name for m in ROBOT.markers], truth=True)
     live = run_open_loop(rig, TRAJ, w, duration=3.0)
@@ -190,7 +189,7 @@ def test_overload_command_stalls_the_actuators_and_the_plant_stays_solved():
     N m^2. The stall acts on the last frame's tension, so the tension may overshoot it by one frame
     of travel (0.19 mm at 30 fps, ~1.3 N per tendon with this backbone).
     """
-    from tdcr.control.plant import draw_true_params
+    from tdcr.control.sim.plant import draw_true_params
     params = draw_true_params(ROBOT, np.random.default_rng(0), axial_stiffness=(2.0e4,), free_lengths=(0.222,),
                               bending_stiffness=(0.16,))
     rig = VirtualRig(ROBOT, seed=0, fps=30.0, plant_params=params)

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import re
-
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -94,10 +93,10 @@ class Camera:
         """(width, height) in px, the order OpenCV wants."""
         return (self.width, self.height)
 
-    def with_extrinsics(self, base2camera) -> "Camera":
+    def with_extrinsics(self, base2camera) -> Camera:
         return Camera(self.camera_matrix, self.dist_coeffs, self.width, self.height, base2camera)
 
-    def same_as(self, other: "Camera") -> bool:
+    def same_as(self, other: Camera) -> bool:
         """Exact equality of all fields (arrays compared element-wise)."""
         if (self.base2camera is None) != (other.base2camera is None):
             return False

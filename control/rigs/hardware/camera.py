@@ -1,6 +1,6 @@
 """A live camera for the hardware rig: OpenCV VideoCapture with settings locked and checked.
 
-Sits between the camera and :class:`tdcr.control.hardware.HardwareRig`'s
+Sits between the camera and :class:`tdcr.control.rigs.hardware.HardwareRig`'s
 ``read()``. Two things the field taught (DESIGN.md, "Live cameras"):
 
 - lock exposure and white balance, or the marker colours drift with the
@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-
 from tdcr.control.exceptions import InputError, RigFault
 
 __all__ = ["LiveCamera", "SettingCheck"]

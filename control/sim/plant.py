@@ -1,6 +1,6 @@
 r"""The virtual rig's plant: quasi-static mechanics of a tendon-driven robot with a spring backbone.
 
-Sits under :mod:`tdcr.control.virtual_rig`: true tendon displacements from the
+Sits under :mod:`tdcr.control.rigs.virtual`: true tendon displacements from the
 actuators go in, the true backbone (disk frames, tip, marker positions) comes
 out. It is deliberately *not* the constant-curvature (CC) model of
 :mod:`tdcr.calib.kinematics`, so that calibration and closed loop have
@@ -107,7 +107,7 @@ seed-0 robot's nominal open-loop RMSE on the seed's trajectory is 11.7 mm (tip
 marker, settled at the end of each 2 s hold; seeds 0-5 give 5.8 to 17.5 mm).
 Pulling every tendon shortens the spring rather than crushing the robot (30 mm
 on all three: ~41 N each), so the actuators' stall force
-(tdcr.control.actuators) is reached only with a stiffer backbone; under very
+(tdcr.control.sim.actuators) is reached only with a stiffer backbone; under very
 large compression the potential turns non-convex (the backbone buckles) and a
 step may end unconverged, which :attr:`Plant.n_unconverged` and
 ``PlantState.converged`` report.
@@ -119,10 +119,8 @@ import math
 from dataclasses import asdict, dataclass, replace
 
 import numpy as np
-
 from tdcr.calib.robot import Robot
-
-from .exceptions import InputError
+from tdcr.control.exceptions import InputError
 
 __all__ = ["PlantParams", "PlantState", "Plant", "draw_true_params", "DEFAULT_RANGES", "FREE_LENGTH_RATIO",
            "TENDON_PRELOAD", "nominal_params", "rotation_from_tilt"]
@@ -426,7 +424,7 @@ class PlantParams:
         """Plain JSON-able dict (SI units, radians), for recording.json."""
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
-    def ideal(self) -> "PlantParams":
+    def ideal(self) -> PlantParams:
         """The same geometry with gravity and friction off and near-inextensible tendons (CC conditions).
 
         The backbone spring stays: with every tendon taut the robot is then the
@@ -561,6 +559,8 @@ class Plant:
     >>> state = plant.step([0.02, 0.0, 0.0])
     >>> plant.tip()            # (3,) in the base frame, m
     """
+
+    name = "spring"
 
     def __init__(self, robot: Robot, params: PlantParams | None = None, *, gtol: float = 1e-8, max_iter: int = 60):
         self.robot = robot
@@ -877,6 +877,10 @@ class Plant:
         return PlantState(beta=y[:, :2].copy(), section_lengths=y[:, 2] * _LS, tensions=t, path_lengths=path,
                           free_lengths=L.copy(), residual=float(np.max(np.abs(g))), iterations=it,
                           converged=converged)
+
+    def fresh(self) -> Plant:
+        """The same plant (robot, true parameters, tolerances), straight and unloaded, with no friction history."""
+        return Plant(self.robot, self.params, gtol=self.gtol, max_iter=self.max_iter)
 
     def step(self, q) -> PlantState:
         """Move to equilibrium for true tendon displacements q (m, positive = pulled), shape (n_tendons,).

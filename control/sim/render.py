@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from tdcr.tracking.camera import BoardTarget, Camera, Chessboard, project
 from tdcr.tracking.exceptions import InputError
 

@@ -1,10 +1,10 @@
 """The recorded rig: a recording folder played back through the rig interface.
 
-Replay is the session pipeline over this rig (DESIGN.md), open-loop only: the
-samples are what was recorded, so commands cannot change them; they are
-ignored with one logged warning. Frames come from an injected frame source
-(e.g. tdcr.tracking.video's reader: anything with ``read() -> image or None``),
-or are None.
+Open-loop only: the samples are what was recorded, so commands cannot change
+them; they are ignored with one logged warning. Frames come from an injected
+frame source (e.g. tdcr.tracking.video's reader: anything with
+``read() -> image or None``), or are None. ``tdcr fit`` reads a recording's
+encoder samples through it (:func:`tdcr.control.run.recorded_pairs`).
 """
 
 from __future__ import annotations
@@ -12,10 +12,10 @@ from __future__ import annotations
 import logging
 
 from tdcr.calib.robot import robot_from_dict
+from tdcr.control.exceptions import FileFormatError
+from tdcr.control.recording import camera_from_dict, read_recording
 
-from .exceptions import FileFormatError
-from .recording import read_recording
-from .rig import Rig, RigSample
+from .base import Rig, RigSample
 
 __all__ = ["RecordedRig"]
 
@@ -58,11 +58,19 @@ class RecordedRig(Rig):
         act = tabs["actuators"][1]
         self._q_cmd, self._q_enc = act[:, 1:1 + n], act[:, 1 + n:1 + 2 * n]
         self._truth = tabs["truth"] if "truth" in tabs else None
+        self.has_truth = self._truth is not None
+        cams = meta.get("cameras") or ([meta["camera"]] if meta.get("camera") else [])
+        self._cameras = [camera_from_dict(c, jpath) for c in cams]
         # a run killed halfway may have one table a row longer than another
         self._n = min(len(self._t), len(act), len(self._truth[1]) if self._truth else len(self._t))
         self._i = 0
         self._warned = False
         self.started = False
+
+    @property
+    def cameras(self) -> list:
+        """The cameras the recording was tracked with (recording.json)."""
+        return list(self._cameras)
 
     def __len__(self) -> int:
         return self._n

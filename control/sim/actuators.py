@@ -24,8 +24,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-
-from .exceptions import InputError
+from tdcr.control.exceptions import InputError
 
 __all__ = ["ActuatorParams", "Actuators"]
 
@@ -85,7 +84,7 @@ class ActuatorParams:
             raise InputError(f"encoder_resolution must be > 0, got {self.encoder_resolution}")
 
     @classmethod
-    def from_robot(cls, robot, **overrides) -> "ActuatorParams":
+    def from_robot(cls, robot, **overrides) -> ActuatorParams:
         """Stroke and speed from the robot file, home at mid-stroke, other fields default."""
         kw = dict(stroke=robot.actuators.stroke, speed=robot.actuators.speed, home=robot.actuators.stroke / 2)
         kw.update(overrides)

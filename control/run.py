@@ -1,0 +1,252 @@
+"""One run: drive a trajectory on a rig, track every frame, record everything.
+
+The run loop of every session step (excitation and test runs alike)::
+
+    for each frame: target = traj(t) -> controller.step(measured) -> rig.command
+                    -> rig.read -> recording rows, video -> eyes.step -> track.csv
+
+plus the :class:`StallDetector` that stops a run on a seized actuator, the
+:class:`RunResult` it returns, and :func:`settled_pairs`, the (q, tip)
+samples a fit takes from a run. Knows nothing of sessions or of which rig it
+drives: it asks the rig (``has_truth``, ``counters``, ``meta``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from tdcr.control.exceptions import RigFault
+from tdcr.control.metrics import settled_errors, summarise
+from tdcr.control.recording import RecordingWriter, TrackWriter, camera_to_dict, jsonable
+from tdcr.control.trajectories import Trajectory
+
+log = logging.getLogger(__name__)
+
+__all__ = ["StallDetector", "RunResult", "run_trajectory", "settled_pairs"]
+
+
+class StallDetector:
+    """Flags an actuator that is told to move but whose encoder does not.
+
+    A tendon is stalled when its command has been more than ``min_error``
+    (m) from its encoder for ``window_s`` while the encoder moved less than
+    ``min_motion`` (m): a moving actuator covers speed * window_s (2.8 mm in
+    0.5 s at 5.7 mm/s), so 0.1 mm is far below any real motion and far above
+    encoder noise. Detection takes window_s plus the actuators' latency.
+    """
+
+    def __init__(self, n, fps, *, window_s=0.5, min_error=5e-4, min_motion=1e-4):
+        self.window = max(2, int(round(window_s * fps)))
+        self.min_error, self.min_motion = float(min_error), float(min_motion)
+        self._enc = []
+        self._err = []
+
+    def update(self, q_cmd, q_enc):
+        """Index of a stalled tendon, or None."""
+        self._enc.append(np.asarray(q_enc, float))
+        self._err.append(np.abs(np.asarray(q_cmd, float) - q_enc))
+        if len(self._enc) > self.window:
+            self._enc.pop(0)
+            self._err.pop(0)
+        if len(self._enc) < self.window:
+            return None
+        enc = np.array(self._enc)
+        moved = enc.max(axis=0) - enc.min(axis=0)
+        stuck = (np.min(self._err, axis=0) > self.min_error) & (moved < self.min_motion)
+        return int(np.flatnonzero(stuck)[0]) if np.any(stuck) else None
+
+
+@dataclass
+class RunResult:
+    """One run: what was commanded, seen and true, frame by frame, and its figures."""
+
+    name: str
+    folder: Path
+    t_s: np.ndarray
+    target: np.ndarray
+    tip_vision: np.ndarray
+    tip_std: np.ndarray
+    tip_true: np.ndarray | None
+    tracking_ok: np.ndarray
+    q_cmd: np.ndarray
+    q_enc: np.ndarray
+    traj: Trajectory
+    summary: dict
+    events: list
+    fault: str | None = None
+
+
+def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: Path, *, cameras, video=True,
+                   viz=None, progress=False, extra_meta=None, stall_detector=True, position=None,
+                   codec="JPEG") -> RunResult:
+    """Drive ``traj`` with ``controller`` on ``rig``, tracking every frame; record everything.
+
+    The measured tip fed back at frame k is the filter's estimate after frame
+    k-1 (the command for a frame is decided before the frame is seen).
+    A :class:`RigFault` (lost tracking beyond the controller's timeout, a
+    stalled actuator, a hardware fault) stops the run safely: the rig holds,
+    the recording is closed as incomplete and kept, and the result carries
+    the fault's message. Faults to inject are armed on the rig beforehand
+    (:meth:`Rig.inject`).
+
+    Parameters
+    ----------
+    name : str
+        The run's name (a mode of the session, or ``excitation``).
+    rig : Rig
+    eyes : FrameTracker or MultiCameraTracker
+        :func:`tdcr.control.eyes.make_eyes`.
+    controller : Controller
+    traj : Trajectory
+    folder : path
+        The recording folder (created; refused if it holds a recording).
+    cameras : list of Camera
+        What the eyes use (recorded in recording.json).
+    video : bool
+        Record the frames.
+    viz : SessionViz, optional
+    progress : bool or None
+        Progress bar (None: when stderr is a terminal).
+    extra_meta : dict, optional
+        More recording.json fields.
+    stall_detector : bool
+        Stop the run on a stalled actuator.
+    position : int, optional
+        Row of the progress bar.
+    codec : str
+        Video codec (tdcr.tracking.video.CODECS).
+
+    Returns
+    -------
+    RunResult
+    """
+    from tdcr.tracking.video import CODECS, VideoWriter
+    from tqdm import tqdm
+    hold = float(np.median(np.diff(traj.t_s))) if len(traj.t_s) > 1 else 1.0
+    n_frames = int(math.floor((traj.duration + hold) * rig.fps + 1e-9))
+    robot = rig.robot
+    names = list(eyes.names)
+    meta = dict(rig.meta())
+    meta.update({"trajectory": traj.name, "mode": name, "controller": controller.kind,
+                 "cameras": [camera_to_dict(c) for c in cameras], "camera": camera_to_dict(cameras[0]),
+                 "videos": [f"video_cam{k}{CODECS[codec][1]}" for k in range(len(cameras))] if video else [],
+                 "codec": codec if video else None,
+                 "samples_t_s": traj.t_s.tolist(), "samples_tip_m": traj.tip.tolist()})
+    meta.update(extra_meta or {})
+    has_truth = rig.has_truth
+    writer = RecordingWriter(folder, meta, robot.n_tendons, [m.name for m in robot.markers], truth=has_truth,
+                             overwrite=True)
+    videos = []
+    # line-buffered like the recording's tables: a killed run leaves every complete row on disk
+    track = TrackWriter(folder / "track.csv", names, len(cameras), eyes.tip_name)
+    # per-frame results in buffers sized once (the frame count is known): a long run's memory stays
+    # flat, where lists of small arrays grew by about a kilobyte a frame
+    n_t = robot.n_tendons
+    buf_t = np.full(n_frames, np.nan)
+    buf_target, buf_tip, buf_std, buf_true = (np.full((n_frames, 3), np.nan) for _ in range(4))
+    buf_ok = np.zeros(n_frames, bool)
+    buf_qc, buf_qe = np.full((n_frames, n_t), np.nan), np.full((n_frames, n_t), np.nan)
+    done = 0
+    stall = StallDetector(robot.n_tendons, rig.fps) if stall_detector else None
+    fault = None
+    measured, ok, q_meas = None, False, None
+    show = sys.stderr.isatty() if progress is None else progress
+    bar = tqdm(total=n_frames, desc=f"{name:>22}", unit="frame", disable=not show, leave=True, position=position)
+    t_wall = time.perf_counter()
+    if viz is not None:
+        viz.begin_run(name, traj.tip)
+    try:
+        rig.start()
+        for i in range(n_frames):
+            t = i / rig.fps
+            target, _ = traj.at(t)
+            q = controller.step(t, target, measured, ok, q_measured=q_meas)
+            rig.command(t, q)
+            s = rig.read()
+            frames = s.frames
+            # the frame's rows first, then its images: a run killed in between leaves a video no longer than
+            # frames.csv (replay tracks up to the last complete frame), never a frame without a timestamp
+            writer.write_sample(s, target)
+            if video and s.frame is not None:
+                if not videos:
+                    videos = [VideoWriter(folder / f"video_cam{k}{CODECS[codec][1]}", rig.fps,
+                                          (f.shape[1], f.shape[0]), codec, threaded=True)
+                              for k, f in enumerate(frames)]
+                for vw, f in zip(videos, frames):
+                    vw.write(f)
+            r = eyes.step(frames if len(cameras) > 1 else frames[0], s.t_s)
+            fl = r.flags
+            # feed back only estimates updated by this frame's measurement: a coasting filter is a guess
+            ok = bool(fl.accepted) and bool(np.all(np.isfinite(r.tip)))
+            measured = r.tip if np.all(np.isfinite(r.tip)) else None
+            q_meas = s.q_enc if np.all(np.isfinite(s.q_enc)) else None
+            dets = eyes.last_detections
+            track.write(i, s.t_s, r, per_camera=dets, target=target)
+            buf_t[i], buf_target[i], buf_tip[i], buf_std[i], buf_ok[i] = s.t_s, target, r.tip, r.tip_std, ok
+            buf_qc[i], buf_qe[i] = s.q_cmd, s.q_enc
+            if s.truth is not None:
+                buf_true[i] = s.truth["tip"]
+            done = i + 1
+            if viz is not None:
+                viz.log_run_frame(name, i, s, frames, r, target, controller, per_camera=dets)
+            if stall is not None:
+                bad = stall.update(s.q_cmd, s.q_enc)
+                if bad is not None:
+                    raise RigFault(f"actuator {bad} stalled at t = {s.t_s:.2f} s: commanded "
+                                   f"{s.q_cmd[bad] * 1e3:.2f} mm, encoder {s.q_enc[bad] * 1e3:.2f} mm and not moving "
+                                   f"for {stall.window / rig.fps:.2f} s; run stopped, actuators held")
+            bar.update(1)
+    except RigFault as e:
+        fault = str(e)
+        log.error("%s: %s", name, fault)
+        rig.stop()
+    finally:
+        bar.close()
+        track.close()
+        for vw in videos:
+            vw.close()
+    wall = time.perf_counter() - t_wall
+    t, tip, ok = buf_t[:done], buf_tip[:done], buf_ok[:done]
+    tip_true = buf_true[:done] if has_truth else None
+    summary = {"frames": int(len(t)), "wall_s": wall, "realtime_factor": (len(t) / rig.fps) / max(wall, 1e-9),
+               "tracking_lost_frames": int(np.sum(~ok))}
+    n_done = traj.index(t[-1]) + 1 if len(t) else 0
+    if len(t):
+        st = traj.t_s[:n_done]
+        ev = settled_errors(st, traj.tip[:n_done], t, tip, ok, t_end=min(t[-1] + 1e-9, traj.duration + hold))
+        summary.update(summarise(ev, "vision"))
+        if tip_true is not None:
+            et = settled_errors(st, traj.tip[:n_done], t, tip_true, None, t_end=min(t[-1] + 1e-9, traj.duration + hold))
+            summary.update(summarise(et, "true"))
+    stats = controller.stats
+    events = list(stats.events)
+    summary.update({"saturated_steps": stats.saturated_steps, "lost_episodes": stats.lost_episodes})
+    summary.update(rig.counters())
+    events = [(t_ev if t_ev is not None else float("nan"), msg) for t_ev, msg in events]
+    if fault:
+        events.append((float(t[-1]) if len(t) else 0.0, fault))
+    summary["fault"] = fault
+    writer.close(complete=fault is None, summary=jsonable(summary), fault=fault)
+    return RunResult(name, folder, t, buf_target[:done], tip, buf_std[:done], tip_true, ok, buf_qc[:done],
+                     buf_qe[:done], traj, summary, events, fault)
+
+
+def settled_pairs(run: RunResult, window_s=0.3):
+    """(q_enc, tip_vision) means over the last ``window_s`` of each hold with valid tracking."""
+    traj = run.traj
+    ends = np.append(traj.t_s[1:], traj.t_s[-1] + float(np.median(np.diff(traj.t_s))))
+    if len(run.t_s) > 1:
+        window_s = max(window_s, 2.5 * float(np.median(np.diff(run.t_s))))  # >= 2 frames at low frame rates
+    q, tip = [], []
+    for _t0, t1 in zip(traj.t_s, ends):
+        sel = (run.t_s >= t1 - window_s) & (run.t_s < t1) & run.tracking_ok
+        if np.sum(sel) >= 2:
+            q.append(run.q_enc[sel].mean(axis=0))
+            tip.append(run.tip_vision[sel].mean(axis=0))
+    return np.array(q), np.array(tip)
