@@ -15,7 +15,7 @@ from tdcr.calib import kinematics as K
 
 
 def _loop_tip(lengths, d, n):
-    """Per-configuration closed forms (DESIGN.md): arc from 3 lengths, then p."""
+    """Per-configuration closed forms (docs/kinematics.md): arc from 3 lengths, then p."""
     out = []
     for l1, l2, l3 in lengths:
         g = math.sqrt(l1 * l1 + l2 * l2 + l3 * l3 - l1 * l2 - l1 * l3 - l2 * l3)

@@ -3,7 +3,7 @@ r"""Constant-curvature kinematics of tendon-driven continuum robots.
 The model everything in tdcr builds on: tendon lengths -> arc parameters ->
 backbone frames, tip and marker positions, and the Jacobian of the tip with
 respect to tendon displacements. All functions are vectorised over leading
-axes and use SI units. Conventions: see DESIGN.md ("Conventions"); base frame z
+axes and use SI units. Conventions: docs/conventions.md; base frame z
 along the straight backbone, phi = 0 bends toward +x, tendon i at angle
 sigma_i about z from x at distance d from the backbone.
 
@@ -27,7 +27,7 @@ f(theta) = sinc(theta / 2n), the chord-to-arc ratio of one section.
 References: Webster & Jones, "Design and kinematic modeling of constant
 curvature continuum robots: a review", IJRR 29(13), 2010, Eq. 1, 6-9;
 Jones & Walker, "Kinematics for multisection continuum robots", IEEE T-RO 22(1),
-2006. The seed paper's equations have misprints (DESIGN.md lists them); the
+2006. The seed paper's equations have misprints (docs/kinematics.md lists them); the
 forms here are the corrected ones.
 """
 

@@ -1,6 +1,6 @@
 """Recordings: one folder per run, written incrementally, read back tolerantly.
 
-Format (DESIGN.md "Recording format", ``format_version`` 1)::
+Format (docs/recording.md, ``format_version`` 1)::
 
     recording.json   format_version, complete, rig kind, robot (nominal), camera,
                      markers, fps, trajectory, mode, seed, software version,

@@ -151,7 +151,7 @@ def test_bend_is_the_energy_minimum():
 
 
 def test_bilateral_single_segment_is_the_differential_model():
-    """Stiff tendons, bilateral: theta (cos phi, sin phi) = (2 / 3d) sum q_i (cos, sin) sigma_i (DESIGN.md)."""
+    """Stiff tendons, bilateral: theta (cos phi, sin phi) = (2 / 3d) sum q_i (cos, sin) sigma_i (docs/kinematics.md)."""
     robot = builtin_robot("mosqueda2018")
     model = CalibratedModel.nominal(robot, "inextensible", slack=False, stiffness=[1e-9])
     rng = np.random.default_rng(6)

@@ -2,7 +2,7 @@
 it when gravity is on, is in static equilibrium, shows friction hysteresis and
 is deterministic.
 
-Independent formulations used here (not the plant's code): the DESIGN.md CC
+Independent formulations used here (not the plant's code): the docs/kinematics.md CC
 transform and chord-length formula written out with sin/cos, scipy's rotation
 vectors for the joint frames, and a Newton-Euler force sum with
 finite-difference virtual displacements for the statics check.
@@ -23,10 +23,10 @@ ROBOT = builtin_robot()
 KAPPA_SEED = 1 / 0.14     # the seed's test bend (1/m)
 
 
-# ----------------------------------------------------------------- independent CC (DESIGN.md)
+# ----------------------------------------------------------------- independent CC (docs/kinematics.md)
 
 def cc_transform(kappa, phi, s):
-    """DESIGN.md's T(kappa, phi, s) matrix, written out (kappa > 0)."""
+    """docs/kinematics.md's T(kappa, phi, s) matrix, written out (kappa > 0)."""
     c, sn = math.cos(phi), math.sin(phi)
     C, S = math.cos(kappa * s), math.sin(kappa * s)
     return np.array([
@@ -37,7 +37,7 @@ def cc_transform(kappa, phi, s):
 
 
 def chord_lengths(kappa, phi, ell, d, sigma, n):
-    """l_i = 2 n sin(kappa ell / 2n) (1/kappa - d cos(sigma_i - phi)) (DESIGN.md)."""
+    """l_i = 2 n sin(kappa ell / 2n) (1/kappa - d cos(sigma_i - phi)) (docs/kinematics.md)."""
     return 2 * n * math.sin(kappa * ell / (2 * n)) * (1 / kappa - np.asarray(d) * np.cos(np.asarray(sigma) - phi))
 
 

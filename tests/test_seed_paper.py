@@ -28,7 +28,7 @@ def test_table1_equal_lengths_are_the_straight_robot():
 def test_table1_rows_imply_inconsistent_tendon_offsets():
     d2 = implied_offset(TABLE1[1][0], TABLE1[1][1])
     d3 = implied_offset(TABLE1[2][0], TABLE1[2][1])
-    # DESIGN.md: "the two rows imply d of about 32 mm and 52 mm"
+    # docs/kinematics.md: "the two rows imply d of about 32 mm and 52 mm"
     assert d2 == pytest.approx(0.0323, abs=5e-4)
     assert d3 == pytest.approx(0.0515, abs=5e-4)
     assert d3 / d2 > 1.5  # no single offset explains both rows

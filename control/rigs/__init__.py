@@ -46,7 +46,10 @@ def open_rig(spec: str, robot, options: RigOptions = RigOptions()) -> Rig:
         Unknown rig, or the factory returned something that is not a :class:`Rig`.
     """
     factory = load_factory(spec, RIGS, "tdcr.rigs", "--rig")
-    rig = factory(robot, options)
+    try:
+        rig = factory(robot, options)
+    except TypeError as e:   # a factory of another signature: the plug-in's contract is FACTORY(robot, options)
+        raise InputError(f"--rig {spec!r}: FACTORY(robot, options) failed: {e}") from e
     if not isinstance(rig, Rig):
         raise InputError(f"--rig {spec!r}: the factory returned {type(rig).__name__}, not a tdcr Rig "
                          "(subclass tdcr.control.rigs.Rig: docs/extending.md)")

@@ -85,7 +85,10 @@ def open_plant(spec: str, robot, fps: float, seed: int):
     """
     from tdcr.control.exceptions import InputError
     factory = load_factory(spec, PLANTS, "tdcr.plants", "--plant")
-    plant = factory(robot, fps, seed)
+    try:
+        plant = factory(robot, fps, seed)
+    except TypeError as e:   # a factory of another signature: the plug-in's contract is FACTORY(robot, fps, seed)
+        raise InputError(f"--plant {spec!r}: FACTORY(robot, fps, seed) failed: {e}") from e
     missing = [m for m in ("step", "backbone", "marker_positions", "state", "params") if not hasattr(plant, m)]
     if missing:
         raise InputError(f"--plant {spec!r}: the object built has no {', '.join(missing)} (the plant contract: "

@@ -1,7 +1,7 @@
 """A live camera for the hardware rig: OpenCV VideoCapture with settings locked and checked.
 
 Sits between the camera and :class:`tdcr.control.rigs.hardware.HardwareRig`'s
-``read()``. Two things the field taught (DESIGN.md, "Live cameras"):
+``read()``. Two things the field taught (docs/hardware.md):
 
 - lock exposure and white balance, or the marker colours drift with the
   auto loops; and check that the backend accepted each setting, because
