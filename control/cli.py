@@ -8,6 +8,8 @@ and field and exit with code 2; ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import os
 import sys
 from pathlib import Path
@@ -68,8 +70,9 @@ def _replay(p: argparse.ArgumentParser):
         from tdcr.control.replay import replay_source
         src = Path(args.source)
         if src.is_dir() and (args.camera or args.robot or args.frames_csv):
-            print("tdcr replay: a recording folder brings its own camera, robot and timestamps; "
-                  "--camera/--robot/--frames-csv are ignored", file=sys.stderr)
+            logging.getLogger("tdcr.control.cli").warning(
+                "tdcr replay: a recording folder brings its own camera, robot and timestamps; "
+                "--camera/--robot/--frames-csv are ignored")
         kw = dict(rrd=not args.no_rrd, image_every=args.image_every, max_frames=args.max_frames,
                   sigma_px=args.sigma_px, plane_std=args.plane_std_mm * 1e-3)
         if not src.is_dir():
@@ -214,6 +217,37 @@ def _compare(p: argparse.ArgumentParser):
     return run
 
 
+# --- options of every subcommand (issue 13): accepted before and after the subcommand's name
+def add_common_options(p: argparse.ArgumentParser, top: bool = False) -> None:
+    """Add ``--debug`` and ``--log-file`` to ``p``.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The top-level parser or a subcommand's.
+    top : bool
+        The top-level parser sets the defaults; a subcommand's parser
+        (``default=SUPPRESS``) only sets what was given after its name, so
+        ``tdcr --debug fit ...`` is not undone by the subcommand.
+    """
+    kw = {} if top else {"default": argparse.SUPPRESS}
+    p.add_argument("--debug", action="store_true", help="show tracebacks for user errors", **kw)
+    p.add_argument("--log-file", metavar="PATH", help="also append the log (INFO and up) and progress lines "
+                   "to PATH", **kw)
+
+
+class _Version(argparse.Action):
+    """``--version``: the installed package's version (imported only when asked)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from tdcr.control.recording import software_version
+        print(f"tdcr {software_version()}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tdcr",
@@ -221,11 +255,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "Jobs: `tdcr session` runs a calibration session, `tdcr replay` tracks a recorded video, "
                     "`tdcr compare` tabulates open- and closed-loop RMSE.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--debug", action="store_true", help="show tracebacks for user errors")
+    parser.add_argument("--version", action=_Version, help="print the version and exit")
+    add_common_options(parser, top=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (help_, fn) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_, description=help_)
         sp.set_defaults(_run=fn(sp))
+        add_common_options(sp)
     return parser
 
 
@@ -235,16 +271,38 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    try:
-        return int(args._run(args) or 0)
-    except USER_ERRORS as e:
-        if args.debug:
+    with contextlib.ExitStack() as stack:
+        try:
+            _logging(stack, args.log_file)
+            return int(args._run(args) or 0)
+        except USER_ERRORS as e:
+            if args.debug:
+                raise
+            _say(f"tdcr {args.command}: error: {e}", args.log_file)
+            return 2
+        except KeyboardInterrupt:
+            _say(f"tdcr {args.command}: interrupted", args.log_file)
+            return 130
+        except Exception:
+            _say(f"tdcr {args.command}: internal error (traceback on stderr)", args.log_file, exc_info=True)
             raise
-        print(f"tdcr {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"tdcr {args.command}: interrupted", file=sys.stderr)
-        return 130
+
+
+def _logging(stack: contextlib.ExitStack, path: str | None) -> None:
+    from tdcr.control.console import cli_logging
+    try:
+        stack.enter_context(cli_logging(path))
+    except OSError as e:
+        raise _ControlInputError(f"--log-file {path}: cannot append to it: {e.strerror or e}") from e
+
+
+def _say(line: str, log_file: str | None, exc_info: bool = False) -> None:
+    """The final line on stderr (unless a traceback follows), and in the --log-file if there is one."""
+    if not exc_info:
+        print(line, file=sys.stderr)
+    if log_file:
+        from tdcr.control.console import log_file_only
+        log_file_only(logging.getLogger("tdcr.control.cli"), logging.ERROR, line, exc_info=exc_info)
 
 
 if __name__ == "__main__":

@@ -348,11 +348,11 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     max_frames : int or None
         Stop after this many frames.
     progress : bool or None
-        Show a progress bar; default: when stderr is a terminal.
+        Progress: a bar on a terminal, plain lines every 10 % otherwise (None, the default); True: a bar; False: none.
     sigma_px, plane_std : float
         See :class:`FrameTracker`.
     """
-    from tqdm import tqdm
+    from tdcr.control.console import progress_bar
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -374,7 +374,6 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     if rrd:
         from tdcr.control.viz import ReplayViz
         viz = ReplayViz(out / "replay.rrd", ft.names, image_every=image_every)
-    show = sys.stderr.isatty() if progress is None else progress
     total = min(len(r) for r in readers) or None
     if max_frames is not None and total:
         total = min(total, max_frames)
@@ -385,7 +384,7 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
             raise FileFormatError(frames_csv, None, f"{len(times)} rows but {v} has {reader.frame_count} frames")
     rows = []
     t0 = time.perf_counter()
-    bar = tqdm(total=total, disable=not show, unit="frame", desc="replay")
+    bar = progress_bar(total, "replay", show=progress, unit="frame")
     try:
         for items in zip(*readers):
             i, t_s, frame = items[0]

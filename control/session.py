@@ -105,7 +105,7 @@ class SessionOptions:
     faults : Faults
         Injected into the closed-loop run.
     progress : bool or None
-        Progress bars (default: when stderr is a terminal).
+        Progress: bars on a terminal, plain lines every 10 % otherwise (None, the default); True: bars; False: none.
     workers : int
         Processes for the test runs of a virtual session (they are independent given the fit).
     lead_in_s : float
@@ -362,8 +362,7 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     the recording is closed as incomplete and kept, and the result carries
     the fault's message.
     """
-    from tqdm import tqdm
-
+    from tdcr.control.console import progress_bar
     from tdcr.tracking.video import CODECS, VideoWriter
     hold = float(np.median(np.diff(traj.t_s))) if len(traj.t_s) > 1 else 1.0
     n_frames = int(math.floor((traj.duration + hold) * rig.fps + 1e-9))
@@ -396,8 +395,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     stall = StallDetector(robot.n_tendons, rig.fps) if stall_detector else None
     fault = None
     measured, ok, q_meas = None, False, None
-    show = sys.stderr.isatty() if progress is None else progress
-    bar = tqdm(total=n_frames, desc=f"{name:>22}", unit="frame", disable=not show, leave=True, position=position)
+    # a bar on a terminal, plain lines every 10 % when stderr is a file or pipe (progress=None)
+    bar = progress_bar(n_frames, f"{name:>22}", show=progress, unit="frame", position=position)
     t_wall = time.perf_counter()
     if viz is not None:
         viz.begin_run(name, traj.tip)
@@ -671,7 +670,8 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
 def _run_mode(job, rig=None, viz=None) -> RunResult:
     """One test run (a worker process's job on the virtual rig, or inline)."""
     mode, out, robot, opts, cameras, nominal, model, limits, traj, log_rrd, recording_id, rerun_args = job
-    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    from tdcr.control.console import configure_worker_logging
+    configure_worker_logging()      # warnings to stderr, and to the parent's --log-file
     if mode == "open_loop_nominal":
         ctrl = OpenLoop(nominal, limits, 1 / opts.fps)
     elif mode == "open_loop_calibrated":
