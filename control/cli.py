@@ -217,6 +217,14 @@ def _compare(p: argparse.ArgumentParser):
     return run
 
 
+# --- public datasets (issue 13): tdcr data fetch, see control/data_cmd.py
+@command("data", "download the public real-robot datasets (tdcr data fetch armlab|opencr-v4 [DIR])")
+def _data(p: argparse.ArgumentParser):
+    from tdcr.control.data_cmd import add_data_arguments, run_data
+    add_data_arguments(p, add_common_options)
+    return run_data
+
+
 # --- options of every subcommand (issue 13): accepted before and after the subcommand's name
 def add_common_options(p: argparse.ArgumentParser, top: bool = False) -> None:
     """Add ``--debug`` and ``--log-file`` to ``p``.

@@ -37,6 +37,7 @@ def _bad_inputs(tmp: Path) -> dict[str, list[str]]:
         "evaluate": ["evaluate", missing, "--robot", "mosqueda2018", "--params", str(tmp / "fit.json")],
         "session": ["session", "--out", str(tmp / "s"), "--robot", str(tmp / "no_robot.toml")],
         "compare": ["compare", str(tmp / "no_session")],
+        "data": ["data", "fetch", "no-such-dataset", str(tmp / "d")],
     }
 
 
