@@ -21,6 +21,7 @@ from __future__ import annotations
 import hashlib
 import http.client
 import os
+import shlex
 import sys
 import tempfile
 import urllib.error
@@ -68,7 +69,18 @@ class Remote:
     size: int
 
     def url(self, base: str = BASE_URL) -> str:
-        """The file's URL under ``base`` (``BASE/owner/name/COMMIT/path``)."""
+        """The file's URL under ``base``.
+
+        Parameters
+        ----------
+        base : str
+            Server root laid out like raw.githubusercontent.com.
+
+        Returns
+        -------
+        str
+            ``BASE/owner/name/COMMIT/path`` (the path percent-quoted).
+        """
         return f"{base.rstrip('/')}/{self.repo}/{self.commit}/{urllib.parse.quote(self.path)}"
 
 
@@ -271,8 +283,17 @@ def _rmdir_if_empty(folder: Path) -> None:
         pass
 
 
-def add_data_arguments(p, add_common=lambda sp: None):
-    """``tdcr data`` and its ``fetch`` subcommand; ``add_common`` adds the options every subcommand takes."""
+def add_data_arguments(p, add_common=lambda sp: None) -> None:
+    """Add ``tdcr data``'s actions (``fetch``) and their options to ``p``.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The ``data`` subcommand's parser.
+    add_common : callable
+        Adds the options every subcommand takes (``--debug``, ``--log-file``) to
+        a parser, so that they also work after ``fetch``.
+    """
     sub = p.add_subparsers(dest="data_command", metavar="ACTION")
     f = sub.add_parser("fetch", help="download a public dataset (pinned URLs, SHA-256 checked)",
                        description="Download a public real-robot dataset from its authors' repository at a pinned "
@@ -289,7 +310,18 @@ def add_data_arguments(p, add_common=lambda sp: None):
 
 
 def run_data(args) -> int:
-    """Run ``tdcr data ACTION``; returns the exit code."""
+    """Run ``tdcr data fetch DATASET [DIR]``: fetch, then print the ``tdcr fit`` command that reads it.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed by the parser :func:`add_data_arguments` built.
+
+    Returns
+    -------
+    int
+        0; user and network errors raise :class:`InputError` (exit code 2).
+    """
     if getattr(args, "data_command", None) != "fetch":
         raise InputError("expected an action: tdcr data fetch DATASET [DIR]")
     if args.dataset not in DATASETS:
@@ -300,5 +332,5 @@ def run_data(args) -> int:
                 log=lambda line: print(line, file=sys.stderr))
     n, k = len(res["fetched"]), len(res["skipped"])
     print(f"{args.dataset}: {n} file(s) fetched, {k} already there, into {args.dir}")
-    print("fit it with:\n  " + FIT_COMMANDS[args.dataset].format(dir=Path(args.dir).as_posix()))
+    print("fit it with:\n  " + FIT_COMMANDS[args.dataset].format(dir=shlex.quote(Path(args.dir).as_posix())))
     return 0

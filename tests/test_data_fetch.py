@@ -44,7 +44,8 @@ class _Server:
 
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), functools.partial(Handler, directory=str(root)))
         self.url = f"http://127.0.0.1:{self.httpd.server_port}"
-        self.thread = threading.Thread(target=functools.partial(self.httpd.serve_forever, poll_interval=0.05), daemon=True)
+        serve = functools.partial(self.httpd.serve_forever, poll_interval=0.05)   # quick shutdown
+        self.thread = threading.Thread(target=serve, daemon=True)
         self.thread.start()
 
     def put(self, remote: Remote, data: bytes) -> None:
@@ -225,6 +226,12 @@ def test_pinned_table_fetches_the_real_datasets_and_prints_a_fit_command_that_re
     assert main(["data", "fetch", name, "--debug"]) == 0
     assert len(server.requests) == n
     assert capsys.readouterr().err.count("already there and verified, skipped") == len(DATASETS[name])
+    # a folder with a space: the printed command still names the files (shell-quoted)
+    assert main(["data", "fetch", name, "my data"]) == 0
+    cmd = shlex.split(capsys.readouterr().out.strip().splitlines()[-1])
+    spaced = [a for a in cmd if a.startswith(("armlab:", "opencr:"))]
+    assert len(spaced) == len(sources) and all("my data/" in a and len(load_any(a)) > 100 for a in spaced)
+    assert len(server.requests) == n + len(DATASETS[name])
 
 
 def test_the_readmes_real_robot_commands_are_the_ones_fetch_prints():
