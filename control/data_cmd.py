@@ -227,8 +227,8 @@ def fetch(files, folder, *, base_url: str | None = None, timeout: float = 30.0, 
     InputError
         A file already in ``folder`` that is not the published one (it is never
         overwritten), a hash mismatch, a network error, a folder that cannot be
-        written. Nothing of this fetch is left behind then; files that were
-        already there and verified stay.
+        written. Nothing of this fetch is left behind then (its files move into
+        place only once all verified); files that were already there stay.
     """
     base = base_url or os.environ.get(URL_ENV) or BASE_URL
     if urllib.parse.urlsplit(base).scheme not in ("http", "https") or not urllib.parse.urlsplit(base).netloc:
@@ -244,8 +244,8 @@ def fetch(files, folder, *, base_url: str | None = None, timeout: float = 30.0, 
                                  f"expected {r.sha256}); move it away to fetch it again")
             skipped.append(dest)
             log(f"{dest}: already there and verified, skipped")
-        elif dest.exists():
-            raise InputError(f"{dest}: exists and is not a file")
+        elif dest.exists() or dest.is_symlink():
+            raise InputError(f"{dest}: exists and is not a file (a folder or a dangling link); left as it is")
         else:
             todo.append((r, dest))
     made, parts = [], []

@@ -148,6 +148,11 @@ def test_an_existing_different_file_is_never_overwritten(server, tmp_path):
     with pytest.raises(InputError, match=r"LICENSE: already there but not the published file"):
         fetch([r], out, base_url=server.url, log=lambda s: None)
     assert (out / "LICENSE").read_bytes() == b"my edited licence\n"
+    (out / "LICENSE").unlink()
+    (out / "LICENSE").symlink_to(out / "gone")               # a dangling link is not replaced either
+    with pytest.raises(InputError, match=r"LICENSE: exists and is not a file"):
+        fetch([r], out, base_url=server.url, log=lambda s: None)
+    assert (out / "LICENSE").is_symlink() and not (out / "gone").exists()
     assert server.requests == []                         # refused before downloading anything
 
 
