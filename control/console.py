@@ -60,7 +60,13 @@ class PlainProgress:
         self._n_last = 0
 
     def update(self, n: int = 1) -> None:
-        """Count ``n`` more; write a line if a 10 % step or ``every_s`` seconds have passed."""
+        """Count ``n`` more; write a line if a 10 % step or ``every_s`` seconds have passed.
+
+        Parameters
+        ----------
+        n : int
+            Steps done since the last call.
+        """
         self.n += n
         now = self.clock()
         decile = math.floor(10 * self.n / self.total) if self.total else 0
@@ -80,7 +86,18 @@ class PlainProgress:
         self.close()
 
     def line(self, now: float) -> str:
-        """The progress line at time ``now``: count, percentage, elapsed time, rate, time left."""
+        """The progress line at time ``now``.
+
+        Parameters
+        ----------
+        now : float
+            A reading of the clock (s).
+
+        Returns
+        -------
+        str
+            ``DESC: N/TOTAL UNITs (P %), ELAPSED s, RATE UNIT/s, LEFT s left`` (without a total: count, elapsed, rate).
+        """
         dt = max(now - self.t0, 1e-9)
         rate = self.n / dt
         if self.total:
