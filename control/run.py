@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import logging
 import math
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -112,7 +111,7 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
         Record the frames.
     viz : SessionViz, optional
     progress : bool or None
-        Progress bar (None: when stderr is a terminal).
+        Progress: a bar on a terminal, plain lines every 10 % otherwise (None); True: a bar; False: none.
     extra_meta : dict, optional
         More recording.json fields.
     stall_detector : bool
@@ -126,8 +125,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     -------
     RunResult
     """
+    from tdcr.control.console import progress_bar
     from tdcr.tracking.video import CODECS, VideoWriter
-    from tqdm import tqdm
     hold = float(np.median(np.diff(traj.t_s))) if len(traj.t_s) > 1 else 1.0
     n_frames = int(math.floor((traj.duration + hold) * rig.fps + 1e-9))
     robot = rig.robot
@@ -156,8 +155,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     stall = StallDetector(robot.n_tendons, rig.fps) if stall_detector else None
     fault = None
     measured, ok, q_meas = None, False, None
-    show = sys.stderr.isatty() if progress is None else progress
-    bar = tqdm(total=n_frames, desc=f"{name:>22}", unit="frame", disable=not show, leave=True, position=position)
+    # a bar on a terminal, plain lines every 10 % when stderr is a file or pipe (progress=None)
+    bar = progress_bar(n_frames, f"{name:>22}", show=progress, unit="frame", position=position)
     t_wall = time.perf_counter()
     if viz is not None:
         viz.begin_run(name, traj.tip)
