@@ -96,7 +96,10 @@ def run_fit(args) -> int:
     from tdcr.calib.model import CalibratedModel
     from tdcr.calib.robot import load_robot
     from tdcr.calib.tipdata import load_any
-
+    from tdcr.control.outputs import check_output_file
+    from tdcr.control.recording import write_text_atomic
+    _check_fit_options(args)
+    check_output_file(args.out, "--out")       # before the fit runs, not after
     robot = load_robot(args.robot)
     data = load_any(args.data)
     if data.n_tendons != robot.n_tendons:
@@ -112,6 +115,9 @@ def run_fit(args) -> int:
         tr, te = split(len(data), frac, args.seed)
         train, test = data.subset(tr), data.subset(te)
         split_info = {"holdout": frac, "seed": args.seed}
+        if len(test) == 0:
+            raise InputError(f"--holdout {frac}: holds out none of the {len(data)} samples of {args.data}")
+    _enough_samples(args, robot, spec, data, train)
     if not args.json:
         print(f"fitting {spec.kind} model of {robot.name} on {len(train)} samples "
               f"({len(test)} held out), free: {', '.join(spec.free)}", flush=True)
@@ -120,7 +126,7 @@ def run_fit(args) -> int:
     res = res.with_test(test.q, test.tip, test.direction, start=res_start(res, start, train))
     out = res.to_dict()
     out["data"] = {"train": str(args.data), **split_info, "n_train": len(train), "n_test": len(test)}
-    Path(args.out).write_text(json.dumps(out, indent=1), encoding="utf-8")
+    write_text_atomic(args.out, json.dumps(out, indent=1))
     if args.json:
         json.dump(out, sys.stdout, indent=1)
         print()
@@ -131,12 +137,56 @@ def run_fit(args) -> int:
     return 0
 
 
+def _check_fit_options(args) -> None:
+    """Range checks of ``tdcr fit``'s numbers, before any file is read."""
+    import math
+    if args.holdout is not None and not 0 < args.holdout < 1:
+        raise InputError(f"--holdout must be a fraction in (0, 1), got {args.holdout}")
+    if args.seed < 0:
+        raise InputError(f"--seed must be a whole number >= 0, got {args.seed}")
+    if not (math.isfinite(args.f_scale_mm) and args.f_scale_mm > 0):
+        raise InputError(f"--f-scale-mm must be a finite number > 0 (mm), got {args.f_scale_mm}")
+    if args.starts < 1:
+        raise InputError(f"--starts must be >= 1, got {args.starts}")
+
+
+def _enough_samples(args, robot, spec, data, train) -> None:
+    """A fit needs 3 residuals per free parameter at least: refuse a dataset or split that leaves fewer."""
+    from tdcr.calib.fit import n_free_parameters
+    n_free = n_free_parameters(robot, spec)
+    need = -(-n_free // 3)
+    if len(train) < need:
+        why = f"--holdout {args.holdout} leaves {len(train)}" if args.holdout and len(data) >= need else \
+            f"{len(train)} training samples"
+        raise InputError(f"{args.data}: {why} of {len(data)} samples for {n_free} free parameters "
+                         f"({', '.join(spec.free)}): need at least {need} (or --extensions none)")
+
+
 def res_start(res, start, train):
     """The nominal model with the fit's start base pose (so 'before' numbers are not just a frame offset)."""
     from tdcr.calib.fit import initial_base
     if any(f.startswith("base") for f in res.spec.free):
         return start.replace(kind=res.spec.kind, base=initial_base(start, train.q, train.tip, train.direction))
     return start
+
+
+def _first_difference(a, b, where=""):
+    """The dotted path of the first field where nested dicts/lists ``a`` and ``b`` differ, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in sorted(set(a) | set(b)):
+            d = _first_difference(a.get(k), b.get(k), f"{where}.{k}" if where else k)
+            if d is not None:
+                return d
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            d = _first_difference(x, y, f"{where}[{i}]")
+            if d is not None:
+                return d
+        return None
+    if isinstance(a, float) and isinstance(b, float):
+        return None if abs(a - b) <= 1e-12 * max(1.0, abs(a)) else where
+    return None if a == b else where
 
 
 def load_params(path):
@@ -164,9 +214,11 @@ def run_evaluate(args) -> int:
 
     robot = load_robot(args.robot)
     model = load_params(args.params)
-    if model.robot.n_tendons != robot.n_tendons or len(model.robot.segments) != len(robot.segments):
-        raise InputError(f"{args.params} is a fit of robot {model.robot.name!r} "
-                         f"({model.robot.n_tendons} tendons), not of {robot.name!r} ({robot.n_tendons})")
+    from tdcr.calib.robot import robot_to_dict
+    diff = _first_difference(robot_to_dict(model.robot), robot_to_dict(robot))
+    if diff is not None:
+        raise InputError(f"{args.params} is a fit of robot {model.robot.name!r}, not of --robot {args.robot} "
+                         f"({robot.name!r}): robot.{diff} differs")
     data = load_any(args.data)
     if data.n_tendons != robot.n_tendons:
         raise InputError(f"{args.data}: {data.n_tendons} tendon columns, robot has {robot.n_tendons}")

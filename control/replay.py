@@ -75,13 +75,18 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     else:
         ft = MultiCameraTracker(cameras, robot, sigma_px=sigma_px)
     for rd, cam, v in zip(readers, cameras, videos):
+        if rd.grayscale:
+            raise InputError(f"{v}: a grayscale video (its three colour channels are equal); the markers are found "
+                             "by their colour, so tracking needs the colour video")
         if (rd.width, rd.height) != cam.size:
             raise InputError(f"{v}: the video is {rd.width}x{rd.height} px but its camera says "
                              f"{cam.width}x{cam.height}")
     viz = None
     if rrd:
         from tdcr.control.viz import ReplayViz
-        viz = ReplayViz(out / "replay.rrd", ft.names, image_every=image_every)
+        # replay.rrd.part, renamed with track.csv at the end: an interrupted replay over an earlier one
+        # leaves the earlier pair as it was, never a new partial .rrd beside an old track.csv
+        viz = ReplayViz(out / "replay.rrd.part", ft.names, image_every=image_every)
     total = min(len(r) for r in readers) or None
     if max_frames is not None and total:
         total = min(total, max_frames)
@@ -134,6 +139,8 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     for row in rows:
         writer.write_row(row)
     writer.close()
+    if viz is not None:
+        os.replace(out / "replay.rrd.part", out / "replay.rrd")
     os.replace(writer.path, path)
     return ReplayResult(path, out / "replay.rrd" if rrd else None, len(rows), int(counts[0]), int(counts[1]),
                         int(counts[2]), seconds)

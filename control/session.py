@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from tdcr.calib.fit import FitSpec, evaluate, fit, split
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
@@ -44,6 +45,10 @@ from tdcr.control.trajectories import excitation_trajectory, load_test_trajector
 log = logging.getLogger(__name__)
 
 __all__ = ["SessionOptions", "Faults", "run_session", "dry_run", "MODES", "fit_session_model"]
+
+#: Highest --fps accepted (Hz): the cameras of a real rig do 30 to 120; a virtual session at 240 already
+#: takes 16 times as long as at the default 15.
+MAX_FPS = 240.0
 
 #: The test runs of a session, in report order.
 MODES = ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
@@ -137,8 +142,12 @@ class SessionOptions:
         for m in self.modes:
             if m not in MODES:
                 raise InputError(f"unknown mode {m!r}; modes are {MODES}")
-        if not self.fps > 0:
-            raise InputError(f"--fps must be > 0, got {self.fps}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
+            raise InputError(f"--seed must be a whole number in 0 .. 2**32-1, got {self.seed!r}")
+        if not (math.isfinite(self.fps) and 0 < self.fps <= MAX_FPS):
+            # a virtual session's work grows with fps: 1e6 would run for days
+            raise InputError(f"--fps must be in (0, {MAX_FPS:g}] Hz, got {self.fps}")
+        self.faults.check()
         from tdcr.tracking.video import CODECS
         if self.codec not in CODECS:
             raise InputError(f"--codec must be one of {sorted(CODECS)}, got {self.codec!r}")
@@ -198,7 +207,8 @@ def fit_session_model(robot: Robot, q, tip, kind: str, *, seed: int = 0):
     return full, {"held_out": held, "held_out_nominal": nominal, "n_train": int(len(train)), "n_test": int(len(test))}
 
 
-def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, rig=None, rerun_args=None) -> dict:
+def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, rig=None, rerun_args=None,
+                on_existing: str = "refuse", provenance: dict | None = None) -> dict:
     """Run a whole calibration session into folder ``out``; returns the report (also report.json).
 
     Parameters
@@ -210,12 +220,24 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     rig : Rig, optional
         A rig to drive; default the one ``opts.rig`` names, built with ``opts.rig_options()``.
     rerun_args : dict, optional
-        Live viewer options (spawn, connect, serve).
+        Live viewer options (spawn, connect, serve, serve_host, keep_serving).
+    on_existing : {"refuse", "resume", "force"}
+        A non-empty ``out``: refused (one line), resumed (finished steps whose
+        inputs hash the same are reused, :mod:`tdcr.control.resume`), or its
+        contents moved aside into ``OUT.backup-TIMESTAMP`` (nothing is deleted).
+    provenance : dict, optional
+        Files to write into the folder first: ``session.toml`` (the resolved
+        configuration, replaced) and ``command.txt`` (the command line,
+        appended: a resumed session lists every invocation).
 
     Returns
     -------
     dict
+        The report; ``complete`` is False (and ``finished`` lists the steps
+        done) when the session was interrupted or failed, and the exception
+        propagates after the partial report is written.
     """
+    from tdcr.control.outputs import prepare_session_folder
     stall = opts.faults.stall
     if stall is not None and not (int(stall[0]) == stall[0] and 0 <= stall[0] < robot.n_tendons):
         # checked before anything runs: the jam is injected minutes later, in the closed-loop run
@@ -223,35 +245,119 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
                          f"{robot.name!r}, got {stall[0]}")
     # a bad trajectory file fails now, before any rig starts or anything is written
     test_traj = load_test_trajectory(opts.trajectory, robot)
-    if rig is None:
-        rig = open_rig(opts.rig, robot, opts.rig_options())
+    if opts.dry_run:
+        rig = rig if rig is not None else open_rig(opts.rig, robot, opts.rig_options())
+        _check_faults(rig, opts)
+        return dry_run(rig, robot, opts, test_traj)
+    out = Path(out)
+    created = not out.exists()
+    # the folder is checked, created and locked before a rig opens: a second writer or a full disk fails now
+    lock, backup = prepare_session_folder(out, on_existing)
+    try:
+        if rig is None:
+            rig = open_rig(opts.rig, robot, opts.rig_options())
+        _check_faults(rig, opts)
+    except BaseException:
+        lock.release()
+        if created and not any(out.iterdir()):
+            out.rmdir()         # refused before anything ran: leave no trace
+        raise
+    try:
+        _write_provenance(out, provenance or {})
+        return _session_steps(out, robot, opts, rig, test_traj, rerun_args, on_existing == "resume", backup)
+    finally:
+        lock.release()
+
+
+def _write_provenance(out: Path, files: dict) -> None:
+    for name, text in files.items():
+        if name == "command.txt":
+            with open(out / name, "a", encoding="utf-8") as f:
+                f.write(text.rstrip("\n") + "\n")
+        else:
+            write_text_atomic(out / name, text)
+
+
+def _check_faults(rig, opts):
     unsupported = [k for k in opts.faults.kinds() if k not in rig.faults]
     if unsupported:
         raise InputError(f"the {rig.kind} rig cannot inject {', '.join(unsupported)} "
                          f"(--lose-tracking / --stall need a rig that declares them)")
-    if opts.dry_run:
-        return dry_run(rig, robot, opts, test_traj)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+
+
+def _session_steps(out, robot, opts, rig, test_traj, rerun_args, resume, backup) -> dict:
+    """The session's steps in a locked folder; a partial report.json if they do not all finish."""
+    from tdcr.control import resume as rs
+    from tdcr.control.outputs import Manifest
     t_start = time.perf_counter()
-    report = {"format": "tdcr.session_report", "version": 1, "robot": robot.name, "seed": opts.seed,
+    manifest = Manifest(out)
+    keys = rs.step_keys(robot, opts, test_traj, rig.kind)
+    reused = rs.reusable_steps(manifest, keys) if resume else {}
+    if resume:
+        backup = rs.set_aside_the_rest(out, manifest, reused) or backup
+    report = {"format": "tdcr.session_report", "version": 1, "complete": False, "finished": [],
+              "robot": robot.name, "seed": opts.seed,
               "options": jsonable({k: getattr(opts, k) for k in opts.__dataclass_fields__ if k != "faults"}),
-              "faults": jsonable(opts.faults.__dict__), "modes": {}, "events": [], "rig": rig.kind}
+              "faults": jsonable(opts.faults.__dict__), "modes": {}, "events": [], "rig": rig.kind,
+              "reused": sorted(reused), "backup": None if backup is None else str(backup)}
     if rig.has_truth and "true_params" in rig.meta():
         report["true_params"] = rig.meta()["true_params"]
-
     viz = None
-    if opts.rerun:
-        from tdcr.control.viz import SessionViz
-        viz = SessionViz(out / "session.rrd", robot, rerun_args=rerun_args)
+    try:
+        if opts.rerun:
+            from tdcr.control.viz import SessionViz
+            # written as session.rrd.part and renamed at the end: an interrupted session leaves no session.rrd
+            viz = SessionViz(out / "session.rrd.part", robot, rerun_args=rerun_args)
 
-    def say(msg):
-        report["events"].append((round(time.perf_counter() - t_start, 2), msg))
+        def say(msg):
+            report["events"].append((round(time.perf_counter() - t_start, 2), msg))
+            if viz is not None:
+                viz.log_event(msg)
+            print(msg, file=sys.stderr)
+
+        if backup is not None:
+            say(f"earlier contents of {out} moved to {backup}")
+        _steps(out, robot, opts, rig, test_traj, rerun_args, manifest, keys, reused, report, say, viz, t_start)
+        return report
+    except BaseException as e:
+        report["wall_s"] = time.perf_counter() - t_start
+        report["stopped_by"] = f"{type(e).__name__}: {e}"
+        report["runs"] = _runs_on_disk(out, opts)
+        write_json_atomic(out / "report.json", report)     # readable, and says what finished
         if viz is not None:
-            viz.log_event(msg)
-        print(msg, file=sys.stderr)
+            viz.close()
+        raise
 
-    cameras = _calibrate(rig, out, opts, report, say, viz)
+
+def _runs_on_disk(out, opts) -> dict:
+    """Each run folder's state as its recording.json says (a partial session's report lists them)."""
+    import json
+    runs = {}
+    for name in ("excitation", *opts.modes):
+        p = out / name / "recording.json"
+        if p.is_file():
+            try:
+                m = json.loads(p.read_text(encoding="utf-8"))
+                runs[name] = {"complete": bool(m.get("complete")), "frames": m.get("n_frames")}
+            except ValueError:
+                runs[name] = {"complete": False, "frames": None}
+    return runs
+
+
+def _steps(out, robot, opts, rig, test_traj, rerun_args, manifest, keys, reused, report, say, viz, t_start):
+    from tdcr.control import resume as rs
+    if "cameras" in reused:
+        cameras = rs.load_cameras(out, reused["cameras"])
+        report["camera_calibration"] = reused["cameras"]["report"]
+        say(f"cameras: reused {len(cameras)} calibrated cameras (--resume, inputs unchanged)")
+        if viz is not None:
+            viz.log_cameras(cameras)
+    else:
+        cameras = _calibrate(rig, out, opts, report, say, viz)
+        files = sorted((out / "cameras").glob("*.yaml"))
+        manifest.record("cameras", keys["cameras"], files,
+                        {"report": report["camera_calibration"], "files": [f.relative_to(out).as_posix() for f in files]})
+    report["finished"].append("cameras")
     limits = Limits.from_robot(robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     if opts.quick:
@@ -261,36 +367,66 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
                                              opts.hold_s), opts.lead_in_s)
 
     # 2. excitation (open loop on nominal displacements)
-    exc_run = run_trajectory("excitation", rig.fresh(), make_eyes(cameras, robot),
-                             OpenLoop(nominal, limits, 1 / opts.fps), exc, out / "excitation", cameras=cameras,
-                             video=opts.video, viz=viz, progress=opts.progress, codec=opts.codec)
-    q_fit, tip_fit = settled_pairs(exc_run)
-    say(f"excitation: {len(q_fit)} settled samples")
+    if "excitation" in reused:
+        q_fit, tip_fit = (np.asarray(reused["excitation"][k], float) for k in ("q", "tip"))
+        say(f"excitation: reused, {len(q_fit)} settled samples")
+    else:
+        exc_run = run_trajectory("excitation", rig.fresh(), make_eyes(cameras, robot),
+                                 OpenLoop(nominal, limits, 1 / opts.fps), exc, out / "excitation", cameras=cameras,
+                                 video=opts.video, viz=viz, progress=opts.progress, codec=opts.codec)
+        q_fit, tip_fit = settled_pairs(exc_run)
+        manifest.record("excitation", keys["excitation"], _files(out / "excitation"), {"q": q_fit, "tip": tip_fit})
+        say(f"excitation: {len(q_fit)} settled samples")
+    report["finished"].append("excitation")
 
     # 3. fit
-    t0 = time.perf_counter()
-    result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed)
-    model = result.model
-    write_text_atomic(out / "fit.json", result.to_json())
-    report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
-                     "parameters": jsonable(result.to_dict().get("parameters", {}))}
-    say(f"fit in {report['fit']['seconds']:.2f} s: held-out RMSE "
-        f"{fit_eval['held_out']['rmse'] * 1e3:.2f} mm (nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
+    if "fit" in reused:
+        from tdcr.control.fit_cmd import load_params
+        model = load_params(out / "fit.json")
+        report["fit"] = reused["fit"]["fit"]
+        say("fit: reused fit.json")
+    else:
+        t0 = time.perf_counter()
+        result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed)
+        model = result.model
+        write_text_atomic(out / "fit.json", result.to_json())
+        report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
+                         "parameters": jsonable(result.to_dict().get("parameters", {}))}
+        manifest.record("fit", keys["fit"], [out / "fit.json"], {"fit": report["fit"]})
+        say(f"fit in {report['fit']['seconds']:.2f} s: held-out RMSE "
+            f"{fit_eval['held_out']['rmse'] * 1e3:.2f} mm (nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
+    report["finished"].append("fit")
 
     # 4. test runs: independent given the fit, so on a rig that can make independent copies they run in parallel
-    runs = _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, test_traj, viz, rerun_args)
-    for mode, run in runs.items():
-        report["modes"][mode] = jsonable(run.summary)
-        for t_ev, msg in run.events:
-            say(f"{mode} t={t_ev:.2f} s: {msg}")
-        s = run.summary
+    todo = SessionOptions(**{**opts.__dict__, "modes": tuple(m for m in opts.modes if m not in reused)})
+    fresh = _test_runs(rig, out, robot, todo, cameras, nominal, model, limits, test_traj, viz, rerun_args) \
+        if todo.modes else {}
+    runs = {}
+    for mode in opts.modes:
+        if mode in reused:
+            from tdcr.control.compare import load_run
+            runs[mode] = load_run(out / mode)
+            summary, events = reused[mode]["summary"], reused[mode]["events"]
+            say(f"{mode}: reused (--resume, inputs unchanged)")
+        else:
+            runs[mode] = run = fresh[mode]
+            summary, events = jsonable(run.summary), run.events
+            manifest.record(mode, keys[mode], _files(out / mode), {"summary": summary, "events": events})
+        report["modes"][mode] = summary
+        report["finished"].append(mode)
+        for t_ev, msg in events:
+            say(f"{mode} t={_num(t_ev, 's')}: {msg}")
+        s = summary
         say(f"{mode}: RMSE vision {_mm(s.get('rmse_vision_m'))} mm"
             + (f", true {_mm(s.get('rmse_true_m'))} mm" if "rmse_true_m" in s else "")
             + (f" [{s['fault']}]" if s.get("fault") else ""))
 
     # 5. report
     _write_report(out, report, runs, opts, viz, t_start)
-    return report
+
+
+def _files(folder: Path) -> list[Path]:
+    return sorted(p for p in folder.rglob("*") if p.is_file())
 
 
 def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
@@ -368,20 +504,24 @@ def _calibrate(rig, out, opts, report, say, viz):
 
 
 def _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, traj, viz, rerun_args) -> dict:
-    """The test runs, one per mode; in worker processes when the rig declares ``parallel``."""
+    """The test runs, one per mode; in worker processes when the rig declares ``parallel``.
+
+    Workers go through :func:`tdcr.control.workers.run_in_workers`: a signal to the session reaches
+    every worker, and all are gone within about a second.
+    """
     jobs = []
     for mode in opts.modes:
         r = rig.fresh()
         if mode == "closed_loop":
             r.inject(opts.faults)
+        served = getattr(viz, "serve_url", None)
         jobs.append((mode, r, out, robot, opts, cameras, nominal, model, limits, traj, viz is not None,
-                     viz.recording_id if viz is not None else None, rerun_args))
+                     viz.recording_id if viz is not None else None,
+                     {**(rerun_args or {}), "serve_url": served} if served else rerun_args))
     workers = min(len(jobs), os.cpu_count() or 1, opts.workers) if rig.parallel else 1
     if workers > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            results = list(pool.map(_run_mode, jobs))
+        from tdcr.control.workers import run_in_workers
+        results = run_in_workers(_run_mode, jobs, workers)
     else:
         results = [_run_mode(job, viz=viz) for job in jobs]
     return dict(zip(opts.modes, results))
@@ -391,19 +531,28 @@ def _write_report(out, report, runs, opts, viz, t_start):
     from tdcr.control.compare import plot_runs, report_markdown
     plot_runs(runs, out)
     if viz is not None:
-        viz.log_summary(runs)
-        viz.close()
+        viz.log_summary({m: r for m, r in runs.items() if hasattr(r, "traj")})   # runs of this invocation
+        viz.rec.flush()
+        main_part = out / "session.rrd.part"
         parts = [out / f"{mode}.rrd.part" for mode in opts.modes if (out / f"{mode}.rrd.part").exists()]
+        if viz.serve_url is None:
+            viz.close()
         if parts:
             from tdcr.control.viz import merge_rrd
-            main_part = out / "session.rrd.part"
-            (out / "session.rrd").replace(main_part)
             merge_rrd([main_part, *parts], out / "session.rrd")
+        else:
+            os.replace(main_part, out / "session.rrd")
     report["wall_s"] = time.perf_counter() - t_start
     report["outputs"] = {"report_md": "report.md", "plots": ["trajectories.png", "errors.png"],
                          "rrd": "session.rrd" if opts.rerun else None, "fit": "fit.json"}
-    write_json_atomic(out / "report.json", report)
+    report["complete"] = True
+    report["finished"].append("report")
     write_text_atomic(out / "report.md", report_markdown(report))
+    write_json_atomic(out / "report.json", report)
+    if viz is not None and viz.serve_url is not None:
+        if viz.keep_serving:
+            viz.serve_until_interrupted()
+        viz.close()
 
 
 def _run_mode(job, viz=None) -> RunResult:
@@ -422,8 +571,7 @@ def _run_mode(job, viz=None) -> RunResult:
         from tdcr.control.viz import SessionViz
         # live viewers get the worker's stream too; the part file is merged into session.rrd
         own_viz = viz = SessionViz(out / f"{mode}.rrd.part", robot, recording_id=recording_id,
-                                   rerun_args={k: v for k, v in (rerun_args or {}).items() if k != "serve"},
-                                   image_every=opts.image_every)
+                                   rerun_args=_worker_rerun_args(rerun_args), image_every=opts.image_every)
     try:
         run = run_trajectory(mode, rig, make_eyes(cameras, robot), ctrl, traj, out / mode, cameras=cameras,
                              video=opts.video, viz=viz, progress=opts.progress, position=list(MODES).index(mode),
@@ -436,5 +584,17 @@ def _run_mode(job, viz=None) -> RunResult:
             own_viz.close()
 
 
+def _worker_rerun_args(rerun_args) -> dict:
+    """A worker's viewer sinks: the parent's, but a served session is reached through its server's URL."""
+    a = {k: v for k, v in (rerun_args or {}).items() if k not in ("serve", "serve_host", "serve_port", "keep_serving")}
+    if (rerun_args or {}).get("serve_url"):
+        a["also_connect"] = [rerun_args["serve_url"]]
+    return a
+
+
 def _mm(v):
     return "-" if v is None else f"{v * 1e3:.2f}"
+
+
+def _num(v, unit: str) -> str:
+    return "-" if v is None or not math.isfinite(float(v)) else f"{float(v):.2f} {unit}"

@@ -9,6 +9,8 @@ API moves between versions). A :class:`ReplayViz` writes one .rrd file:
 
 from __future__ import annotations
 
+import sys
+import time
 from pathlib import Path
 
 import cv2
@@ -145,12 +147,33 @@ class SessionViz:
             sinks.append(rr.GrpcSink())
         if opts.get("connect"):
             sinks.append(rr.GrpcSink(opts["connect"]) if isinstance(opts["connect"], str) else rr.GrpcSink())
-        self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+        for url in opts.get("also_connect", ()):
+            sinks.append(rr.GrpcSink(url))      # a worker's run goes to the session's server too
+        self.serve_url = None
+        self.keep_serving = bool(opts.get("keep_serving"))
         if opts.get("serve"):
-            uri = rr.serve_grpc(recording=self.rec, default_blueprint=self.blueprint)
-            rr.serve_web_viewer(connect_to=uri)
+            host, port = opts.get("serve_host", "127.0.0.1"), int(opts.get("serve_port", 9876))
+            # GrpcServerSink binds the address asked for (rr.serve_grpc always binds 0.0.0.0 in 0.41)
+            sinks.append(rr.GrpcServerSink(bind_ip=host, port=port))
+            self.serve_url = f"rerun+http://{'127.0.0.1' if host in ('0.0.0.0', '::') else host}:{port}/proxy"
+        self.rec.set_sinks(*sinks, default_blueprint=self.blueprint)
+        if self.serve_url is not None:
+            print(f"rerun: serving the session at {self.serve_url} (bound to {host}; open it with "
+                  f"`rerun {self.serve_url}`)", file=sys.stderr, flush=True)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         self._series = {}
+
+    def serve_until_interrupted(self) -> None:
+        """Keep the served stream up until Ctrl-C or SIGTERM (``--keep-serving``); returns normally then."""
+        if self.serve_url is None:
+            return
+        self.rec.flush()
+        print(f"rerun: still serving at {self.serve_url}; Ctrl-C to stop", file=sys.stderr, flush=True)
+        try:
+            while True:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            print("rerun: stopped serving", file=sys.stderr, flush=True)
 
     def log_event(self, text: str, level: str = "INFO"):
         self.rec.log("log", rr.TextLog(text, level=level))
@@ -234,11 +257,15 @@ class SessionViz:
                 if s.get(key) is not None:
                     self.rec.log(f"runs/{mode}/rmse/{key.removesuffix('_m')}_mm",
                                  rr.Scalars(s[key] * 1e3), static=True)
-            self.log_event(f"{mode}: RMSE vision {s.get('rmse_vision_m')} m, true {s.get('rmse_true_m')} m")
+            self.log_event(f"{mode}: RMSE vision {_mm(s.get('rmse_vision_m'))}, true {_mm(s.get('rmse_true_m'))}")
 
     def close(self):
         self.rec.flush()
         rr.disconnect(self.rec)
+
+
+def _mm(v) -> str:
+    return "-" if v is None else f"{v * 1e3:.2f} mm"
 
 
 def merge_rrd(parts, out) -> Path:

@@ -1,0 +1,141 @@
+"""``tdcr session --resume``: which finished steps of a session folder can be reused, and reading them back.
+
+A step is reused when the content hash of the inputs and options that
+produce it (and of every step it depends on) equals the one recorded in
+``manifest.json`` and the files it wrote still have their recorded SHA-256
+(:class:`tdcr.control.outputs.Manifest`). Steps and what they depend on::
+
+    cameras -> excitation -> fit -> open_loop_nominal, open_loop_calibrated, closed_loop
+
+Options that do not change a step's data (progress, workers, the rerun file
+and live viewers) are not part of its hash.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from tdcr.calib.robot import robot_to_dict
+from tdcr.control.outputs import LOCK_NAME, MANIFEST_NAME, Manifest, backup_aside, content_hash
+
+__all__ = ["step_keys", "reusable_steps", "set_aside_the_rest", "load_cameras", "step_files"]
+
+_RESULT_FIELDS = ("seed", "fps", "n_cameras", "rig", "plant", "config", "kind", "excitation_samples", "hold_s",
+                  "quick", "codec", "video", "lead_in_s")
+
+
+def step_keys(robot, opts, test_traj, rig_kind: str) -> dict:
+    """The input hash of every step of a session with these options.
+
+    Parameters
+    ----------
+    robot : tdcr.calib.robot.Robot
+    opts : tdcr.control.session.SessionOptions
+    test_traj : tdcr.control.trajectories.Trajectory
+        The test trajectory as loaded (its samples are hashed, not its file name).
+    rig_kind : str
+
+    Returns
+    -------
+    dict
+        step name -> 64 hex digits.
+    """
+    common = {"robot": robot_to_dict(robot), "rig_kind": rig_kind,
+              **{k: getattr(opts, k) for k in _RESULT_FIELDS}}
+    keys = {"cameras": content_hash({"step": "cameras", **common})}
+    keys["excitation"] = content_hash({"step": "excitation", "after": keys["cameras"]})
+    keys["fit"] = content_hash({"step": "fit", "after": keys["excitation"]})
+    traj = {"t_s": np.asarray(test_traj.t_s), "tip": np.asarray(test_traj.tip), "name": test_traj.name}
+    for mode in opts.modes:
+        ctrl = {"controller": opts.controller, "gains": opts.gains} if mode == "closed_loop" else {}
+        faults = opts.faults.__dict__ if mode == "closed_loop" else {}
+        keys[mode] = content_hash({"step": mode, "after": keys["fit"], "trajectory": traj, **ctrl,
+                                   "faults": faults})
+    return keys
+
+
+_AFTER = {"excitation": "cameras", "fit": "excitation"}
+
+
+def reusable_steps(manifest: Manifest, keys: dict) -> dict:
+    """The steps whose hash matches, whose files are intact and whose upstream steps are reusable too.
+
+    Parameters
+    ----------
+    manifest : Manifest
+    keys : dict
+        :func:`step_keys`.
+
+    Returns
+    -------
+    dict
+        step -> the data stored with it.
+    """
+    out = {}
+    for step, key in keys.items():
+        up = _AFTER.get(step, "fit" if step not in ("cameras",) else None)
+        if up is not None and up not in out:
+            continue
+        data = manifest.reusable(step, key)
+        if data is not None:
+            out[step] = data
+    return out
+
+
+def step_files(manifest: Manifest, step: str) -> list[str]:
+    """Top-level entries of the session folder a finished step wrote (e.g. ``cameras``, ``fit.json``).
+
+    Parameters
+    ----------
+    manifest : Manifest
+    step : str
+
+    Returns
+    -------
+    list of str
+    """
+    return sorted({rel.split("/")[0] for rel in manifest.steps.get(step, {}).get("files", {})})
+
+
+def set_aside_the_rest(folder, manifest: Manifest, reused: dict) -> Path | None:
+    """Move everything that is not a reused step's output into a backup beside the folder (nothing is deleted).
+
+    Parameters
+    ----------
+    folder : path
+    manifest : Manifest
+    reused : dict
+        :func:`reusable_steps`.
+
+    Returns
+    -------
+    Path or None
+        The backup folder, if anything was moved.
+    """
+    folder = Path(folder)
+    keep = {LOCK_NAME, MANIFEST_NAME, "session.toml", "command.txt"}   # this invocation's, just written
+    for step in reused:
+        keep.update(step_files(manifest, step))
+    for step in list(manifest.steps):
+        if step not in reused:
+            manifest.forget(step)
+    return backup_aside(folder, keep=tuple(keep))
+
+
+def load_cameras(folder, data: dict) -> list:
+    """The calibrated cameras a finished ``cameras`` step wrote.
+
+    Parameters
+    ----------
+    folder : path
+        The session folder.
+    data : dict
+        The step's manifest data (``files``: camera files relative to the folder).
+
+    Returns
+    -------
+    list of tdcr.tracking.camera.Camera
+    """
+    from tdcr.tracking.camera import load_camera
+    return [load_camera(Path(folder) / rel) for rel in data["files"]]
