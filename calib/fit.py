@@ -42,7 +42,7 @@ from .exceptions import InputError
 from .model import GROUPS, CalibratedModel, _ramp, _stiffening_grad, _stiffening_hess
 from .robot import Robot
 
-__all__ = ["FitSpec", "FitResult", "fit", "evaluate", "split", "kabsch", "initial_base", "param_names"]
+__all__ = ["FitSpec", "FitResult", "fit", "evaluate", "split", "kabsch", "initial_base", "param_names", "n_free_parameters"]
 
 # Groups that only act after the kinematics (reuse tip2base in the Jacobian).
 _POST = ("base", "marker")
@@ -107,6 +107,10 @@ class FitSpec:
         for g in list(self.bounds) + list(self.prior):
             if g not in GROUPS:
                 raise InputError(f"unknown parameter group {g!r} in bounds/prior; known: {GROUPS}")
+        if not (math.isfinite(self.f_scale) and self.f_scale > 0):
+            # least_squares divides by it: 0 gives NaN residuals deep inside the solver
+            raise InputError(f"f_scale (the robust loss's residual scale) must be a finite number > 0 m, "
+                             f"got {self.f_scale!r}")
 
     def default_bounds(self, model: CalibratedModel) -> dict:
         """Bounds per group (lo, hi arrays), the spec's overriding these defaults."""
@@ -127,6 +131,22 @@ def _parse_free(entry: str):
         raise InputError(f"bad free-parameter entry {entry!r}: expected 'group' or 'group[i,j]'")
     idx = None if m.group(2) is None else [int(v) for v in m.group(2).split(",") if v.strip()]
     return m.group(1), idx
+
+
+def n_free_parameters(robot: Robot | CalibratedModel, spec: FitSpec) -> int:
+    """How many scalars ``spec`` frees for this robot (a fit needs at least a third as many samples).
+
+    Parameters
+    ----------
+    robot : Robot or CalibratedModel
+    spec : FitSpec
+
+    Returns
+    -------
+    int
+    """
+    model = robot if isinstance(robot, CalibratedModel) else CalibratedModel.nominal(robot, spec.kind)
+    return len(_Packer(model.replace(kind=spec.kind), spec).entries)
 
 
 def param_names(model: CalibratedModel, group: str) -> list[str]:
@@ -210,6 +230,8 @@ def split(n: int, fraction: float, seed: int = 0):
     """
     if not 0 < fraction < 1:
         raise InputError(f"holdout fraction must be in (0, 1), got {fraction}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or not 0 <= seed < 2**63:
+        raise InputError(f"seed must be a whole number >= 0, got {seed!r}")
     perm = np.random.default_rng(seed).permutation(n)
     n_test = int(round(fraction * n))
     return np.sort(perm[n_test:]), np.sort(perm[:n_test])
@@ -499,6 +521,10 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
     packer = _Packer(start, spec)
     if not packer.entries:
         raise InputError("nothing to fit: spec.free is empty")
+    if 3 * len(q) < len(packer.entries):
+        # fewer residuals than unknowns: the problem is underdetermined (and least_squares' 'exact' solver fails)
+        raise InputError(f"{len(q)} samples ({3 * len(q)} residuals) for {len(packer.entries)} free parameters: "
+                         f"need at least {-(-len(packer.entries) // 3)} samples")
 
     body = None if markers is None else np.asarray(markers, float)
     if body is not None and body.shape != (len(q), len(nominal.robot.markers), 3):

@@ -242,6 +242,22 @@ def _number(table, key, where, path, *, required=True, default=None, positive=Fa
     return float(v)
 
 
+#: Most spacer disks a segment may have (n_sections): real robots have a few to a few dozen; 100000 made the
+#: piecewise model allocate gigabytes.
+MAX_SECTIONS = 1000
+
+
+def _check_angles(angles, where, path) -> None:
+    """Tendons that can bend the segment every way: distinct angles, no gap of 180 degrees or more."""
+    a = sorted(float(v) % 360.0 for v in angles)
+    gaps = [b - c for b, c in zip(a[1:] + [a[0] + 360.0], a)]
+    if min(gaps) < 1e-6:
+        raise FileFormatError(path, where, f"two tendons at the same angle: {angles!r}")
+    if max(gaps) >= 180.0 - 1e-9:
+        raise FileFormatError(path, where, f"{angles!r} leaves a gap of {max(gaps):g} degrees: tendons that only "
+                              "pull cannot bend the segment every way (expected every gap < 180 degrees)")
+
+
 def robot_from_dict(data: dict, path=None) -> Robot:
     """Build a :class:`Robot` from the parsed TOML table (see module docstring)."""
     _check_keys(data, _TOP_KEYS, "", path)
@@ -260,8 +276,15 @@ def robot_from_dict(data: dict, path=None) -> Robot:
                 or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in angles)):
             raise FileFormatError(path, f"{where}.tendon_angles_deg", f"expected >= 3 angles in degrees, got {angles!r}")
         n = s.get("n_sections", 0)
-        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
-            raise FileFormatError(path, f"{where}.n_sections", f"expected an integer >= 0 (0 = continuous), got {n!r}")
+        if isinstance(n, bool) or not isinstance(n, int) or not 0 <= n <= MAX_SECTIONS:
+            raise FileFormatError(path, f"{where}.n_sections",
+                                  f"expected an integer 0 .. {MAX_SECTIONS} (0 = continuous), got {n!r}")
+        _check_angles(angles, f"{where}.tendon_angles_deg", path)
+        d, dd = s.get("tendon_offset_m"), s.get("disk_diameter_m")
+        if isinstance(d, (int, float)) and isinstance(dd, (int, float)) and 0 < dd <= 2 * d:
+            raise FileFormatError(path, f"{where}.tendon_offset_m",
+                                  f"{d} m puts the tendons outside the disk (disk_diameter_m = {dd} m): "
+                                  f"expected < {dd / 2} m")
         segments.append(Segment(
             length=_number(s, "length_m", where, path, positive=True),
             tendon_offset=_number(s, "tendon_offset_m", where, path, positive=True),

@@ -9,8 +9,10 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import logging
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -73,6 +75,11 @@ def _replay(p: argparse.ArgumentParser):
             logging.getLogger("tdcr.control.cli").warning(
                 "tdcr replay: a recording folder brings its own camera, robot and timestamps; "
                 "--camera/--robot/--frames-csv are ignored")
+        _check_replay_options(args)
+        if args.out:
+            from tdcr.control.outputs import check_output_dir, refuse_data_folder
+            refuse_data_folder(args.out, "--out", inside=False)   # REC/replay (the default) is fine, REC is not
+            check_output_dir(args.out, "--out", min_free=1 << 20)
         kw = dict(rrd=not args.no_rrd, image_every=args.image_every, max_frames=args.max_frames,
                   sigma_px=args.sigma_px, plane_std=args.plane_std_mm * 1e-3)
         if not src.is_dir():
@@ -83,6 +90,17 @@ def _replay(p: argparse.ArgumentParser):
         print(f"wrote {r.track_csv}" + (f" and {r.rrd}" if r.rrd else ""))
         return 0
     return run
+
+
+def _check_replay_options(args) -> None:
+    import math
+    for name, v in (("--sigma-px", args.sigma_px), ("--plane-std-mm", args.plane_std_mm)):
+        if not (math.isfinite(v) and v > 0):
+            raise _ControlInputError(f"{name} must be a finite number > 0, got {v}")
+    if args.image_every < 0:
+        raise _ControlInputError(f"--image-every must be >= 0 (0: no images), got {args.image_every}")
+    if args.max_frames is not None and args.max_frames < 1:
+        raise _ControlInputError(f"--max-frames must be >= 1, got {args.max_frames}")
 
 
 # --- calibration (issue 5): tdcr fit / tdcr evaluate, see control/fit_cmd.py
@@ -102,18 +120,26 @@ def _evaluate(p: argparse.ArgumentParser):
 
 @command("session", "run a calibration session: cameras, excitation, fit, open- and closed-loop test runs, report")
 def _session(p: argparse.ArgumentParser):
-    p.add_argument("--out", metavar="DIR", default="tdcr_session", help="session folder (default: tdcr_session)")
+    p.add_argument("--config", metavar="SESSION.toml", help="read every option below from a TOML file (keys: the "
+                   "options' names with _, e.g. fps = 30, no_video = true); flags given here override it")
+    p.add_argument("--out", metavar="DIR", default="tdcr_session",
+                   help="session folder (default: tdcr_session); a non-empty one is refused unless --resume or --force")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--resume", action="store_true", help="continue the session in --out: finished steps whose "
+                   "inputs and options hash the same (manifest.json) are reused, the rest moved aside and redone")
+    g.add_argument("--force", action="store_true", help="move the contents of a non-empty --out into "
+                   "OUT.backup-TIMESTAMP beside it (nothing is deleted), then run")
     p.add_argument("--robot", default="mosqueda2018", help="robot TOML file or built-in name")
     p.add_argument("--rig", default="virtual", metavar="RIG",
                    help="which rig to drive: virtual (default), hardware, an installed rig, or MODULE:FACTORY")
     p.add_argument("--plant", default="spring", metavar="PLANT",
                    help="the virtual rig's plant: spring (default), rod, an installed plant, or MODULE:FACTORY")
-    p.add_argument("--config", metavar="RIG.toml", help="hardware rig file (--rig hardware)")
+    p.add_argument("--rig-config", metavar="RIG.toml", help="hardware rig file (--rig hardware)")
     p.add_argument("--dry-run", action="store_true", help="hardware: print the commands, open nothing")
-    p.add_argument("--seed", type=int, default=0, help="virtual rig seed (true parameters, noise)")
+    p.add_argument("--seed", type=int, default=0, help="virtual rig seed (true parameters, noise), 0 .. 2**32-1")
     p.add_argument("--fps", type=float, default=15.0,
-                   help="camera frame rate and control rate (Hz; default 15: 30 updates per 2 s sample of the seed's "
-                        "test, and the session fits in 3 minutes; the rig itself does 30)")
+                   help="camera frame rate and control rate (Hz, 0 < fps <= 240; default 15: 30 updates per 2 s "
+                        "sample of the seed's test, and the session fits in 3 minutes; the rig itself does 30)")
     p.add_argument("--cameras", type=int, default=2, choices=(1, 2, 3),
                    help="virtual cameras: 1 = the seed's planar measurement, 2+ = triangulated 3D (default 2)")
     p.add_argument("--trajectory", default="seed", help="seed, p2p, circle, or a CSV file (t_s,x_m,y_m,z_m)")
@@ -133,19 +159,37 @@ def _session(p: argparse.ArgumentParser):
     p.add_argument("--no-rerun", action="store_true", help="do not write session.rrd")
     p.add_argument("--spawn", action="store_true", help="rerun: also stream to a spawned viewer")
     p.add_argument("--connect", nargs="?", const=True, metavar="URL", help="rerun: also stream to a running viewer")
-    p.add_argument("--serve", action="store_true", help="rerun: also serve the stream and a web viewer")
+    p.add_argument("--serve", action="store_true", help="rerun: also serve the stream (every run, the worker runs "
+                   "too) and a web viewer; the URL is printed")
+    p.add_argument("--serve-host", default="127.0.0.1", metavar="HOST",
+                   help="address --serve binds (default 127.0.0.1: this machine only; 0.0.0.0 for every interface)")
+    p.add_argument("--keep-serving", action="store_true", help="with --serve: keep serving after the session "
+                   "until Ctrl-C")
     p.add_argument("--lose-tracking", nargs=2, type=float, metavar=("T", "DURATION"),
                    help="fault injection (virtual): cover the tip marker in the closed-loop run from T for DURATION s")
     p.add_argument("--stall", nargs=2, type=float, metavar=("TENDON", "T"),
                    help="fault injection (virtual): seize actuator TENDON at T s in the closed-loop run")
+    from tdcr.control.session_config import option_actions
+    # every option defaults to "not given", so a --config file can sit between the defaults and the flags
+    defaults = {a.dest: a.default for a in p._actions if a.option_strings and a.dest != "help"}
+    for a in p._actions:
+        if a.option_strings and a.dest != "help":
+            a.default = argparse.SUPPRESS
+    p.set_defaults(_session_meta=(option_actions(p), defaults))
 
     def run(args):
         from tdcr.calib.robot import load_robot
         from tdcr.control.compare import compare, table
         from tdcr.control.session import run_session
-        robot = load_robot(args.robot)
+        from tdcr.control.session_config import command_line, to_toml
+        args = resolved_session_args(args)
         opts = session_options_from_args(args)
-        report = run_session(args.out, robot, opts, rerun_args=session_rerun_args(args))
+        robot = load_robot(args.robot)
+        provenance = {"session.toml": to_toml(args, args._session_meta[0]),
+                      "command.txt": command_line(getattr(args, "_argv", None))}
+        report = run_session(args.out, robot, opts, rerun_args=session_rerun_args(args),
+                             on_existing="resume" if args.resume else "force" if args.force else "refuse",
+                             provenance=provenance)
         if report.get("dry_run"):
             return 0
         print(table(compare([args.out])))
@@ -153,6 +197,29 @@ def _session(p: argparse.ArgumentParser):
               + (", session.rrd" if opts.rerun else "") + f"); {report['wall_s']:.0f} s")
         return 0
     return run
+
+
+def resolved_session_args(args: argparse.Namespace) -> argparse.Namespace:
+    """``tdcr session``'s options with every value set: defaults, then ``--config SESSION.toml``, then the flags.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        ``build_parser().parse_args(["session", ...])`` (only the given flags are set).
+
+    Returns
+    -------
+    argparse.Namespace
+        Idempotent: a resolved namespace comes back unchanged.
+    """
+    if getattr(args, "_resolved", False):
+        return args
+    from tdcr.control.session_config import load_session_toml, resolve
+    actions, defaults = args._session_meta
+    config = load_session_toml(args.config, actions) if getattr(args, "config", None) else {}
+    out = resolve(args, actions, defaults, config)
+    out._resolved = True
+    return out
 
 
 def session_options_from_args(args: argparse.Namespace):
@@ -170,6 +237,7 @@ def session_options_from_args(args: argparse.Namespace):
         :class:`~tdcr.control.exceptions.InputError`, exit code 2).
     """
     from tdcr.control.session import MODES, Faults, SessionOptions
+    args = resolved_session_args(args)
     if args.stall and args.stall[0] != int(args.stall[0]):
         raise _ControlInputError(f"--stall TENDON must be a whole tendon index, got {args.stall[0]}")
     faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
@@ -187,7 +255,7 @@ def session_options_from_args(args: argparse.Namespace):
                           controller=args.controller, gains=tuple(gains), kind=args.kind, quick=args.quick,
                           codec=args.codec, modes=tuple(args.modes) if args.modes else MODES,
                           video=not args.no_video, rerun=not args.no_rerun, faults=faults, rig=args.rig,
-                          plant=args.plant, config=args.config, dry_run=args.dry_run)
+                          plant=args.plant, config=args.rig_config, dry_run=args.dry_run)
 
 
 def _closed_loop_controllers():
@@ -206,9 +274,16 @@ def session_rerun_args(args: argparse.Namespace) -> dict:
     Returns
     -------
     dict
-        ``{"spawn": bool, "connect": None | True | URL, "serve": bool}``.
+        ``{"spawn": bool, "connect": None | True | URL, "serve": bool}``, plus ``serve_host`` and
+        ``keep_serving`` when ``serve``.
     """
-    return {"spawn": args.spawn, "connect": args.connect, "serve": args.serve}
+    args = resolved_session_args(args)
+    out = {"spawn": args.spawn, "connect": args.connect, "serve": args.serve}
+    if args.serve:
+        out.update(serve_host=args.serve_host, keep_serving=args.keep_serving)
+    elif args.keep_serving:
+        raise _ControlInputError("--keep-serving needs --serve")
+    return out
 
 
 @command("compare", "RMSE table of sessions or recordings (vision-measured and true), with plots")
@@ -221,6 +296,12 @@ def _compare(p: argparse.ArgumentParser):
         import json as _json
 
         from tdcr.control.compare import compare, find_runs, load_run, plot_runs, table
+        from tdcr.control.outputs import check_output_dir, refuse_data_folder
+        from tdcr.control.recording import write_json_atomic
+        if args.out:
+            # a session's or recording's own files are never touched: checked before anything is read
+            refuse_data_folder(args.out, "--out", args.paths)
+            check_output_dir(args.out, "--out", min_free=1 << 20)
         rows = compare(args.paths)
         print(_json.dumps(rows, indent=2) if args.json else table(rows))
         if args.out:
@@ -228,7 +309,7 @@ def _compare(p: argparse.ArgumentParser):
             out.mkdir(parents=True, exist_ok=True)
             runs = {r["run"]: load_run(f) for r, f in zip(rows, find_runs(args.paths))}
             plot_runs(runs, out)
-            (out / "compare.json").write_text(_json.dumps(rows, indent=2))
+            write_json_atomic(out / "compare.json", rows)
             print(f"wrote {out / 'compare.json'}, {out / 'trajectories.png'}, {out / 'errors.png'}")
         return 0
     return run
@@ -291,13 +372,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tdcr.control.workers import Interrupted, exit_code, signals_raise
     parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
+    args._argv = argv
     with contextlib.ExitStack() as stack:
         try:
+            # SIGTERM like Ctrl-C: every finally runs (partial report, incomplete recordings, lock released)
+            stack.enter_context(signals_raise())
             _logging(stack, args.log_file)
             return int(args._run(args) or 0)
         except USER_ERRORS as e:
@@ -305,12 +391,24 @@ def main(argv: list[str] | None = None) -> int:
                 raise
             _say(f"tdcr {args.command}: error: {e}", args.log_file)
             return 2
-        except KeyboardInterrupt:
-            _say(f"tdcr {args.command}: interrupted", args.log_file)
-            return 130
+        except OSError as e:
+            # a full, read-only or vanished output found while writing (the checks at the start find most)
+            if args.debug or e.errno not in _WRITE_ERRNOS:
+                raise
+            from tdcr.control.outputs import os_error_line
+            _say(f"tdcr {args.command}: error: {os_error_line(e, e.filename or 'output')}", args.log_file)
+            return 2
+        except KeyboardInterrupt as e:
+            name = "SIGTERM" if isinstance(e, Interrupted) and e.signum == signal.SIGTERM else "interrupted"
+            _say(f"tdcr {args.command}: {'stopped by SIGTERM' if name == 'SIGTERM' else 'interrupted'}; "
+                 "partial outputs are marked incomplete", args.log_file)
+            return exit_code(e)
         except Exception:
             _say(f"tdcr {args.command}: internal error (traceback on stderr)", args.log_file, exc_info=True)
             raise
+
+
+_WRITE_ERRNOS = (errno.ENOSPC, errno.EROFS, errno.EDQUOT, errno.EACCES)
 
 
 def _logging(stack: contextlib.ExitStack, path: str | None) -> None:

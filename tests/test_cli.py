@@ -52,7 +52,7 @@ def test_rerun_sinks_reach_run_sessions_rerun_args():
     p = build_parser()
     assert session_rerun_args(p.parse_args(["session"])) == {"spawn": False, "connect": None, "serve": False}
     assert session_rerun_args(p.parse_args(["session", "--spawn", "--serve", "--connect"])) == {
-        "spawn": True, "connect": True, "serve": True}
+        "spawn": True, "connect": True, "serve": True, "serve_host": "127.0.0.1", "keep_serving": False}
     assert session_rerun_args(p.parse_args(["session", "--connect", "rerun+http://127.0.0.1:9876/proxy"]))[
         "connect"] == "rerun+http://127.0.0.1:9876/proxy"
 
@@ -99,7 +99,7 @@ def test_user_errors_exit_2_with_one_line(capsys, tmp_path):
     assert line.startswith("tdcr session: error: unknown mode 'closed'")
     assert not out.exists()                         # refused before anything ran
     line = _one_line_error(capsys, ["session", "--out", str(out), "--rig", "hardware"])
-    assert line == "tdcr session: error: --rig hardware needs --config RIG.toml"
+    assert line == "tdcr session: error: --rig hardware needs --rig-config RIG.toml"
     assert not out.exists()
 
 

@@ -65,6 +65,9 @@ class Camera:
 
     def __post_init__(self):
         object.__setattr__(self, "camera_matrix", _readonly(self.camera_matrix, (3, 3), "camera_matrix"))
+        K = self.camera_matrix
+        if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+            raise InputError(f"camera_matrix: focal lengths fx, fy must be > 0 px, got {K[0, 0]:g}, {K[1, 1]:g}")
         d = _readonly(self.dist_coeffs, None, "dist_coeffs").reshape(-1)
         if d.size not in (4, 5, 8, 12, 14):
             raise InputError(f"dist_coeffs must have 4, 5, 8, 12 or 14 entries, got {d.size}")

@@ -57,19 +57,42 @@ def read_frames_csv(path) -> np.ndarray:
     if not p.is_file():
         raise FileFormatError(p, None, "no such frames.csv")
     frames, ts = [], []
-    with p.open(newline="", encoding="utf-8") as f:
-        reader = csv.DictReader(f)
-        if reader.fieldnames is None or not {"frame", "t_s"} <= set(reader.fieldnames):
-            raise FileFormatError(p, "header", f"expected columns frame,t_s; got {reader.fieldnames}")
-        for line, row in enumerate(reader, start=2):
-            try:
-                frames.append(int(row["frame"]))
-                ts.append(float(row["t_s"]))
-            except (TypeError, ValueError):
-                raise FileFormatError(p, "frame/t_s", f"not a number: {row}", line=line) from None
+    try:
+        with p.open(newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames is None or not {"frame", "t_s"} <= set(reader.fieldnames):
+                raise FileFormatError(p, "header", f"expected columns frame,t_s; got {reader.fieldnames}")
+            for line, row in enumerate(reader, start=2):
+                try:
+                    frames.append(int(row["frame"]))
+                    ts.append(float(row["t_s"]))
+                except (TypeError, ValueError):
+                    raise FileFormatError(p, "frame/t_s", f"not a number: {row}", line=line) from None
+                _check_frame_row(p, line, frames, ts)
+    except UnicodeDecodeError as e:
+        raise FileFormatError(p, None, f"not a UTF-8 text file (byte {e.start})") from None
     out = np.full(max(frames) + 1 if frames else 0, np.nan)
     out[frames] = ts
     return out
+
+
+#: Highest frame index a frames.csv may name: a day at 120 fps. (3e8 would allocate 2.4 GB of timestamps.)
+MAX_FRAME_INDEX = 10_368_000
+
+
+def _check_frame_row(p, line, frames, ts) -> None:
+    """The row just read: a frame index in range and after the previous one, a finite time after the previous one."""
+    f, t = frames[-1], ts[-1]
+    if not 0 <= f <= MAX_FRAME_INDEX:
+        raise FileFormatError(p, "frame", f"expected an index 0 .. {MAX_FRAME_INDEX}, got {f}", line=line)
+    if not np.isfinite(t):
+        raise FileFormatError(p, "t_s", f"expected a finite time (s), got {t}", line=line)
+    if len(frames) > 1 and f <= frames[-2]:
+        raise FileFormatError(p, "frame", f"frame {f} after frame {frames[-2]}: expected increasing, unique "
+                              "frame indices", line=line)
+    if len(ts) > 1 and t <= ts[-2]:
+        raise FileFormatError(p, "t_s", f"{t} s after {ts[-2]} s: expected strictly increasing times "
+                              "(a duplicate or a step back)", line=line)
 
 
 class VideoReader:
@@ -102,6 +125,10 @@ class VideoReader:
             self._cap.release()
             raise FileFormatError(self.path, None, "no decodable frame (corrupt or empty video)")
         self._first = first
+        # decoded as BGR always; a grayscale source gives three equal channels (a flat black frame is not one)
+        self.grayscale = bool(first.ndim == 2 or (np.array_equal(first[..., 0], first[..., 1])
+                                                   and np.array_equal(first[..., 1], first[..., 2])
+                                                   and first.max() != first.min()))
         self.fps = float(self._cap.get(cv2.CAP_PROP_FPS)) or 30.0
         self.width, self.height = first.shape[1], first.shape[0]
         n = int(self._cap.get(cv2.CAP_PROP_FRAME_COUNT))

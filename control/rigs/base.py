@@ -49,6 +49,20 @@ class Faults:
         """The fault kinds set (names from :data:`FAULTS`)."""
         return tuple(k for k in FAULTS if getattr(self, k) is not None)
 
+    def check(self) -> None:
+        """Raise :class:`~tdcr.control.exceptions.InputError` (naming the CLI option) for an impossible fault."""
+        import math
+
+        from tdcr.control.exceptions import InputError
+        if self.lost_tracking is not None:
+            t, d = (float(v) for v in self.lost_tracking)
+            if not (math.isfinite(t) and t >= 0 and math.isfinite(d) and d > 0):
+                raise InputError(f"--lose-tracking T DURATION: expected T >= 0 s and DURATION > 0 s, got {t:g} {d:g}")
+        if self.stall is not None:
+            t = float(self.stall[1])
+            if not (math.isfinite(t) and t >= 0):
+                raise InputError(f"--stall TENDON T: expected T >= 0 s, got {t:g}")
+
 
 @dataclass(frozen=True)
 class RigOptions:

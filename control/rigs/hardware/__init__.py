@@ -37,5 +37,5 @@ def open_from_options(robot, options):
     """
     from tdcr.control.exceptions import InputError
     if options.config is None:
-        raise InputError("--rig hardware needs --config RIG.toml")
+        raise InputError("--rig hardware needs --rig-config RIG.toml")
     return open_hardware_rig(robot, options.config, dry_run=options.dry_run)

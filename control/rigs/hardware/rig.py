@@ -686,7 +686,7 @@ def _asdict(obj):
 
 
 def open_hardware_rig(robot, config_path, *, dry_run=False, api=None, camera_source=None) -> HardwareRig:
-    """The hardware rig a rig file describes, for ``tdcr session --rig hardware --config RIG.toml``.
+    """The hardware rig a rig file describes, for ``tdcr session --rig hardware --rig-config RIG.toml``.
 
     Not started: call ``start()`` (inside ``with``) to open, home and run it.
 
