@@ -20,6 +20,17 @@ crash
     seed, so a complete row that is missing or different is data lost), and
     ``tdcr replay FOLDER --no-rrd`` exits 0 having tracked every frame up to the
     last complete one.
+signals
+    ``tdcr session`` (one camera, 5 fps, no video; its test runs in two
+    spawned workers) gets SIGTERM, SIGINT, or SIGINT to its process group (a
+    terminal's Ctrl-C) once both workers record. Processes of its tree left
+    2 s later (0 expected: workers and multiprocessing's resource tracker
+    included), report.json (``complete: false``, the steps finished),
+    ``tdcr compare`` reads the partial session and marks its runs incomplete,
+    the lock is released.
+full disk
+    A session into a 4 MB tmpfs (below the 16 MiB a session needs): refused
+    in one line, exit 2, nothing written; a fit into a full one likewise.
 long
     A child process runs a closed-loop (PI) run of the seed's bend stretched to
     30 simulated minutes, one rendered 640x360 camera at 5 fps, tracked live,
@@ -496,6 +507,177 @@ def long_run(minutes: float) -> dict:
         shutil.rmtree(work, ignore_errors=True)
 
 
+# ------------------------------------------------------------------ signals and a full disk (issue 13)
+
+#: A session small enough to reach its worker processes quickly: one camera at 5 fps, no video, no rerun.
+SESSION_ARGS = ["--quick", "8", "--fps", "5", "--cameras", "1", "--no-video", "--no-rerun"]
+
+
+def _procs() -> dict:
+    """pid -> (ppid, start time in ticks) of every process (/proc)."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+                if f[0] != "Z":     # a zombie has exited (its parent, init here, has not reaped it yet)
+                    out[int(d.name)] = (int(f[1]), int(f[19]))
+            except (OSError, IndexError, ValueError):
+                pass
+    return out
+
+
+def process_tree(root: int) -> dict:
+    """The descendants of ``root`` now: pid -> start time (to tell a pid reused later from the same process)."""
+    procs, tree, todo = _procs(), {}, [root]
+    while todo:
+        p = todo.pop()
+        for c, (pp, st) in procs.items():
+            if pp == p and c not in tree:
+                tree[c] = st
+                todo.append(c)
+    return tree
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()[:120]
+    except OSError:
+        return "?"
+
+
+def still_alive(tree: dict) -> list:
+    """The processes of ``tree`` (from :func:`process_tree`) that still run."""
+    now = _procs()
+    return [p for p, st in tree.items() if p in now and now[p][1] == st]
+
+
+def signal_session(signum: int, *, group: bool = False, timeout_s: float = 600.0) -> dict:
+    """Run ``tdcr session`` (workers on), signal it once its test runs are under way, check what is left.
+
+    Parameters
+    ----------
+    signum : int
+        SIGTERM or SIGINT.
+    group : bool
+        Signal the whole process group (Ctrl-C in a terminal) instead of the main process only.
+    timeout_s : float
+        How long the session may take to reach its worker processes.
+
+    Returns
+    -------
+    dict
+        ``processes`` (the session's tree at the signal), ``orphans_after_2s``, ``gone_s`` (time until the
+        last one was gone), ``exit_code``, ``report_complete`` (report.json's ``complete``), ``finished``,
+        ``runs`` (recording.json states), ``readable`` (compare reads every run folder), ``lock_left``.
+    """
+    from tdcr.control.compare import compare, table
+    work = Path(tempfile.mkdtemp(prefix="tdcr_signal_"))
+    out = work / "s"
+    try:
+        p = subprocess.Popen([sys.executable, "-m", "tdcr.control.cli", "session", *SESSION_ARGS, "--out", str(out)],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
+        deadline = time.monotonic() + timeout_s
+        tree = {}
+        while time.monotonic() < deadline and p.poll() is None:
+            tree = process_tree(p.pid)
+            # both workers up (plus the resource tracker) and their runs recording
+            if len(tree) >= 3 and all((out / m / "track.csv").exists() for m in ("open_loop_nominal",
+                                                                                  "open_loop_calibrated")):
+                break
+            time.sleep(0.2)
+        else:
+            raise RuntimeError(f"the session did not reach its workers: {p.stderr.read()[-2000:] if p.stderr else ''}")
+        time.sleep(1.0)
+        tree = process_tree(p.pid)
+        t0 = time.monotonic()
+        if group:
+            os.killpg(p.pid, signum)
+        else:
+            p.send_signal(signum)
+        main_exit_s = None
+        while time.monotonic() - t0 < 2.0 and (still_alive(tree) or p.poll() is None):
+            if main_exit_s is None and p.poll() is not None:
+                main_exit_s = time.monotonic() - t0
+            time.sleep(0.02)
+        gone_s = time.monotonic() - t0
+        orphans = len(still_alive(tree))
+        left_cmd = [_cmdline(q) for q in still_alive(tree)]
+        try:
+            rc = p.wait(30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            rc = p.wait()
+        err = p.stderr.read().strip().splitlines()
+        rep = json.loads((out / "report.json").read_text()) if (out / "report.json").is_file() else {}
+        try:
+            print(table(compare([out])))
+            readable = True
+        except Exception as e:   # noqa: BLE001
+            readable = f"{type(e).__name__}: {e}"
+        for t in still_alive(tree):
+            os.kill(t, signal.SIGKILL)       # never leave them behind, whatever the figure says
+        return {"processes": len(tree), "orphans_after_2s": orphans, "gone_s": gone_s, "exit_code": rc,
+                "last_line": err[-1] if err else "",
+                "report_complete": rep.get("complete"), "finished": rep.get("finished"), "runs": rep.get("runs"),
+                "readable": readable, "lock_left": (out / ".tdcr.lock").exists(), "left": left_cmd,
+                "main_exit_s": main_exit_s}
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def full_disk(size: str = "4m") -> dict:
+    """A session into a small tmpfs: refused in one line (exit 2) before it starts; a fit into a full one too.
+
+    Parameters
+    ----------
+    size : str
+        The tmpfs size (below the session's minimum free space).
+
+    Returns
+    -------
+    dict
+        ``mounted`` (False without root: nothing measured), per case ``exit_code``, ``lines`` (error lines
+        on stderr), ``traceback``, ``files_left``, ``seconds``.
+    """
+    work = Path(tempfile.mkdtemp(prefix="tdcr_disk_"))
+    mnt = work / "mnt"
+    mnt.mkdir()
+    res = {"mounted": False}
+    try:
+        if subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(mnt)],
+                          capture_output=True).returncode != 0:
+            return res
+        res["mounted"] = True
+        # a filesystem with some room but not enough, and one that is completely full
+        (mnt / "filler").write_bytes(b"\0" * (1 << 20))
+        tips = work / "tips.csv"
+        tips.write_text("q0_m,q1_m,q2_m,x_m,y_m,z_m\n" + "".join(
+            f"{0.001 * k},{-0.0005 * k},{-0.0005 * k},{0.001 * k},0.0,0.1\n" for k in range(40)))
+        cases = {"session": ["session", *SESSION_ARGS, "--out", str(mnt / "s")],
+                 "fit (full)": ["fit", str(tips), "--robot", "mosqueda2018", "--extensions", "none",
+                                "--out", str(mnt / "fit.json")]}
+        for name, argv in cases.items():
+            if name == "fit (full)":
+                try:
+                    with open(mnt / "filler2", "wb") as f:
+                        while True:
+                            f.write(b"\0" * 65536)
+                except OSError:
+                    pass                # now full
+            before = sorted(p.name for p in mnt.iterdir())
+            t0 = time.perf_counter()
+            r = subprocess.run([sys.executable, "-m", "tdcr.control.cli", *argv], capture_output=True, text=True)
+            lines = [ln for ln in r.stderr.strip().splitlines() if ": error: " in ln]
+            res[name] = {"exit_code": r.returncode, "lines": lines, "traceback": "Traceback" in r.stderr,
+                         "files_left": sorted(set(p.name for p in mnt.iterdir()) - set(before)),
+                         "seconds": time.perf_counter() - t0}
+        return res
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
+        shutil.rmtree(work, ignore_errors=True)
+
+
 # ------------------------------------------------------------------ main
 
 def main(argv=None) -> int:
@@ -531,6 +713,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     lr = long_run(minutes)
     t_long = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    sigs = {name: signal_session(sig, group=grp) for name, sig, grp in
+            (("SIGTERM", signal.SIGTERM, False), ("SIGINT", signal.SIGINT, False),
+             ("SIGINT to the group (Ctrl-C)", signal.SIGINT, True))}
+    disk = full_disk()
+    t_sig = time.perf_counter() - t0
     rss = lr["rss"]
     mark5 = "300.0" if "300.0" in rss else min(rss, key=float)
     end = max(rss, key=float)
@@ -555,6 +743,16 @@ def main(argv=None) -> int:
         ("  wall per frame, first / last minute", f"{lr['frame_ms_first_min']:.2f} / {lr['frame_ms_last_min']:.2f} ms",
          "median"),
         ("  true tip RMSE / fault", f"{lr['rmse_true_mm']:.2f} mm / {lr['fault']}", ""),
+        *[row for name, r in sigs.items() for row in (
+            (f"session with 2 workers, {name}", f"{r['orphans_after_2s']} orphans",
+             f"of {r['processes'] + 1} processes; all gone in {r['gone_s']:.2f} s, exit {r['exit_code']}"),
+            ("  partial session", "readable" if r["readable"] is True else "UNREADABLE",
+             f"report.json complete: {str(r['report_complete']).lower()}, finished {r['finished']}, "
+             f"lock {'LEFT' if r['lock_left'] else 'released'}"))],
+        *([("full disk (tmpfs)", "not measured", "needs root to mount a tmpfs")] if not disk["mounted"] else
+          [(f"full disk (tmpfs): {k}", f"exit {v['exit_code']}",
+            f"{len(v['lines'])} error line, traceback {v['traceback']}, files left {v['files_left']}, "
+            f"{v['seconds']:.1f} s") for k, v in disk.items() if k != "mounted"]),
     ]
     w0 = max(len(r[0]) for r in rows)
     w1 = max(len(r[1]) for r in rows)
@@ -562,7 +760,11 @@ def main(argv=None) -> int:
     for r in rows:
         print(f"{r[0]:<{w0}}  {r[1]:>{w1}}  {r[2]}")
     ok = fz["failures"] == 0 and cr["readable"] == cr["kills"] and cr["rows_lost"] == 0 and cr["json_invalid"] == 0
-    print(f"total {t_fuzz + t_crash + t_long:.0f} s; " + ("all checks passed" if ok else "CHECKS FAILED"))
+    ok = ok and all(r["orphans_after_2s"] == 0 and r["readable"] is True and r["report_complete"] is False
+                    and not r["lock_left"] for r in sigs.values())
+    ok = ok and all(v["exit_code"] == 2 and len(v["lines"]) == 1 and not v["traceback"] and not v["files_left"]
+                    for k, v in disk.items() if k != "mounted")
+    print(f"total {t_fuzz + t_crash + t_long + t_sig:.0f} s; " + ("all checks passed" if ok else "CHECKS FAILED"))
     return 0 if ok else 1
 
 

@@ -137,7 +137,11 @@ def compare(paths) -> list[dict]:
     for folder in find_runs(paths):
         run = load_run(folder)
         label = run.name if len(paths) == 1 else f"{folder.parent.name}/{run.name}"
-        rows.append({"run": label, "folder": str(folder), **run.summary()})
+        complete = bool(run.meta.get("complete", False))
+        row = {"run": label, "folder": str(folder), "complete": complete, **run.summary()}
+        if run.meta.get("fault"):
+            row["fault"] = run.meta["fault"]
+        rows.append(row)
     return rows
 
 
@@ -153,7 +157,9 @@ def table(rows) -> str:
     def s(v):
         return "-" if v is None else f"{v:.2f}"
     for r in rows:
-        lines.append([r["run"], mm(r.get("rmse_vision_m")), mm(r.get("rmse_true_m")), mm(r.get("mean_true_m")),
+        # a run that did not finish (killed, interrupted, stopped by a fault) is marked: its figures cover a part
+        mark = "" if r.get("complete", True) else " (incomplete)"
+        lines.append([r["run"] + mark, mm(r.get("rmse_vision_m")), mm(r.get("rmse_true_m")), mm(r.get("mean_true_m")),
                       mm(r.get("max_true_m")), mm(r.get("max_vision_m")),
                       s(r.get("settling_median_true_s", r.get("settling_median_vision_s"))),
                       s(r.get("settling_max_true_s", r.get("settling_max_vision_s"))),
@@ -165,6 +171,10 @@ def table(rows) -> str:
         out.append("  ".join(c.rjust(x) if i else c.ljust(x) for i, (c, x) in enumerate(zip(l, w))))
     out.append("(mm; settling in s to within 1 mm, true where known; RMSE over the trajectory's samples, "
                "each taken at the end of its hold)")
+    n_inc = sum(1 for r in rows if not r.get("complete", True))
+    if n_inc:
+        out.append(f"{n_inc} run(s) marked (incomplete): recording.json says complete: false (stopped early; "
+                   "figures cover the part that ran)")
     return "\n".join(out)
 
 

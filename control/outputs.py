@@ -58,15 +58,15 @@ def os_error_line(e: OSError, what: str) -> str:
     return f"{what}: cannot write: {reason or e.strerror or e}"
 
 
-def _check_free(folder: Path, option: str, need: int) -> None:
+def _check_free(folder: Path, option: str, need: int, shown=None) -> None:
     st = os.statvfs(folder)
     free = st.f_bavail * st.f_frsize
     if free < need:
-        raise InputError(f"{option} {folder}: only {free / 2**20:.1f} MiB free on its filesystem, "
+        raise InputError(f"{option} {shown or folder}: only {free / 2**20:.1f} MiB free on its filesystem, "
                          f"need at least {need / 2**20:.0f} MiB")
 
 
-def _probe(folder: Path, option: str) -> None:
+def _probe(folder: Path, option: str, shown=None) -> None:
     """Create, write and remove a small file: finds read-only, full and permission problems now."""
     probe = folder / f".tdcr-probe-{os.getpid()}"
     try:
@@ -77,7 +77,7 @@ def _probe(folder: Path, option: str) -> None:
         finally:
             os.close(fd)
     except OSError as e:
-        raise InputError(os_error_line(e, f"{option} {folder}")) from None
+        raise InputError(os_error_line(e, f"{option} {shown or folder}")) from None
     finally:
         try:
             probe.unlink()
@@ -125,8 +125,8 @@ def check_output_dir(path, option: str = "--out", *, min_free: int = MIN_FREE_BY
     base = path if path.is_dir() else _existing_ancestor(path.parent)
     if not base.is_dir():
         raise InputError(f"{option} {path}: {base} is a file, so the folder cannot be made")
-    _probe(base, option)
-    _check_free(base, option, min_free)
+    _probe(base, option, path)
+    _check_free(base, option, min_free, path)
     return path
 
 
@@ -155,8 +155,8 @@ def check_output_file(path, option: str = "--out", *, min_free: int = 1 << 20) -
         raise InputError(f"{option} {path}: a folder; expected a file name (e.g. {path / 'fit.json'})")
     if not path.parent.is_dir():
         raise InputError(f"{option} {path}: folder {path.parent} does not exist")
-    _probe(path.parent, option)
-    _check_free(path.parent, option, min_free)
+    _probe(path.parent, option, path)
+    _check_free(path.parent, option, min_free, path)
     return path
 
 

@@ -338,9 +338,13 @@ def _runs_on_disk(out, opts) -> dict:
         if p.is_file():
             try:
                 m = json.loads(p.read_text(encoding="utf-8"))
-                runs[name] = {"complete": bool(m.get("complete")), "frames": m.get("n_frames")}
             except ValueError:
-                runs[name] = {"complete": False, "frames": None}
+                m = {}
+            frames = m.get("n_frames")
+            if frames is None and (p.parent / "frames.csv").is_file():
+                # still open when stopped: its complete rows (the header and a cut last row are not frames)
+                frames = max(0, (p.parent / "frames.csv").read_bytes().count(b"\n") - 1)
+            runs[name] = {"complete": bool(m.get("complete")), "frames": frames}
     return runs
 
 

@@ -75,11 +75,12 @@ def signals_raise():
             signal.signal(s, h)
 
 
-def _worker(conn, fn, job):
-    """A worker process's main: the job's result, its exception, or the signal that stopped it, down the pipe."""
+def _worker(conn, fn):
+    """A worker process's main: its job up the pipe; the result, its exception or the signal that stopped it down."""
     for s in (signal.SIGINT, signal.SIGTERM):
         signal.signal(s, _raise)
     try:
+        job = conn.recv()
         msg = ("ok", fn(job))
     except Interrupted as e:
         msg = ("signal", e.signum)
@@ -98,7 +99,7 @@ def _worker(conn, fn, job):
         conn.close()
 
 
-def stop_children(procs, signum: int = signal.SIGTERM, grace_s: float = 1.0) -> int:
+def stop_children(procs, signum: int = signal.SIGTERM, grace_s: float = 0.5) -> int:
     """Forward ``signum`` to every live process of ``procs``, wait ``grace_s``, kill the rest.
 
     Parameters
@@ -124,12 +125,12 @@ def stop_children(procs, signum: int = signal.SIGTERM, grace_s: float = 1.0) -> 
     for p in procs:
         if p.is_alive():
             p.kill()
-            p.join(1.0)
+            p.join(0.5)
             killed += 1
     return killed
 
 
-def run_in_workers(fn, jobs, n_workers: int, *, grace_s: float = 1.0) -> list:
+def run_in_workers(fn, jobs, n_workers: int, *, grace_s: float = 0.5) -> list:
     """``[fn(job) for job in jobs]``, each job in a spawned process, at most ``n_workers`` at a time.
 
     Parameters
@@ -160,13 +161,19 @@ def run_in_workers(fn, jobs, n_workers: int, *, grace_s: float = 1.0) -> list:
     running = {}        # connection -> (index, process)
     try:
         while pending or running:
+            started = []
             while pending and len(running) < max(1, n_workers):
                 i, job = pending.pop(0)
-                parent, child = ctx.Pipe(duplex=False)
-                p = ctx.Process(target=_worker, args=(child, fn, job), daemon=True, name=f"tdcr-worker-{i}")
-                p.start()
+                parent, child = ctx.Pipe()
+                p = ctx.Process(target=_worker, args=(child, fn), daemon=True, name=f"tdcr-worker-{i}")
+                p.start()       # a small pickle: start() returns at once, not when the child has read it
                 child.close()
                 running[parent] = (i, p)
+                started.append((parent, job))
+            for parent, job in started:
+                # the job (a rig, cameras: large) goes down the pipe once every process is known: a signal
+                # while it is sent still finds them all in `running`; the children import meanwhile, together
+                parent.send(job)
             for conn in wait(list(running)):
                 i, p = running.pop(conn)
                 try:

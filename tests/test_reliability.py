@@ -42,3 +42,26 @@ def test_long_run_reports_rss_and_frame_times(rel):
     assert s["frames"] == pytest.approx(300, abs=2)
     assert all(v[0] > 0 for v in s["rss"].values())
     assert s["frame_ms_first_min"] > 0 and s["frame_ms_last_min"] > 0
+
+
+@pytest.mark.parametrize("how", ["SIGTERM", "SIGINT to the group"])
+def test_a_signalled_session_leaves_no_process_and_a_readable_partial_session(rel, how):
+    import signal
+    s = rel.signal_session(signal.SIGTERM if how == "SIGTERM" else signal.SIGINT, group=how != "SIGTERM")
+    assert s["processes"] >= 3                       # two workers and the resource tracker were running
+    assert s["orphans_after_2s"] == 0, s["left"]
+    assert s["exit_code"] == (143 if how == "SIGTERM" else 130)
+    assert s["report_complete"] is False and s["finished"] == ["cameras", "excitation", "fit"]
+    assert s["runs"]["excitation"]["complete"] is True
+    assert any(r["complete"] is False for m, r in s["runs"].items() if m != "excitation")
+    assert s["readable"] is True and not s["lock_left"]
+
+
+def test_a_session_into_a_full_disk_is_one_line_exit_2_and_writes_nothing(rel):
+    s = rel.full_disk()
+    if not s["mounted"]:
+        pytest.skip("needs root to mount a tmpfs")
+    for case in ("session", "fit (full)"):
+        r = s[case]
+        assert r["exit_code"] == 2 and len(r["lines"]) == 1 and not r["traceback"], r
+        assert r["files_left"] == []
