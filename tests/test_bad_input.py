@@ -415,3 +415,245 @@ def test_read_recording_table_not_utf8(recording, tmp_path):
     (rec / "actuators.csv").write_bytes(b"t_s\n\xf4\xb7\n")
     with pytest.raises(FileFormatError, match="actuators.csv"):
         read_recording(rec)
+
+
+# ------------------------------------------------------------------ issue 13: outputs, options, datasets, files
+
+QUICK = ["--quick", "8", "--no-video", "--no-rerun"]
+
+
+def _precious(tmp_path) -> Path:
+    d = tmp_path / "precious"
+    d.mkdir()
+    (d / "keep.txt").write_text("earlier data")
+    return d
+
+
+def test_session_out_is_an_existing_file(tmp_path, capsys):
+    f = tmp_path / "out.txt"
+    f.write_text("a file")
+    _expect_user_error(["session", *QUICK, "--out", str(f)], capsys, names=["--out", "out.txt", "existing file"])
+    assert f.read_text() == "a file"
+
+
+def test_session_out_is_a_dangling_symlink(tmp_path, capsys):
+    link = tmp_path / "s"
+    link.symlink_to(tmp_path / "gone")
+    _expect_user_error(["session", *QUICK, "--out", str(link)], capsys, names=["--out", "dangling symbolic link"])
+    assert link.is_symlink() and not (tmp_path / "gone").exists()
+
+
+def test_session_into_a_non_empty_folder(tmp_path, capsys):
+    d = _precious(tmp_path)
+    _expect_user_error(["session", *QUICK, "--out", str(d)], capsys, names=["--out", "not empty", "--resume", "--force"],
+                       out_dir=d)
+    assert sorted(p.name for p in d.iterdir()) == ["keep.txt"]
+
+
+def _mount(tmp_path, name, opts):
+    import os
+    import subprocess
+    mnt = tmp_path / name
+    mnt.mkdir()
+    if os.geteuid() != 0 or subprocess.run(["mount", "-t", "tmpfs", "-o", opts, "tmpfs", str(mnt)],
+                                           capture_output=True).returncode:
+        pytest.skip("needs root to mount a tmpfs")
+    return mnt
+
+
+def _umount(mnt):
+    import subprocess
+    subprocess.run(["umount", str(mnt)], check=False)
+
+
+@pytest.mark.parametrize("fs,names", [("size=1m,ro", ["read-only filesystem"]), ("size=2m", ["MiB free"])])
+def test_session_and_fit_into_a_read_only_or_full_filesystem(tmp_path, capsys, fs, names):
+    mnt = _mount(tmp_path, "mnt", fs)
+    try:
+        _expect_user_error(["session", *QUICK, "--out", str(mnt / "s")], capsys, names=["--out", *names])
+        data = tmp_path / "tips.csv"
+        data.write_text(GOOD_CSV)
+        if "ro" in fs:
+            _expect_user_error(["fit", str(data), "--robot", "mosqueda2018", "--out", str(mnt / "fit.json")], capsys,
+                               names=["--out", "fit.json", *names])
+        assert list(mnt.iterdir()) == []
+    finally:
+        _umount(mnt)
+
+
+@pytest.mark.parametrize("kind", ["folder", "dangling"])
+def test_fit_out_is_a_folder_or_dangling_link_found_before_the_fit(tmp_path, capsys, kind):
+    data = tmp_path / "tips.csv"
+    data.write_text(GOOD_CSV)
+    out = tmp_path / "o"
+    if kind == "folder":
+        out.mkdir()
+    else:
+        out.symlink_to(tmp_path / "nowhere.json")
+    rc = main(["fit", str(data), "--robot", "mosqueda2018", "--out", str(out)])
+    cap = capsys.readouterr()
+    assert rc == 2 and "fitting" not in cap.out          # refused before the fit ran
+    _expect_user_error(["fit", str(data), "--robot", "mosqueda2018", "--out", str(out)], capsys,
+                       names=["--out", "a folder" if kind == "folder" else "dangling symbolic link"])
+
+
+@pytest.mark.parametrize("flags,names", [
+    (["--seed", "-1"], ["--seed", "-1"]),
+    (["--fps", "1e6"], ["--fps", "240", "1000000"]),
+    (["--fps", "nan"], ["--fps"]),
+    (["--lose-tracking", "1", "-1"], ["--lose-tracking", "DURATION", "-1"]),
+    (["--lose-tracking", "-1", "2"], ["--lose-tracking", "-1"]),
+    (["--stall", "0", "nan"], ["--stall"]),
+    (["--keep-serving"], ["--keep-serving", "--serve"]),
+])
+def test_session_option_out_of_range(tmp_path, capsys, flags, names):
+    out = tmp_path / "s"
+    _expect_user_error(["session", *QUICK, *flags, "--out", str(out)], capsys, names=names)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("flags,names", [
+    (["--seed", "-1"], ["--seed", "-1"]),
+    (["--holdout", "0.99"], ["--holdout", "0.99", "free parameters"]),
+    (["--holdout", "0"], ["--holdout"]),
+    (["--f-scale-mm", "0"], ["--f-scale-mm", "0"]),
+    (["--f-scale-mm", "nan"], ["--f-scale-mm"]),
+])
+def test_fit_option_out_of_range(tmp_path, capsys, flags, names):
+    data = tmp_path / "tips.csv"
+    data.write_text(GOOD_CSV)
+    out = tmp_path / "fit.json"
+    _expect_user_error(["fit", str(data), "--robot", "mosqueda2018", "--out", str(out), *flags], capsys, names=names)
+    assert not out.exists()
+
+
+def test_fit_with_fewer_samples_than_free_parameters(tmp_path, capsys):
+    """Was an IndexError inside calib/fit.py; the same data fit with fewer free parameters works."""
+    data = tmp_path / "tips.csv"
+    data.write_text("".join(GOOD_CSV.splitlines(keepends=True)[:4]))     # 3 samples
+    out = tmp_path / "fit.json"
+    _expect_user_error(["fit", str(data), "--robot", "mosqueda2018", "--out", str(out), "--test", str(data)], capsys,
+                       names=["tips.csv", "3 training samples", "free parameters", "need at least"])
+    from tdcr.calib.exceptions import InputError as CalibInputError
+    from tdcr.calib.fit import FitSpec, fit
+    from tdcr.calib.robot import load_robot
+    q = np.zeros((2, 3))
+    with pytest.raises(CalibInputError, match="2 samples .* free parameters"):
+        fit(q, np.tile([0.0, 0.0, 0.2], (2, 1)), load_robot("mosqueda2018"),
+            FitSpec(free=("length", "offset", "base", "zero")))
+
+
+def test_evaluate_with_a_model_of_another_robot(tmp_path, capsys):
+    from tdcr.calib.model import CalibratedModel
+    from tdcr.calib.robot import load_robot
+    other = _toml_variant(tmp_path, "length_m = 0.22", "length_m = 0.30")
+    model = CalibratedModel.nominal(load_robot(other))
+    params = tmp_path / "fit.json"
+    params.write_text(model.to_json())
+    data = tmp_path / "tips.csv"
+    data.write_text(GOOD_CSV)
+    _expect_user_error(["evaluate", str(data), "--robot", "mosqueda2018", "--params", str(params)], capsys,
+                       names=["fit.json", "segments[0].length_m"])
+
+
+@pytest.mark.parametrize("old,new,field", [
+    ("n_sections = 7", "n_sections = 100000", "n_sections"),
+    ("tendon_angles_deg = [90.0, 210.0, 330.0]", "tendon_angles_deg = [90.0, 90.0, 90.0]", "tendon_angles_deg"),
+    ("tendon_angles_deg = [90.0, 210.0, 330.0]", "tendon_angles_deg = [0.0, 60.0, 120.0]", "tendon_angles_deg"),
+    ("tendon_offset_m = 0.032", "tendon_offset_m = 0.05", "tendon_offset_m"),
+])
+def test_robot_file_impossible_geometry(tmp_path, capsys, old, new, field):
+    p = _toml_variant(tmp_path, old, new)
+    _expect_user_error(["model", "--robot", str(p)], capsys, names=["bad.toml", field])
+
+
+def test_camera_negative_focal_length(tmp_path, capsys, small_video):
+    from tdcr.tracking.camera import default_camera, save_camera
+    cam = tmp_path / "cam.yaml"
+    save_camera(default_camera(focal_px=150.0, width=160, height=120), cam)
+    text = cam.read_text()
+    import re
+    cam.write_text(re.sub(r"data: \[ 150\.?0*,", "data: [ -150.,", text, count=1))
+    assert "-150" in cam.read_text()
+    _expect_user_error(["replay", str(small_video), "--camera", str(cam), "--robot", "mosqueda2018", "--no-rrd",
+                        "--out", str(tmp_path / "o")], capsys, names=["cam.yaml", "focal"])
+
+
+@pytest.mark.parametrize("text,field", [
+    ("frame,t_s\n0,0.0\n1,0.2\n2,0.1\n", "t_s"),          # a step back in time
+    ("frame,t_s\n0,0.0\n1,0.1\n2,0.1\n", "t_s"),          # a duplicate time
+    ("frame,t_s\n0,0.0\n2,0.1\n1,0.2\n", "frame"),        # frames out of order
+    ("frame,t_s\n0,0.0\n300000000,0.1\n", "frame"),       # 2.4 GB of timestamps
+])
+def test_replay_frames_csv_times_and_indices(tmp_path, capsys, small_video, cam_yaml, text, field):
+    f = tmp_path / "frames.csv"
+    f.write_text(text)
+    _expect_user_error(["replay", str(small_video), "--frames-csv", str(f), "--no-rrd", "--out", str(tmp_path / "o"),
+                        *_plain(cam_yaml)], capsys, names=["frames.csv", field])
+
+
+def test_replay_frames_csv_not_utf8(tmp_path, capsys, small_video, cam_yaml):
+    f = tmp_path / "frames.csv"
+    f.write_bytes(b"frame,t_s\n0,0.0\n1,\xff\xfe\n")
+    _expect_user_error(["replay", str(small_video), "--frames-csv", str(f), "--no-rrd", "--out", str(tmp_path / "o"),
+                        *_plain(cam_yaml)], capsys, names=["frames.csv", "UTF-8"])
+
+
+@pytest.mark.parametrize("flags,names", [(["--sigma-px", "nan"], ["--sigma-px"]),
+                                         (["--sigma-px", "0"], ["--sigma-px"]),
+                                         (["--plane-std-mm", "-1"], ["--plane-std-mm"])])
+def test_replay_option_out_of_range(tmp_path, capsys, small_video, cam_yaml, flags, names):
+    _expect_user_error(["replay", str(small_video), "--no-rrd", "--out", str(tmp_path / "o"), *_plain(cam_yaml), *flags],
+                       capsys, names=names)
+
+
+def test_replay_grayscale_video(tmp_path, capsys, cam_yaml):
+    import cv2
+    from tdcr.tracking.video import VideoWriter
+    path = tmp_path / "gray.mjpeg"
+    img = np.zeros((120, 160, 3), np.uint8)
+    with VideoWriter(path, 10.0, (160, 120), "JPEG") as w:
+        for k in range(3):
+            cv2.circle(img, (40 + 20 * k, 60), 8, (0, 0, 255), -1)
+            w.write(cv2.cvtColor(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cv2.COLOR_GRAY2BGR))
+    _expect_user_error(["replay", str(path), "--no-rrd", "--out", str(tmp_path / "o"), *_plain(cam_yaml)], capsys,
+                       names=["gray.mjpeg", "grayscale", "colour"])
+
+
+def test_replay_out_is_the_recording_itself(recording, tmp_path, capsys):
+    rec = _copy_rec(recording, tmp_path)
+    _expect_user_error(["replay", str(rec), "--no-rrd", "--out", str(rec)], capsys, names=["--out", "recording"],
+                       out_dir=rec)
+
+
+def test_compare_out_is_an_input_or_a_session(recording, tmp_path, capsys):
+    rec = _copy_rec(recording, tmp_path)
+    _expect_user_error(["compare", str(rec), "--out", str(rec)], capsys, names=["--out", "recording"], out_dir=rec)
+    sess = tmp_path / "sess"
+    sess.mkdir()
+    (sess / "report.json").write_text("{}")
+    _expect_user_error(["compare", str(rec), "--out", str(sess)], capsys, names=["--out", "session"], out_dir=sess)
+
+
+@pytest.mark.parametrize("text,names", [
+    ("fpss = 30\n", ["session.toml", "fpss"]),
+    ("fps = \"fast\"\n", ["session.toml", "fps", "number"]),
+    ("no_video = 1\n", ["session.toml", "no_video", "true or false"]),
+    ("lose_tracking = [1.0]\n", ["session.toml", "lose_tracking", "2 values"]),
+    ("[[actuators]]\nchannel = 0\n", ["session.toml", "actuators", "--rig-config"]),
+    ("fps = \n", ["session.toml", "TOML"]),
+    ("fps = 1e6\n", ["--fps"]),
+])
+def test_session_config_file(tmp_path, capsys, text, names):
+    cfg = tmp_path / "session.toml"
+    cfg.write_text(text)
+    out = tmp_path / "s"
+    _expect_user_error(["session", "--config", str(cfg), "--out", str(out)], capsys, names=names)
+    assert not out.exists()
+
+
+def test_session_config_not_utf8(tmp_path, capsys):
+    cfg = tmp_path / "session.toml"
+    cfg.write_bytes(b"fps = 30\n\xff\n")
+    _expect_user_error(["session", "--config", str(cfg), "--out", str(tmp_path / "s")], capsys,
+                       names=["--config", "session.toml", "UTF-8"])
