@@ -241,28 +241,65 @@ def plot_runs(runs: dict, out) -> list[Path]:
     return [p1, p2]
 
 
+def _param_line(p: dict) -> str:
+    """``name: value +- se unit``, rounded, in mm and degrees where the parameter is a length or an angle."""
+    name, v, se = p.get("name", "?"), p.get("value"), p.get("se")
+    group = str(name).split("[")[0]
+    if group in ("length", "offset", "zero", "hysteresis", "marker") or name in ("base.tx", "base.ty", "base.tz"):
+        scale, unit, fmt = 1e3, "mm", ".3f"
+    elif group in ("rotation", "angle") or name in ("base.rx", "base.ry", "base.rz"):
+        scale, unit, fmt = 180.0 / np.pi, "deg", ".3f"
+    else:
+        scale, unit, fmt = 1.0, "", ".4g"
+
+    def f(x):
+        return "-" if not isinstance(x, (int, float)) else format(x * scale, fmt)
+    return f"- {name}: {f(v)} +- {f(se)}{(' ' + unit) if unit else ''}"
+
+
 def report_markdown(report: dict) -> str:
-    """report.md of a session: the table, the calibration and fit figures, events."""
+    """report.md of a session: the table, the calibration and fit figures, events (rounded, with units).
+
+    Parameters
+    ----------
+    report : dict
+        report.json's content.
+
+    Returns
+    -------
+    str
+    """
     mm = lambda v: "-" if v is None else f"{v * 1e3:.2f}"  # noqa: E731
-    lines = [f"# tdcr session: {report.get('robot')}, {report.get('rig')} rig, seed {report.get('seed')}", "",
-             "| mode | RMSE vision (mm) | RMSE true (mm) | max true (mm) | settling median (s) | fault |",
-             "|---|---|---|---|---|---|"]
+    num = lambda v, fmt: "-" if not isinstance(v, (int, float)) else format(v, fmt)  # noqa: E731
+    lines = [f"# tdcr session: {report.get('robot')}, {report.get('rig')} rig, seed {report.get('seed')}", ""]
+    if not report.get("complete", True):
+        lines += [f"**Incomplete**: stopped by {report.get('stopped_by')}; finished: "
+                  f"{', '.join(report.get('finished', [])) or 'nothing'}.", ""]
+    lines += ["| mode | RMSE vision (mm) | RMSE true (mm) | max true (mm) | settling median (s) | fault |",
+              "|---|---|---|---|---|---|"]
     for mode, s in report.get("modes", {}).items():
         lines.append(f"| {mode} | {mm(s.get('rmse_vision_m'))} | {mm(s.get('rmse_true_m'))} | "
-                     f"{mm(s.get('max_true_m'))} | {s.get('settling_median_true_s') or '-'} | {s.get('fault') or ''} |")
+                     f"{mm(s.get('max_true_m'))} | {num(s.get('settling_median_true_s'), '.2f')} | "
+                     f"{s.get('fault') or ''} |")
     lines += ["", "RMSE over the trajectory's samples, each at the end of its hold (the seed paper's Eq. 8).", "",
               "![trajectories](trajectories.png)", "", "![errors](errors.png)", "", "## Cameras", ""]
     for c in report.get("camera_calibration", {}).get("cameras", []):
-        lines.append(f"- camera {c.get('camera')}: reprojection {c.get('reprojection_rms_px')} px, focal error "
-                     f"{c.get('focal_error_rel')}, rotation error {c.get('rotation_error_deg')} deg, centre error "
-                     f"{c.get('centre_error_m')} m")
+        if "reprojection_rms_px" not in c:
+            lines.append(f"- camera {c.get('camera')}: from {c.get('from', 'the rig')}")
+            continue
+        fe = c.get("focal_error_rel")
+        ce = c.get("centre_error_m")
+        lines.append(f"- camera {c.get('camera')}: reprojection {num(c.get('reprojection_rms_px'), '.3f')} px, "
+                     f"focal error {num(fe * 100 if isinstance(fe, (int, float)) else None, '+.3f')} %, "
+                     f"rotation error {num(c.get('rotation_error_deg'), '.3f')} deg, centre error "
+                     f"{num(ce * 1e3 if isinstance(ce, (int, float)) else None, '.2f')} mm")
     f = report.get("fit", {})
     if f:
         lines += ["", "## Fit", "",
                   f"Held-out RMSE {mm(f['held_out']['rmse'])} mm on {f.get('n_test')} excitation samples "
                   f"(nominal model: {mm(f['held_out_nominal']['rmse'])} mm); fitted in {f['seconds']:.2f} s.", ""]
         for p in f.get("parameters", []) if isinstance(f.get("parameters"), list) else []:
-            lines.append(f"- {p.get('name')}: {p.get('value')} +- {p.get('se')}")
-    lines += ["", "## Events", ""] + [f"- {t} s: {m}" for t, m in report.get("events", [])]
+            lines.append(_param_line(p))
+    lines += ["", "## Events", ""] + [f"- {num(t, '.2f')} s: {m}" for t, m in report.get("events", [])]
     lines += ["", f"Session wall time {report.get('wall_s', 0):.1f} s."]
     return "\n".join(lines) + "\n"

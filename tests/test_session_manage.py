@@ -144,3 +144,15 @@ def test_serve_binds_127_0_0_1_and_says_where(tmp_path, capsys):
         assert _listening(port) == ["127.0.0.1"]
     finally:
         viz.close()
+
+
+@pytest.mark.slow
+def test_report_md_and_the_event_log_round_numbers_and_state_units(session):
+    import re
+    md = (session / "report.md").read_text()
+    events = [m for _, m in json.loads((session / "report.json").read_text())["events"]]
+    for text in [md, *events]:
+        assert not re.search(r"\d\.\d{4,}", text), text        # no 1.4666666666666666
+    assert re.search(r"reprojection \d+\.\d{3} px, focal error [+-]\d+\.\d{3} %", md)
+    assert re.search(r"- length\[s0\]: \d+\.\d{3} \+- \d+\.\d{3} mm", md)
+    assert any(re.fullmatch(r"open_loop_nominal: RMSE vision \d+\.\d{2} mm, true \d+\.\d{2} mm", e) for e in events)
