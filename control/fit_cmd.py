@@ -91,19 +91,39 @@ def _mm(stats):
     return {k: (v * 1e3 if isinstance(v, float) else v) for k, v in stats.items() if k != "mean_offset"}
 
 
+def load_fit_data(spec):
+    """Tip data from a dataset file or spec (tdcr.calib.tipdata.load_any), or from a recording or session folder.
+
+    Parameters
+    ----------
+    spec : str or path
+        ``armlab:PATH``, ``opencr:PATH``, ``csv:PATH``, a data file, or a folder
+        (a recording, or a session: every tracked run in it, its settled holds).
+
+    Returns
+    -------
+    tdcr.calib.tipdata.TipData
+    """
+    from tdcr.calib.tipdata import TipData, load_any
+    p = Path(str(spec))
+    if p.is_dir():
+        from tdcr.control.run import recorded_pairs
+        q, tip, labels = recorded_pairs(p)
+        return TipData(q, tip, labels=tuple(labels), source=str(p))
+    return load_any(spec)
+
+
 def run_fit(args) -> int:
     from tdcr.calib.fit import fit, split
     from tdcr.calib.model import CalibratedModel
     from tdcr.calib.robot import load_robot
-    from tdcr.calib.tipdata import load_any
-
     robot = load_robot(args.robot)
-    data = load_any(args.data)
+    data = load_fit_data(args.data)
     if data.n_tendons != robot.n_tendons:
         raise InputError(f"{args.data}: {data.n_tendons} tendon columns, robot {robot.name!r} has {robot.n_tendons}")
     spec = spec_from_args(args, robot)
     if args.test:
-        train, test = data, load_any(args.test)
+        train, test = data, load_fit_data(args.test)
         if test.n_tendons != robot.n_tendons:
             raise InputError(f"{args.test}: {test.n_tendons} tendon columns, robot has {robot.n_tendons}")
         split_info = {"test": str(args.test)}
@@ -160,14 +180,13 @@ def load_params(path):
 def run_evaluate(args) -> int:
     from tdcr.calib.fit import evaluate
     from tdcr.calib.robot import load_robot
-    from tdcr.calib.tipdata import load_any
 
     robot = load_robot(args.robot)
     model = load_params(args.params)
     if model.robot.n_tendons != robot.n_tendons or len(model.robot.segments) != len(robot.segments):
         raise InputError(f"{args.params} is a fit of robot {model.robot.name!r} "
                          f"({model.robot.n_tendons} tendons), not of {robot.name!r} ({robot.n_tendons})")
-    data = load_any(args.data)
+    data = load_fit_data(args.data)
     if data.n_tendons != robot.n_tendons:
         raise InputError(f"{args.data}: {data.n_tendons} tendon columns, robot has {robot.n_tendons}")
     s = evaluate(model, data.q, data.tip, data.direction)

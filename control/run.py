@@ -27,7 +27,7 @@ from tdcr.control.trajectories import Trajectory
 
 log = logging.getLogger(__name__)
 
-__all__ = ["StallDetector", "RunResult", "run_trajectory", "settled_pairs"]
+__all__ = ["StallDetector", "RunResult", "run_trajectory", "settled_means", "settled_pairs", "recorded_pairs"]
 
 
 class StallDetector:
@@ -236,16 +236,118 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
                      buf_qe[:done], traj, summary, events, fault)
 
 
-def settled_pairs(run: RunResult, window_s=0.3):
-    """(q_enc, tip_vision) means over the last ``window_s`` of each hold with valid tracking."""
-    traj = run.traj
-    ends = np.append(traj.t_s[1:], traj.t_s[-1] + float(np.median(np.diff(traj.t_s))))
-    if len(run.t_s) > 1:
-        window_s = max(window_s, 2.5 * float(np.median(np.diff(run.t_s))))  # >= 2 frames at low frame rates
-    q, tip = [], []
-    for _t0, t1 in zip(traj.t_s, ends):
-        sel = (run.t_s >= t1 - window_s) & (run.t_s < t1) & run.tracking_ok
+def settled_means(samples_t, t_s, q_enc, tip, ok, window_s=0.3):
+    """(q_enc, tip) means over the last ``window_s`` of each hold where the tip was tracked.
+
+    Parameters
+    ----------
+    samples_t : ndarray, (k,)
+        Start times of the holds (s); each hold ends where the next starts,
+        the last one a median hold after its start.
+    t_s : ndarray, (n,)
+        Frame times (s).
+    q_enc : ndarray, (n, n_tendons)
+        Encoder displacements per frame (m).
+    tip : ndarray, (n, 3)
+        Tracked tip per frame (m).
+    ok : ndarray of bool, (n,)
+        Frames whose tip estimate was updated by a measurement.
+    window_s : float
+        Averaging window at the end of each hold (s); at least 2.5 frames.
+
+    Returns
+    -------
+    q : ndarray, (m, n_tendons)
+    tip : ndarray, (m, 3)
+        One row per hold with at least 2 tracked frames in its window.
+    """
+    samples_t = np.asarray(samples_t, float)
+    hold = float(np.median(np.diff(samples_t))) if len(samples_t) > 1 else 1.0
+    ends = np.append(samples_t[1:], samples_t[-1] + hold)
+    if len(t_s) > 1:
+        window_s = max(window_s, 2.5 * float(np.median(np.diff(t_s))))  # >= 2 frames at low frame rates
+    qs, tips = [], []
+    for t1 in ends:
+        sel = (t_s >= t1 - window_s) & (t_s < t1) & ok
         if np.sum(sel) >= 2:
-            q.append(run.q_enc[sel].mean(axis=0))
-            tip.append(run.tip_vision[sel].mean(axis=0))
-    return np.array(q), np.array(tip)
+            qs.append(q_enc[sel].mean(axis=0))
+            tips.append(tip[sel].mean(axis=0))
+    n = np.shape(q_enc)[1] if np.ndim(q_enc) == 2 else 0
+    return np.array(qs).reshape(-1, n), np.array(tips).reshape(-1, 3)
+
+
+def settled_pairs(run: RunResult, window_s=0.3):
+    """(q_enc, tip_vision) means over the last ``window_s`` of each hold of a run (:func:`settled_means`).
+
+    Parameters
+    ----------
+    run : RunResult
+    window_s : float
+        (s).
+
+    Returns
+    -------
+    q, tip : ndarray
+    """
+    return settled_means(run.traj.t_s, run.t_s, run.q_enc, run.tip_vision, run.tracking_ok, window_s)
+
+
+def recorded_pairs(folder, window_s=0.3):
+    """Settled (q_enc, tip) pairs of a recording folder, or of every tracked recording in a session folder.
+
+    The encoder samples come through :class:`tdcr.control.rigs.recorded.RecordedRig`,
+    the tip from the run's ``track.csv`` (frames whose filter accepted a
+    measurement), the holds from recording.json's ``samples_t_s``.
+
+    Parameters
+    ----------
+    folder : path
+        A recording folder (recording.json and track.csv), or a session folder
+        holding such recordings (excitation and test runs).
+    window_s : float
+        Averaging window at the end of each hold (s).
+
+    Returns
+    -------
+    q : ndarray, (m, n_tendons)
+    tip : ndarray, (m, 3)
+    labels : list of str
+        The recording each pair came from.
+
+    Raises
+    ------
+    FileFormatError
+        No tracked recording in the folder, or a recording without its samples.
+    """
+    from tdcr.control.exceptions import FileFormatError
+    from tdcr.control.recording import read_csv_table
+    from tdcr.control.rigs.recorded import RecordedRig
+    folder = Path(folder)
+    if (folder / "recording.json").is_file():
+        runs = [folder]
+    else:
+        runs = sorted(p.parent for p in folder.glob("*/recording.json") if (p.parent / "track.csv").is_file())
+    if not runs:
+        raise FileFormatError(folder, "recording.json", "not a recording or session folder with a tracked run "
+                              "(recording.json and track.csv)")
+    qs, tips, labels = [], [], []
+    for run in runs:
+        rig = RecordedRig(run)
+        samples = rig.recording.meta.get("samples_t_s")
+        if not samples:
+            raise FileFormatError(run / "recording.json", "samples_t_s", "missing: not a trajectory run")
+        cols, data, _ = read_csv_table(run / "track.csv")
+        try:
+            tip = data[:, [cols.index(f"tip_filt_{a}_m") for a in "xyz"]]
+            ok = data[:, cols.index("accepted")] > 0.5
+            t_track = data[:, cols.index("t_s")]
+        except ValueError as e:
+            raise FileFormatError(run / "track.csv", None, f"missing column: {e}") from None
+        n = min(len(rig), len(t_track))
+        rig.start()
+        q_enc = np.array([rig.read().q_enc for _ in range(n)]).reshape(n, rig.robot.n_tendons)
+        q, p = settled_means(samples, t_track[:n], q_enc, tip[:n], ok[:n] & np.all(np.isfinite(tip[:n]), 1), window_s)
+        qs.append(q)
+        tips.append(p)
+        labels += [run.name] * len(q)
+    return np.concatenate(qs), np.concatenate(tips), labels

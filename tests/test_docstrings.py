@@ -4,8 +4,11 @@ Public: named in a module's ``__all__`` (or, without one, not starting with
 ``_``), defined in that module, across tdcr.calib, tdcr.tracking and
 tdcr.control. A parameter is documented when its name appears as an entry of
 the docstring's ``Parameters`` section (``a, b : float`` documents both);
-``self``/``cls`` are exempt, and so are ``*args``/``**kwargs`` when the
-section names them with their stars. Methods of public classes count too.
+``self``/``cls`` are exempt; ``*args``/``**kwargs`` are listed with their
+stars. Functions and constructors (documented in the class docstring) are
+checked in full; a public method must have a docstring, and one that has a
+Parameters section must list every parameter in it (methods that implement a
+documented interface, like ``step`` or ``close``, may say so in one line).
 """
 
 from __future__ import annotations
@@ -41,11 +44,9 @@ def _public(module):
 def _documented(doc: str) -> set[str]:
     """Parameter names listed in a numpydoc Parameters (or Attributes, for dataclasses) section."""
     names = set()
-    m = re.search(r"^\s*Parameters\s*\n\s*-{3,}\s*\n(.*?)(?:^\s*[A-Z][A-Za-z ]+\s*\n\s*-{3,}\s*$|\Z)", doc,
-                  re.S | re.M)
-    if not m:
-        return names
-    for line in m.group(1).splitlines():
+    sections = re.findall(r"^\s*(?:Parameters|Attributes)\s*\n\s*-{3,}\s*\n(.*?)(?=^\s*[A-Z][A-Za-z ]+\s*\n\s*-{3,}\s*$|\Z)",
+                          doc, re.S | re.M)
+    for line in "\n".join(sections).splitlines():
         head = re.match(r"^\s{0,8}([*\w][\w*, ]*?)\s*(:|$)", line)
         if head and not line.startswith(" " * 9):
             names.update(x.strip() for x in head.group(1).split(","))
@@ -102,7 +103,8 @@ def test_the_scan_finds_the_public_api():
 def test_public_function_documents_every_parameter(qual, fn, holder):
     doc = inspect.getdoc(holder)
     assert doc, f"{qual} has no docstring"
+    is_method = "." in qual[len(fn.__module__) + 1:] and holder is fn
+    if is_method and not re.search(r"^\s*Parameters\s*\n\s*-{3,}", doc, re.M):
+        return
     missing = _missing(fn, doc)
-    if missing and holder is not fn:
-        return  # methods with one-line docstrings are allowed when the signature is self-explanatory
     assert not missing, f"{qual}: parameters not documented: {missing}"
