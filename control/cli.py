@@ -30,7 +30,20 @@ COMMANDS: dict[str, tuple[str, callable]] = {}
 
 
 def command(name: str, help: str):
-    """Register ``fn(subparser) -> runner`` as a subcommand."""
+    """Register ``fn(subparser) -> runner`` as a subcommand.
+
+    Parameters
+    ----------
+    name : str
+        The subcommand.
+    help : str
+        Its one-line help.
+
+    Returns
+    -------
+    callable
+        The decorator.
+    """
     def deco(fn):
         COMMANDS[name] = (help, fn)
         return fn
@@ -274,6 +287,7 @@ class _Version(argparse.Action):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``tdcr`` argument parser: every subcommand of :data:`COMMANDS` with the shared options."""
     parser = argparse.ArgumentParser(
         prog="tdcr",
         description="Vision-based calibration and closed-loop control of tendon-driven continuum robots.\n"
@@ -291,6 +305,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``tdcr``: bad input is one line on stderr and exit code 2 (``--debug`` for the traceback).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments without the program name; default ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        Exit code: 0 done, 1 a rig fault or a worse result under ``--strict``, 2 bad input.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):

@@ -22,7 +22,30 @@ __all__ = ["RunData", "load_run", "find_runs", "compare", "table", "plot_runs", 
 
 
 class RunData:
-    """A run read back from its folder: frame times, desired, tracked and true tip, samples."""
+    """A run read back from its folder: frame times, desired, tracked and true tip, samples.
+
+    Parameters
+    ----------
+    name : str
+        The run (its folder's name).
+    folder : Path
+    t_s : ndarray (n,)
+        Frame times (s).
+    target : ndarray (n, 3)
+        Desired tip per frame (m).
+    tip_vision : ndarray (n, 3)
+        Tracked tip (m).
+    ok : ndarray of bool (n,)
+        Frames with an accepted measurement.
+    tip_true : ndarray (n, 3) or None
+        The true tip where the rig knew it.
+    samples_t : ndarray (k,)
+        Trajectory sample times (s).
+    samples_tip : ndarray (k, 3)
+        Desired tip per sample (m).
+    meta : dict
+        recording.json.
+    """
 
     def __init__(self, name, folder, t_s, target, tip_vision, ok, tip_true, samples_t, samples_tip, meta):
         self.name, self.folder = name, Path(folder)
@@ -32,6 +55,7 @@ class RunData:
         self.meta = meta
 
     def summary(self) -> dict:
+        """The run's figures (SI): RMSE, mean, max and settling, vision and (where known) true."""
         hold = float(np.median(np.diff(self.samples_t))) if len(self.samples_t) > 1 else 1.0
         if not len(self.t_s):
             return {"frames": 0}
@@ -77,7 +101,17 @@ def _cols(head, data, path, names):
 
 
 def load_run(folder) -> RunData:
-    """Read a tracked run (a recording folder with track.csv)."""
+    """Read a tracked run (a recording folder with track.csv).
+
+    Parameters
+    ----------
+    folder : path
+        A recording folder with recording.json (its trajectory samples) and track.csv.
+
+    Returns
+    -------
+    RunData
+    """
     folder = Path(folder)
     meta_path = folder / "recording.json"
     from tdcr.control.recording import read_meta
@@ -113,7 +147,17 @@ def load_run(folder) -> RunData:
 
 
 def find_runs(paths) -> list[Path]:
-    """Recording folders among ``paths``: a session folder contributes its mode folders in order."""
+    """Recording folders among ``paths``: a session folder contributes its mode folders in order.
+
+    Parameters
+    ----------
+    paths : sequence of path
+        Recording or session folders.
+
+    Returns
+    -------
+    list of Path
+    """
     out = []
     for p in map(Path, paths):
         if (p / "recording.json").exists() and (p / "track.csv").exists():
@@ -132,7 +176,18 @@ def find_runs(paths) -> list[Path]:
 
 
 def compare(paths) -> list[dict]:
-    """One summary row per run found in ``paths`` (SI)."""
+    """One summary row per run found in ``paths`` (SI).
+
+    Parameters
+    ----------
+    paths : sequence of path
+        Recording or session folders (:func:`find_runs`).
+
+    Returns
+    -------
+    list of dict
+        ``run``, ``folder`` and the run's figures (SI).
+    """
     rows = []
     for folder in find_runs(paths):
         run = load_run(folder)
@@ -142,7 +197,17 @@ def compare(paths) -> list[dict]:
 
 
 def table(rows) -> str:
-    """The comparison table in mm, as the terminal shows it."""
+    """The comparison table in mm, as the terminal shows it.
+
+    Parameters
+    ----------
+    rows : list of dict
+        From :func:`compare`.
+
+    Returns
+    -------
+    str
+    """
     head = ["run", "RMSE vision", "RMSE true", "mean true", "max true", "max vision", "settle med", "settle max",
             "samples"]
     lines = []
@@ -183,7 +248,20 @@ def _runs_as_data(runs):
 
 
 def plot_runs(runs: dict, out) -> list[Path]:
-    """trajectories.png (desired against measured, x-z, like the seed's Fig. 9) and errors.png."""
+    """trajectories.png (desired against measured, x-z, like the seed's Fig. 9) and errors.png.
+
+    Parameters
+    ----------
+    runs : dict
+        Run name -> RunResult or RunData.
+    out : path
+        Folder the PNGs go to.
+
+    Returns
+    -------
+    list of Path
+        The files written.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -232,7 +310,17 @@ def plot_runs(runs: dict, out) -> list[Path]:
 
 
 def report_markdown(report: dict) -> str:
-    """report.md of a session: the table, the calibration and fit figures, events."""
+    """report.md of a session: the table, the calibration and fit figures, events.
+
+    Parameters
+    ----------
+    report : dict
+        The session report (report.json's content).
+
+    Returns
+    -------
+    str
+    """
     mm = lambda v: "-" if v is None else f"{v * 1e3:.2f}"  # noqa: E731
     lines = [f"# tdcr session: {report.get('robot')}, {report.get('rig')} rig, seed {report.get('seed')}", "",
              "| mode | RMSE vision (mm) | RMSE true (mm) | max true (mm) | settling median (s) | fault |",

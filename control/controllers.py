@@ -96,6 +96,15 @@ class Limits:
 
     ``pretension`` is the displacement kept on the least-pulled tendon of each
     segment beyond the straight pose, so that no tendon goes slack.
+
+    Attributes
+    ----------
+    q_min, q_max : ndarray (n_tendons,)
+        Actuator limits (m).
+    pretension : float
+        Minimum pull of each segment's least-pulled tendon (m).
+    speed : float
+        Actuator speed limit (m/s).
     """
 
     q_min: np.ndarray
@@ -111,6 +120,7 @@ class Limits:
         return cls(np.full(n, -half), np.full(n, robot.actuators.stroke - half), pretension, robot.actuators.speed)
 
     def clamp(self, q):
+        """``q`` clipped into [q_min, q_max]."""
         return np.clip(q, self.q_min, self.q_max)
 
     def slew(self, q, q_prev, dt):
@@ -125,7 +135,19 @@ class Limits:
 
 @dataclass
 class ControllerStats:
-    """What a run reports about its controller."""
+    """What a run reports about its controller.
+
+    Attributes
+    ----------
+    steps : int
+    saturated_steps : int
+        Steps whose command was clamped or whose target was out of reach.
+    lost_steps, lost_episodes : int
+        Steps without tracking, and runs of them.
+    windup_frozen_steps : int
+        Steps the integral was frozen (anti-windup).
+    events : list of (t_s or None, str)
+    """
 
     steps: int = 0
     saturated_steps: int = 0
@@ -263,6 +285,22 @@ class TaskSpacePI(_Feedback):
     taken only once the actuators have arrived (anti-windup), bounded, and
     reset when the target moves. Without encoder readings the observer falls
     back to ``b <- b + kp (p_measured - p*)``, the plain task-space integral.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+        What it inverts.
+    limits : Limits
+    kp, ki : float
+        Proportional and integral gains on the observed model error.
+    integral_limit : float
+        (m).
+    lost_timeout_s : float
+        Hold this long without tracking, then fault (s).
+    dt : float
+        Control period (s).
+    arrived_m : float
+        Within this distance (m) of the target the correction stops growing.
     """
 
     kind = "closed_loop_pi"
@@ -283,6 +321,7 @@ class TaskSpacePI(_Feedback):
         self.bias[:] = 0
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """The command for this frame: see :class:`Controller`."""
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
         if self.q is None:
@@ -328,6 +367,25 @@ class ResolvedRate(_Feedback):
     and is corrected online from observed motion (Broyden's rank-one update),
     ``J += (dp - J dq) dq^T / (dq^T dq)``, applied only when dq is large enough
     to be seen above tracking noise.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    limits : Limits
+    kp, ki : float
+        Gains (1/s).
+    integral_limit : float
+        (m).
+    damping : float
+        Damped least squares factor.
+    lost_timeout_s : float
+        (s).
+    dt : float
+        (s).
+    broyden : bool
+        Estimate the Jacobian online.
+    broyden_min_step : float
+        Smallest actuator step that updates the estimate (m).
     """
 
     def __init__(self, model, limits, *, kp=2.0, ki=0.0, integral_limit=0.01, damping=0.02,
@@ -345,6 +403,7 @@ class ResolvedRate(_Feedback):
         return "closed_loop_broyden" if self.broyden else "closed_loop_rr"
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """The command for this frame: see :class:`Controller`."""
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
         if self.q is None:
@@ -394,7 +453,15 @@ class ResolvedRate(_Feedback):
 
 @register_controller("broyden")
 class Broyden(ResolvedRate):
-    """Resolved rate with the Jacobian estimated online by Broyden's update (see :class:`ResolvedRate`)."""
+    """Resolved rate with the Jacobian estimated online by Broyden's update (see :class:`ResolvedRate`).
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    limits : Limits
+    **options
+        As :class:`ResolvedRate`.
+    """
 
     def __init__(self, model, limits, **options):
         super().__init__(model, limits, broyden=True, **options)

@@ -191,7 +191,7 @@ def _place(tmp: Path, dest: Path) -> None:
         os.link(tmp, dest)          # fails if dest exists: another fetch got there first
     except FileExistsError:
         if _sha256(dest) != _sha256(tmp):
-            raise InputError(f"{dest}: appeared during the fetch and is not the published file; left as it is")
+            raise InputError(f"{dest}: appeared during the fetch and is not the published file; left as it is") from None
     except OSError:                 # no hard links on this filesystem (some network and FAT mounts)
         if dest.exists():
             raise InputError(f"{dest}: appeared during the fetch; left as it is") from None

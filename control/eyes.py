@@ -36,6 +36,15 @@ def tip_speed_bound(robot: Robot) -> float:
     theta = (2 / (N d)) sum Delta_i cos sigma_i, so one tendon at speed v turns
     the tip by 2 v / (N d) rad/s and antagonistic tendons at most double it;
     the tip moves at most ell * theta_dot.
+
+    Parameters
+    ----------
+    robot : Robot
+
+    Returns
+    -------
+    float
+        (m/s).
     """
     seg = robot.segments[0]
     return 2 * 2 * robot.actuators.speed / (seg.n_tendons * seg.tendon_offset) * robot.length
@@ -46,7 +55,19 @@ def _straight_marker_positions(robot: Robot) -> dict[str, np.ndarray]:
 
 
 def marker_specs(robot: Robot, camera: Camera) -> list[MarkerSpec]:
-    """Tracker specs from the robot's markers; expected size from the straight pose's depth."""
+    """Tracker specs from the robot's markers; expected size from the straight pose's depth.
+
+    Parameters
+    ----------
+    robot : Robot
+        Its markers (name, colour ranges, diameter, place).
+    camera : Camera
+        Its base2camera sets the expected marker size in pixels.
+
+    Returns
+    -------
+    list of MarkerSpec
+    """
     pos = _straight_marker_positions(robot)
     T = camera.base2camera
     specs = []
@@ -235,7 +256,7 @@ class MultiCameraTracker:
     ----------
     cameras : sequence of Camera (>= 2), with extrinsics in the same base frame
     robot : Robot
-    sigma_px, q, max_marker_misses, max_coast
+    sigma_px, q, max_marker_misses, max_coast, history
         As for :class:`FrameTracker`.
     """
 

@@ -101,7 +101,19 @@ def settled_errors(sample_t, sample_xyz, t, xyz, valid=None, *, window_s=0.3, ba
 
 
 def summarise(errors: SampleErrors, prefix: str) -> dict:
-    """RMSE, mean, max and settling figures (SI) with keys ``{prefix}_...``."""
+    """RMSE, mean, max and settling figures (SI) with keys ``{prefix}_...``.
+
+    Parameters
+    ----------
+    errors : SampleErrors
+        Per-sample errors and settling times.
+    prefix : str
+        ``vision`` or ``true``: the keys' infix.
+
+    Returns
+    -------
+    dict
+    """
     e = errors.error_m[np.isfinite(errors.error_m)]
     s = errors.settling_s
     out = {

@@ -14,6 +14,20 @@ from tdcr.control.exceptions import InputError
 
 
 def run_model(robot_path, q_mm=None) -> int:
+    """``tdcr model``: print the CC model's arcs, tip and Jacobian at given displacements.
+
+    Parameters
+    ----------
+    robot_path : str
+        Robot file or built-in name.
+    q_mm : sequence of float, optional
+        Tendon displacements (mm, pulled > 0); default the seed's test bend.
+
+    Returns
+    -------
+    int
+        Exit code.
+    """
     robot = load_robot(robot_path)
     if q_mm is None:
         kappa = np.full(len(robot.segments), 1 / 0.14)

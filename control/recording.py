@@ -184,12 +184,14 @@ class RecordingWriter:
             self.video_writer.write(image)
 
     def write_actuators(self, t_s, q_cmd, q_enc) -> None:
+        """One actuators.csv row: time (s), commanded and encoder displacements (m)."""
         q_cmd, q_enc = np.asarray(q_cmd, float), np.asarray(q_enc, float)
         if q_cmd.shape != (self.n_tendons,) or q_enc.shape != (self.n_tendons,):
             raise InputError(f"q_cmd and q_enc must have shape ({self.n_tendons},), got {q_cmd.shape}, {q_enc.shape}")
         self._row("actuators", [_num(t_s)] + [_num(v) for v in q_cmd] + [_num(v) for v in q_enc])
 
     def write_target(self, t_s, tip) -> None:
+        """One targets.csv row: time (s) and the desired tip (m, base frame)."""
         tip = np.asarray(tip, float)
         if tip.shape != (3,):
             raise InputError(f"target tip must have shape (3,), got {tip.shape}")
@@ -266,6 +268,7 @@ class Recording:
     truncated: dict
 
     def column(self, table: str, name: str) -> np.ndarray:
+        """Column ``name`` of table ``table`` (e.g. ``frames``, ``t_s``) as a float array."""
         cols, data = self.tables[table]
         if name not in cols:
             raise KeyError(f"{table}.csv has no column {name!r}; it has {cols}")
@@ -361,6 +364,14 @@ def read_meta(folder) -> dict:
 
 def read_recording(folder) -> Recording:
     """Read a recording folder; a run killed halfway reads up to its last complete rows.
+
+    Parameters
+    ----------
+    folder : path
+
+    Returns
+    -------
+    Recording
 
     Raises
     ------

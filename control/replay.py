@@ -27,6 +27,18 @@ __all__ = ["ReplayResult", "replay_video", "replay_recording", "replay_source"]
 
 @dataclass(frozen=True)
 class ReplayResult:
+    """What a replay wrote and how its frames went.
+
+    Attributes
+    ----------
+    track_csv : Path
+    rrd : Path or None
+    n_frames, n_accepted, n_coasting, n_lost : int
+        Frames tracked, with a measurement used, predicted only, lost.
+    seconds : float
+        Wall time.
+    """
+
     track_csv: Path
     rrd: Path | None
     n_frames: int
@@ -146,6 +158,19 @@ def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
     ``cameras`` (one camera table per video: tracked together, triangulated)
     or ``camera`` with the folder's ``video.*``. Writes into ``REC/replay/``
     unless ``out_dir`` says otherwise.
+
+    Parameters
+    ----------
+    folder : path
+        The recording folder.
+    out_dir : path, optional
+        Default ``folder/replay``.
+    **kw
+        Passed to :func:`replay_video`.
+
+    Returns
+    -------
+    ReplayResult
     """
     folder = Path(folder)
     meta_path = folder / "recording.json"
@@ -177,7 +202,25 @@ def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
 
 
 def replay_source(source, *, camera=None, robot=None, out=None, **kw) -> ReplayResult:
-    """The CLI's entry: a recording folder, or a plain video with camera and robot files."""
+    """The CLI's entry: a recording folder, or a plain video with camera and robot files.
+
+    Parameters
+    ----------
+    source : path
+        A recording folder or a video file.
+    camera : path, optional
+        Camera file (a plain video).
+    robot : path or str, optional
+        Robot file or built-in name (a plain video).
+    out : path, optional
+        Output folder.
+    **kw
+        Passed to :func:`replay_video`.
+
+    Returns
+    -------
+    ReplayResult
+    """
     src = Path(source)
     if src.is_dir():
         if not (src / "recording.json").is_file():

@@ -38,6 +38,19 @@ class StallDetector:
     ``min_motion`` (m): a moving actuator covers speed * window_s (2.8 mm in
     0.5 s at 5.7 mm/s), so 0.1 mm is far below any real motion and far above
     encoder noise. Detection takes window_s plus the actuators' latency.
+
+    Parameters
+    ----------
+    n : int
+        Tendons.
+    fps : float
+        Frame rate (Hz).
+    window_s : float
+        (s).
+    min_error : float
+        (m).
+    min_motion : float
+        (m).
     """
 
     def __init__(self, n, fps, *, window_s=0.5, min_error=5e-4, min_motion=1e-4):
@@ -63,7 +76,26 @@ class StallDetector:
 
 @dataclass
 class RunResult:
-    """One run: what was commanded, seen and true, frame by frame, and its figures."""
+    """One run: what was commanded, seen and true, frame by frame, and its figures.
+
+    Attributes
+    ----------
+    name : str
+    folder : Path
+    t_s : ndarray (n,)
+    target, tip_vision, tip_std : ndarray (n, 3)
+        (m).
+    tip_true : ndarray (n, 3) or None
+    tracking_ok : ndarray of bool (n,)
+    q_cmd, q_enc : ndarray (n, n_tendons)
+        (m).
+    traj : Trajectory
+    summary : dict
+        The run's figures (SI).
+    events : list of (t_s, str)
+    fault : str or None
+        Why the run stopped early.
+    """
 
     name: str
     folder: Path

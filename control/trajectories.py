@@ -107,6 +107,19 @@ def seed_bend(robot: Robot, kappa_max: float = 1 / 0.14, n_samples: int = 82, du
     is held for one sample interval (samples 40 and 41 of 82), as in an
     experiment that ramps up, stops and ramps down. Every segment gets the
     same arc (a 1-segment robot is the seed's case).
+
+    Parameters
+    ----------
+    robot : Robot
+    kappa_max : float
+        Peak curvature (1/m).
+    n_samples : int
+    duration : float
+        (s).
+
+    Returns
+    -------
+    Trajectory
     """
     if n_samples < 4 or n_samples % 2 or not duration > 0 or not kappa_max >= 0:
         raise InputError(f"need an even n_samples >= 4, duration > 0 and kappa_max >= 0, got "
@@ -126,6 +139,18 @@ def point_to_point(robot: Robot, n_points: int = 12, hold: float = 6.0, seed: in
 
     Seeded, and ordered nearest-neighbour from straight so the slow actuators
     are not asked for long traverses.
+
+    Parameters
+    ----------
+    robot : Robot
+    n_points : int
+    hold : float
+        Hold per target (s).
+    seed : int
+
+    Returns
+    -------
+    Trajectory
     """
     rng = np.random.default_rng(seed)
     m = len(robot.segments)
@@ -153,6 +178,19 @@ def circle(robot: Robot, n_samples: int = 60, duration: float = 120.0, bend_frac
     nominal model's inverse. (Sweeping phi at a constant bend would not do:
     the marker sits off the backbone and turns with the tip frame, so it would
     trace a 3D curve 66 mm tall, not a circle.)
+
+    Parameters
+    ----------
+    robot : Robot
+    n_samples : int
+    duration : float
+        (s).
+    bend_fraction : float
+        Of the seed's bend.
+
+    Returns
+    -------
+    Trajectory
     """
     from tdcr.calib.model import CalibratedModel
     m = len(robot.segments)
@@ -175,6 +213,15 @@ def load_trajectory_csv(path, robot: Robot) -> Trajectory:
 
     Displacements for the nominal model come from its inverse kinematics
     (the controllers compute their own; these are the nominal open-loop ones).
+
+    Parameters
+    ----------
+    path : path
+    robot : Robot
+
+    Returns
+    -------
+    Trajectory
     """
     from tdcr.calib.model import CalibratedModel
     path = Path(path)
@@ -220,7 +267,18 @@ TRAJECTORIES = {"seed_bend": seed_bend, "seed": seed_bend, "point_to_point": poi
 
 
 def trajectory(name: str, robot: Robot) -> Trajectory:
-    """A named trajectory for a robot."""
+    """A named trajectory for a robot.
+
+    Parameters
+    ----------
+    name : str
+        A key of :data:`TRAJECTORIES`.
+    robot : Robot
+
+    Returns
+    -------
+    Trajectory
+    """
     if name not in TRAJECTORIES:
         raise InputError(f"unknown trajectory {name!r}; known: {sorted(TRAJECTORIES)}")
     return TRAJECTORIES[name](robot)
@@ -236,6 +294,18 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float) -> Trajec
     its free length slackens the tendons (on one virtual robot with 4.5 % long
     tendon paths a +-4 % swing did, and its fit's held-out error went from
     0.2 mm to 4.4 mm).
+
+    Parameters
+    ----------
+    robot : Robot
+    n_samples : int
+        Configurations (>= 8).
+    hold_s : float
+        Hold per configuration (s).
+
+    Returns
+    -------
+    Trajectory
     """
     if n_samples < 8:
         raise InputError(f"the excitation needs >= 8 samples, got {n_samples}")
@@ -250,7 +320,17 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float) -> Trajec
 
 
 def quick_trajectory(traj: Trajectory, every: int = 4) -> Trajectory:
-    """Every ``every``-th sample at the same hold time (a shorter run of the same motion)."""
+    """Every ``every``-th sample at the same hold time (a shorter run of the same motion).
+
+    Parameters
+    ----------
+    traj : Trajectory
+    every : int
+
+    Returns
+    -------
+    Trajectory
+    """
     idx = np.arange(0, len(traj.t_s), every)
     hold = float(np.median(np.diff(traj.t_s)))
     return replace(traj, name=traj.name + "_quick", t_s=np.arange(len(idx)) * hold, kappa=traj.kappa[idx],
@@ -263,6 +343,16 @@ def with_lead_in(traj: Trajectory, lead_in_s: float) -> Trajectory:
     A real experiment moves to its start pose first; without it the first
     sample scores the approach from the rig's home (10 mm of common-mode travel
     took a whole 2 s hold at 5.7 mm/s on one virtual robot).
+
+    Parameters
+    ----------
+    traj : Trajectory
+    lead_in_s : float
+        (s).
+
+    Returns
+    -------
+    Trajectory
     """
     t = traj.t_s + lead_in_s
     t[0] = 0.0

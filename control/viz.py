@@ -31,6 +31,8 @@ class ReplayViz:
     image_scale : float
         Downscale factor for logged frames.
     jpeg_quality : int
+    application_id : str
+        rerun's application id.
     """
 
     def __init__(self, path, marker_names, *, image_every: int = 10, image_scale: float = 0.5,
@@ -48,6 +50,11 @@ class ReplayViz:
 
         Parameters
         ----------
+        frame : int
+        t_s : float
+            (s).
+        image_bgr : ndarray or None
+            The camera image (logged every ``image_every``-th frame).
         uv_px : ndarray, shape (n_markers, 2)
             Detected centroids (px), NaN where missing.
         markers_base : ndarray, shape (n_markers, 3)
@@ -74,6 +81,7 @@ class ReplayViz:
         self._series.append((int(frame), float(t_s), *tip, *tip_std, float(flags.get("coasting", False))))
 
     def close(self):
+        """Flush and close the .rrd file."""
         if self._series:
             a = np.array(self._series)
             idx = [rr.TimeColumn("frame", sequence=a[:, 0].astype(np.int64)), rr.TimeColumn("time", duration=a[:, 1])]

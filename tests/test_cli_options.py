@@ -11,9 +11,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
-
 from tdcr.control.cli import COMMANDS, main
-from tdcr.control.console import LOG_FILE_ENV, PlainProgress, configure_worker_logging, cli_logging, progress_bar
+from tdcr.control.console import LOG_FILE_ENV, PlainProgress, cli_logging, configure_worker_logging, progress_bar
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,12 +18,10 @@ from http.server import SimpleHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 
 import pytest
-
+from conftest import DATA
 from tdcr.control.cli import main
 from tdcr.control.data_cmd import DATASETS, FIT_COMMANDS, URL_ENV, Remote, fetch
 from tdcr.control.exceptions import InputError
-
-from conftest import DATA
 
 
 class _Server:

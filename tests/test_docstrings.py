@@ -83,7 +83,7 @@ def _cases():
             else:
                 # a class documents its constructor's parameters in its own docstring
                 init = obj.__dict__.get("__init__")
-                if init is not None:
+                if init is not None and not getattr(obj, "_is_protocol", False):
                     yield qual, init, obj
                 for mname, meth in vars(obj).items():
                     if inspect.isfunction(meth) and not mname.startswith("_"):

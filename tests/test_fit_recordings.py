@@ -5,8 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
-
 from tdcr.control.cli import main
 from tdcr.control.recording import read_csv_table
 from tdcr.control.run import recorded_pairs, settled_means

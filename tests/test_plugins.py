@@ -15,7 +15,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from tdcr.calib import builtin_robot
 from tdcr.calib import kinematics as K
 from tdcr.control.exceptions import InputError
@@ -107,10 +106,10 @@ def test_a_user_rig_adds_its_encoder_bias_and_keeps_the_truth(examples):
 
 
 def test_a_registered_controller_is_listed_and_takes_its_gains(examples):
+    import gentle  # noqa: F401  (registers gentle_pi)
     from tdcr.calib.model import CalibratedModel
     from tdcr.control.cli import build_parser
     from tdcr.control.controllers import CONTROLLERS, Limits, make_controller
-    import gentle  # noqa: F401  (registers gentle_pi)
     try:
         robot = builtin_robot()
         c = make_controller("gentle_pi", CalibratedModel.nominal(robot), Limits.from_robot(robot), kp=0.3)
@@ -128,6 +127,7 @@ def test_a_registered_controller_is_listed_and_takes_its_gains(examples):
 def test_a_whole_session_runs_unchanged_on_a_user_plant(examples, tmp_path, monkeypatch):
     """Cameras calibrated from rendered boards, truth recorded, test runs in worker processes."""
     import os
+
     from tdcr.control.cli import main
     monkeypatch.setenv("PYTHONPATH", str(examples) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = tmp_path / "s"

@@ -338,6 +338,11 @@ def run_open_loop(rig: Rig, traj, writer=None, duration: float | None = None, *,
 
     Parameters
     ----------
+    interpolate : bool
+        Ramp between samples instead of holding.
+
+    Parameters
+    ----------
     rig : Rig
     traj : tdcr.control.trajectories.Trajectory
     writer : RecordingWriter, optional

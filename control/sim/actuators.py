@@ -91,6 +91,7 @@ class ActuatorParams:
         return cls(**kw)
 
     def to_dict(self) -> dict:
+        """The parameters as plain JSON types (recorded in recording.json)."""
         return dict(self.__dict__)
 
 

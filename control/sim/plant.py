@@ -239,7 +239,17 @@ def _skew(w):
 
 
 def rotation_from_tilt(tilt):
-    """Rotation ``exp([tx, ty, 0]x)`` of a base tilted by angles (tx, ty) rad about x and y, (3, 3)."""
+    """Rotation ``exp([tx, ty, 0]x)`` of a base tilted by angles (tx, ty) rad about x and y, (3, 3).
+
+    Parameters
+    ----------
+    tilt : array_like (2,)
+        Angles about x and y (rad).
+
+    Returns
+    -------
+    ndarray (3, 3)
+    """
     tx, ty = (float(v) for v in tilt)
     w = np.array([tx, ty, 0.0])
     f = _series(np.array([w @ w]))[0]
@@ -437,6 +447,16 @@ def nominal_params(robot: Robot, **overrides) -> PlantParams:
     """Plant parameters with the robot's nominal geometry (no perturbation).
 
     ``overrides`` replace any :class:`PlantParams` field (e.g. ``gravity_on=False``).
+
+    Parameters
+    ----------
+    robot : Robot
+    **overrides
+        Replace any :class:`PlantParams` field (e.g. ``gravity_on=False``).
+
+    Returns
+    -------
+    PlantParams
     """
     segs = robot.segments
     kw = dict(

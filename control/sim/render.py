@@ -40,6 +40,16 @@ def marker_bgr(marker) -> tuple[int, int, int]:
     The centre of an HSV range is usually a dull colour near the range's low
     edge in S and V; a real marker is bright, so S and V are pushed toward
     the top of the range.
+
+    Parameters
+    ----------
+    marker : Marker
+        With ``hsv_center``.
+
+    Returns
+    -------
+    tuple of int
+        (B, G, R).
     """
     h, s, v = marker.hsv_center
     r = marker.hsv_ranges[0] if marker.hsv_ranges else (0, 0, 0, 180, 0, 255)
@@ -55,6 +65,14 @@ def planar_cc_pose(robot, kappa: float, n_points: int = 57):
     A small stand-in for tdcr.calib.kinematics for tests and benchmarks:
     backbone p(s) = ((1 - cos k s)/k, 0, sin(k s)/k), frame R(s) = Ry(k s),
     markers at p(s) + R(s) offset.
+
+    Parameters
+    ----------
+    robot : Robot
+    kappa : float
+        Curvature (1/m).
+    n_points : int
+        Backbone frames.
 
     Returns
     -------
@@ -125,6 +143,8 @@ class SceneRenderer:
         Relative amplitude of the slow gain drift (period 23 s).
     body_diameter : float
         Diameter of the drawn tube (m).
+    n_noise_frames : int
+        Precomputed noise fields cycled through (drawing fresh noise per frame costs more than rendering).
     """
 
     def __init__(self, camera: Camera, robot, seed: int = 0, *, occlusion_rate: float = 0.004,

@@ -35,6 +35,17 @@ class SettingCheck:
     """One property set on the capture and read back.
 
     ``accepted`` is whether the read-back value matches the requested one.
+
+    Attributes
+    ----------
+    name : str
+        The setting (exposure, white balance).
+    requested : float
+    set_returned : bool
+        What the backend's set() said.
+    read_back : float
+    accepted : bool
+        The value read back is the one requested.
     """
 
     name: str

@@ -21,6 +21,14 @@ class ChannelAddress:
     """Where a Phidget channel is: board serial number, VINT hub port, channel index.
 
     ``hub_port`` is None for USB boards such as the 1065 (not set on the channel).
+
+    Attributes
+    ----------
+    serial : int
+        Board serial number.
+    channel : int
+    hub_port : int or None
+        VINT hub port.
     """
 
     serial: int
@@ -152,6 +160,16 @@ class CameraConfig:
     backend's units (V4L2: 100 us steps), ``white_balance`` in kelvin; None
     leaves a setting alone. ``calibration_file`` is the camera model
     (OpenCV FileStorage YAML) loaded as ``rig.camera``.
+
+    Attributes
+    ----------
+    source : int or str
+    width, height : int
+        (px).
+    fps : float
+    exposure, white_balance : float or None
+    strict : bool
+    calibration_file : str or None
     """
 
     source: int | str
@@ -166,7 +184,17 @@ class CameraConfig:
 
 @dataclass(frozen=True)
 class HardwareConfig:
-    """A hardware rig file, parsed and validated."""
+    """A hardware rig file, parsed and validated.
+
+    Attributes
+    ----------
+    actuators : tuple of ActuatorConfig
+    loop, watchdog, homing : LoopConfig, WatchdogConfig, HomingConfig
+    camera : CameraConfig or None
+    attach_timeout_s : float
+    path : str or None
+        The rig file.
+    """
 
     actuators: tuple[ActuatorConfig, ...]
     loop: LoopConfig = field(default_factory=LoopConfig)
@@ -381,6 +409,17 @@ def hardware_config_from_dict(data: dict, path=None, *, stroke: float = 0.150) -
 
 def load_hardware_config(path, *, stroke: float = 0.150) -> HardwareConfig:
     """Read and validate a hardware rig TOML file.
+
+    Parameters
+    ----------
+    path : path
+        The rig file.
+    stroke : float
+        Actuator stroke (m), bounds the soft limits.
+
+    Returns
+    -------
+    HardwareConfig
 
     Raises
     ------

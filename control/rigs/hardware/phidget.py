@@ -68,7 +68,17 @@ def duty_from_error(error, kp, deadband, max_speed, full_speed):
 
 
 def phidget_error_text(e) -> str:
-    """A PhidgetException (real or fake) as one line: code name and details."""
+    """A PhidgetException (real or fake) as one line: code name and details.
+
+    Parameters
+    ----------
+    e : Exception
+        A PhidgetException (real or fake).
+
+    Returns
+    -------
+    str
+    """
     code = getattr(e, "code", None)
     name = getattr(type(code), "getName", None)
     try:

@@ -690,6 +690,22 @@ def open_hardware_rig(robot, config_path, *, dry_run=False, api=None, camera_sou
 
     Not started: call ``start()`` (inside ``with``) to open, home and run it.
 
+    Parameters
+    ----------
+    robot : Robot
+    config_path : path
+        The rig file (TOML).
+    dry_run : bool
+        Open nothing that moves.
+    api : module, optional
+        The phidget22 API (tests pass a fake); default the real package.
+    camera_source : object, optional
+        A frame source in place of the configured camera.
+
+    Returns
+    -------
+    HardwareRig
+
     Raises
     ------
     FileFormatError
