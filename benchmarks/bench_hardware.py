@@ -22,7 +22,7 @@ from tdcr.calib import builtin_robot
 from tdcr.control.rigs.hardware import HardwareRig, hardware_config_from_dict
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-import fake_phidget22 as fake  # noqa: E402
+from tdcr.control.rigs.hardware import fake_phidget22 as fake  # noqa: E402
 
 TARGET_MS = 5.0
 

@@ -22,6 +22,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from tdcr.control.exceptions import InputError as _ControlInputError
+from tdcr.control.exceptions import RigFault
 from tdcr.tracking.exceptions import InputError as _TrackingInputError
 
 USER_ERRORS = (_ControlInputError, _TrackingInputError, FileNotFoundError)
@@ -331,6 +332,12 @@ def main(argv: list[str] | None = None) -> int:
                 raise
             _say(f"tdcr {args.command}: error: {e}", args.log_file)
             return 2
+        except RigFault as e:
+            # the rig or the run stopped safely (a stall, lost tracking, an excitation too poor to fit): not a crash
+            if args.debug:
+                raise
+            _say(f"tdcr {args.command}: stopped: {e}", args.log_file)
+            return 1
         except KeyboardInterrupt:
             _say(f"tdcr {args.command}: interrupted", args.log_file)
             return 130

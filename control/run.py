@@ -233,6 +233,9 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
                                    f"{s.q_cmd[bad] * 1e3:.2f} mm, encoder {s.q_enc[bad] * 1e3:.2f} mm and not moving "
                                    f"for {stall.window / rig.fps:.2f} s; run stopped, actuators held")
             bar.update(1)
+        # hold at the end of the run: the rig must not wait for commands while the session fits or starts the next
+        # run (a hardware rig's watchdog trips on a silent second)
+        rig.stop()
     except RigFault as e:
         fault = str(e)
         log.error("%s: %s", name, fault)

@@ -34,7 +34,7 @@ from tdcr.calib.fit import FitSpec, evaluate, fit, split
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
 from tdcr.control.controllers import Limits, OpenLoop, make_controller
-from tdcr.control.exceptions import InputError
+from tdcr.control.exceptions import InputError, RigFault
 from tdcr.control.eyes import make_eyes
 from tdcr.control.recording import jsonable, write_json_atomic, write_text_atomic
 from tdcr.control.rigs import Faults, RigOptions, open_rig
@@ -44,6 +44,9 @@ from tdcr.control.trajectories import excitation_trajectory, load_test_trajector
 log = logging.getLogger(__name__)
 
 __all__ = ["SessionOptions", "Faults", "run_session", "dry_run", "MODES", "fit_session_model"]
+
+#: Fewer settled excitation holds than this cannot identify the session model's parameters.
+MIN_FIT_SAMPLES = 12
 
 #: The test runs of a session, in report order.
 MODES = ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
@@ -224,7 +227,9 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     # a bad trajectory file fails now, before any rig starts or anything is written
     test_traj = load_test_trajectory(opts.trajectory, robot)
     if rig is None:
-        rig = open_rig(opts.rig, robot, opts.rig_options())
+        # the session opened the rig, so it releases it (motors stopped and channels closed on hardware)
+        with open_rig(opts.rig, robot, opts.rig_options()) as own:
+            return run_session(out, robot, opts, rig=own, rerun_args=rerun_args)
     unsupported = [k for k in opts.faults.kinds() if k not in rig.faults]
     if unsupported:
         raise InputError(f"the {rig.kind} rig cannot inject {', '.join(unsupported)} "
@@ -266,6 +271,11 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
                              video=opts.video, viz=viz, progress=opts.progress, codec=opts.codec)
     q_fit, tip_fit = settled_pairs(exc_run)
     say(f"excitation: {len(q_fit)} settled samples")
+    if len(q_fit) < MIN_FIT_SAMPLES:
+        # a fit on fewer holds than parameters is meaningless: stop here, with what the excitation recorded
+        raise RigFault(f"the excitation gave {len(q_fit)} settled samples, the fit needs at least {MIN_FIT_SAMPLES}"
+                       + (f" ({exc_run.fault})" if exc_run.fault else " (tracking lost on most holds?)")
+                       + f"; its recording is in {out / 'excitation'}")
 
     # 3. fit
     t0 = time.perf_counter()

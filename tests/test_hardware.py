@@ -1,4 +1,4 @@
-"""The hardware rig against the phidget22 fake (tests/fake_phidget22.py), and the live camera on a video file.
+"""The hardware rig against the phidget22 fake (tdcr.control.rigs.hardware.fake_phidget22), and the live camera on a video file.
 
 The fake stands in for the Phidget 1065 boards only (they cannot be here);
 OpenCV runs for real. ``@pytest.mark.hardware`` tests need the real rig and
@@ -34,7 +34,7 @@ from tdcr.control.rigs.hardware import (
 from tdcr.control.rigs.hardware.camera import LiveCamera
 
 sys.path.insert(0, str(Path(__file__).parent))
-import fake_phidget22 as fake  # noqa: E402
+from tdcr.control.rigs.hardware import fake_phidget22 as fake  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SERIALS = (101, 102, 103)

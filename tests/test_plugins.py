@@ -132,7 +132,7 @@ def test_a_whole_session_runs_unchanged_on_a_user_plant(examples, tmp_path, monk
     monkeypatch.setenv("PYTHONPATH", str(examples) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     out = tmp_path / "s"
     rc = main(["session", "--plant", "cc_plant:make_plant", "--quick", "8", "--out", str(out), "--no-video",
-               "--no-rerun", "--cameras", "1", "--fps", "10"])
+               "--no-rerun", "--fps", "10"])
     assert rc == 0
     report = json.loads((out / "report.json").read_text())
     assert report["camera_calibration"]["cameras"][0]["reprojection_rms_px"] < 0.3

@@ -14,7 +14,7 @@ from pathlib import Path
 from tdcr.control.exceptions import FileFormatError
 
 __all__ = ["ChannelAddress", "ActuatorConfig", "LoopConfig", "WatchdogConfig", "HomingConfig", "CameraConfig",
-           "HardwareConfig", "load_hardware_config", "hardware_config_from_dict"]
+           "HardwareConfig", "SimulationConfig", "load_hardware_config", "hardware_config_from_dict"]
 
 @dataclass(frozen=True)
 class ChannelAddress:
@@ -183,6 +183,25 @@ class CameraConfig:
 
 
 @dataclass(frozen=True)
+class SimulationConfig:
+    """Hardware-in-the-loop simulation: the phidget22 fake's actuators move a virtual plant, whose camera is rendered.
+
+    Attributes
+    ----------
+    plant : str
+        The plant (``spring``, ``rod``, an installed name or ``MODULE:FACTORY``).
+    seed : int
+        Seed of the plant's true parameters and the renderer's noise.
+    start_x_m : float
+        Where each actuator's rod sits before homing (m from the release end stop).
+    """
+
+    plant: str = "spring"
+    seed: int = 0
+    start_x_m: float = 0.01
+
+
+@dataclass(frozen=True)
 class HardwareConfig:
     """A hardware rig file, parsed and validated.
 
@@ -194,6 +213,8 @@ class HardwareConfig:
     attach_timeout_s : float
     path : str or None
         The rig file.
+    simulation : SimulationConfig or None
+        Set: run on the phidget22 fake driving a virtual plant (hardware-in-the-loop simulation).
     """
 
     actuators: tuple[ActuatorConfig, ...]
@@ -203,9 +224,11 @@ class HardwareConfig:
     camera: CameraConfig | None = None
     attach_timeout_s: float = 5.0
     path: str | None = None
+    simulation: SimulationConfig | None = None
 
 
-_TOP = {"attach_timeout_s", "loop", "watchdog", "homing", "camera", "actuators", "description"}
+_TOP = {"attach_timeout_s", "loop", "watchdog", "homing", "camera", "actuators", "description", "simulation"}
+_SIMULATION = {"plant", "seed", "start_x_m"}
 _LOOP = {"rate_hz", "kp_per_s", "deadband_m", "acceleration_duty_per_s", "encoder_interval_s"}
 _WATCHDOG = {"command_timeout_s", "encoder_timeout_s", "stall_timeout_s", "stall_min_duty", "stall_min_m",
              "limit_margin_m"}
@@ -358,8 +381,13 @@ def hardware_config_from_dict(data: dict, path=None, *, stroke: float = 0.150) -
             exposure=cm.number("exposure"),
             white_balance=cm.number("white_balance_k", lo=1000.0, hi=15000.0),
             strict=cm.boolean("strict", False),
-            calibration_file=cm.string("calibration_file"),
+            calibration_file=_beside(cm.string("calibration_file"), path),
         )
+    simulation = None
+    if "simulation" in data:
+        sm = top.table("simulation", _SIMULATION)
+        simulation = SimulationConfig(plant=sm.string("plant", "spring"), seed=sm.integer("seed", 0, lo=0),
+                                      start_x_m=sm.number("start_x_m", 0.01, lo=0.0, hi=stroke))
     acts_raw = data.get("actuators")
     if not isinstance(acts_raw, list) or not acts_raw:
         raise FileFormatError(path, "actuators", "expected at least one [[actuators]] table")
@@ -404,7 +432,14 @@ def hardware_config_from_dict(data: dict, path=None, *, stroke: float = 0.150) -
     return HardwareConfig(actuators=tuple(actuators), loop=loop, watchdog=watchdog, homing=homing,
                           camera=camera,
                           attach_timeout_s=top.number("attach_timeout_s", 5.0, lo=0.0, lo_open=True),
-                          path=None if path is None else str(path))
+                          path=None if path is None else str(path), simulation=simulation)
+
+
+def _beside(name, rig_file):
+    """A relative file named in a rig file is found beside the rig file (an absolute one as it is)."""
+    if name is None or rig_file is None or Path(name).is_absolute():
+        return name
+    return str(Path(rig_file).parent / name)
 
 
 def load_hardware_config(path, *, stroke: float = 0.150) -> HardwareConfig:

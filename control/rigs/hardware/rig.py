@@ -28,7 +28,8 @@ actuator at ``robot.actuators.speed``.
 
 phidget22 is an optional dependency (``pip install 'tdcr[hardware]'``, plus the
 vendor's native library and libusb); it is imported only when a rig without an
-``api`` is started. Tests pass ``tests/fake_phidget22.py``'s fake.
+``api`` is started. Tests pass the fake in :mod:`tdcr.control.rigs.hardware.fake_phidget22`; a rig file
+with a ``[simulation]`` table runs on that fake, driven by the virtual plant (:mod:`tdcr.control.rigs.hardware.sim`).
 
 The rig file (TOML) is described in ``docs/hardware.md``; an example is
 ``docs/hardware_rig.example.toml``.
@@ -73,6 +74,7 @@ class _Axis:
         self.stall_q = 0.0
         self.duty = 0.0
         self.failsafe = False     # the board has a failsafe and it is enabled
+        self.armed = False        # has been inside its soft limits (the runaway check applies from then on)
 
 
 class HardwareRig(Rig):
@@ -481,7 +483,13 @@ class HardwareRig(Rig):
             if self._last_cmd is not None and now - self._last_cmd > wd.command_timeout_s:
                 self._trip(f"watchdog: no command for {now - self._last_cmd:.2f} s (> {wd.command_timeout_s} s)")
                 return
-            beyond = (q < self._q_min - wd.limit_margin_m) | (q > self._q_max + wd.limit_margin_m)
+            inside = (q >= self._q_min) & (q <= self._q_max)
+            for ax, ok in zip(self._axes, inside):
+                ax.armed = ax.armed or bool(ok)
+            # an axis is a runaway once it has been inside its soft limits and leaves them: homing leaves it at
+            # its end stop (home_q_m, outside the limits) and the move to q = 0 brings it in
+            armed = np.array([ax.armed for ax in self._axes])
+            beyond = armed & ((q < self._q_min - wd.limit_margin_m) | (q > self._q_max + wd.limit_margin_m))
             if beyond.any():
                 k = int(np.flatnonzero(beyond)[0])
                 self._trip(f"actuator {self._axes[k].cfg.name!r} at {q[k] * 1e3:.2f} mm is beyond its soft limits "
@@ -712,7 +720,23 @@ def open_hardware_rig(robot, config_path, *, dry_run=False, api=None, camera_sou
         The rig file is invalid or does not fit the robot (names file and field).
     """
     cfg = load_hardware_config(config_path, stroke=robot.actuators.stroke)
+    if cfg.simulation is not None and api is None and not dry_run:
+        api, camera_source = _simulation(robot, cfg, camera_source)
     try:
         return HardwareRig(robot, cfg, api=api, camera_source=camera_source, dry_run=dry_run)
     except InputError as e:
         raise FileFormatError(config_path, "actuators", str(e)) from None
+
+
+def _simulation(robot, cfg, camera_source):
+    """The fake boards on a virtual plant and a rendered camera for a rig file's ``[simulation]``."""
+    from tdcr.control.rigs.virtual import virtual_cameras
+
+    from .sim import RenderedCamera, SimulatedBench
+    fps = cfg.camera.fps if cfg.camera is not None else 15.0
+    bench = SimulatedBench(robot, cfg, fps)
+    log.warning("hardware-in-the-loop simulation (%s): the phidget22 fake's actuators move the %r plant "
+                "(seed %d) and its camera is rendered", cfg.path, cfg.simulation.plant, cfg.simulation.seed)
+    if camera_source is None and cfg.camera is not None:
+        camera_source = RenderedCamera(bench, virtual_cameras(robot, 1)[0], fps, seed=cfg.simulation.seed * 100)
+    return bench.api, camera_source

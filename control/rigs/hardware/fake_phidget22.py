@@ -1,5 +1,9 @@
 """A FAKE of the phidget22 Python API, with simulated linear actuators behind it.
 
+Used by the tests and by hardware-in-the-loop simulation (a rig file with a
+``[simulation]`` table: :mod:`tdcr.control.rigs.hardware.sim` moves the
+virtual plant with these actuators and renders its camera).
+
 This is a stand-in, not the real library: the Phidget 1065 boards and their
 actuators cannot be here (and the real package's native libphidget22 needs
 libusb, absent here). It exists so that ``tdcr.control.rigs.hardware`` is tested
