@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -194,12 +194,23 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
         viz.begin_run(name, traj.tip)
     try:
         rig.start()
+        t0 = None            # the run's clock starts at its first sample (a rig reused across runs keeps its own)
+        t = 0.0
+        t_end = traj.duration + hold
         for i in range(n_frames):
-            t = i / rig.fps
             target, _ = traj.at(t)
             q = controller.step(t, target, measured, ok, q_measured=q_meas)
             rig.command(t, q)
             s = rig.read()
+            t0 = s.t_s if t0 is None else t0
+            if t0:
+                s = replace(s, t_s=s.t_s - t0)
+            # the next command is for the next frame: (i + 1) / fps while frames come on schedule (a simulated
+            # rig's clock is exact), else the last frame's time plus a period (a real camera may fall behind)
+            on_time = abs(s.t_s - i / rig.fps) < 0.25 / rig.fps
+            t = (i + 1) / rig.fps if on_time else s.t_s + 1.0 / rig.fps
+            if s.t_s > t_end + 1e-9:
+                break
             frames = s.frames
             # the frame's rows first, then its images: a run killed in between leaves a video no longer than
             # frames.csv (replay tracks up to the last complete frame), never a frame without a timestamp

@@ -30,6 +30,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from tdcr.calib.fit import FitSpec, evaluate, fit, split
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
@@ -257,7 +258,7 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
         print(msg, file=sys.stderr)
 
     cameras = _calibrate(rig, out, opts, report, say, viz)
-    limits = Limits.from_robot(robot)
+    limits = session_limits(rig, robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick))
@@ -303,6 +304,26 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     return report
 
 
+def session_limits(rig, robot: Robot) -> Limits:
+    """The controllers' limits: the robot's stroke, narrowed to what the rig accepts (:meth:`Rig.limits`).
+
+    Parameters
+    ----------
+    rig : Rig
+    robot : Robot
+
+    Returns
+    -------
+    Limits
+    """
+    limits = Limits.from_robot(robot)
+    declared = rig.limits()
+    if declared is None:
+        return limits
+    lo, hi = (np.asarray(v, float) for v in declared)
+    return Limits(np.maximum(limits.q_min, lo), np.minimum(limits.q_max, hi), limits.pretension, limits.speed)
+
+
 def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
     """Check a session without moving anything or writing a file; print its plan.
 
@@ -328,7 +349,7 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
         What is not ready (e.g. a camera without its calibration file or base2camera).
     """
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
-    limits = Limits.from_robot(robot)
+    limits = session_limits(rig, robot)
     exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
     traj = quick_trajectory(test_traj, int(opts.quick)) if opts.quick else test_traj
     plan = [f"dry run: {rig.kind} rig, robot {robot.name!r}, {robot.n_tendons} tendons, {rig.fps:g} fps"]

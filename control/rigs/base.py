@@ -227,6 +227,15 @@ class Rig(abc.ABC):
             raise InputError(f"the {self.kind} rig cannot inject {', '.join(bad)} "
                              f"(it declares {sorted(self.faults) or 'no faults'})")
 
+    def limits(self):
+        """The displacement range the rig accepts, ``(q_min, q_max)`` (m, (n_tendons,) each), or None.
+
+        None: the robot file's actuator stroke (the controllers' default).
+        A hardware rig returns its soft limits, so a controller never asks
+        for what the rig will clamp.
+        """
+        return None
+
     def counters(self) -> dict:
         """Counts the rig kept during the run (e.g. actuator clamps), for the run's summary."""
         return {}

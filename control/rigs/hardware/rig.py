@@ -121,6 +121,10 @@ class HardwareRig(Rig):
         """The camera model from the rig file's ``camera.calibration_file`` (a list of one), or empty."""
         return [self.camera] if self.config.camera is not None else []
 
+    def limits(self):
+        """The rig file's soft limits ``(q_min, q_max)`` (m)."""
+        return self._q_min.copy(), self._q_max.copy()
+
     def counters(self) -> dict:
         """Soft-limit clamps and watchdog trips counted so far."""
         return {"actuator_clamps": {"soft_limit": int(self.stats["clamped"])},
