@@ -276,7 +276,7 @@ def test_warm_start_converges_in_few_iterations_and_matches_a_cold_solve():
 
 
 def test_true_parameters_are_deterministic_per_seed_and_follow_the_spring_plants_draw():
-    from tdcr.control.plant import draw_true_params
+    from tdcr.control.sim.plant import draw_true_params
     a, b = rod_plant(ROBOT, 15.0, 5), rod_plant(ROBOT, 30.0, 5)
     assert a.params == b.params
     qs = np.random.default_rng(0).uniform(-0.01, 0.02, (5, 3))
@@ -331,12 +331,14 @@ def test_virtual_rig_with_the_rod_stalls_on_a_common_mode_pull():
     force limit while the tip stays put (an extensible robot would have shortened)."""
     import logging
 
-    from tdcr.control.virtual_rig import VirtualRig
+    from tdcr.control.rigs.virtual import VirtualRig
+    from tdcr.control.sim import Plant, open_plant
 
-    rig = VirtualRig(ROBOT, seed=0, fps=15.0)
-    rig.plant = rod_plant(ROBOT, 15.0, 0)
-    rig.params = rig.plant.params
-    logging.getLogger("tdcr.control.actuators").setLevel(logging.ERROR)
+    plant = open_plant("rod", ROBOT, 15.0, 0)          # the registry's name for this plant
+    assert isinstance(plant, RodPlant) and isinstance(plant, Plant)
+    assert plant.params == rod_plant(ROBOT, 15.0, 0).params
+    rig = VirtualRig(ROBOT, seed=0, fps=15.0, plant=plant)
+    logging.getLogger("tdcr.control.sim.actuators").setLevel(logging.ERROR)
     rig.start()
     tips, tens, qs = [], [], []
     for i in range(int(6 * rig.fps)):
@@ -359,4 +361,9 @@ def test_virtual_rig_with_the_rod_stalls_on_a_common_mode_pull():
     travel = np.mean(qs[-1] - qs[taut])
     assert travel > 0.008
     assert np.linalg.norm(tips[-1] - tips[taut]) < 0.05 * travel
-    assert rig.meta()["true_params"] == rig.plant.params.to_dict()
+    meta = rig.meta()
+    assert meta["plant"] == "rod" and meta["true_params"] == plant.params.to_dict()
+    # a fresh rig starts the same rod straight again
+    again = rig.fresh()
+    assert again.plant is not plant and again.plant.params == plant.params
+    assert np.allclose(again.plant.tip(), rod_plant(ROBOT, 15.0, 0).tip(), atol=1e-12)

@@ -666,8 +666,8 @@ class RodPlant:
         phi, path, t, g = (v[0] for v in self._evaluate(y[None], L, True))
         return phi, path, t, g.ravel()
 
-    def _solve_y(self, L, y):
-        """Newton with an Armijo line search from y (N, 2); returns (y, RodState).
+    def _solve_y(self, L, y, H=None):
+        """Newton with an Armijo line search from y (N, 2) and Hessian H (or None); returns (y, RodState, H).
 
         The Hessian (a batched forward difference, the costly part) is kept across
         iterations and steps and refreshed only when a step contracts the
@@ -680,10 +680,10 @@ class RodPlant:
             if gmax < self._tol:
                 converged, it = True, it - 1
                 break
-            if self._H is None:
-                self._H = _positive_definite(self._newton_system(y, L)[1])
+            if H is None:
+                H = _positive_definite(self._newton_system(y, L)[1])
                 self.n_hessians += 1
-            step = -np.linalg.solve(self._H, g)
+            step = -np.linalg.solve(H, g)
             slope = float(g @ step)
             if slope >= 0:                          # not a descent direction: steepest descent
                 step, slope = -g, -float(g @ g)
@@ -709,12 +709,12 @@ class RodPlant:
             worse = np.max(np.abs(g)) > 0.25 * gmax
             careful = worse and np.max(np.abs(g)) > gmax
             if worse:
-                self._H = None                       # slow contraction: the Hessian is stale
+                H = None                             # slow contraction: the Hessian is stale
         else:
             converged = bool(np.max(np.abs(g)) < self._tol)
         state = RodState(beta=y.copy(), tensions=t.copy(), path_lengths=path.copy(), free_lengths=np.array(L, float),
                          residual=float(np.max(np.abs(g))), iterations=it, converged=converged)
-        return y, state
+        return y, state, H
 
     # -- public -------------------------------------------------------------------
     @property
@@ -739,7 +739,10 @@ class RodPlant:
         return self.rest_lengths - q - self._zero
 
     def solve(self, L, beta0=None) -> RodState:
-        """Equilibrium for free tendon lengths L (m) from ``beta0`` (default: the current shape); no state update.
+        """Equilibrium for free tendon lengths L (m); no state update.
+
+        From ``beta0`` cold (nothing carried over from earlier solves), or by
+        default warm from the current shape and its last Hessian.
 
         Parameters
         ----------
@@ -750,7 +753,9 @@ class RodPlant:
         -------
         RodState
         """
-        y0 = self._y if beta0 is None else np.asarray(beta0, float).reshape(self.n_hinges, 2)
+        if beta0 is None:
+            return self._solve_y(np.asarray(L, float), self._y.copy(), self._H)[1]
+        y0 = np.asarray(beta0, float).reshape(self.n_hinges, 2)
         return self._solve_y(np.asarray(L, float), y0.copy())[1]
 
     def step(self, q) -> RodState:
@@ -774,7 +779,7 @@ class RodPlant:
             # whichever of the extrapolation and the last shape has the lower potential
             both = np.stack([self._y + (self._y - self._y_prev), self._y])
             guess = both[int(np.argmin(self._evaluate(both, L, False)[0]))]
-        y, state = self._solve_y(L, guess)
+        y, state, self._H = self._solve_y(L, guess, self._H)
         self._y_prev, self._y = self._y, y
         if self._fric:
             # play operator: each slider stays within M_f / k_f of its hinge's bend
