@@ -5,7 +5,9 @@ virtual rig at 15 fps, no rendering; one core):
 
 - the rig: simulated s per wall s (target: > 1, real time at 15 fps);
 - the plant's step per frame on the rig's true displacements, warm-started as
-  the rig does it: mean and 99th percentile ms, Newton iterations;
+  the rig does it: mean and 99th percentile ms, Newton iterations, over all
+  frames and over the frames where the actuators move (the seed's samples are
+  held 2 s, so most frames repeat the last equilibrium);
 - the same equilibria solved cold from the straight robot (nothing carried over):
   ms and iterations, the baseline of the warm start.
 
@@ -84,7 +86,8 @@ def rows(quick: bool = False) -> list[dict]:
         ms, its, plant = _warm(fresh, qs)
         Ls = [plant.free_lengths(q) for q in qs[:: 10]]
         cms, cits = (_cold_spring if name == "spring" else _cold_rod)(plant, Ls)
-        out[name] = {"rate": rate, "ms": ms, "its": its, "cms": cms, "cits": cits,
+        moving = np.r_[True, np.any(np.abs(np.diff(qs, axis=0)) > 1e-9, axis=1)]
+        out[name] = {"rate": rate, "ms": ms, "its": its, "cms": cms, "cits": cits, "moving": moving,
                      "stalls": rig.actuators.clamp_counts["stall"], "unconverged": plant.n_unconverged}
     table = []
     for name in ("spring", "rod"):
@@ -98,8 +101,13 @@ def rows(quick: bool = False) -> list[dict]:
         row("rig, seed trajectory, 15 fps, no rendering", o["rate"], "sim s / wall s", base["rate"])
         row("plant step, warm, mean", float(o["ms"].mean()), "ms", float(base["ms"].mean()))
         row("plant step, warm, p99", float(np.percentile(o["ms"], 99)), "ms", float(np.percentile(base["ms"], 99)))
+        mv, bmv = o["moving"], base["moving"]
+        row("plant step, warm, frames where the actuators move", float(o["ms"][mv].mean()), "ms",
+            float(base["ms"][bmv].mean()))
         row("plant step, cold from straight, mean", float(o["cms"].mean()), "ms", float(base["cms"].mean()))
         row("Newton iterations, warm", float(o["its"].mean()), "iterations", float(base["its"].mean()))
+        row("Newton iterations, warm, frames where the actuators move", float(o["its"][mv].mean()), "iterations",
+            float(base["its"][bmv].mean()))
         row("Newton iterations, cold", float(o["cits"].mean()), "iterations", float(base["cits"].mean()))
         row("unconverged steps", float(o["unconverged"]), "steps", None)
         row("actuator stall steps in the rig run", float(o["stalls"]), "steps", None)

@@ -191,6 +191,37 @@ def test_a_tendon_pulled_past_the_rods_path_carries_a_large_finite_tension():
     assert np.allclose(st.tensions, kc * (st.path_lengths - st.free_lengths) - kc * 0.5e-5, rtol=1e-9)
 
 
+def test_two_segments_a_proximal_pull_leaves_the_distal_segment_straight():
+    """No moment acts beyond a tendon's last disk; a distal tendon, running through both
+    segments at one offset, bends both alike (uniform E I, no gravity)."""
+    from tdcr.calib.robot import Robot, Segment
+    s1 = Segment(0.11, 0.032, tuple(np.radians([90, 210, 330])), 4, 0.08)
+    s2 = Segment(0.11, 0.025, tuple(np.radians([30, 150, 270])), 4, 0.08)
+    two = Robot("two", (s1, s2), ROBOT.actuators, ())
+    plant = RodPlant(two, nominal_rod_params(two).ideal())
+    st = plant.step([0.01, -0.01, -0.01, -0.01, -0.01, -0.01])
+    assert st.converged and st.tensions[0] > 1.0 and np.all(st.tensions[1:] == 0)
+    bend = np.linalg.norm(plant.beta, axis=1)
+    assert np.all(bend[:8] > 0.03) and np.all(bend[8:] < 1e-9)
+    st = plant.step([-0.01, -0.01, -0.01, 0.01, -0.01, -0.01])
+    assert st.converged and np.count_nonzero(st.tensions) == 1
+    bend = np.linalg.norm(plant.beta, axis=1)
+    assert np.ptp(bend) < 1e-8 and bend[0] > 0.01
+
+
+def test_friction_gives_hysteresis_and_none_without_it():
+    loops = {}
+    for friction in (True, False):
+        plant = RodPlant(ROBOT, draw_rod_params(ROBOT, np.random.default_rng(0), friction_on=friction))
+        qs = np.linspace(0.0, 0.02, 21)
+        up = [plant.step([a, -a / 2, -a / 2]) and plant.tip() for a in qs]
+        down = [plant.step([a, -a / 2, -a / 2]) and plant.tip() for a in qs[::-1]][::-1]
+        loops[friction] = np.linalg.norm(np.array(up) - np.array(down), axis=1)
+    # 0.03 N m per hinge: 0.43 mm between loading and unloading at half the pull
+    assert loops[True][10] > 0.2e-3
+    assert loops[False].max() < 1e-8
+
+
 # ----------------------------------------------------------------- statics
 
 def holes(plant, beta):
