@@ -21,7 +21,6 @@ import logging
 import time
 
 import numpy as np
-
 from tdcr.calib.robot import builtin_robot
 from tdcr.control.rigs.virtual import VirtualRig, run_open_loop
 from tdcr.control.sim.plant import Plant, draw_true_params

@@ -17,7 +17,6 @@ import math
 import numpy as np
 import pytest
 from scipy.optimize import brentq
-
 from tdcr.calib import kinematics as K
 from tdcr.calib.robot import builtin_robot
 from tdcr.control.exceptions import InputError
@@ -266,8 +265,8 @@ def test_statics_moments_balance_tendon_forces_and_weights():
             dM = (plant.frames_at(s_mass, beta + db)[:, :3, 3] - plant.frames_at(s_mass, beta - db)[:, :3, 3]) / (2 * eps)
             Q = np.sum(F * dH) + np.sum(m[:, None] * g_base[None, :] * dM)
             worst = max(worst, abs(k_hinge * beta[j, a] - Q))
-    # the largest generalised moment is ~0.5 N m; the balance holds to finite-difference error
-    assert worst < 1e-6
+    # hinge moments up to 0.2 N m, tensions ~85 N: the balance holds to the solver's 1e-8 N m
+    assert worst < 1e-7
     assert abs(st.tensions).max() > 5.0
 
 

@@ -42,7 +42,8 @@ before the seed-drawn zero offsets), and the tension is
 t_i = K_c max(0, path_i - L_i): zero when slack, and large but finite when the
 actuator pulls past the rod's geometric path (a stiff cable of axial
 stiffness K_c: the problem stays well-posed where a rigid cable would be an
-unsolvable constraint). The friction element is the spring plant's Coulomb
+unsolvable constraint; the kink at slack is rounded over the first 10 um of
+stretch so that Newton's method does not cycle there). The friction element is the spring plant's Coulomb
 element (pre-sliding stiffness in series with a slider, a play operator
 updated after each step).
 
@@ -64,7 +65,7 @@ d = 32 mm)
   0.115 N m^2, 31.7 g/m. The seed's bend (kappa = 1/0.14) needs E I kappa / d =
   26 N of differential tension and strains the rod by kappa D / 2 = 0.9 %, inside
   nitinol's superelastic range. (A PVC rod, E ~ 3 GPa, of 5.3 mm would have the same
-  E I but would yield at about 2 % strain.)
+  E I but be strained 1.9 % there, near PVC's yield.)
 - Disks: 21 g each (0.08 m PVC, 3 mm thick, density 1400 kg/m^3); the base disk is clamped.
 - Tendons: K_c = 1.5e4 N/m (the spring plant's 0.5 mm braided line with its mount),
   pretension 2 N: a common-mode pull of 10 mm reaches the actuators' 150 N stall.
@@ -461,6 +462,22 @@ class RodPlant:
     max_iter : int
         Newton iterations per step before the step is reported unconverged.
 
+    Attributes
+    ----------
+    state : RodState
+        The last equilibrium (the straight rod at q = 0 after construction).
+    n_sections, n_hinges : int
+        Spacer sections and hinges (links_per_section per section).
+    s_disks : ndarray, (n_sections + 1,)
+        Arc length of each disk on the true rod (m), the base disk first.
+    s_hinges : ndarray, (n_hinges,)
+        Arc length of each hinge (m).
+    section_lengths : ndarray, (n_sections,)
+    rest_lengths : ndarray, (n_tendons,)
+        Free cable length at q = 0 before zero offsets (m).
+    n_unconverged : int
+        Steps that ended unconverged (a report states it).
+
     Examples
     --------
     >>> plant = rod_plant(builtin_robot(), 15.0, seed=0)
@@ -510,7 +527,7 @@ class RodPlant:
         self.s_disks = np.concatenate([[0.0], np.cumsum(h)])              # disk k at arc length s_disks[k]
         frac = (np.arange(m) + 0.5) / m
         self.s_hinges = (self.s_disks[:-1, None] + h[:, None] * frac[None, :]).ravel()
-        self.n_hinges = N = len(self.s_hinges)
+        self.n_hinges = len(self.s_hinges)
         # each hinge stands for a piece h / m of rod: beam theory's k = E I / (h / m)
         self._k = p.bending_stiffness / np.repeat(h / m, m)
         self._s_ref = np.concatenate([[0.0], self.s_hinges])              # body b starts at s_ref[b]
@@ -521,7 +538,6 @@ class RodPlant:
         self._chord_mask = (np.arange(nd)[None, :] < self._last_disk[:, None]).astype(float)   # (nt, nd)
         self.rest_lengths = self.s_disks[self._last_disk] - p.pretension / p.tendon_stiffness
         self._zero = np.array(p.zero_offsets, float)
-        assert N == nd * m
 
     def _body_of(self, s):
         """Body (0: the clamped base piece, b >= 1: after hinge b - 1) holding arc length s, and s - its start."""
