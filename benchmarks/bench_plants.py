@@ -11,6 +11,10 @@ virtual rig at 15 fps, no rendering; one core):
 - the same equilibria solved cold from the straight robot (nothing carried over):
   ms and iterations, the baseline of the warm start.
 
+Both plants are stepped interleaved, frame by frame, so that they see the same
+machine load; CPU-time rows (this process's) hold where the wall clock does not,
+on a machine shared with other jobs.
+
 The spring plant is the baseline of the rod's rows (ratio = rod / spring for
 times). Run: ``python benchmarks/bench_plants.py [--quick]``.
 """
@@ -39,36 +43,43 @@ def _rig_rate(robot, plant, traj, duration):
     return samples[-1].t_s / wall, np.array([s.truth["q_true"] for s in samples]), rig
 
 
-def _warm(plant, qs):
-    times, its = [], []
-    for q in qs:
-        t0 = time.perf_counter()
-        st = plant.step(q)
-        times.append(time.perf_counter() - t0)
-        its.append(st.iterations)
-    return 1e3 * np.array(times), np.array(its), plant
+def _timed(fn):
+    """(result, wall ms, CPU ms) of fn(); CPU time is the figure that holds on a loaded machine."""
+    w0, c0 = time.perf_counter(), time.process_time()
+    out = fn()
+    return out, 1e3 * (time.perf_counter() - w0), 1e3 * (time.process_time() - c0)
 
 
-def _cold_spring(plant, Ls):
+def _spring_cold(plant):
+    """A frictionless copy of the spring plant and its cold solve from the straight robot at rest length."""
     cold = Plant(plant.robot, plant.params.__class__(**{**plant.params.__dict__, "friction_on": False}))
     zero, rest_h = np.zeros_like(cold.beta), cold.params.section_lengths
-    times, its = [], []
-    for L in Ls:
+
+    def solve(L):
         cold._Hg_at = None               # nothing carried over from the previous solve
-        t0 = time.perf_counter()
-        its.append(cold.solve(L, beta0=zero, h0=rest_h).iterations)
-        times.append(time.perf_counter() - t0)
-    return 1e3 * np.array(times), np.array(its)
+        return cold.solve(L, beta0=zero, h0=rest_h)
+    return solve
 
 
-def _cold_rod(plant, Ls):
-    zero = np.zeros_like(plant.beta)
-    times, its = [], []
-    for L in Ls:
-        t0 = time.perf_counter()
-        its.append(plant.solve(L, beta0=zero).iterations)
-        times.append(time.perf_counter() - t0)
-    return 1e3 * np.array(times), np.array(its)
+def _measure(plants, qs):
+    """Warm steps of every plant along its own displacements, interleaved frame by frame (so that both
+    see the same machine load), then cold solves of every 10th frame's free lengths."""
+    res = {name: {"ms": [], "cpu": [], "its": [], "cms": [], "ccpu": [], "cits": []} for name in plants}
+    for k in range(min(len(q) for q in qs.values())):
+        for name, plant in plants.items():
+            st, w, c = _timed(lambda plant=plant, name=name, k=k: plant.step(qs[name][k]))
+            res[name]["ms"].append(w)
+            res[name]["cpu"].append(c)
+            res[name]["its"].append(st.iterations)
+    cold = {"spring": _spring_cold(plants["spring"]),
+            "rod": lambda L: plants["rod"].solve(L, beta0=np.zeros_like(plants["rod"].beta))}
+    for k in range(0, min(len(q) for q in qs.values()), 10):
+        for name, plant in plants.items():
+            st, w, c = _timed(lambda name=name, plant=plant, k=k: cold[name](plant.free_lengths(qs[name][k])))
+            res[name]["cms"].append(w)
+            res[name]["ccpu"].append(c)
+            res[name]["cits"].append(st.iterations)
+    return {name: {key: np.array(v) for key, v in r.items()} for name, r in res.items()}
 
 
 def rows(quick: bool = False) -> list[dict]:
@@ -77,17 +88,16 @@ def rows(quick: bool = False) -> list[dict]:
     traj = seed_bend(robot)
     duration = 40.0 if quick else traj.duration
     logging.getLogger("tdcr.control.sim.actuators").setLevel(logging.ERROR)   # held samples clamp speed
-    out = {}
+    out, qs = {}, {}
     for name, make in (("spring", lambda: None), ("rod", lambda: rod_plant(robot, FPS, 0))):
-        rate, qs, rig = _rig_rate(robot, make(), traj, duration)
-        fresh = Plant(robot, draw_true_params(robot, np.random.default_rng(0))) if name == "spring" \
-            else rod_plant(robot, FPS, 0)
-        ms, its, plant = _warm(fresh, qs)
-        Ls = [plant.free_lengths(q) for q in qs[:: 10]]
-        cms, cits = (_cold_spring if name == "spring" else _cold_rod)(plant, Ls)
-        moving = np.r_[True, np.any(np.abs(np.diff(qs, axis=0)) > 1e-9, axis=1)]
-        out[name] = {"rate": rate, "ms": ms, "its": its, "cms": cms, "cits": cits, "moving": moving,
-                     "stalls": rig.actuators.clamp_counts["stall"], "unconverged": plant.n_unconverged}
+        rate, qs[name], rig = _rig_rate(robot, make(), traj, duration)
+        out[name] = {"rate": rate, "stalls": rig.actuators.clamp_counts["stall"],
+                     "moving": np.r_[True, np.any(np.abs(np.diff(qs[name], axis=0)) > 1e-9, axis=1)]}
+    plants = {"spring": Plant(robot, draw_true_params(robot, np.random.default_rng(0))),
+              "rod": rod_plant(robot, FPS, 0)}
+    for name, r in _measure(plants, qs).items():
+        n = len(r["ms"])
+        out[name].update(r, moving=out[name]["moving"][:n], unconverged=plants[name].n_unconverged)
     table = []
     for name in ("spring", "rod"):
         o, base = out[name], out["spring"]
@@ -99,11 +109,15 @@ def rows(quick: bool = False) -> list[dict]:
 
         row("rig, seed trajectory, 15 fps, no rendering", o["rate"], "sim s / wall s", base["rate"])
         row("plant step, warm, mean", float(o["ms"].mean()), "ms", float(base["ms"].mean()))
+        row("plant step, warm, mean CPU time", float(o["cpu"].mean()), "ms", float(base["cpu"].mean()))
         row("plant step, warm, p99", float(np.percentile(o["ms"], 99)), "ms", float(np.percentile(base["ms"], 99)))
         mv, bmv = o["moving"], base["moving"]
         row("plant step, warm, frames where the actuators move", float(o["ms"][mv].mean()), "ms",
             float(base["ms"][bmv].mean()))
+        row("plant step, warm, frames where the actuators move, CPU time", float(o["cpu"][mv].mean()), "ms",
+            float(base["cpu"][bmv].mean()))
         row("plant step, cold from straight, mean", float(o["cms"].mean()), "ms", float(base["cms"].mean()))
+        row("plant step, cold from straight, mean CPU time", float(o["ccpu"].mean()), "ms", float(base["ccpu"].mean()))
         row("Newton iterations, warm", float(o["its"].mean()), "iterations", float(base["its"].mean()))
         row("Newton iterations, warm, frames where the actuators move", float(o["its"][mv].mean()), "iterations",
             float(base["its"][bmv].mean()))

@@ -54,8 +54,12 @@ J_j the hinge's angular velocity per unit beta (the SO(3) left Jacobian in the
 parent link's frame). The Hessian is the forward difference of that gradient,
 all 2N + 1 evaluations in one batch (the chain is vectorised over a leading
 axis); Newton steps with an Armijo line search, and a warm start extrapolated
-from the last two steps, as the spring plant. Measured figures (seed trajectory,
-15 fps): benchmarks/bench_plants.py.
+from the last two steps, as the spring plant. Seed trajectory through the rig at
+15 fps (benchmarks/bench_plants.py, CPU time, both plants interleaved): 0.61 ms a
+step on average (spring plant 0.55 ms), 1.5 ms (1.1 ms) on frames where the
+actuators move, 3.9 Newton iterations there, mostly without a new Hessian; a cold
+solve from the straight rod 3.3 ms, 6.7 iterations; the rig runs 26x real time
+(the spring plant's 33x) on a shared 2-core machine.
 
 Default physical numbers (for the seed robot, 0.22 m, 7 sections, 0.08 m disks,
 d = 32 mm)
@@ -511,6 +515,7 @@ class RodPlant:
         self.n_hessians = 0                   # Hessian evaluations so far (a benchmark figure)
         self._y = np.zeros((self.n_hinges, 2))
         self._y_prev = self._y
+        self._links_of = None                 # the shape _links_cache belongs to
         self.z = np.zeros((self.n_hinges, 2))  # friction sliders (play operator state)
         self.state: RodState | None = None
         self.n_unconverged = 0
@@ -735,8 +740,8 @@ class RodPlant:
     # -- public -------------------------------------------------------------------
     @property
     def beta(self) -> np.ndarray:
-        """Current hinge bending vectors (rad), (n_hinges, 2)."""
-        return self._y
+        """Current hinge bending vectors (rad), (n_hinges, 2); a copy."""
+        return self._y.copy()
 
     def free_lengths(self, q) -> np.ndarray:
         """Free cable lengths L_i = rest_i - q_i - zero_offset_i (m) for true displacements q (m).
@@ -851,6 +856,14 @@ class RodPlant:
         L = self.state.free_lengths if L is None else np.asarray(L, float)
         return float(self._evaluate(y[None], L, False)[0][0])
 
+    def _links(self, beta=None):
+        """Link rotations (1, N+1, 3, 3) and origins (1, N+1, 3) of ``beta``, or of the current shape (cached)."""
+        if beta is not None:
+            return self._chain(np.asarray(beta, float).reshape(1, self.n_hinges, 2))[:2]
+        if self._links_of is not self._y:            # the rig asks for frames and markers of each step
+            self._links_cache, self._links_of = self._chain(self._y[None])[:2], self._y
+        return self._links_cache
+
     def frames_at(self, s, beta=None) -> np.ndarray:
         """Rod frames at arc lengths ``s`` (m) in the base frame, z along the rod, (len(s), 4, 4).
 
@@ -865,9 +878,8 @@ class RodPlant:
         -------
         ndarray, (k, 4, 4)
         """
-        y = self._y if beta is None else np.asarray(beta, float).reshape(self.n_hinges, 2)
         s = np.atleast_1d(np.asarray(s, float))
-        Rw, O, *_ = self._chain(y[None])
+        Rw, O = self._links(beta)
         b, dz = self._body_of(s)
         T = np.zeros((len(s), 4, 4))
         T[:, :3, :3] = Rw[0, b]
@@ -884,7 +896,7 @@ class RodPlant:
         -------
         ndarray, (n_hinges + 2, 3)
         """
-        _, O, *_ = self._chain(self._y[None])
+        _, O = self._links()
         tip = self.frames_at([self.params.length])[0, :3, 3]
         return np.concatenate([O[0], tip[None]], 0)
 
