@@ -100,7 +100,7 @@ class SessionOptions:
     faults : Faults
         Injected into the closed-loop run.
     progress : bool or None
-        Progress bars (default: when stderr is a terminal).
+        Progress: bars on a terminal, plain lines every 10 % otherwise (None, the default); True: bars; False: none.
     workers : int
         Processes for the test runs of a virtual session (they are independent given the fit).
     lead_in_s : float
@@ -409,7 +409,8 @@ def _write_report(out, report, runs, opts, viz, t_start):
 def _run_mode(job, viz=None) -> RunResult:
     """One test run (a worker process's job, or inline)."""
     mode, rig, out, robot, opts, cameras, nominal, model, limits, traj, log_rrd, recording_id, rerun_args = job
-    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+    from tdcr.control.console import configure_worker_logging
+    configure_worker_logging()      # warnings to stderr, and to the parent's --log-file
     if mode == "open_loop_nominal":
         ctrl = OpenLoop(nominal, limits, 1 / opts.fps)
     elif mode == "open_loop_calibrated":
