@@ -33,7 +33,7 @@ def robot_with_sections(n):
 
 
 def settle(plant, q):
-    """Step the plant to q and return the state (cold solve from its current shape)."""
+    """Step the plant to displacements q (warm from its current shape) and return the state."""
     return plant.step(np.asarray(q, float))
 
 
@@ -183,8 +183,10 @@ def test_a_slack_tendon_has_zero_tension_and_does_not_matter_how_slack():
 
 def test_a_tendon_pulled_past_the_rods_path_carries_a_large_finite_tension():
     plant = rod_plant(ROBOT, 15.0, 2)
-    st = settle(plant, [0.02, 0.02, 0.02])     # all three shorter than any shape allows
-    assert st.converged and np.all(st.tensions > 200.0) and np.all(np.isfinite(st.tensions))
+    # all three 15 mm shorter than any shape allows (below the ~930 N total at which the rod
+    # would buckle between two disks)
+    st = settle(plant, [0.015, 0.015, 0.015])
+    assert st.converged and np.all(st.tensions > 150.0) and np.all(np.isfinite(st.tensions))
     # the cable stretch is what carries it
     kc = plant.params.tendon_stiffness
     assert np.allclose(st.tensions, kc * (st.path_lengths - st.free_lengths) - kc * 0.5e-5, rtol=1e-9)
