@@ -73,10 +73,13 @@ d = 32 mm)
 - Disks: 21 g each (0.08 m PVC, 3 mm thick, density 1400 kg/m^3); the base disk is clamped.
 - Tendons: K_c = 1.5e4 N/m (the spring plant's 0.5 mm braided line with its mount),
   pretension 2 N: a common-mode pull of 10 mm reaches the actuators' 150 N stall.
-- The rod buckles between two disks (sway mode, both disks parallel) only at a
-  total tendon compression of 8 E I / h^2 = 930 N with two hinges per section
-  (the continuous rod: pi^2 E I / h^2 = 1150 N): above the 3 x 150 N the
-  actuators can apply, so the stalled rod stays straight.
+- Tendon compression softens the rod: the straight rod's lowest stiffness (the
+  smallest eigenvalue of the Hessian, 7.3 N m/rad unloaded) falls linearly with
+  the common-mode tension and reaches zero, where the rod would buckle in a wavy
+  mode, at a total tension of 930 N (measured; 8 E I / h^2 for h = 31 mm): twice
+  the 3 x 150 N the actuators can apply, so a stalled rod stays straight. (Above
+  it a perfectly symmetric straight rod is an unstable equilibrium that Newton's
+  method may still return; gravity and the drawn tilt break the symmetry.)
 - Joint friction off by default (a rod has no joints; the disk holes' friction
   is optional: ``friction_on``, ``friction_moment`` per hinge).
 - Seed-drawn geometry (:func:`draw_rod_params`): the spring plant's ranges and draw
