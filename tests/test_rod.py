@@ -183,8 +183,8 @@ def test_a_slack_tendon_has_zero_tension_and_does_not_matter_how_slack():
 
 def test_a_tendon_pulled_past_the_rods_path_carries_a_large_finite_tension():
     plant = rod_plant(ROBOT, 15.0, 2)
-    # all three 15 mm shorter than any shape allows (below the ~930 N total at which the rod
-    # would buckle between two disks)
+    # all three 15 mm shorter than any shape allows (below the ~930 N total tension at which
+    # the straight rod's stiffness vanishes)
     st = settle(plant, [0.015, 0.015, 0.015])
     assert st.converged and np.all(st.tensions > 150.0) and np.all(np.isfinite(st.tensions))
     # the cable stretch is what carries it
