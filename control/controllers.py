@@ -168,6 +168,8 @@ class _Controller:
         self.q = None
         self.reach_tol_m = 1e-4     # a model tip this far from its target at a limit counts as saturated
         self._saturated = False
+        self._t_prev = None         # time of the last step, and the time since it (the slew budget)
+        self._dt_now = self.dt
 
     def _inverse(self, target, q0):
         """The model's inverse within the limits; a solution pinned at a limit short of the target is saturation."""
@@ -183,6 +185,13 @@ class _Controller:
         self._saturated = saturated
         return q
 
+    def _note_time(self, t_s):
+        """The time since the last step: the slew budget (frames may come slower than 1/dt on a real rig)."""
+        t_s = float(t_s)
+        prev = self._t_prev
+        self._dt_now = t_s - prev if prev is not None and t_s > prev else self.dt
+        self._t_prev = t_s
+
     def _clamped(self, q):
         """Inside the stroke and no faster than the actuators; counts saturation."""
         qc = self.limits.clamp(q)
@@ -192,11 +201,12 @@ class _Controller:
             # a rig starts at its homed zero (virtual and hardware alike) and a command at t = 0 has had no
             # time to move: the first command holds home, slewing starts from there on the next frame
             return np.zeros_like(qc)
-        return self.limits.slew(qc, self.q, self.dt)
+        return self.limits.slew(qc, self.q, self._dt_now)
 
     def reset(self):
         """Forget the last command (the next step starts from the homed zero)."""
         self.q = None
+        self._t_prev = None
 
 
 @register_controller("open_loop")
@@ -208,6 +218,7 @@ class OpenLoop(_Controller):
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
         """q = model.inverse(target), clamped and slewed; the measurements are ignored."""
         self.stats.steps += 1
+        self._note_time(t_s)
         target = np.asarray(target, dtype=float)
         self.q = self._clamped(self._inverse(target, self.q))
         return self.q
@@ -323,6 +334,7 @@ class TaskSpacePI(_Feedback):
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
         """The command for this frame: see :class:`Controller`."""
         self.stats.steps += 1
+        self._note_time(t_s)
         target = np.asarray(target, dtype=float)
         if self.q is None:
             self._q_goal = self._inverse(target, None)
@@ -405,6 +417,7 @@ class ResolvedRate(_Feedback):
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
         """The command for this frame: see :class:`Controller`."""
         self.stats.steps += 1
+        self._note_time(t_s)
         target = np.asarray(target, dtype=float)
         if self.q is None:
             self.q = self._clamped(self._inverse(target, None))
