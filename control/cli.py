@@ -24,6 +24,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from tdcr.control.exceptions import InputError as _ControlInputError
+from tdcr.control.exceptions import RigFault
 from tdcr.tracking.exceptions import InputError as _TrackingInputError
 
 USER_ERRORS = (_ControlInputError, _TrackingInputError, FileNotFoundError)
@@ -32,7 +33,20 @@ COMMANDS: dict[str, tuple[str, callable]] = {}
 
 
 def command(name: str, help: str):
-    """Register ``fn(subparser) -> runner`` as a subcommand."""
+    """Register ``fn(subparser) -> runner`` as a subcommand.
+
+    Parameters
+    ----------
+    name : str
+        The subcommand.
+    help : str
+        Its one-line help.
+
+    Returns
+    -------
+    callable
+        The decorator.
+    """
     def deco(fn):
         COMMANDS[name] = (help, fn)
         return fn
@@ -94,9 +108,11 @@ def _replay(p: argparse.ArgumentParser):
 
 def _check_replay_options(args) -> None:
     import math
-    for name, v in (("--sigma-px", args.sigma_px), ("--plane-std-mm", args.plane_std_mm)):
-        if not (math.isfinite(v) and v > 0):
-            raise _ControlInputError(f"{name} must be a finite number > 0, got {v}")
+    if not (math.isfinite(args.sigma_px) and args.sigma_px > 0):
+        raise _ControlInputError(f"--sigma-px must be a finite number > 0 (px), got {args.sigma_px}")
+    if not (math.isfinite(args.plane_std_mm) and args.plane_std_mm >= 0):
+        raise _ControlInputError(f"--plane-std-mm must be a finite number >= 0 (mm; 0: on the plane), "
+                                 f"got {args.plane_std_mm}")
     if args.image_every < 0:
         raise _ControlInputError(f"--image-every must be >= 0 (0: no images), got {args.image_every}")
     if args.max_frames is not None and args.max_frames < 1:
@@ -355,6 +371,7 @@ class _Version(argparse.Action):
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``tdcr`` argument parser: every subcommand of :data:`COMMANDS` with the shared options."""
     parser = argparse.ArgumentParser(
         prog="tdcr",
         description="Vision-based calibration and closed-loop control of tendon-driven continuum robots.\n"
@@ -372,6 +389,18 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """Run ``tdcr``: bad input is one line on stderr and exit code 2 (``--debug`` for the traceback).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        Arguments without the program name; default ``sys.argv[1:]``.
+
+    Returns
+    -------
+    int
+        Exit code: 0 done, 1 a rig fault or a worse result under ``--strict``, 2 bad input.
+    """
     from tdcr.control.workers import Interrupted, exit_code, signals_raise
     parser = build_parser()
     argv = sys.argv[1:] if argv is None else list(argv)
@@ -391,6 +420,12 @@ def main(argv: list[str] | None = None) -> int:
                 raise
             _say(f"tdcr {args.command}: error: {e}", args.log_file)
             return 2
+        except RigFault as e:
+            # the rig or the run stopped safely (a stall, lost tracking, an excitation too poor to fit): not a crash
+            if args.debug:
+                raise
+            _say(f"tdcr {args.command}: stopped: {e}", args.log_file)
+            return 1
         except OSError as e:
             # a full, read-only or vanished output found while writing (the checks at the start find most)
             if args.debug or e.errno not in _WRITE_ERRNOS:

@@ -22,6 +22,7 @@ Layout of a session folder::
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import os
@@ -35,7 +36,7 @@ from tdcr.calib.fit import FitSpec, evaluate, fit, split
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
 from tdcr.control.controllers import Limits, OpenLoop, make_controller
-from tdcr.control.exceptions import InputError
+from tdcr.control.exceptions import InputError, RigFault
 from tdcr.control.eyes import make_eyes
 from tdcr.control.recording import jsonable, write_json_atomic, write_text_atomic
 from tdcr.control.rigs import Faults, RigOptions, open_rig
@@ -49,6 +50,8 @@ __all__ = ["SessionOptions", "Faults", "run_session", "dry_run", "MODES", "fit_s
 #: Highest --fps accepted (Hz): the cameras of a real rig do 30 to 120; a virtual session at 240 already
 #: takes 16 times as long as at the default 15.
 MAX_FPS = 240.0
+#: Fewer settled excitation holds than this cannot identify the session model's parameters.
+MIN_FIT_SAMPLES = 12
 
 #: The test runs of a session, in report order.
 MODES = ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
@@ -237,7 +240,7 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
         done) when the session was interrupted or failed, and the exception
         propagates after the partial report is written.
     """
-    from tdcr.control.outputs import prepare_session_folder
+    from tdcr.control.outputs import LOCK_NAME, prepare_session_folder
     stall = opts.faults.stall
     if stall is not None and not (int(stall[0]) == stall[0] and 0 <= stall[0] < robot.n_tendons):
         # checked before anything runs: the jam is injected minutes later, in the closed-loop run
@@ -246,7 +249,10 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     # a bad trajectory file fails now, before any rig starts or anything is written
     test_traj = load_test_trajectory(opts.trajectory, robot)
     if opts.dry_run:
-        rig = rig if rig is not None else open_rig(opts.rig, robot, opts.rig_options())
+        if rig is None:
+            with open_rig(opts.rig, robot, opts.rig_options()) as own:
+                _check_faults(own, opts)
+                return dry_run(own, robot, opts, test_traj)
         _check_faults(rig, opts)
         return dry_run(rig, robot, opts, test_traj)
     out = Path(out)
@@ -254,17 +260,24 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     # the folder is checked, created and locked before a rig opens: a second writer or a full disk fails now
     lock, backup = prepare_session_folder(out, on_existing)
     try:
-        if rig is None:
-            rig = open_rig(opts.rig, robot, opts.rig_options())
-        _check_faults(rig, opts)
+        with contextlib.ExitStack() as stack:
+            if rig is None:
+                # the session opened the rig, so it releases it (motors stopped and channels closed on hardware)
+                rig = stack.enter_context(open_rig(opts.rig, robot, opts.rig_options()))
+            try:
+                _check_faults(rig, opts)
+            except BaseException:
+                if created and not any(p.name != LOCK_NAME for p in out.iterdir()):
+                    lock.release()
+                    out.rmdir()         # refused before anything ran: leave no trace
+                raise
+            _write_provenance(out, provenance or {})
+            return _session_steps(out, robot, opts, rig, test_traj, rerun_args, on_existing == "resume", backup)
     except BaseException:
-        lock.release()
-        if created and not any(out.iterdir()):
-            out.rmdir()         # refused before anything ran: leave no trace
+        if created and lock.held and not any(p.name != LOCK_NAME for p in out.iterdir()):
+            lock.release()
+            out.rmdir()     # the rig could not be opened: nothing ran
         raise
-    try:
-        _write_provenance(out, provenance or {})
-        return _session_steps(out, robot, opts, rig, test_traj, rerun_args, on_existing == "resume", backup)
     finally:
         lock.release()
 
@@ -362,7 +375,7 @@ def _steps(out, robot, opts, rig, test_traj, rerun_args, manifest, keys, reused,
         manifest.record("cameras", keys["cameras"], files,
                         {"report": report["camera_calibration"], "files": [f.relative_to(out).as_posix() for f in files]})
     report["finished"].append("cameras")
-    limits = Limits.from_robot(robot)
+    limits = session_limits(rig, robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick))
@@ -382,6 +395,12 @@ def _steps(out, robot, opts, rig, test_traj, rerun_args, manifest, keys, reused,
         manifest.record("excitation", keys["excitation"], _files(out / "excitation"), {"q": q_fit, "tip": tip_fit})
         say(f"excitation: {len(q_fit)} settled samples")
     report["finished"].append("excitation")
+    if len(q_fit) < MIN_FIT_SAMPLES:
+        # a fit on fewer holds than parameters is meaningless: stop here, with what the excitation recorded
+        raise RigFault(f"the excitation gave {len(q_fit)} settled samples, the fit needs at least {MIN_FIT_SAMPLES}"
+                       + (f" ({exc_run.fault})" if "excitation" not in reused and exc_run.fault
+                          else " (tracking lost on most holds?)")
+                       + f"; its recording is in {out / 'excitation'}")
 
     # 3. fit
     if "fit" in reused:
@@ -433,6 +452,26 @@ def _files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.rglob("*") if p.is_file())
 
 
+def session_limits(rig, robot: Robot) -> Limits:
+    """The controllers' limits: the robot's stroke, narrowed to what the rig accepts (:meth:`Rig.limits`).
+
+    Parameters
+    ----------
+    rig : Rig
+    robot : Robot
+
+    Returns
+    -------
+    Limits
+    """
+    limits = Limits.from_robot(robot)
+    declared = rig.limits()
+    if declared is None:
+        return limits
+    lo, hi = (np.asarray(v, float) for v in declared)
+    return Limits(np.maximum(limits.q_min, lo), np.minimum(limits.q_max, hi), limits.pretension, limits.speed)
+
+
 def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
     """Check a session without moving anything or writing a file; print its plan.
 
@@ -458,7 +497,7 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
         What is not ready (e.g. a camera without its calibration file or base2camera).
     """
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
-    limits = Limits.from_robot(robot)
+    limits = session_limits(rig, robot)
     exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
     traj = quick_trajectory(test_traj, int(opts.quick)) if opts.quick else test_traj
     plan = [f"dry run: {rig.kind} rig, robot {robot.name!r}, {robot.n_tendons} tendons, {rig.fps:g} fps"]

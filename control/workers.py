@@ -30,7 +30,13 @@ __all__ = ["Interrupted", "signals_raise", "run_in_workers", "stop_children", "e
 
 
 class Interrupted(KeyboardInterrupt):
-    """SIGINT or SIGTERM arrived; ``signum`` says which."""
+    """SIGINT or SIGTERM arrived; ``signum`` says which.
+
+    Parameters
+    ----------
+    signum : int
+        The signal (``signal.SIGINT`` or ``signal.SIGTERM``).
+    """
 
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)

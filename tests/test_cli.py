@@ -60,7 +60,7 @@ def test_rerun_sinks_reach_run_sessions_rerun_args():
 def test_an_impossible_option_is_refused_when_the_options_are_built():
     with pytest.raises(InputError, match="unknown mode 'closed'"):
         _options("--modes", "closed")
-    with pytest.raises(InputError, match="--fps must be > 0"):
+    with pytest.raises(InputError, match=r"--fps must be in \(0, 240\] Hz"):
         _options("--fps", "0")
 
 

@@ -31,7 +31,7 @@ NAMES = ["disk1", "tip"]
 N_CAMERAS = 2
 
 
-def write_run(folder, mode, *, vision_scale=1.0, lost_frames=(), truncate=False, drop_column=None):
+def write_run(folder, mode, *, vision_scale=1.0, lost_frames=(), truncate=False, drop_column=None, complete=True):
     """A recording folder: recording.json, track.csv (tracked tip) and truth.csv (true tip).
 
     ``lost_frames`` are flagged lost and carry a tip 1 m off (they must not count);
@@ -39,7 +39,7 @@ def write_run(folder, mode, *, vision_scale=1.0, lost_frames=(), truncate=False,
     """
     folder.mkdir(parents=True)
     (folder / "recording.json").write_text(json.dumps(
-        {"format_version": 1, "mode": mode, "samples_t_s": SAMPLES_T.tolist(), "samples_tip_m": SAMPLES_TIP.tolist()}), encoding="utf-8")
+        {"format_version": 1, "mode": mode, "complete": complete, "samples_t_s": SAMPLES_T.tolist(), "samples_tip_m": SAMPLES_TIP.tolist()}), encoding="utf-8")
     t = np.arange(int(N_SAMPLES * HOLD * FPS)) / FPS
     k = np.minimum((t / HOLD).astype(int), N_SAMPLES - 1)
     vision = SAMPLES_TIP[k] + vision_scale * VISION_ERR[k, None] * DIRECTION
@@ -127,6 +127,18 @@ def test_compare_rows_and_table_of_two_sessions(tmp_path):
     assert cells[1] == f"{2 * RMSE_VISION * 1e3:.2f}" and cells[2] == "0.50"   # vision, true (mm)
     assert cells[4] == "0.50" and cells[5] == f"{2 * 5:.2f}"                    # max true, max vision
     assert cells[-1] == str(N_SAMPLES)
+
+
+def test_an_incomplete_run_is_marked_in_the_table_and_the_rows(tmp_path):
+    """recording.json complete: false (a run killed or interrupted): its figures cover a part, said so."""
+    done = write_run(tmp_path / "a" / "closed_loop", "closed_loop")
+    cut = write_run(tmp_path / "b" / "closed_loop", "closed_loop", complete=False, truncate=True)
+    rows = compare([done, cut])
+    assert [r["complete"] for r in rows] == [True, False]
+    text = table(rows).splitlines()
+    marked = [l.split()[0:2] for l in text if "closed_loop" in l]
+    assert marked == [["a/closed_loop", f"{RMSE_VISION * 1e3:.2f}"], ["b/closed_loop", "(incomplete)"]]
+    assert text[-1].startswith("1 run(s) marked (incomplete)")
 
 
 def test_a_missing_column_names_the_file_and_the_column(tmp_path):

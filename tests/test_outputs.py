@@ -13,8 +13,7 @@ from pathlib import Path
 import pytest
 from tdcr.control.cli import main
 from tdcr.control.exceptions import InputError
-from tdcr.control.outputs import (LOCK_NAME, FolderLock, Manifest, check_output_dir, check_output_file,
-                                  content_hash, prepare_session_folder)
+from tdcr.control.outputs import LOCK_NAME, FolderLock, Manifest, check_output_dir, check_output_file, content_hash, prepare_session_folder
 
 
 def _err_line(capsys):
