@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 from tdcr.calib.robot import robot_to_dict
-from tdcr.control.outputs import LOCK_NAME, MANIFEST_NAME, Manifest, backup_aside, content_hash
+from tdcr.control.outputs import LOCK_NAME, MANIFEST_NAME, Manifest, backup_aside, content_hash, file_sha256
 
 __all__ = ["step_keys", "reusable_steps", "set_aside_the_rest", "load_cameras", "step_files"]
 
@@ -43,6 +43,9 @@ def step_keys(robot, opts, test_traj, rig_kind: str) -> dict:
     """
     common = {"robot": robot_to_dict(robot), "rig_kind": rig_kind,
               **{k: getattr(opts, k) for k in _RESULT_FIELDS}}
+    if opts.config is not None and Path(opts.config).is_file():
+        # a rig file edited between the runs (another camera, other limits) invalidates everything
+        common["config_sha256"] = file_sha256(opts.config)
     keys = {"cameras": content_hash({"step": "cameras", **common})}
     keys["excitation"] = content_hash({"step": "excitation", "after": keys["cameras"]})
     keys["fit"] = content_hash({"step": "fit", "after": keys["excitation"]})

@@ -362,90 +362,125 @@ def _runs_on_disk(out, opts) -> dict:
 
 
 def _steps(out, robot, opts, rig, test_traj, rerun_args, manifest, keys, reused, report, say, viz, t_start):
-    from tdcr.control import resume as rs
-    if "cameras" in reused:
-        cameras = rs.load_cameras(out, reused["cameras"])
-        report["camera_calibration"] = reused["cameras"]["report"]
-        say(f"cameras: reused {len(cameras)} calibrated cameras (--resume, inputs unchanged)")
-        if viz is not None:
-            viz.log_cameras(cameras)
-    else:
-        cameras = _calibrate(rig, out, opts, report, say, viz)
-        files = sorted((out / "cameras").glob("*.yaml"))
-        manifest.record("cameras", keys["cameras"], files,
-                        {"report": report["camera_calibration"], "files": [f.relative_to(out).as_posix() for f in files]})
-    report["finished"].append("cameras")
+    """The session's steps, each reused when ``reused`` holds it (``--resume``), recorded in the manifest when run."""
+    step = _Step(out, manifest, keys, reused, report, say)
+    cameras = _cameras_step(step, rig, opts, viz)
     limits = session_limits(rig, robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick))
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
-    exc = with_lead_in(excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)),
-                                             opts.hold_s), opts.lead_in_s)
+    q_fit, tip_fit = _excitation_step(step, rig, robot, opts, cameras, nominal, limits, viz)
+    model = _fit_step(step, robot, opts, q_fit, tip_fit)
+    runs = _test_steps(step, rig, robot, opts, cameras, nominal, model, limits, test_traj, viz, rerun_args)
+    _write_report(out, report, runs, opts, viz, t_start)
 
-    # 2. excitation (open loop on nominal displacements)
-    if "excitation" in reused:
-        q_fit, tip_fit = (np.asarray(reused["excitation"][k], float) for k in ("q", "tip"))
-        say(f"excitation: reused, {len(q_fit)} settled samples")
+
+@dataclass
+class _Step:
+    """What every step of a session needs besides its own inputs: the folder, the manifest, the report."""
+
+    out: Path
+    manifest: object
+    keys: dict
+    reused: dict
+    report: dict
+    say: object
+
+    def done(self, name: str, files=None, data=None) -> None:
+        if files is not None:
+            self.manifest.record(name, self.keys[name], files, data)
+        self.report["finished"].append(name)
+
+
+def _cameras_step(step, rig, opts, viz):
+    """1. cameras: calibrated (or the rig's), or reused."""
+    from tdcr.control import resume as rs
+    out = step.out
+    if "cameras" in step.reused:
+        cameras = rs.load_cameras(out, step.reused["cameras"])
+        step.report["camera_calibration"] = step.reused["cameras"]["report"]
+        step.say(f"cameras: reused {len(cameras)} calibrated cameras (--resume, inputs unchanged)")
+        if viz is not None:
+            viz.log_cameras(cameras)
+        step.done("cameras")
+        return cameras
+    cameras = _calibrate(rig, out, opts, step.report, step.say, viz)
+    files = sorted((out / "cameras").glob("*.yaml"))
+    step.done("cameras", files, {"report": step.report["camera_calibration"],
+                                 "files": [f.relative_to(out).as_posix() for f in files]})
+    return cameras
+
+
+def _excitation_step(step, rig, robot, opts, cameras, nominal, limits, viz):
+    """2. excitation (open loop on nominal displacements): its settled (q, tip) pairs."""
+    fault = None
+    if "excitation" in step.reused:
+        q_fit, tip_fit = (np.asarray(step.reused["excitation"][k], float) for k in ("q", "tip"))
+        step.say(f"excitation: reused, {len(q_fit)} settled samples")
+        step.done("excitation")
     else:
+        exc = with_lead_in(excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)),
+                                                 opts.hold_s), opts.lead_in_s)
         exc_run = run_trajectory("excitation", rig.fresh(), make_eyes(cameras, robot),
-                                 OpenLoop(nominal, limits, 1 / opts.fps), exc, out / "excitation", cameras=cameras,
-                                 video=opts.video, viz=viz, progress=opts.progress, codec=opts.codec)
+                                 OpenLoop(nominal, limits, 1 / opts.fps), exc, step.out / "excitation",
+                                 cameras=cameras, video=opts.video, viz=viz, progress=opts.progress, codec=opts.codec)
         q_fit, tip_fit = settled_pairs(exc_run)
-        manifest.record("excitation", keys["excitation"], _files(out / "excitation"), {"q": q_fit, "tip": tip_fit})
-        say(f"excitation: {len(q_fit)} settled samples")
-    report["finished"].append("excitation")
+        fault = exc_run.fault
+        step.say(f"excitation: {len(q_fit)} settled samples")
+        step.done("excitation", _files(step.out / "excitation"), {"q": q_fit, "tip": tip_fit})
     if len(q_fit) < MIN_FIT_SAMPLES:
         # a fit on fewer holds than parameters is meaningless: stop here, with what the excitation recorded
         raise RigFault(f"the excitation gave {len(q_fit)} settled samples, the fit needs at least {MIN_FIT_SAMPLES}"
-                       + (f" ({exc_run.fault})" if "excitation" not in reused and exc_run.fault
-                          else " (tracking lost on most holds?)")
-                       + f"; its recording is in {out / 'excitation'}")
+                       + (f" ({fault})" if fault else " (tracking lost on most holds?)")
+                       + f"; its recording is in {step.out / 'excitation'}")
+    return q_fit, tip_fit
 
-    # 3. fit
-    if "fit" in reused:
+
+def _fit_step(step, robot, opts, q_fit, tip_fit):
+    """3. fit: the calibrated model (fit.json), or the one a finished fit wrote."""
+    if "fit" in step.reused:
         from tdcr.control.fit_cmd import load_params
-        model = load_params(out / "fit.json")
-        report["fit"] = reused["fit"]["fit"]
-        say("fit: reused fit.json")
-    else:
-        t0 = time.perf_counter()
-        result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed)
-        model = result.model
-        write_text_atomic(out / "fit.json", result.to_json())
-        report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
-                         "parameters": jsonable(result.to_dict().get("parameters", {}))}
-        manifest.record("fit", keys["fit"], [out / "fit.json"], {"fit": report["fit"]})
-        say(f"fit in {report['fit']['seconds']:.2f} s: held-out RMSE "
-            f"{fit_eval['held_out']['rmse'] * 1e3:.2f} mm (nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
-    report["finished"].append("fit")
+        model = load_params(step.out / "fit.json")
+        step.report["fit"] = step.reused["fit"]["fit"]
+        step.say("fit: reused fit.json")
+        step.done("fit")
+        return model
+    t0 = time.perf_counter()
+    result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed)
+    write_text_atomic(step.out / "fit.json", result.to_json())
+    step.report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
+                          "parameters": jsonable(result.to_dict().get("parameters", {}))}
+    step.done("fit", [step.out / "fit.json"], {"fit": step.report["fit"]})
+    step.say(f"fit in {step.report['fit']['seconds']:.2f} s: held-out RMSE "
+             f"{fit_eval['held_out']['rmse'] * 1e3:.2f} mm (nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
+    return result.model
 
-    # 4. test runs: independent given the fit, so on a rig that can make independent copies they run in parallel
-    todo = SessionOptions(**{**opts.__dict__, "modes": tuple(m for m in opts.modes if m not in reused)})
-    fresh = _test_runs(rig, out, robot, todo, cameras, nominal, model, limits, test_traj, viz, rerun_args) \
+
+def _test_steps(step, rig, robot, opts, cameras, nominal, model, limits, test_traj, viz, rerun_args) -> dict:
+    """4. test runs: independent given the fit, so on a rig that can make independent copies they run in parallel."""
+    todo = SessionOptions(**{**opts.__dict__, "modes": tuple(m for m in opts.modes if m not in step.reused)})
+    fresh = _test_runs(rig, step.out, robot, todo, cameras, nominal, model, limits, test_traj, viz, rerun_args) \
         if todo.modes else {}
     runs = {}
     for mode in opts.modes:
-        if mode in reused:
+        if mode in step.reused:
             from tdcr.control.compare import load_run
-            runs[mode] = load_run(out / mode)
-            summary, events = reused[mode]["summary"], reused[mode]["events"]
-            say(f"{mode}: reused (--resume, inputs unchanged)")
+            runs[mode] = load_run(step.out / mode)
+            summary, events = step.reused[mode]["summary"], step.reused[mode]["events"]
+            step.say(f"{mode}: reused (--resume, inputs unchanged)")
+            step.done(mode)
         else:
             runs[mode] = run = fresh[mode]
             summary, events = jsonable(run.summary), run.events
-            manifest.record(mode, keys[mode], _files(out / mode), {"summary": summary, "events": events})
-        report["modes"][mode] = summary
-        report["finished"].append(mode)
+            step.done(mode, _files(step.out / mode), {"summary": summary, "events": events})
+        step.report["modes"][mode] = summary
         for t_ev, msg in events:
-            say(f"{mode} t={_num(t_ev, 's')}: {msg}")
-        s = summary
-        say(f"{mode}: RMSE vision {_mm(s.get('rmse_vision_m'))} mm"
-            + (f", true {_mm(s.get('rmse_true_m'))} mm" if "rmse_true_m" in s else "")
-            + (f" [{s['fault']}]" if s.get("fault") else ""))
-
-    # 5. report
-    _write_report(out, report, runs, opts, viz, t_start)
+            step.say(f"{mode} t={_num(t_ev, 's')}: {msg}")
+        step.say(f"{mode}: RMSE vision {_mm(summary.get('rmse_vision_m'))} mm"
+                 + (f", true {_mm(summary.get('rmse_true_m'))} mm" if "rmse_true_m" in summary else "")
+                 + (f" [{summary['fault']}]" if summary.get("fault") else ""))
+    return runs
 
 
 def _files(folder: Path) -> list[Path]:

@@ -99,7 +99,8 @@ def test_resume_reuses_the_finished_steps_and_runs_only_the_rest(session, tmp_pa
     assert main(["session", *SMALL[:-1], "4", "--modes", "open_loop_nominal", "--resume", "--out", str(s)]) == 0
     rep = json.loads((s / "report.json").read_text())
     assert rep["reused"] == [] and rep["seed"] == 4
-    assert any((b / "fit.json").read_bytes() == fit_before for b in tmp_path.glob("s.backup-*"))
+    assert any((b / "fit.json").is_file() and (b / "fit.json").read_bytes() == fit_before
+               for b in tmp_path.glob("s.backup-*"))
 
 
 @pytest.mark.slow
