@@ -47,14 +47,32 @@ def _model(p: argparse.ArgumentParser):
     return run
 
 
-@command("replay", "track the markers of a video or recording folder: DIR/track.csv and DIR/replay.rrd")
+def add_scheduler_arguments(p: argparse.ArgumentParser, default_help: str) -> None:
+    """``--scheduler`` and ``--workers``: where a batch's jobs run (control/executor.py).
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+    default_help : str
+        What the default is for this command.
+    """
+    p.add_argument("--scheduler", metavar="WHERE",
+                   help="serial (this process), local (a Dask LocalCluster on 127.0.0.1) or tcp://HOST:PORT "
+                        f"(an existing Dask scheduler; its workers must see the paths); {default_help}")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="worker processes of --scheduler local (default: min(inputs, CPUs))")
+
+
+@command("replay", "track the markers of videos or recording folders: DIR/track.csv and DIR/replay.rrd")
 def _replay(p: argparse.ArgumentParser):
-    p.add_argument("source", metavar="VIDEO", help="a video file, or a recording folder (with recording.json)")
+    p.add_argument("source", metavar="VIDEO", nargs="+",
+                   help="video files or recording folders (with recording.json); several run as a batch")
     p.add_argument("--camera", metavar="CAMERA.yaml", help="OpenCV FileStorage camera file with base2camera "
                    "(plain videos only)")
     p.add_argument("--robot", metavar="ROBOT.toml", help="robot file or built-in name, for marker colours "
                    "(plain videos only)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: the recording folder, or VIDEO_replay)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: the recording folder, or VIDEO_replay); "
+                   "with several inputs, DIR/NAME for each")
     p.add_argument("--frames-csv", metavar="CSV", help="per-frame timestamps (frame,t_s) for a plain video")
     p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument("--image-every", type=int, default=10, metavar="N",
@@ -63,18 +81,28 @@ def _replay(p: argparse.ArgumentParser):
     p.add_argument("--sigma-px", type=float, default=0.05, help="centroid noise of a clean detection (px)")
     p.add_argument("--plane-std-mm", type=float, default=2.0,
                    help="how far the markers may be off their plane, 1 sigma (mm; default 2)")
+    add_scheduler_arguments(p, "default: local for several inputs, serial for one")
 
     def run(args):
-        from tdcr.control.replay import replay_source
-        src = Path(args.source)
-        if src.is_dir() and (args.camera or args.robot or args.frames_csv):
+        from tdcr.control.executor import check_scheduler
+        many = len(args.source) > 1
+        scheduler = check_scheduler(args.scheduler or ("local" if many else "serial"), args.workers)
+        if any(Path(s).is_dir() for s in args.source) and (args.camera or args.robot or args.frames_csv):
             print("tdcr replay: a recording folder brings its own camera, robot and timestamps; "
-                  "--camera/--robot/--frames-csv are ignored", file=sys.stderr)
+                  "--camera/--robot/--frames-csv are ignored for it", file=sys.stderr)
         kw = dict(rrd=not args.no_rrd, image_every=args.image_every, max_frames=args.max_frames,
                   sigma_px=args.sigma_px, plane_std=args.plane_std_mm * 1e-3)
+        if many or scheduler != "serial":
+            if args.frames_csv:
+                raise _ControlInputError("--frames-csv names one video's timestamps; replay such videos one at a time")
+            from tdcr.control.batch import run_replay_batch
+            return run_replay_batch(args.source, scheduler=scheduler, workers=args.workers, camera=args.camera,
+                                    robot=args.robot, out=args.out, debug=args.debug, **kw)
+        from tdcr.control.replay import replay_source
+        src = Path(args.source[0])
         if not src.is_dir():
             kw["frames_csv"] = args.frames_csv
-        r = replay_source(args.source, camera=args.camera, robot=args.robot, out=args.out, **kw)
+        r = replay_source(src, camera=args.camera, robot=args.robot, out=args.out, **kw)
         print(f"{r.n_frames} frames in {r.seconds:.1f} s ({r.n_frames / max(r.seconds, 1e-9):.0f} frames/s): "
               f"tip accepted in {r.n_accepted}, coasting in {r.n_coasting}, lost in {r.n_lost}")
         print(f"wrote {r.track_csv}" + (f" and {r.rrd}" if r.rrd else ""))
@@ -87,7 +115,20 @@ def _replay(p: argparse.ArgumentParser):
 def _fit(p: argparse.ArgumentParser):
     from tdcr.control.fit_cmd import add_fit_arguments, run_fit
     add_fit_arguments(p)
-    return run_fit
+    add_scheduler_arguments(p, "default: local for several datasets, serial for one")
+
+    def run(args):
+        from tdcr.control.executor import check_scheduler
+        check_scheduler(args.scheduler, args.workers)
+        if len(args.data) > 1 or args.scheduler or any(Path(d.split(":", 1)[-1]).is_dir() for d in args.data):
+            if args.test or args.json:
+                raise _ControlInputError("--test and --json take one dataset; a batch writes one FIT.json "
+                                         "per dataset into --out DIR")
+            from tdcr.control.batch import run_fit_batch
+            return run_fit_batch(args)
+        args.data = args.data[0]
+        return run_fit(args)
+    return run
 
 
 @command("evaluate", "tip error of a fitted model on tip data (RMSE, median, p95, max in mm)")
@@ -192,6 +233,22 @@ def session_rerun_args(args: argparse.Namespace) -> dict:
     return {"spawn": args.spawn, "connect": args.connect, "serve": args.serve}
 
 
+@command("sweep", "a grid of sessions (seeds x controllers x trajectories x plants), then one comparison")
+def _sweep(p: argparse.ArgumentParser):
+    p.add_argument("sweep", metavar="SWEEP.toml", help="the grid and the session options (control/sweep.py "
+                   "documents the keys)")
+    p.add_argument("--out", metavar="DIR", help="one session folder per cell and the comparison "
+                   "(default: SWEEP_sweep beside the file)")
+    add_scheduler_arguments(p, "default: local")
+
+    def run(args):
+        from tdcr.control.executor import check_scheduler
+        from tdcr.control.sweep import run_sweep
+        scheduler = check_scheduler(args.scheduler or "local", args.workers)
+        return run_sweep(args.sweep, args.out, scheduler=scheduler, workers=args.workers, debug=args.debug)
+    return run
+
+
 @command("compare", "RMSE table of sessions or recordings (vision-measured and true), with plots")
 def _compare(p: argparse.ArgumentParser):
     p.add_argument("paths", nargs="+", metavar="SESSION_OR_RECORDING", help="session or recording folders")
@@ -200,6 +257,7 @@ def _compare(p: argparse.ArgumentParser):
 
     def run(args):
         import json as _json
+
         from tdcr.control.compare import compare, find_runs, load_run, plot_runs, table
         rows = compare(args.paths)
         print(_json.dumps(rows, indent=2) if args.json else table(rows))

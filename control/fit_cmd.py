@@ -27,9 +27,11 @@ PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3, "angle"
 
 
 def add_fit_arguments(p):
-    p.add_argument("data", help="tip data: generic CSV, or armlab:PATH / opencr:PATH (else detected by content)")
+    p.add_argument("data", nargs="+", help="tip data: generic CSV, or armlab:PATH / opencr:PATH (else detected by "
+                   "content); several datasets or a folder of them run as a batch (control/batch.py)")
     p.add_argument("--robot", required=True, help="robot TOML file or built-in name")
-    p.add_argument("--out", required=True, help="fit result JSON (SI) to write")
+    p.add_argument("--out", required=True, help="fit result JSON (SI) to write; for a batch, a folder that gets "
+                   "one NAME.json per dataset")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--holdout", type=float, default=None, metavar="FRACTION",
                    help="hold out a random fraction for evaluation (default 1/3 unless --test)")

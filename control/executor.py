@@ -1,0 +1,329 @@
+"""One executor for every batch: replays, fits, sweeps and a session's test runs.
+
+A batch is a function mapped over named jobs. :class:`Executor` runs it in one
+of three places with the same code path:
+
+- ``"serial"``: in this process, one job after the other (no Dask at all);
+- ``"local"``: a Dask ``LocalCluster`` on 127.0.0.1 (``processes=True``, one
+  thread per worker: our jobs are CPU-bound Python and OpenCV, and a second
+  thread per worker would only fight the GIL);
+- ``"tcp://HOST:PORT"``: an existing Dask scheduler. Its workers must have tdcr
+  installed and see the input and output paths (shared storage): a job travels
+  as a function reference and its arguments (paths, options), never as video.
+
+Results come back as :class:`Outcome` objects in completion order, with one
+progress line per finished job. A job that raises becomes a failed outcome
+carrying its name and a one-line error; the other jobs carry on. Ctrl-C
+cancels the pending jobs and closes the cluster, worker processes included.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import pickle
+import sys
+import time
+import traceback
+import uuid
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass, field
+from typing import Any
+
+from tdcr.calib.exceptions import InputError as _CalibInputError
+from tdcr.control.exceptions import InputError
+from tdcr.tracking.exceptions import InputError as _TrackingInputError
+
+__all__ = ["BAD_INPUT", "Executor", "Job", "Outcome", "check_scheduler", "exit_code"]
+
+# What counts as the user's fault (exit code 2): tdcr's input and file-format
+# errors (ValueError subclasses) and OS errors (a missing or unreadable file).
+BAD_INPUT = (_CalibInputError, _TrackingInputError, OSError)
+
+
+@dataclass(frozen=True)
+class Job:
+    """One unit of a batch: ``fn(*args, **kwargs)``, known to the user as ``name``.
+
+    Attributes
+    ----------
+    name : str
+        What the user calls this input (a recording folder, a dataset, a sweep cell).
+    args : tuple
+    kwargs : dict
+    """
+
+    name: str
+    args: tuple = ()
+    kwargs: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """The result of one job, whether it succeeded or not.
+
+    Attributes
+    ----------
+    name : str
+        The job's name.
+    ok : bool
+    value : object
+        What the function returned (None on failure).
+    error : str or None
+        ``ExceptionType: first line of the message``.
+    bad_input : bool
+        The failure was an input or OS error (:data:`BAD_INPUT`).
+    seconds : float
+        Wall time of the job on its worker.
+    exception : BaseException or None
+        The exception itself where it survives pickling (tdcr's file-format
+        errors do not: they are rebuilt from their message, see ``error``).
+    traceback : str or None
+    output : str
+        What the job printed (when the executor captured it).
+    """
+
+    name: str
+    ok: bool
+    value: Any = None
+    error: str | None = None
+    bad_input: bool = False
+    seconds: float = 0.0
+    exception: BaseException | None = None
+    traceback: str | None = None
+    output: str = ""
+
+
+def _one_line(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return f"{type(e).__name__}: {msg[0] if msg else ''}".rstrip(": ")
+
+
+def _portable(e: BaseException) -> BaseException | None:
+    # an exception whose __init__ takes other arguments than its message fails
+    # to unpickle on the client; keep it only if the round trip works here
+    try:
+        pickle.loads(pickle.dumps(e))
+        return e
+    except Exception:  # noqa: BLE001 - any failure to round-trip means: do not ship it
+        return None
+
+
+def run_job(fn: Callable, job: Job, capture: bool = False) -> Outcome:
+    """Run one job and never raise (except KeyboardInterrupt/SystemExit): the worker-side wrapper.
+
+    Parameters
+    ----------
+    fn : callable
+        A module-level function (workers import it by reference).
+    job : Job
+    capture : bool
+        Capture what the job prints to stdout and stderr into ``Outcome.output``.
+
+    Returns
+    -------
+    Outcome
+    """
+    buf = io.StringIO()
+    t0 = time.perf_counter()
+    redirect = (contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf)) if capture else ()
+    try:
+        with contextlib.ExitStack() as stack:
+            for r in redirect:
+                stack.enter_context(r)
+            value = fn(*job.args, **job.kwargs)
+        return Outcome(job.name, True, value, seconds=time.perf_counter() - t0, output=buf.getvalue())
+    except Exception as e:  # noqa: BLE001 - a job's failure of any kind is its outcome, the batch goes on
+        return Outcome(job.name, False, error=_one_line(e), bad_input=isinstance(e, BAD_INPUT),
+                       seconds=time.perf_counter() - t0, exception=_portable(e),
+                       traceback=traceback.format_exc(), output=buf.getvalue())
+
+
+def check_scheduler(scheduler: str | None, workers: int | None) -> str:
+    """Validate ``--scheduler`` and ``--workers``; returns the scheduler (``serial``, ``local`` or ``tcp://...``).
+
+    Parameters
+    ----------
+    scheduler : str or None
+        None means ``serial``.
+    workers : int or None
+        Worker processes of a LocalCluster (not allowed with ``tcp://``: that cluster has its own).
+
+    Returns
+    -------
+    str
+    """
+    s = scheduler or "serial"
+    if s not in ("serial", "local") and not s.startswith("tcp://"):
+        raise InputError(f"--scheduler: expected serial, local or tcp://HOST:PORT, got {s!r}")
+    if s.startswith("tcp://") and ":" not in s[len("tcp://"):]:
+        raise InputError(f"--scheduler: expected tcp://HOST:PORT, got {s!r} (no port)")
+    if workers is not None:
+        if workers < 1:
+            raise InputError(f"--workers: expected a number >= 1, got {workers}")
+        if s.startswith("tcp://"):
+            raise InputError("--workers applies to --scheduler local; a tcp:// cluster brings its own workers")
+    return s
+
+
+class Executor:
+    """Map a function over jobs in this process, on a LocalCluster or on a Dask cluster.
+
+    Parameters
+    ----------
+    scheduler : str
+        ``serial`` (default), ``local`` or ``tcp://HOST:PORT``.
+    workers : int or None
+        LocalCluster worker processes (default: the number of CPUs).
+    label : str
+        Prefix of the progress lines (``tdcr replay``).
+    progress : bool or file
+        Where progress lines go: True (default) for stderr, False for nowhere.
+
+    Examples
+    --------
+    >>> with Executor("local", 2) as ex:                      # doctest: +SKIP
+    ...     for out in ex.map(replay_source, [Job("a", ("rec_a",))]):
+    ...         print(out.name, out.ok)
+    """
+
+    def __init__(self, scheduler: str = "serial", workers: int | None = None, *, label: str = "tdcr",
+                 progress=True):
+        self.scheduler = check_scheduler(scheduler, workers)
+        self.workers = workers
+        self.label = label
+        self.progress = progress
+        self.cluster = None
+        self.client = None
+
+    @property
+    def distributed(self) -> bool:
+        """True when jobs run on Dask workers (``local`` or ``tcp://``)."""
+        return self.scheduler != "serial"
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def start(self) -> None:
+        """Start the LocalCluster or connect to the scheduler (nothing for ``serial``)."""
+        if not self.distributed or self.client is not None:
+            return
+        from distributed import Client, LocalCluster
+        try:
+            if self.scheduler == "local":
+                n = self.workers or os.cpu_count() or 1
+                # no dashboard: it needs a free port and bokeh, and nobody looks at it in a batch
+                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                            dashboard_address=None, silence_logs=40)
+                self.client = Client(self.cluster)
+            else:
+                self.client = Client(self.scheduler, timeout="10s")
+        except OSError as e:
+            self.close()
+            raise InputError(f"--scheduler {self.scheduler}: cannot reach the scheduler ({e})") from None
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self) -> None:
+        """Close the client and, for ``local``, the cluster and its worker processes."""
+        client, cluster = self.client, self.cluster
+        self.client = self.cluster = None
+        with contextlib.suppress(Exception):
+            if client is not None:
+                client.close(timeout=5)
+        with contextlib.suppress(Exception):
+            if cluster is not None:
+                cluster.close(timeout=10)
+
+    def _say(self, msg: str) -> None:
+        if self.progress is not False:
+            print(f"{self.label}: {msg}", file=sys.stderr if self.progress is True else self.progress, flush=True)
+
+    def map(self, fn: Callable, jobs: Iterable[Job], *, capture: bool | None = None,
+            describe: Callable[[Any], str] | None = None) -> Iterator[Outcome]:
+        """Run ``fn`` over ``jobs``; yield an :class:`Outcome` per job as each finishes.
+
+        Parameters
+        ----------
+        fn : callable
+            Module-level (Dask workers import it by reference).
+        jobs : iterable of Job
+        capture : bool or None
+            Capture each job's stdout/stderr (default: on Dask workers, where
+            it would otherwise interleave on the terminal).
+        describe : callable or None
+            ``describe(value) -> str``: the progress line's summary of a result.
+
+        Yields
+        ------
+        Outcome
+            In completion order; failed jobs too (``ok`` False), never an exception.
+        """
+        jobs = list(jobs)
+        names = [j.name for j in jobs]
+        if len(set(names)) != len(names):
+            dup = sorted({n for n in names if names.count(n) > 1})
+            raise InputError(f"two jobs with the same name: {dup}")
+        capture = self.distributed if capture is None else capture
+        n = len(jobs)
+        where = {"serial": "this process (serial)", "local": f"a LocalCluster of {self.workers or os.cpu_count()} workers"}.get(
+            self.scheduler, self.scheduler)
+        self._say(f"{n} job{'s' if n != 1 else ''} on {where}")
+        results = self._map_dask(fn, jobs, capture) if self.distributed else (run_job(fn, j, capture) for j in jobs)
+        for done, out in enumerate(results, 1):
+            if out.ok:
+                extra = f": {describe(out.value)}" if describe is not None else ""
+                self._say(f"[{done}/{n}] {out.name} done in {out.seconds:.1f} s{extra}")
+            else:
+                self._say(f"[{done}/{n}] {out.name} FAILED: {out.error}")
+            yield out
+
+    def _map_dask(self, fn, jobs, capture) -> Iterator[Outcome]:
+        from distributed import as_completed
+        self.start()
+        token = uuid.uuid4().hex[:8]
+        futures = {}
+        for i, j in enumerate(jobs):
+            # pure=False: the same input twice is two runs; the key names the job on the dashboard
+            fut = self.client.submit(run_job, fn, j, capture, key=f"tdcr-{i}-{token}", pure=False)
+            futures[fut] = j
+        try:
+            for fut in as_completed(futures):
+                job = futures[fut]
+                if fut.status == "finished":
+                    yield fut.result()
+                else:
+                    # not raised by the job (run_job catches those) but around it: a worker
+                    # killed by the OS or by a crash in native code, a lost connection
+                    e = fut.exception()
+                    yield Outcome(job.name, False, error=_one_line(e), bad_input=False)
+        finally:
+            # Ctrl-C, or a caller that stops early: nothing keeps running for nobody
+            pending = [f for f in futures if not f.done()]
+            if pending and self.client is not None:
+                with contextlib.suppress(Exception):
+                    self.client.cancel(pending, force=True)
+
+
+def exit_code(outcomes: Iterable[Outcome]) -> int:
+    """The command's exit code for a batch: 0 all ok, 2 if every failure was bad input, else 1.
+
+    Parameters
+    ----------
+    outcomes : iterable of Outcome
+
+    Returns
+    -------
+    int
+    """
+    failed = [o for o in outcomes if not o.ok]
+    if not failed:
+        return 0
+    return 2 if all(o.bad_input for o in failed) else 1
