@@ -42,6 +42,15 @@ __all__ = ["BAD_INPUT", "Executor", "Job", "Outcome", "check_scheduler", "exit_c
 BAD_INPUT = (_CalibInputError, _TrackingInputError, OSError)
 
 
+# Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536, which turns off
+# glibc's adaptive mmap threshold: every frame-sized buffer OpenCV allocates is
+# then a fresh mmap with its page faults. Measured on the demo recordings:
+# replay 1.8-2.2x slower in a worker than in a plain process (cvtColor 4x,
+# resize 3x); unset, a worker replays as fast as the parent. A cluster started
+# by hand needs the same setting in its dask config (docs/scale.md).
+WORKER_CONFIG = {"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+
+
 @dataclass(frozen=True)
 class Job:
     """One unit of a batch: ``fn(*args, **kwargs)``, known to the user as ``name``.
@@ -214,13 +223,17 @@ class Executor:
         """Start the LocalCluster or connect to the scheduler (nothing for ``serial``)."""
         if not self.distributed or self.client is not None:
             return
+        import dask
         from distributed import Client, LocalCluster
         try:
             if self.scheduler == "local":
                 n = self.workers or os.cpu_count() or 1
                 # no dashboard: it needs a free port and bokeh, and nobody looks at it in a batch
-                self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                            dashboard_address=None, silence_logs=40)
+                # one BLAS thread per worker (see cli.py: replay's decoder thread needs the other core)
+                with dask.config.set(WORKER_CONFIG):
+                    self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
+                                                dashboard_address=None, silence_logs=40,
+                                                env={"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
                 self.client = Client(self.cluster)
             else:
                 self.client = Client(self.scheduler, timeout="10s")
