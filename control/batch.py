@@ -73,7 +73,7 @@ def _replay_line(r) -> str:
             f"tip lost in {r.n_lost} -> {r.track_csv.parent}")
 
 
-def report_batch(label: str, outcomes: list[Outcome], *, debug: bool = False, stream=sys.stderr) -> int:
+def report_batch(label: str, outcomes: list[Outcome], *, debug: bool = False, stream=None) -> int:
     """Print the batch's last line (and each failure), return its exit code.
 
     Parameters
@@ -83,13 +83,15 @@ def report_batch(label: str, outcomes: list[Outcome], *, debug: bool = False, st
     outcomes : list of Outcome
     debug : bool
         Also print each failure's traceback.
-    stream : file
+    stream : file or None
+        Default: stderr.
 
     Returns
     -------
     int
         0, 2 (every failure was bad input) or 1; see :func:`~tdcr.control.executor.exit_code`.
     """
+    stream = sys.stderr if stream is None else stream
     failed = [o for o in outcomes if not o.ok]
     print(f"{label}: {len(outcomes) - len(failed)} of {len(outcomes)} done"
           + (f"; FAILED: {', '.join(o.name for o in failed)}" if failed else ""), file=stream)
