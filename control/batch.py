@@ -17,7 +17,7 @@ from pathlib import Path
 from tdcr.control.exceptions import InputError
 from tdcr.control.executor import Executor, Job, Outcome, exit_code
 
-__all__ = ["fit_inputs", "fit_jobs", "fit_one", "replay_jobs", "report_batch", "run_fit_batch", "run_replay_batch"]
+__all__ = ["fit_inputs", "is_recorded_dataset", "fit_jobs", "fit_one", "replay_jobs", "report_batch", "run_fit_batch", "run_replay_batch"]
 
 FIT_SUFFIXES = (".csv", ".txt")
 
@@ -144,8 +144,30 @@ def _split_spec(spec: str) -> tuple[str, Path]:
     return (head, Path(rest)) if sep and head in _PREFIXES else ("", Path(spec))
 
 
+def is_recorded_dataset(path) -> bool:
+    """True for a folder ``tdcr fit`` reads as one dataset: a recording, or a session of recordings.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    bool
+    """
+    p = Path(path)
+    if not p.is_dir():
+        return False
+    return (p / "recording.json").is_file() or any((c / "recording.json").is_file() for c in p.iterdir() if c.is_dir())
+
+
 def fit_inputs(data) -> list[str]:
-    """Expand ``tdcr fit``'s inputs: a folder (optionally ``opencr:DIR``) stands for its ``*.csv``/``*.txt`` files.
+    """Expand ``tdcr fit``'s inputs into datasets, one fit each.
+
+    A recording or session folder is one dataset (its settled holds); any other
+    folder stands for what it holds: its ``*.csv``/``*.txt`` files (a loader
+    prefix such as ``opencr:DIR`` carries over to each) and its recording or
+    session subfolders (a sweep's output: one fit per session).
 
     Parameters
     ----------
@@ -154,17 +176,19 @@ def fit_inputs(data) -> list[str]:
     Returns
     -------
     list of str
-        Dataset specs, a loader prefix carried over to each file of a folder.
+        Dataset specs.
     """
     specs = []
     for d in data:
         prefix, p = _split_spec(d)
-        if p.is_dir():
+        if p.is_dir() and not is_recorded_dataset(p):
             files = sorted(f for f in p.iterdir() if f.is_file() and f.suffix.lower() in FIT_SUFFIXES)
-            if not files:
-                raise InputError(f"{d}: a folder of datasets with no {'/'.join(FIT_SUFFIXES)} files")
-            specs += [f"{prefix}:{f}" if prefix else str(f) for f in files]
-        elif not p.is_file():
+            subs = [] if prefix else sorted(str(c) for c in p.iterdir() if is_recorded_dataset(c))
+            if not files and not subs:
+                raise InputError(f"{d}: a folder with no datasets ({'/'.join(FIT_SUFFIXES)} files, recordings "
+                                 "or sessions)")
+            specs += [f"{prefix}:{f}" if prefix else str(f) for f in files] + subs
+        elif not p.exists():
             raise InputError(f"{d}: no such dataset file or folder")
         else:
             specs.append(d)

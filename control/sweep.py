@@ -14,7 +14,7 @@ before any session starts)::
     seeds = [0, 1, 2]                   # virtual rig seeds
     controllers = ["pi", "broyden"]     # closed-loop controllers (default ["pi"])
     trajectories = ["seed", "circle"]   # named trajectories or CSV files (default ["seed"])
-    plants = ["spring"]                 # virtual plants (default ["spring"])
+    plants = ["spring"]                 # virtual plants: names or MODULE:FACTORY (default ["spring"])
 
     [session]                           # SessionOptions for every cell (tdcr session's flags)
     quick = 8
@@ -24,6 +24,12 @@ before any session starts)::
     n_cameras = 2
     kind = "extensible"
     modes = ["open_loop_nominal", "open_loop_calibrated", "closed_loop"]
+
+    [session.gains]                     # controller settings (tdcr session --gain kp=0.5)
+    kp = 0.5
+
+Each cell runs its test runs one after the other (``workers = 1``): the sweep's
+parallelism is across cells, and a Dask worker process cannot start its own pool.
 """
 
 from __future__ import annotations
@@ -40,11 +46,11 @@ from tdcr.control.executor import Executor, Job
 
 __all__ = ["Sweep", "load_sweep", "run_cell", "run_sweep", "sweep_jobs", "write_comparison"]
 
-CONTROLLERS = ("pi", "resolved_rate", "broyden")
-PLANTS = ("spring",)
 _TOP = {"robot", "seeds", "controllers", "trajectories", "plants", "session"}
 # set per cell by the grid, or by the sweep itself (one process per cell: no pool inside a worker)
-_GRID_FIELDS = {"seed", "controller", "trajectory", "plant", "workers", "progress", "faults"}
+# (and virtual rigs only: a grid of hardware sessions would need as many robots)
+_GRID_FIELDS = {"seed", "controller", "trajectory", "plant", "workers", "progress", "faults", "rig", "config",
+                "dry_run"}
 
 
 @dataclass(frozen=True)
@@ -87,7 +93,12 @@ def _session_base(d, path):
     unknown = sorted(set(s) - fields)
     if unknown:
         raise FileFormatError(path, f"session.{unknown[0]}", f"unknown option; expected one of {sorted(fields)}")
-    return {k: tuple(v) if isinstance(v, list) else v for k, v in s.items()}
+    out = {k: tuple(v) if isinstance(v, list) else v for k, v in s.items()}
+    if "gains" in out:
+        if not isinstance(out["gains"], dict):
+            raise FileFormatError(path, "session.gains", "expected a table (kp = 0.5, ...)")
+        out["gains"] = tuple(out["gains"].items())
+    return out
 
 
 def _resolve(path: Path, ref: str) -> str:
@@ -108,7 +119,8 @@ def load_sweep(path) -> Sweep:
     Sweep
     """
     from tdcr.calib.robot import load_robot
-    from tdcr.control.session import SessionOptions, load_test_trajectory
+    from tdcr.control.session import SessionOptions
+    from tdcr.control.trajectories import load_test_trajectory
     path = Path(path)
     try:
         d = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -125,13 +137,18 @@ def load_sweep(path) -> Sweep:
     controllers = _list(d, "controllers", path, str, ["pi"])
     trajectories = _list(d, "trajectories", path, str, ["seed"])
     plants = _list(d, "plants", path, str, ["spring"])
+    from tdcr.control.controllers import CONTROLLERS
+    from tdcr.control.plugins import load_factory
+    from tdcr.control.sim import PLANTS
+    closed = sorted(set(CONTROLLERS) - {"open_loop"})
     for c in controllers:
-        if c not in CONTROLLERS:
-            raise FileFormatError(path, "controllers", f"unknown controller {c!r}; expected one of {CONTROLLERS}")
-    has_plant = "plant" in {f.name for f in dataclasses.fields(SessionOptions)}
+        if c not in closed:
+            raise FileFormatError(path, "controllers", f"unknown controller {c!r}; expected one of {closed}")
     for p in plants:
-        if p not in PLANTS and not has_plant:
-            raise FileFormatError(path, "plants", f"unknown plant {p!r}; this version has {PLANTS}")
+        try:
+            load_factory(p, PLANTS, "tdcr.plants", "plant")   # imported, not built: cheap
+        except InputError as e:
+            raise FileFormatError(path, "plants", str(e)) from None
     robot_ref = _resolve(path, str(d.get("robot", "mosqueda2018")))
     try:
         robot = load_robot(robot_ref)
@@ -149,13 +166,12 @@ def load_sweep(path) -> Sweep:
         for c in controllers:
             for t in trajectories:
                 for p in plants:
-                    extra = {"plant": p} if has_plant else {}
                     try:
-                        opts = SessionOptions(seed=seed, controller=c, trajectory=t, workers=1, progress=False,
-                                              **extra, **base)
+                        opts = SessionOptions(seed=seed, controller=c, trajectory=t, plant=p, workers=1,
+                                              progress=False, **base)
                     except (InputError, TypeError) as e:
                         raise FileFormatError(path, "session", str(e)) from None
-                    cells.append((f"seed{seed}_{c}_{Path(t).stem}_{p}", opts))
+                    cells.append((f"seed{seed}_{c}_{Path(t).stem}_{p.replace(':', '-')}", opts))
     return Sweep(path, robot_ref, tuple(cells))
 
 
