@@ -259,5 +259,6 @@ def run_fit_batch(args: argparse.Namespace) -> int:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     scheduler = args.scheduler or ("local" if len(jobs) > 1 else "serial")
     with Executor(scheduler, _workers(scheduler, args.workers, len(jobs)), label="tdcr fit") as ex:
-        outcomes = list(ex.map(fit_one, jobs, describe=_fit_line))
+        # capture: each fit prints its table; the batch shows one line per dataset (the table is in its JSON)
+        outcomes = list(ex.map(fit_one, jobs, capture=True, describe=_fit_line))
     return report_batch("tdcr fit", outcomes, debug=getattr(args, "debug", False))

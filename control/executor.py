@@ -27,6 +27,7 @@ import sys
 import time
 import traceback
 import uuid
+import warnings
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -119,7 +120,7 @@ def _portable(e: BaseException) -> BaseException | None:
         return None
 
 
-def run_job(fn: Callable, job: Job, capture: bool = False) -> Outcome:
+def run_job(fn: Callable, job: Job, capture: bool = False, ship: bool = False) -> Outcome:
     """Run one job and never raise (except KeyboardInterrupt/SystemExit): the worker-side wrapper.
 
     Parameters
@@ -129,6 +130,8 @@ def run_job(fn: Callable, job: Job, capture: bool = False) -> Outcome:
     job : Job
     capture : bool
         Capture what the job prints to stdout and stderr into ``Outcome.output``.
+    ship : bool
+        The outcome goes back over the wire: keep the exception only if it survives pickling.
 
     Returns
     -------
@@ -145,7 +148,7 @@ def run_job(fn: Callable, job: Job, capture: bool = False) -> Outcome:
         return Outcome(job.name, True, value, seconds=time.perf_counter() - t0, output=buf.getvalue())
     except Exception as e:  # noqa: BLE001 - a job's failure of any kind is its outcome, the batch goes on
         return Outcome(job.name, False, error=_one_line(e), bad_input=isinstance(e, BAD_INPUT),
-                       seconds=time.perf_counter() - t0, exception=_portable(e),
+                       seconds=time.perf_counter() - t0, exception=_portable(e) if ship else e,
                        traceback=traceback.format_exc(), output=buf.getvalue())
 
 
@@ -303,10 +306,14 @@ class Executor:
         self.start()
         token = uuid.uuid4().hex[:8]
         futures = {}
-        for i, j in enumerate(jobs):
-            # pure=False: the same input twice is two runs; the key names the job on the dashboard
-            fut = self.client.submit(run_job, fn, j, capture, key=f"tdcr-{i}-{token}", pure=False)
-            futures[fut] = j
+        with warnings.catch_warnings():
+            # a job carries its arguments by value (a session's test run: its virtual rig, about
+            # 10 MB, as the process pool before); Dask's advice to load data in the graph does not apply
+            warnings.filterwarnings("ignore", message="Sending large graph", category=UserWarning)
+            for i, j in enumerate(jobs):
+                # pure=False: the same input twice is two runs; the key names the job on the dashboard
+                fut = self.client.submit(run_job, fn, j, capture, True, key=f"tdcr-{i}-{token}", pure=False)
+                futures[fut] = j
         try:
             for fut in as_completed(futures):
                 job = futures[fut]

@@ -377,14 +377,18 @@ def _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, traj, viz
         jobs.append((mode, r, out, robot, opts, cameras, nominal, model, limits, traj, viz is not None,
                      viz.recording_id if viz is not None else None, rerun_args))
     workers = min(len(jobs), os.cpu_count() or 1, opts.workers) if rig.parallel else 1
-    if workers > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-        with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn")) as pool:
-            results = list(pool.map(_run_mode, jobs))
-    else:
-        results = [_run_mode(job, viz=viz) for job in jobs]
-    return dict(zip(opts.modes, results))
+    from tdcr.control.executor import Executor, Job
+    # the batch layer every command shares (control/executor.py): a LocalCluster here;
+    # inline, the runs log into the session's own viz
+    named = [Job(job[0], (job,), {} if workers > 1 else {"viz": viz}) for job in jobs]
+    with Executor("local" if workers > 1 else "serial", workers if workers > 1 else None, progress=False) as ex:
+        # capture=False: the runs' progress and warnings reach the terminal as they happen
+        done = {o.name: o for o in ex.map(_run_mode, named, capture=False)}
+    for mode in opts.modes:
+        o = done[mode]
+        if not o.ok:
+            raise o.exception if o.exception is not None else RuntimeError(f"{mode} run failed: {o.error}")
+    return {mode: done[mode].value for mode in opts.modes}
 
 
 def _write_report(out, report, runs, opts, viz, t_start):

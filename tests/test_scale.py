@@ -215,3 +215,28 @@ def test_sweep_cells_are_the_grid_with_each_option_in_place(tmp_path):
         seed, ctrl, traj, _ = name.split("_")
         assert (f"seed{o.seed}", o.controller, o.trajectory) == (seed, ctrl, traj)
         assert o.quick == 8 and o.modes == ("closed_loop",) and not o.video and o.workers == 1
+
+
+@pytest.mark.slow
+def test_a_sweep_cell_is_a_session_of_its_options_and_the_comparison_reads_its_runs(tmp_path, capsys):
+    f = tmp_path / "s.toml"
+    f.write_text("seeds = [2]\ncontrollers = ['resolved_rate']\ntrajectories = ['p2p']\nplants = ['spring']\n"
+                 "[session]\nquick = 16\nvideo = false\nrerun = false\nmodes = ['open_loop_nominal']\n")
+    out = tmp_path / "sw"
+    assert main(["sweep", str(f), "--out", str(out), "--scheduler", "serial"]) == 0
+    cap = capsys.readouterr()
+    cell = out / "seed2_resolved_rate_p2p_spring"
+    report = json.loads((cell / "report.json").read_text())
+    o = report["options"]
+    assert (report["seed"], o["controller"], o["trajectory"], o["plant"], o["quick"]) == (2, "resolved_rate", "p2p",
+                                                                                            "spring", 16)
+    assert list(report["modes"]) == ["open_loop_nominal"] and not (cell / "closed_loop").exists()
+    assert "excitation:" in (cell / "session.log").read_text()   # the session's messages, kept per cell
+    rows = json.loads((out / "compare.json").read_text())
+    assert [r["run"] for r in rows] == ["open_loop_nominal"]
+    assert rows[0]["rmse_true_m"] == pytest.approx(report["modes"]["open_loop_nominal"]["rmse_true_m"], rel=1e-9)
+    assert (out / "errors.png").stat().st_size > 0 and "open_loop_nominal" in cap.out
+    # a second sweep into the same folder would overwrite the session: refused, the session kept
+    before = (cell / "report.json").read_bytes()
+    assert main(["sweep", str(f), "--out", str(out), "--scheduler", "serial"]) == 2
+    assert "already exists" in capsys.readouterr().err and (cell / "report.json").read_bytes() == before
