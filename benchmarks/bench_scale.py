@@ -69,21 +69,8 @@ def _inputs_bytes(rec: Path) -> int:
                and (f.suffix in (".mp4", ".avi", ".mkv", ".json") or f.name == "frames.csv"))
 
 
-def rows(quick: bool = False) -> list[dict]:
-    """Batch against serial replay throughput; see the module docstring.
-
-    Parameters
-    ----------
-    quick : bool
-        Two recordings instead of four.
-
-    Returns
-    -------
-    list of dict
-        Rows with keys figure, value, unit, baseline, ratio.
-    """
-    recs = [DEMO / r for r in (RECORDINGS[:2] if quick else RECORDINGS)]
-    tag = f"{len(recs)} demo recordings, {os.cpu_count()} CPUs"
+def _measure(recs) -> dict:
+    """Serial, batch, serial again; the figures :func:`rows` tabulates."""
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         _warm(tmp / "warm")
@@ -115,9 +102,31 @@ def rows(quick: bool = False) -> list[dict]:
                    .read_bytes() for r in recs)
         written = np.mean([sum(f.stat().st_size for f in (tmp / "batch" / r.name).iterdir()) for r in recs])
         csv_bytes = np.mean([(tmp / "batch" / r.name / "track.csv").stat().st_size for r in recs])
+    return dict(s1=s1, s2=s2, frames=frames, cores1=cores1, cores2=cores2, load=load, startup=startup, batch=batch,
+                per_task=per_task, total=total, cores_batch=cores_batch, same=same, written=written, csv_bytes=csv_bytes,
+                worker_s=sum(o.seconds for o in outs))
+
+
+def rows(quick: bool = False) -> list[dict]:
+    """Batch against serial replay throughput; see the module docstring.
+
+    Parameters
+    ----------
+    quick : bool
+        Two recordings instead of four.
+
+    Returns
+    -------
+    list of dict
+        Rows with keys figure, value, unit, baseline, ratio.
+    """
+    recs = [DEMO / r for r in (RECORDINGS[:2] if quick else RECORDINGS)]
+    tag = f"{len(recs)} demo recordings, {os.cpu_count()} CPUs"
+    m = _measure(recs)
+    s1, s2, frames, batch, total = m["s1"], m["s2"], m["frames"], m["batch"], m["total"]
     serial = (s1 + s2) / 2
     fps_serial = frames / serial
-    worker_s = sum(o.seconds for o in outs)
+    worker_s = m["worker_s"]
     read = np.mean([_inputs_bytes(r) for r in recs])
 
     def row(figure, value, unit, baseline=None):
@@ -126,16 +135,16 @@ def rows(quick: bool = False) -> list[dict]:
     return [
         row("replay serial, one recording after the other", fps_serial, "frames/s"),
         row("replay serial spread, second run / first", s2 / s1, "x"),
-        row("replay serial CPU use (process CPU time / wall)", (cores1 + cores2) / 2, "cores"),
-        row(f"replay batch CPU use ({WORKERS} workers' CPU time / wall)", cores_batch, "cores"),
-        row("machine load average (1 min, max of before and after)", load, "-"),
+        row("replay serial CPU use (process CPU time / wall)", (m["cores1"] + m["cores2"]) / 2, "cores"),
+        row(f"replay batch CPU use ({WORKERS} workers' CPU time / wall)", m["cores_batch"], "cores"),
+        row("machine load average (1 min, max of before and after)", m["load"], "-"),
         row(f"replay batch on a LocalCluster of {WORKERS}, without start-up", frames / batch, "frames/s", fps_serial),
         row(f"replay batch on a LocalCluster of {WORKERS}, with start-up", frames / total, "frames/s", fps_serial),
         row("replay frames/s per worker (frames / worker time in jobs)", frames / worker_s, "frames/s", fps_serial),
-        row("LocalCluster start-up, workers' imports included", startup, "s"),
-        row("scheduler round trip per task (200 empty jobs)", per_task * 1e3, "ms"),
+        row("LocalCluster start-up, workers' imports included", m["startup"], "s"),
+        row("scheduler round trip per task (200 empty jobs)", m["per_task"] * 1e3, "ms"),
         row("bytes read per recording (videos, frames.csv, recording.json)", read / 1e6, "MB"),
-        row("bytes written per recording (track.csv + replay.rrd)", written / 1e6, "MB"),
-        row("of which track.csv", csv_bytes / 1e6, "MB"),
-        row("batch track.csv byte-identical to serial", float(same), "1 = yes", 1.0),
+        row("bytes written per recording (track.csv + replay.rrd)", m["written"] / 1e6, "MB"),
+        row("of which track.csv", m["csv_bytes"] / 1e6, "MB"),
+        row("batch track.csv byte-identical to serial", float(m["same"]), "1 = yes", 1.0),
     ]

@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 from tdcr.control.exceptions import InputError
-from tdcr.control.executor import Executor, Job, Outcome, exit_code
+from tdcr.control.executor import Executor, Job, Outcome, default_workers, exit_code
 
 __all__ = ["fit_inputs", "is_recorded_dataset", "fit_jobs", "fit_one", "replay_jobs", "report_batch", "run_fit_batch", "run_replay_batch"]
 
@@ -124,16 +124,9 @@ def run_replay_batch(sources, *, scheduler: str, workers: int | None, camera=Non
     """
     from tdcr.control.replay import replay_source
     jobs = replay_jobs(sources, camera=camera, robot=robot, out=out, **kw)
-    with Executor(scheduler, _workers(scheduler, workers, len(jobs)), label="tdcr replay") as ex:
+    with Executor(scheduler, default_workers(scheduler, workers, len(jobs)), label="tdcr replay") as ex:
         outcomes = list(ex.map(replay_source, jobs, describe=_replay_line))
     return report_batch("tdcr replay", outcomes, debug=debug)
-
-
-def _workers(scheduler, workers, n_jobs):
-    import os
-    if scheduler != "local" or workers is not None:
-        return workers
-    return max(1, min(n_jobs, os.cpu_count() or 1))
 
 
 _PREFIXES = ("armlab", "opencr", "csv")
@@ -258,7 +251,7 @@ def run_fit_batch(args: argparse.Namespace) -> int:
     jobs = fit_jobs(args)
     Path(args.out).mkdir(parents=True, exist_ok=True)
     scheduler = args.scheduler or ("local" if len(jobs) > 1 else "serial")
-    with Executor(scheduler, _workers(scheduler, args.workers, len(jobs)), label="tdcr fit") as ex:
+    with Executor(scheduler, default_workers(scheduler, args.workers, len(jobs)), label="tdcr fit") as ex:
         # capture: each fit prints its table; the batch shows one line per dataset (the table is in its JSON)
         outcomes = list(ex.map(fit_one, jobs, capture=True, describe=_fit_line))
     return report_batch("tdcr fit", outcomes, debug=getattr(args, "debug", False))

@@ -62,7 +62,7 @@ def add_scheduler_arguments(p: argparse.ArgumentParser, default_help: str) -> No
                    help="serial (this process), local (a Dask LocalCluster on 127.0.0.1) or tcp://HOST:PORT "
                         f"(an existing Dask scheduler; its workers must see the paths); {default_help}")
     p.add_argument("--workers", type=int, metavar="N",
-                   help="worker processes of --scheduler local (default: min(inputs, CPUs))")
+                   help="worker processes of --scheduler local (default: min(inputs, CPUs)); alone, it implies local")
 
 
 @command("replay", "track the markers of videos or recording folders: DIR/track.csv and DIR/replay.rrd")
@@ -88,7 +88,7 @@ def _replay(p: argparse.ArgumentParser):
     def run(args):
         from tdcr.control.executor import check_scheduler
         many = len(args.source) > 1
-        scheduler = check_scheduler(args.scheduler or ("local" if many else "serial"), args.workers)
+        scheduler = check_scheduler(args.scheduler or ("local" if many or args.workers else "serial"), args.workers)
         if any(Path(s).is_dir() for s in args.source) and (args.camera or args.robot or args.frames_csv):
             logging.getLogger("tdcr.control.cli").warning(
                 "tdcr replay: a recording folder brings its own camera, robot and timestamps; "
@@ -122,6 +122,8 @@ def _fit(p: argparse.ArgumentParser):
 
     def run(args):
         from tdcr.control.executor import check_scheduler
+        if args.workers and not args.scheduler:
+            args.scheduler = "local"   # --workers N alone means a LocalCluster of N
         check_scheduler(args.scheduler, args.workers)
         from tdcr.control.batch import is_recorded_dataset
         # a batch: several inputs, or one folder of datasets (a recording or session folder is one dataset)

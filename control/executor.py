@@ -36,7 +36,7 @@ from tdcr.calib.exceptions import InputError as _CalibInputError
 from tdcr.control.exceptions import InputError
 from tdcr.tracking.exceptions import InputError as _TrackingInputError
 
-__all__ = ["BAD_INPUT", "Executor", "Job", "Outcome", "check_scheduler", "exit_code"]
+__all__ = ["BAD_INPUT", "Executor", "Job", "Outcome", "check_scheduler", "default_workers", "exit_code", "run_job", "WORKER_CONFIG"]
 
 # What counts as the user's fault (exit code 2): tdcr's input and file-format
 # errors (ValueError subclasses) and OS errors (a missing or unreadable file).
@@ -160,7 +160,7 @@ def check_scheduler(scheduler: str | None, workers: int | None) -> str:
     scheduler : str or None
         None means ``serial``.
     workers : int or None
-        Worker processes of a LocalCluster (not allowed with ``tcp://``: that cluster has its own).
+        Worker processes of a LocalCluster (only with ``local``: a ``tcp://`` cluster has its own).
 
     Returns
     -------
@@ -174,8 +174,9 @@ def check_scheduler(scheduler: str | None, workers: int | None) -> str:
     if workers is not None:
         if workers < 1:
             raise InputError(f"--workers: expected a number >= 1, got {workers}")
-        if s.startswith("tcp://"):
-            raise InputError("--workers applies to --scheduler local; a tcp:// cluster brings its own workers")
+        if s != "local":
+            raise InputError(f"--workers applies to --scheduler local, not {s}"
+                             + ("; a tcp:// cluster brings its own workers" if s.startswith("tcp://") else ""))
     return s
 
 
@@ -330,6 +331,25 @@ class Executor:
             if pending and self.client is not None:
                 with contextlib.suppress(Exception):
                     self.client.cancel(pending, force=True)
+
+
+def default_workers(scheduler: str, workers: int | None, n_jobs: int) -> int | None:
+    """``--workers`` as given, else for a LocalCluster one worker per job up to the CPU count.
+
+    Parameters
+    ----------
+    scheduler : str
+    workers : int or None
+    n_jobs : int
+
+    Returns
+    -------
+    int or None
+        None where the scheduler decides (serial, ``tcp://``).
+    """
+    if scheduler != "local" or workers is not None:
+        return workers
+    return max(1, min(n_jobs, os.cpu_count() or 1))
 
 
 def exit_code(outcomes: Iterable[Outcome]) -> int:

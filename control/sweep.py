@@ -42,7 +42,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tdcr.control.exceptions import FileFormatError, InputError
-from tdcr.control.executor import Executor, Job
+from tdcr.control.executor import Executor, Job, default_workers
 
 __all__ = ["Sweep", "load_sweep", "run_cell", "run_sweep", "sweep_jobs", "write_comparison"]
 
@@ -106,6 +106,23 @@ def _resolve(path: Path, ref: str) -> str:
     return str(p) if ("/" in ref or ref.endswith((".csv", ".toml"))) and p.exists() else ref
 
 
+def _cells(path, seeds, controllers, trajectories, plants, base) -> list:
+    from tdcr.control.session import SessionOptions
+    cells = []
+    for seed in seeds:
+        for c in controllers:
+            for t in trajectories:
+                for p in plants:
+                    try:
+                        opts = SessionOptions(seed=seed, controller=c, trajectory=t, plant=p, workers=1,
+                                              progress=False, **base)
+                    except (InputError, TypeError) as e:
+                        raise FileFormatError(path, "session", str(e)) from None
+                    # a MODULE:FACTORY plant names the folder without its colon
+                    cells.append((f"seed{seed}_{c}_{Path(t).stem}_{p.replace(':', '-')}", opts))
+    return cells
+
+
 def load_sweep(path) -> Sweep:
     """Read and check a sweep file: every cell's options are built (and validated) here.
 
@@ -119,7 +136,6 @@ def load_sweep(path) -> Sweep:
     Sweep
     """
     from tdcr.calib.robot import load_robot
-    from tdcr.control.session import SessionOptions
     from tdcr.control.trajectories import load_test_trajectory
     path = Path(path)
     try:
@@ -160,18 +176,7 @@ def load_sweep(path) -> Sweep:
             load_test_trajectory(t, robot)
         except (InputError, OSError) as e:
             raise FileFormatError(path, "trajectories", str(e)) from None
-    base = _session_base(d, path)
-    cells = []
-    for seed in seeds:
-        for c in controllers:
-            for t in trajectories:
-                for p in plants:
-                    try:
-                        opts = SessionOptions(seed=seed, controller=c, trajectory=t, plant=p, workers=1,
-                                              progress=False, **base)
-                    except (InputError, TypeError) as e:
-                        raise FileFormatError(path, "session", str(e)) from None
-                    cells.append((f"seed{seed}_{c}_{Path(t).stem}_{p.replace(':', '-')}", opts))
+    cells = _cells(path, seeds, controllers, trajectories, plants, _session_base(d, path))
     return Sweep(path, robot_ref, tuple(cells))
 
 
@@ -266,12 +271,12 @@ def run_sweep(path, out=None, *, scheduler: str = "local", workers: int | None =
     -------
     int
     """
-    from tdcr.control.batch import _workers, report_batch
+    from tdcr.control.batch import report_batch
     sweep = load_sweep(path)
     out = Path(out) if out is not None else sweep.path.with_name(sweep.path.stem + "_sweep")
     jobs = sweep_jobs(sweep, out)
     out.mkdir(parents=True, exist_ok=True)
-    with Executor(scheduler, _workers(scheduler, workers, len(jobs)), label="tdcr sweep") as ex:
+    with Executor(scheduler, default_workers(scheduler, workers, len(jobs)), label="tdcr sweep") as ex:
         outcomes = list(ex.map(run_cell, jobs, describe=_cell_line))
     done = [out / o.name for o in outcomes if o.ok]
     done.sort(key=lambda p: [name for name, _ in sweep.cells].index(p.name))

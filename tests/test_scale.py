@@ -49,6 +49,7 @@ def test_serial_executor_reports_each_failure_by_name_and_runs_the_rest(capsys):
     (["--scheduler", "slurm"], ["--scheduler", "slurm"]),
     (["--scheduler", "tcp://10.0.0.1:8786", "--workers", "2"], ["--workers"]),
     (["--workers", "0"], ["--workers", "0"]),
+    (["--scheduler", "serial", "--workers", "2"], ["--workers", "serial"]),
 ])
 def test_bad_scheduler_options_exit_2_before_any_work(tmp_path, capsys, extra, names):
     out = tmp_path / "o"
