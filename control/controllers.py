@@ -96,6 +96,15 @@ class Limits:
 
     ``pretension`` is the displacement kept on the least-pulled tendon of each
     segment beyond the straight pose, so that no tendon goes slack.
+
+    Attributes
+    ----------
+    q_min, q_max : ndarray (n_tendons,)
+        Actuator limits (m).
+    pretension : float
+        Minimum pull of each segment's least-pulled tendon (m).
+    speed : float
+        Actuator speed limit (m/s).
     """
 
     q_min: np.ndarray
@@ -111,6 +120,7 @@ class Limits:
         return cls(np.full(n, -half), np.full(n, robot.actuators.stroke - half), pretension, robot.actuators.speed)
 
     def clamp(self, q):
+        """``q`` clipped into [q_min, q_max]."""
         return np.clip(q, self.q_min, self.q_max)
 
     def slew(self, q, q_prev, dt):
@@ -125,7 +135,19 @@ class Limits:
 
 @dataclass
 class ControllerStats:
-    """What a run reports about its controller."""
+    """What a run reports about its controller.
+
+    Attributes
+    ----------
+    steps : int
+    saturated_steps : int
+        Steps whose command was clamped or whose target was out of reach.
+    lost_steps, lost_episodes : int
+        Steps without tracking, and runs of them.
+    windup_frozen_steps : int
+        Steps the integral was frozen (anti-windup).
+    events : list of (t_s or None, str)
+    """
 
     steps: int = 0
     saturated_steps: int = 0
@@ -146,6 +168,8 @@ class _Controller:
         self.q = None
         self.reach_tol_m = 1e-4     # a model tip this far from its target at a limit counts as saturated
         self._saturated = False
+        self._t_prev = None         # time of the last step, and the time since it (the slew budget)
+        self._dt_now = self.dt
 
     def _inverse(self, target, q0):
         """The model's inverse within the limits; a solution pinned at a limit short of the target is saturation."""
@@ -161,6 +185,13 @@ class _Controller:
         self._saturated = saturated
         return q
 
+    def _note_time(self, t_s):
+        """The time since the last step: the slew budget (frames may come slower than 1/dt on a real rig)."""
+        t_s = float(t_s)
+        prev = self._t_prev
+        self._dt_now = t_s - prev if prev is not None and t_s > prev else self.dt
+        self._t_prev = t_s
+
     def _clamped(self, q):
         """Inside the stroke and no faster than the actuators; counts saturation."""
         qc = self.limits.clamp(q)
@@ -170,11 +201,12 @@ class _Controller:
             # a rig starts at its homed zero (virtual and hardware alike) and a command at t = 0 has had no
             # time to move: the first command holds home, slewing starts from there on the next frame
             return np.zeros_like(qc)
-        return self.limits.slew(qc, self.q, self.dt)
+        return self.limits.slew(qc, self.q, self._dt_now)
 
     def reset(self):
         """Forget the last command (the next step starts from the homed zero)."""
         self.q = None
+        self._t_prev = None
 
 
 @register_controller("open_loop")
@@ -186,6 +218,7 @@ class OpenLoop(_Controller):
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
         """q = model.inverse(target), clamped and slewed; the measurements are ignored."""
         self.stats.steps += 1
+        self._note_time(t_s)
         target = np.asarray(target, dtype=float)
         self.q = self._clamped(self._inverse(target, self.q))
         return self.q
@@ -263,6 +296,22 @@ class TaskSpacePI(_Feedback):
     taken only once the actuators have arrived (anti-windup), bounded, and
     reset when the target moves. Without encoder readings the observer falls
     back to ``b <- b + kp (p_measured - p*)``, the plain task-space integral.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+        What it inverts.
+    limits : Limits
+    kp, ki : float
+        Proportional and integral gains on the observed model error.
+    integral_limit : float
+        (m).
+    lost_timeout_s : float
+        Hold this long without tracking, then fault (s).
+    dt : float
+        Control period (s).
+    arrived_m : float
+        Within this distance (m) of the target the correction stops growing.
     """
 
     kind = "closed_loop_pi"
@@ -283,7 +332,9 @@ class TaskSpacePI(_Feedback):
         self.bias[:] = 0
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """The command for this frame: see :class:`Controller`."""
         self.stats.steps += 1
+        self._note_time(t_s)
         target = np.asarray(target, dtype=float)
         if self.q is None:
             self._q_goal = self._inverse(target, None)
@@ -328,6 +379,25 @@ class ResolvedRate(_Feedback):
     and is corrected online from observed motion (Broyden's rank-one update),
     ``J += (dp - J dq) dq^T / (dq^T dq)``, applied only when dq is large enough
     to be seen above tracking noise.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    limits : Limits
+    kp, ki : float
+        Gains (1/s).
+    integral_limit : float
+        (m).
+    damping : float
+        Damped least squares factor.
+    lost_timeout_s : float
+        (s).
+    dt : float
+        (s).
+    broyden : bool
+        Estimate the Jacobian online.
+    broyden_min_step : float
+        Smallest actuator step that updates the estimate (m).
     """
 
     def __init__(self, model, limits, *, kp=2.0, ki=0.0, integral_limit=0.01, damping=0.02,
@@ -345,7 +415,9 @@ class ResolvedRate(_Feedback):
         return "closed_loop_broyden" if self.broyden else "closed_loop_rr"
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """The command for this frame: see :class:`Controller`."""
         self.stats.steps += 1
+        self._note_time(t_s)
         target = np.asarray(target, dtype=float)
         if self.q is None:
             self.q = self._clamped(self._inverse(target, None))
@@ -394,7 +466,15 @@ class ResolvedRate(_Feedback):
 
 @register_controller("broyden")
 class Broyden(ResolvedRate):
-    """Resolved rate with the Jacobian estimated online by Broyden's update (see :class:`ResolvedRate`)."""
+    """Resolved rate with the Jacobian estimated online by Broyden's update (see :class:`ResolvedRate`).
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    limits : Limits
+    **options
+        As :class:`ResolvedRate`.
+    """
 
     def __init__(self, model, limits, **options):
         super().__init__(model, limits, broyden=True, **options)

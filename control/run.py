@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,19 @@ class StallDetector:
     ``min_motion`` (m): a moving actuator covers speed * window_s (2.8 mm in
     0.5 s at 5.7 mm/s), so 0.1 mm is far below any real motion and far above
     encoder noise. Detection takes window_s plus the actuators' latency.
+
+    Parameters
+    ----------
+    n : int
+        Tendons.
+    fps : float
+        Frame rate (Hz).
+    window_s : float
+        (s).
+    min_error : float
+        (m).
+    min_motion : float
+        (m).
     """
 
     def __init__(self, n, fps, *, window_s=0.5, min_error=5e-4, min_motion=1e-4):
@@ -63,7 +76,26 @@ class StallDetector:
 
 @dataclass
 class RunResult:
-    """One run: what was commanded, seen and true, frame by frame, and its figures."""
+    """One run: what was commanded, seen and true, frame by frame, and its figures.
+
+    Attributes
+    ----------
+    name : str
+    folder : Path
+    t_s : ndarray (n,)
+    target, tip_vision, tip_std : ndarray (n, 3)
+        (m).
+    tip_true : ndarray (n, 3) or None
+    tracking_ok : ndarray of bool (n,)
+    q_cmd, q_enc : ndarray (n, n_tendons)
+        (m).
+    traj : Trajectory
+    summary : dict
+        The run's figures (SI).
+    events : list of (t_s, str)
+    fault : str or None
+        Why the run stopped early.
+    """
 
     name: str
     folder: Path
@@ -162,12 +194,23 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
         viz.begin_run(name, traj.tip)
     try:
         rig.start()
+        t0 = None            # the run's clock starts at its first sample (a rig reused across runs keeps its own)
+        t = 0.0
+        t_end = traj.duration + hold
         for i in range(n_frames):
-            t = i / rig.fps
             target, _ = traj.at(t)
             q = controller.step(t, target, measured, ok, q_measured=q_meas)
             rig.command(t, q)
             s = rig.read()
+            t0 = s.t_s if t0 is None else t0
+            if t0:
+                s = replace(s, t_s=s.t_s - t0)
+            # the next command is for the next frame: (i + 1) / fps while frames come on schedule (a simulated
+            # rig's clock is exact), else the last frame's time plus a period (a real camera may fall behind)
+            on_time = abs(s.t_s - i / rig.fps) < 0.25 / rig.fps
+            t = (i + 1) / rig.fps if on_time else s.t_s + 1.0 / rig.fps
+            if s.t_s > t_end + 1e-9:
+                break
             frames = s.frames
             # the frame's rows first, then its images: a run killed in between leaves a video no longer than
             # frames.csv (replay tracks up to the last complete frame), never a frame without a timestamp
@@ -201,6 +244,9 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
                                    f"{s.q_cmd[bad] * 1e3:.2f} mm, encoder {s.q_enc[bad] * 1e3:.2f} mm and not moving "
                                    f"for {stall.window / rig.fps:.2f} s; run stopped, actuators held")
             bar.update(1)
+        # hold at the end of the run: the rig must not wait for commands while the session fits or starts the next
+        # run (a hardware rig's watchdog trips on a silent second)
+        rig.stop()
     except RigFault as e:
         fault = str(e)
         log.error("%s: %s", name, fault)
