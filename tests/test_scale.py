@@ -222,7 +222,7 @@ def test_sweep_cells_are_the_grid_with_each_option_in_place(tmp_path):
 def test_a_sweep_cell_is_a_session_of_its_options_and_the_comparison_reads_its_runs(tmp_path, capsys):
     f = tmp_path / "s.toml"
     f.write_text("seeds = [2]\ncontrollers = ['resolved_rate']\ntrajectories = ['p2p']\nplants = ['spring']\n"
-                 "[session]\nquick = 16\nvideo = false\nrerun = false\nmodes = ['open_loop_nominal']\n")
+                 "[session]\nquick = 16\nfps = 5.0\nvideo = false\nrerun = false\nmodes = ['open_loop_nominal']\n")
     out = tmp_path / "sw"
     assert main(["sweep", str(f), "--out", str(out), "--scheduler", "serial"]) == 0
     cap = capsys.readouterr()
