@@ -1,9 +1,10 @@
-"""Vision benchmarks: render/encode cost, codec accuracy and size, replay throughput.
+"""Vision benchmarks: render/encode cost, codec accuracy and size, replay throughput, detectors.
 
 ``rows(quick)`` returns dicts with keys figure, value, unit, baseline, ratio
 (ratio = value / baseline). Run ``python benchmarks/bench_vision.py [--full]``
-to print them. Everything runs in one process on the same rendered frames,
-so the throughput ratios compare like with like.
+to print them (``--detectors``: only the detector rows, colour discs against
+ArUco squares on the same poses). Everything runs in one process on the same
+rendered frames, so the throughput ratios compare like with like.
 """
 
 from __future__ import annotations
@@ -22,9 +23,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.eyes import FrameTracker, marker_specs
+from tdcr.control.eyes import FrameTracker, marker_specs, marker_targets
 from tdcr.control.sim.render import SceneRenderer, planar_cc_pose
 from tdcr.tracking.camera import default_camera
+from tdcr.tracking.detectors import make_detector
 from tdcr.tracking.markers import MarkerTracker, hsv_mask
 from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoReader, VideoWriter
 
@@ -49,6 +51,62 @@ def _baseline_full_frame(frame, specs):
         m = cv2.moments(hsv_mask(hsv, s.hsv_ranges), binaryImage=True)
         out[s.name] = (m["m10"] / m["m00"], m["m01"] / m["m00"]) if m["m00"] else None
     return out
+
+
+def _best_ms(fn, frames, rounds=3):
+    best = np.inf
+    for _ in range(rounds):  # the machine is shared: best of a few rounds
+        t0 = time.perf_counter()
+        for i, f in enumerate(frames):
+            fn(i, f)
+        best = min(best, (time.perf_counter() - t0) / len(frames) * 1e3)
+    return best
+
+
+def detector_rows(n: int = 40) -> list[dict]:
+    """Detection time per frame and centre accuracy: colour discs vs ArUco squares, same poses and camera.
+
+    Each robot's frames are rendered lossless; ``predicted`` detects with the
+    true centres as predictions (as in tracking), ``full frame`` without any
+    (start-up, reacquisition). ArUco's tracking path starts from the last
+    frame's corners; its ``tiles`` path is what a marker takes when it has a
+    prediction but was not seen in the last frame.
+    """
+    cam = default_camera(builtin_robot())
+    out = []
+    base = {}
+    for name in ("mosqueda2018", "mosqueda2018_aruco"):
+        kind = "ArUco" if name.endswith("aruco") else "colour"
+        render_ms, timings, rms = _detector_figures(builtin_robot(name), cam, n)
+        out.append(_row(f"render {kind} markers", render_ms, "ms/frame", base.get("render")))
+        base.setdefault("render", render_ms)
+        for what, ms in timings.items():
+            out.append(_row(f"detect {kind} ({what})", ms, "ms/frame", base.get(what, base.get("predicted"))))
+            base.setdefault(what, ms)
+        out.append(_row(f"{kind} centre RMS (lossless, predicted)", rms, "px", base.get("rms")))
+        base.setdefault("rms", rms)
+    return out
+
+
+def _detector_figures(robot, cam, n):
+    r = SceneRenderer(cam, robot, seed=0, occlusion_rate=0.0)
+    poses = [planar_cc_pose(robot, _kappa(i / FPS)) for i in range(n)]
+    r.render(*poses[0], 0.0)
+    t0 = time.perf_counter()
+    rendered = [r.render(mk, fr, i / FPS) for i, (mk, fr) in enumerate(poses)]
+    render_ms = (time.perf_counter() - t0) / n * 1e3
+    frames = [f for f, _, _ in rendered]
+    truths = [t for _, t, _ in rendered]
+    det = make_detector(marker_targets(robot, cam), camera_matrix=cam.camera_matrix, dist_coeffs=cam.dist_coeffs)
+    timings = {"predicted": _best_ms(lambda i, f: det.detect(f, truths[i]), frames),
+               "full frame": _best_ms(lambda i, f: det.detect(f), frames[: max(n // 4, 4)])}
+    if hasattr(det, "forget"):
+        def tiles(i, f):
+            det.forget()
+            det.detect(f, truths[i])
+        timings["predicted, tiles (not seen last frame)"] = _best_ms(tiles, frames)
+    errs = [det.detect(f, truths[i])[k].uv - truths[i][k] for i, f in enumerate(frames) for k in truths[i]]
+    return render_ms, timings, float(np.sqrt(np.nanmean(np.sum(np.square(errs), 1))))
 
 
 def rows(quick: bool = True) -> list[dict]:
@@ -166,11 +224,11 @@ def rows(quick: bool = True) -> list[dict]:
     for f in tmp.iterdir():
         f.unlink()
     tmp.rmdir()
-    return out
+    return out + detector_rows(n)
 
 
 if __name__ == "__main__":
-    for row in rows(quick="--full" not in sys.argv):
+    for row in (detector_rows() if "--detectors" in sys.argv else rows(quick="--full" not in sys.argv)):
         ratio = "" if row["ratio"] is None else f"  ratio {row['ratio']:.3f}"
         base = "" if row["baseline"] is None else f"  (baseline {row['baseline']:.4g})"
         print(f"{row['figure']:<58} {row['value']:>12.4f} {row['unit']:<12}{base}{ratio}")

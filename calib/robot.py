@@ -1,8 +1,9 @@
 """Robot descriptions: frozen dataclasses and their TOML form.
 
 A robot file says what the robot is *nominally* (what its builder measured):
-segment lengths, tendon offset and angles, actuator limits and the coloured
-markers the camera tracks. Everything downstream (model, rig, tracker, fit)
+segment lengths, tendon offset and angles, actuator limits and the
+markers the camera tracks (where they sit; their appearance keys are kept
+as read for tdcr.tracking.appearance, which this package never imports). Everything downstream (model, rig, tracker, fit)
 takes a :class:`Robot`; calibrated corrections live in the fit's parameters, not
 here. SI units throughout; angles in the file are in degrees (people write them)
 and radians in code.
@@ -23,8 +24,8 @@ File layout (``robots/mosqueda2018.toml`` is a complete example)::
     name = "tip"
     s_m = 0.22                # arc length from the base disk
     offset_m = [0, -0.04, 0]  # in the local backbone frame at s
-    hsv_ranges = [[0, 120, 80, 8, 255, 255], [172, 120, 80, 180, 255, 255]]
-    diameter_m = 0.012
+    hsv_ranges = [[0, 120, 80, 8, 255, 255], [172, 120, 80, 180, 255, 255]]  # appearance:
+    diameter_m = 0.012        # any other key is kept, uninterpreted, in Marker.appearance
 """
 
 from __future__ import annotations
@@ -100,7 +101,7 @@ class Actuators:
 
 @dataclass(frozen=True)
 class Marker:
-    """A coloured marker fixed to the body.
+    """A marker fixed to the body: where it sits (what it looks like is tracking's business).
 
     Attributes
     ----------
@@ -110,42 +111,24 @@ class Marker:
     offset : tuple of 3 floats
         Position in the local backbone frame at ``s`` (m): a marker on the rim
         of a disk facing the camera sits ``disk radius`` off the backbone.
-    hsv_ranges : tuple of (h_lo, s_lo, v_lo, h_hi, s_hi, v_hi)
-        OpenCV HSV ranges (H in 0..180); red needs two because its hue wraps.
-    diameter : float
-        Physical diameter of the (disc or ball) marker (m).
+    appearance : dict
+        The marker table's other keys (colour, ArUco id, size), kept as read
+        and written back unchanged; tdcr.calib does not interpret them
+        (``tdcr.tracking.appearance`` does).
     """
 
     name: str
     s: float
     offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    hsv_ranges: tuple[tuple[int, int, int, int, int, int], ...] = ()
-    diameter: float = 0.01
+    appearance: dict = field(default_factory=dict, hash=False)
 
     def __post_init__(self):
         object.__setattr__(self, "offset", tuple(float(v) for v in self.offset))
-        object.__setattr__(self, "hsv_ranges", tuple(tuple(int(v) for v in r) for r in self.hsv_ranges))
+        object.__setattr__(self, "appearance", dict(self.appearance))
         if len(self.offset) != 3:
             raise InputError(f"marker {self.name!r}: offset must have 3 components, got {len(self.offset)}")
-        for r in self.hsv_ranges:
-            if len(r) != 6:
-                raise InputError(f"marker {self.name!r}: an HSV range is 6 integers "
-                                 f"(h_lo, s_lo, v_lo, h_hi, s_hi, v_hi), got {r}")
         if not self.s >= 0:
             raise InputError(f"marker {self.name!r}: s must be >= 0 m, got {self.s}")
-
-    @property
-    def hsv_center(self) -> tuple[float, float, float]:
-        """A representative HSV colour (for rendering), hue wrap handled."""
-        if not self.hsv_ranges:
-            return (0.0, 0.0, 255.0)
-        if len(self.hsv_ranges) > 1 and any(r[0] == 0 for r in self.hsv_ranges):
-            h = 0.0  # red: the ranges straddle the wrap
-        else:
-            r = self.hsv_ranges[0]
-            h = (r[0] + r[3]) / 2
-        r = self.hsv_ranges[0]
-        return (h, (r[1] + r[4]) / 2, (r[2] + r[5]) / 2)
 
 
 @dataclass(frozen=True)
@@ -216,7 +199,7 @@ class Robot:
 # --------------------------------------------------------------------- TOML io
 
 _SEGMENT_KEYS = {"length_m", "tendon_offset_m", "tendon_angles_deg", "n_sections", "disk_diameter_m"}
-_MARKER_KEYS = {"name", "s_m", "offset_m", "hsv_ranges", "diameter_m"}
+_MARKER_KEYS = {"name", "s_m", "offset_m"}  # the rest of a marker table is its appearance
 _ACTUATOR_KEYS = {"stroke_m", "speed_m_s"}
 _TOP_KEYS = {"name", "segments", "actuators", "markers", "description"}
 
@@ -278,28 +261,18 @@ def robot_from_dict(data: dict, path=None) -> Robot:
     markers = []
     for k, m in enumerate(data.get("markers", [])):
         where = f"markers[{k}]"
-        _check_keys(m, _MARKER_KEYS, where, path)
+        if not isinstance(m, dict):
+            raise FileFormatError(path, where, f"expected a table, got {type(m).__name__}")
         if not isinstance(m.get("name"), str):
             raise FileFormatError(path, f"{where}.name", f"expected a string, got {m.get('name')!r}")
         offset = m.get("offset_m", [0.0, 0.0, 0.0])
         if (not isinstance(offset, list) or len(offset) != 3
                 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in offset)):
             raise FileFormatError(path, f"{where}.offset_m", f"expected 3 numbers (m), got {offset!r}")
-        ranges = m.get("hsv_ranges", [])
-        if not isinstance(ranges, list) or not all(
-                isinstance(r, list) and len(r) == 6 and all(isinstance(v, int) and not isinstance(v, bool) for v in r)
-                for r in ranges):
-            raise FileFormatError(path, f"{where}.hsv_ranges",
-                                  f"expected a list of [h_lo, s_lo, v_lo, h_hi, s_hi, v_hi] integer lists, got {ranges!r}")
-        for r in ranges:
-            if not (0 <= r[0] <= r[3] <= 180 and 0 <= r[1] <= r[4] <= 255 and 0 <= r[2] <= r[5] <= 255):
-                raise FileFormatError(path, f"{where}.hsv_ranges",
-                                      f"expected 0 <= lo <= hi with H <= 180 and S, V <= 255, got {r}")
         try:
             markers.append(Marker(
                 name=m["name"], s=_number(m, "s_m", where, path), offset=tuple(offset),
-                hsv_ranges=tuple(tuple(r) for r in ranges),
-                diameter=_number(m, "diameter_m", where, path, required=False, default=0.01, positive=True),
+                appearance={k: v for k, v in m.items() if k not in _MARKER_KEYS},
             ))
         except InputError as e:
             raise FileFormatError(path, where, str(e)) from None
@@ -326,8 +299,7 @@ def robot_to_dict(robot: Robot) -> dict:
         if s.disk_diameter is not None:
             seg["disk_diameter_m"] = s.disk_diameter
         out["segments"].append(seg)
-    out["markers"] = [{"name": m.name, "s_m": m.s, "offset_m": list(m.offset),
-                       "hsv_ranges": [list(r) for r in m.hsv_ranges], "diameter_m": m.diameter}
+    out["markers"] = [{"name": m.name, "s_m": m.s, "offset_m": list(m.offset), **m.appearance}
                       for m in robot.markers]
     return out
 

@@ -137,10 +137,10 @@ def _session(p: argparse.ArgumentParser):
                    help="fault injection (virtual): seize actuator TENDON at T s in the closed-loop run")
 
     def run(args):
-        from tdcr.calib.robot import load_robot
         from tdcr.control.compare import compare, table
+        from tdcr.control.robots import open_robot
         from tdcr.control.session import run_session
-        robot = load_robot(args.robot)
+        robot = open_robot(args.robot)
         opts = session_options_from_args(args)
         report = run_session(args.out, robot, opts, rerun_args=session_rerun_args(args))
         if report.get("dry_run"):

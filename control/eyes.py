@@ -1,7 +1,9 @@
 """The eyes: marker detector + camera model + tip filter, one camera frame at a time.
 
-Composes the robot description (tdcr.calib: where the markers sit, their
-colours and sizes) with tdcr.tracking (detector, camera, filter). What a live
+Composes the robot description (tdcr.calib: where the markers sit) with
+tdcr.tracking (the markers' appearance, detector, camera, filter). The
+detector follows from the markers' appearance through the registry of
+:mod:`tdcr.tracking.detectors` (colour discs, ArUco squares). What a live
 run, a virtual rig and ``tdcr replay`` all run per frame:
 
     image(s) --detect--> pixel centroids --camera--> metric marker positions
@@ -20,12 +22,15 @@ from dataclasses import dataclass
 
 import numpy as np
 from tdcr.calib.robot import Robot
+from tdcr.control.robots import marker_appearances
 from tdcr.tracking.camera import Camera, camera_center, plane_from_pixels, project, triangulate
+from tdcr.tracking.detectors import MarkerTarget, make_detector
 from tdcr.tracking.exceptions import InputError
 from tdcr.tracking.filter import StepFlags, TipFilter, process_noise_from_speed
-from tdcr.tracking.markers import Detection, MarkerSpec, MarkerTracker
+from tdcr.tracking.markers import Detection, MarkerSpec
 
-__all__ = ["FrameTracker", "MultiCameraTracker", "FrameResult", "marker_specs", "tip_speed_bound", "make_eyes"]
+__all__ = ["FrameTracker", "MultiCameraTracker", "FrameResult", "marker_specs", "marker_targets", "tip_speed_bound",
+           "make_eyes"]
 
 _NORMAL = np.array([0.0, 1.0, 0.0])
 
@@ -45,18 +50,46 @@ def _straight_marker_positions(robot: Robot) -> dict[str, np.ndarray]:
     return {m.name: np.array([m.offset[0], m.offset[1], m.s + m.offset[2]]) for m in robot.markers}
 
 
-def marker_specs(robot: Robot, camera: Camera) -> list[MarkerSpec]:
-    """Tracker specs from the robot's markers; expected size from the straight pose's depth."""
+def marker_targets(robot: Robot, camera: Camera) -> list[MarkerTarget]:
+    """What the detector looks for: each marker's appearance and image size at the straight pose's depth.
+
+    Parameters
+    ----------
+    robot : Robot
+    camera : Camera
+        With extrinsics (else the sizes are None).
+
+    Returns
+    -------
+    list of MarkerTarget
+        Base first.
+    """
     pos = _straight_marker_positions(robot)
     T = camera.base2camera
-    specs = []
-    for k, m in enumerate(robot.markers):
-        d_px = None
+    targets = []
+    for k, (name, app) in enumerate(marker_appearances(robot).items()):
+        size_px = None
         if T is not None:
-            depth = float(T[2, :3] @ pos[m.name] + T[2, 3])
-            d_px = camera.focal_px * m.diameter / depth if depth > 0 else None
-        specs.append(MarkerSpec(m.name, m.hsv_ranges, d_px, k))
-    return specs
+            depth = float(T[2, :3] @ pos[name] + T[2, 3])
+            size_px = camera.focal_px * app.size / depth if depth > 0 else None
+        targets.append(MarkerTarget(name, app, size_px, k))
+    return targets
+
+
+def marker_specs(robot: Robot, camera: Camera) -> list[MarkerSpec]:
+    """Colour-tracker specs of the robot's colour-disc markers (expected size from the straight pose).
+
+    Parameters
+    ----------
+    robot : Robot
+    camera : Camera
+
+    Returns
+    -------
+    list of MarkerSpec
+    """
+    return [MarkerSpec(t.name, t.appearance.hsv_ranges, t.size_px, t.order) for t in marker_targets(robot, camera)
+            if t.appearance.kind == "colour_disc"]
 
 
 @dataclass(frozen=True)
@@ -90,7 +123,7 @@ class FrameTracker:
     camera : Camera
         With extrinsics.
     robot : Robot
-        Markers with HSV ranges; the ``tip`` marker (else the most distal) is filtered.
+        Markers with an appearance (colour or ArUco); the ``tip`` marker (else the most distal) is filtered.
     sigma_px : float
         Centroid noise of a perfect detection (px); lower quality inflates it
         as sigma_px (1 + ((1 - quality) / 0.1)^2) (a partly covered marker's
@@ -121,18 +154,16 @@ class FrameTracker:
             raise InputError("replay needs a camera file with base2camera (run the extrinsics calibration)")
         if not robot.markers:
             raise InputError(f"robot {robot.name!r} has no markers to track")
-        for m in robot.markers:
-            if not m.hsv_ranges:
-                raise InputError(f"marker {m.name!r} has no hsv_ranges in the robot file")
         self.camera, self.robot = camera, robot
-        self.specs = marker_specs(robot, camera)
+        self.specs = marker_targets(robot, camera)
         self.names = [s.name for s in self.specs]
         tip = robot.tip_marker
         self.tip_name = tip.name
         self.tip_index = self.names.index(tip.name)
         self.planes = {m.name: np.array([0.0, m.offset[1], 0.0]) for m in robot.markers}
         base_px = project(camera, np.array([0.0, robot.markers[0].offset[1], 0.0]))
-        self.tracker = MarkerTracker(self.specs, chain_start_px=base_px)
+        self.tracker = make_detector(self.specs, chain_start_px=base_px, camera_matrix=camera.camera_matrix,
+                                     dist_coeffs=camera.dist_coeffs)
         self.sigma_px = float(sigma_px)
         if not plane_std >= 0:
             raise InputError(f"plane_std must be >= 0 m, got {plane_std}")
@@ -146,7 +177,7 @@ class FrameTracker:
         self._misses = {n: 0 for n in self.names}
         self._t = None
         self.last_detections = None
-        self._radius_px = {s.name: (s.diameter_px or 10.0) / 2 for s in self.specs}
+        self._radius_px = {s.name: (s.size_px or 10.0) / 2 for s in self.specs}
 
     def _tip_prediction(self):
         f = self.filter

@@ -15,9 +15,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from tdcr.calib.robot import Robot, load_robot, robot_from_dict
+from tdcr.calib.robot import Robot, robot_from_dict
 from tdcr.control.eyes import FrameTracker, MultiCameraTracker
 from tdcr.control.recording import TrackWriter, camera_from_dict, read_meta
+from tdcr.control.robots import marker_appearances, open_robot
 from tdcr.tracking.camera import Camera, load_camera
 from tdcr.tracking.exceptions import FileFormatError, InputError
 from tdcr.tracking.video import VideoReader
@@ -155,6 +156,7 @@ def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
         if key not in meta:
             raise FileFormatError(meta_path, key, "missing")
     robot = robot_from_dict(meta["robot"], meta_path)
+    marker_appearances(robot, meta_path)
     if meta.get("videos"):
         # a multi-camera recording: one video per camera, tracked together (triangulated)
         videos = [folder / v for v in meta["videos"]]
@@ -187,4 +189,4 @@ def replay_source(source, *, camera=None, robot=None, out=None, **kw) -> ReplayR
     if camera is None or robot is None:
         raise InputError("a plain video needs --camera CAMERA.yaml and --robot ROBOT.toml")
     out = out if out is not None else src.with_name(src.stem + "_replay")
-    return replay_video(src, load_camera(camera), load_robot(robot), out, **kw)
+    return replay_video(src, load_camera(camera), open_robot(robot), out, **kw)

@@ -5,6 +5,7 @@ import time
 import numpy as np
 import pytest
 from tdcr.calib.robot import builtin_robot
+from tdcr.control.robots import marker_appearances
 from tdcr.control.sim.render import SceneRenderer, marker_bgr, planar_cc_pose
 from tdcr.tracking.camera import Camera, default_camera, project
 from tdcr.tracking.exceptions import InputError
@@ -23,7 +24,7 @@ def test_truth_is_the_projection_and_markers_are_drawn_there(robot):
     for n, p in mk.items():
         np.testing.assert_allclose(truth[n], project(cam, p), atol=1e-12)
         u, v = np.rint(truth[n]).astype(int)
-        assert np.abs(img[v, u].astype(int) - marker_bgr(robot.marker(n))).max() <= 12  # gain drift only
+        assert np.abs(img[v, u].astype(int) - marker_bgr(marker_appearances(robot)[n])).max() <= 12  # gain drift only
     assert not any(occ.values())
 
 
@@ -37,7 +38,7 @@ def test_planar_pose_markers_stay_in_their_plane(robot):
 
 
 def test_tip_colour_is_distinct(robot):
-    cols = {n: np.array(marker_bgr(robot.marker(n)), float) for n in (m.name for m in robot.markers)}
+    cols = {n: np.array(marker_bgr(marker_appearances(robot)[n]), float) for n in (m.name for m in robot.markers)}
     assert min(np.linalg.norm(cols["tip"] - c) for n, c in cols.items() if n != "tip") > 100
 
 

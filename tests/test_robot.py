@@ -48,8 +48,8 @@ GOOD_SEGMENT = "[[segments]]\nlength_m = 0.2\ntendon_offset_m = 0.03\n"
     ("name = 'x'\n[[segments]]\nlength_m = 0.2\n", "segments[0].tendon_offset_m", "missing"),
     ("name = 'x'\n[[segments]]\nlength_m = '0.2'\ntendon_offset_m = 0.03\n", "segments[0].length_m", "number"),
     ("name = 'x'\n" + GOOD_SEGMENT + "tendon_angles_deg = [0, 90]\n", "tendon_angles_deg", ">= 3"),
-    ("name = 'x'\n" + GOOD_SEGMENT + "[[markers]]\nname = 'a'\ns_m = 0.1\nhsv_ranges = [[0, 0, 0]]\n",
-     "markers[0].hsv_ranges", "h_lo"),
+    # a marker's appearance keys (hsv_ranges, aruco_id, ...) are checked by tdcr.control.robots.open_robot:
+    # tests/test_aruco.py::test_bad_appearance_names_file_and_field
     ("name = 'x'\n" + GOOD_SEGMENT + "[[markers]]\nname = 'a'\ns_m = 0.5\n", "markers[0]", "beyond"),
     ("name = 'x'\nsegments = [", "bad.toml", "not valid TOML"),
     ("name = 'x'\n", "segments", "at least one"),

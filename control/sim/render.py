@@ -10,8 +10,13 @@ frame, so it must cost a few ms per 1280x720 frame:
   window of which is added per frame (cv2.addWeighted does gain and noise in
   one pass);
 - only the body (cv2 polylines, LINE_AA, sub-pixel ``shift``) and the
-  markers (an analytically anti-aliased disc in a small patch each, so the
-  drawn centre is exactly the projected centre) are drawn per frame.
+  markers are drawn per frame, each by the drawer of its appearance kind
+  (tdcr.tracking.appearance): a colour disc as an analytically anti-aliased
+  disc in a small patch, so the drawn centre is exactly the projected
+  centre; an ArUco square as a planar patch on its disk, posed by the
+  backbone frame at the marker and mapped through the lens model pixel by
+  pixel (:meth:`SceneRenderer._draw_aruco`), so its drawn centre is the
+  projected centre too.
 
 Calibration images: :meth:`SceneRenderer.render_board_view` draws a chessboard
 at 4x resolution (polygons with sub-pixel ``shift``, edges subdivided so lens
@@ -25,28 +30,108 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from tdcr.control.robots import marker_appearances
+from tdcr.tracking.appearance import ArucoSquare, aruco_dictionary
 from tdcr.tracking.camera import BoardTarget, Camera, Chessboard, project
 from tdcr.tracking.exceptions import InputError
 
-__all__ = ["SceneRenderer", "planar_cc_pose", "marker_bgr"]
+__all__ = ["SceneRenderer", "planar_cc_pose", "marker_bgr", "aruco_texture", "marker_rotations"]
 
 _SHIFT = 4  # cv2 fixed-point bits: 1/16 px vertex resolution
 _ONE = 1 << _SHIFT
 
 
-def marker_bgr(marker) -> tuple[int, int, int]:
-    """BGR colour (0..255) of a marker's ``hsv_center`` at full saturation and value.
+def marker_bgr(disc) -> tuple[int, int, int]:
+    """BGR colour (0..255) of a colour disc's ``hsv_center`` at full saturation and value.
 
     The centre of an HSV range is usually a dull colour near the range's low
     edge in S and V; a real marker is bright, so S and V are pushed toward
     the top of the range.
+
+    Parameters
+    ----------
+    disc : tdcr.tracking.appearance.ColourDisc
+
+    Returns
+    -------
+    (b, g, r) : tuple of int
     """
-    h, s, v = marker.hsv_center
-    r = marker.hsv_ranges[0] if marker.hsv_ranges else (0, 0, 0, 180, 0, 255)
+    h, s, v = disc.hsv_center
+    r = disc.hsv_ranges[0] if disc.hsv_ranges else (0, 0, 0, 180, 0, 255)
     s = 0.25 * s + 0.75 * r[4] * 0.95
     v = 0.25 * v + 0.75 * r[5] * 0.9
     px = np.array([[[h, s, v]]], dtype=np.uint8)
     return tuple(int(c) for c in cv2.cvtColor(px, cv2.COLOR_HSV2BGR)[0, 0])
+
+
+#: printed ArUco: black ink and white paper levels (DN of 255), before the lighting gain
+ARUCO_BLACK, ARUCO_WHITE = 28.0, 228.0
+
+
+def aruco_texture(square: ArucoSquare, px_per_module: int = 12) -> tuple[np.ndarray, float]:
+    """A printed ArUco marker with a one-module white margin, and its half-size.
+
+    Parameters
+    ----------
+    square : tdcr.tracking.appearance.ArucoSquare
+    px_per_module : int
+        Texture pixels per bit cell.
+
+    Returns
+    -------
+    texture : ndarray, shape (N, N, 2), float32
+        Ink levels (:data:`ARUCO_BLACK` / :data:`ARUCO_WHITE`) and coverage
+        (1): sampled together, with 0 outside, they give premultiplied ink.
+    half_size : float
+        Half the side of the printed patch, margin included (m).
+    """
+    d = aruco_dictionary(square.dictionary)
+    cells = d.markerSize + 2  # bits plus the one-cell black border
+    img = cv2.aruco.generateImageMarker(d, square.marker_id, cells * px_per_module, borderBits=1)
+    img = cv2.copyMakeBorder(img, px_per_module, px_per_module, px_per_module, px_per_module, cv2.BORDER_CONSTANT,
+                             value=255)
+    ink = np.where(img > 127, ARUCO_WHITE, ARUCO_BLACK).astype(np.float32)
+    return np.dstack([ink, np.ones_like(ink)]), square.side / 2 * (cells + 2) / cells
+
+
+def marker_rotations(robot, names, positions: dict, backbone) -> dict:
+    """Each marker's local frame rotation (3, 3): of the backbone frame that carries it.
+
+    The renderer is handed marker positions and backbone frames, not the
+    marker frames; the frame carrying a marker is the one whose
+    ``R @ offset + origin`` lands nearest the marker's position (exact for
+    markers on disks, which are backbone frames; between frames, off by at
+    most half a sampling step's rotation).
+
+    Parameters
+    ----------
+    robot : tdcr.calib.robot.Robot
+    names : list of str
+    positions : dict name -> (3,)
+        Marker positions in {B} (m).
+    backbone : ndarray, shape (n, 4, 4) or (n, 3)
+        Frames (or points: the frame is then built from the tangent, x in the x-z plane).
+
+    Returns
+    -------
+    dict name -> ndarray (3, 3)
+    """
+    bb = np.asarray(backbone, dtype=np.float64)
+    if bb.ndim == 2:
+        t = np.gradient(bb, axis=0)
+        t /= np.linalg.norm(t, axis=1, keepdims=True)
+        x = np.cross([0.0, 1.0, 0.0], t)
+        x /= np.linalg.norm(x, axis=1, keepdims=True)
+        R = np.stack([x, np.cross(t, x), t], axis=2)
+        o = bb
+    else:
+        R, o = bb[:, :3, :3], bb[:, :3, 3]
+    out = {}
+    for n in names:
+        off = np.asarray(robot.marker(n).offset)
+        err = np.linalg.norm(R @ off + o - np.asarray(positions[n]), axis=1)
+        out[n] = R[int(np.argmin(err))]
+    return out
 
 
 def planar_cc_pose(robot, kappa: float, n_points: int = 57):
@@ -140,7 +225,11 @@ class SceneRenderer:
         self.body_diameter = body_diameter
         disk = [s.disk_diameter for s in robot.segments if s.disk_diameter]
         self.disk_diameter = disk[0] if disk else 0.08
-        self.colours = {m.name: marker_bgr(m) for m in robot.markers}
+        self.appearances = marker_appearances(robot)
+        # each appearance kind has its drawer: draw(img, name, uv, depth, position, rotation) -> radius (px)
+        self._drawers = {"colour_disc": self._draw_colour_disc, "aruco": self._draw_aruco}
+        self.colours = {n: marker_bgr(a) for n, a in self.appearances.items() if a.kind == "colour_disc"}
+        self._textures = {n: aruco_texture(a) for n, a in self.appearances.items() if a.kind == "aruco"}
         self.background = self._texture(camera.width, camera.height)
         self._pad = 64
         h, w = camera.height + self._pad, camera.width + self._pad
@@ -151,6 +240,7 @@ class SceneRenderer:
             self._noise = np.full((1, h, w, 3), 128, np.uint8)
         self._phase = self.rng.uniform(0, 2 * np.pi)
         self._events: list[_Occlusion] = []
+        self._norm = None  # undistortion grid, made on the first ArUco frame
 
     # ------------------------------------------------------------ scene parts
     def _texture(self, w, h):
@@ -213,6 +303,77 @@ class SceneRenderer:
         patch = img[y0:y1, x0:x1].astype(np.float32)
         img[y0:y1, x0:x1] = np.rint(patch + cov * (np.asarray(colour, np.float32) - patch)).astype(np.uint8)
 
+    def _draw_colour_disc(self, img, name, uv, depth, position, rotation):
+        """A colour disc facing the camera; returns its radius (px)."""
+        r = self.camera.focal_px * self.appearances[name].diameter / 2 / depth
+        self._disc(img, uv[0], uv[1], r, self.colours[name])
+        return r
+
+    def _draw_aruco(self, img, name, uv, depth, position, rotation, supersample: int = 2):
+        """A printed ArUco patch on the marker's disk; returns half its square's side (px).
+
+        The patch lies in the plane through the marker normal to its offset
+        direction (facing out of the disk's rim), its rows running from the
+        tip toward the base. Every pixel of a ``supersample`` x finer grid
+        is undistorted to a ray (interpolated in :meth:`_normalised_grid`)
+        and met with the patch plane (a homography from normalised
+        coordinates to the texture), the texture is sampled there
+        bilinearly (its cells about one fine pixel: a box filter) and the
+        grid area-averaged back: edge pixels get their covered fraction
+        and the drawn centre is the projected centre, lens distortion included.
+        """
+        cam, S = self.camera, int(supersample)
+        tex, half = self._textures[name]
+        off = np.asarray(self.robot.marker(name).offset)
+        normal = rotation @ (off / np.linalg.norm(off) if np.linalg.norm(off) > 0 else np.array([0.0, -1.0, 0.0]))
+        t = rotation[:, 2] - (rotation[:, 2] @ normal) * normal
+        t /= np.linalg.norm(t)
+        right, down = np.cross(t, normal), -t
+        corners = position + half * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) @ np.stack([right, down])
+        c_uv = project(cam, corners)
+        h, w = img.shape[:2]
+        x0, y0 = max(int(np.floor(c_uv[:, 0].min())) - 1, 0), max(int(np.floor(c_uv[:, 1].min())) - 1, 0)
+        x1, y1 = min(int(np.ceil(c_uv[:, 0].max())) + 2, w), min(int(np.ceil(c_uv[:, 1].max())) + 2, h)
+        if x1 - x0 < 2 or y1 - y0 < 2:
+            return 0.0
+        Tc = cam.base2camera
+        cc = corners @ Tc[:3, :3].T + Tc[:3, 3]
+        N = tex.shape[0]
+        H = cv2.getPerspectiveTransform((cc[:, :2] / cc[:, 2:]).astype(np.float32),
+                                        np.float32([[-0.5, -0.5], [N - 0.5, -0.5], [N - 0.5, N - 0.5], [-0.5, N - 0.5]]))
+        # fine pixel i sits at frame coordinate x0 + (i + 0.5) / S - 0.5
+        g = self._GRID
+        fx = ((x0 + (np.arange((x1 - x0) * S) + 0.5) / S - 0.5) / g).astype(np.float32)
+        fy = ((y0 + (np.arange((y1 - y0) * S) + 0.5) / S - 0.5) / g).astype(np.float32)
+        X, Y = np.meshgrid(fx, fy)
+        xy = cv2.remap(self._normalised_grid(), X, Y, cv2.INTER_LINEAR).astype(np.float64)
+        den = H[2, 0] * xy[..., 0] + H[2, 1] * xy[..., 1] + H[2, 2]
+        mx = ((H[0, 0] * xy[..., 0] + H[0, 1] * xy[..., 1] + H[0, 2]) / den).astype(np.float32)
+        my = ((H[1, 0] * xy[..., 0] + H[1, 1] * xy[..., 1] + H[1, 2]) / den).astype(np.float32)
+        hi = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        lo = cv2.resize(hi, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
+        ink, cov = lo[..., 0:1], lo[..., 1:2]  # premultiplied ink and coverage
+        patch = img[y0:y1, x0:x1].astype(np.float32)
+        img[y0:y1, x0:x1] = np.clip(np.rint(patch * (1.0 - cov) + ink), 0, 255).astype(np.uint8)
+        return float(cam.focal_px * self.appearances[name].side / 2 / depth)
+
+    _GRID = 4  # px between the samples of the undistortion grid
+
+    def _normalised_grid(self) -> np.ndarray:
+        """Normalised image coordinates of every 4th frame pixel, (rows, cols, 2) float32 (computed once).
+
+        The undistortion is smooth: bilinear interpolation between samples 4 px
+        apart is off by ~3e-4 px at the default camera's distortion.
+        """
+        if self._norm is None:
+            g, cam = self._GRID, self.camera
+            gx, gy = np.meshgrid(np.arange(0, cam.width + 2 * g, g, dtype=np.float64),
+                                 np.arange(0, cam.height + 2 * g, g, dtype=np.float64))
+            xy = cv2.undistortPoints(np.stack([gx, gy], -1).reshape(-1, 1, 2), cam.camera_matrix, cam.dist_coeffs,
+                                     criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-12))
+            self._norm = xy.reshape(gx.shape + (2,)).astype(np.float32)
+        return self._norm
+
     # ----------------------------------------------------------------- frames
     def render(self, marker_positions_base: dict, backbone_base, t_s: float, occlude=()):
         """Render one frame.
@@ -238,18 +399,18 @@ class SceneRenderer:
         """
         img = self.background.copy()
         self._draw_body(img, backbone_base)
-        names = [n for n in marker_positions_base if n in self.colours]
+        names = [n for n in marker_positions_base if n in self.appearances]
         P = np.array([marker_positions_base[n] for n in names], dtype=np.float64).reshape(-1, 3)
         uv = project(self.camera, P)
         depth = P @ self.camera.base2camera[2, :3] + self.camera.base2camera[2, 3]
-        f = self.camera.focal_px
+        rot = (marker_rotations(self.robot, [n for n in names if n in self._textures], marker_positions_base,
+                                backbone_base) if self._textures else {})
         truth, radius = {}, {}
         for k in np.argsort(-depth):  # far first
             n = names[k]
-            r = f * self.robot.marker(n).diameter / 2 / depth[k]
-            self._disc(img, uv[k, 0], uv[k, 1], r, self.colours[n])
+            draw = self._drawers[self.appearances[n].kind]
+            radius[n] = draw(img, n, uv[k], depth[k], P[k], rot.get(n))
             truth[n] = uv[k].copy()
-            radius[n] = r
         occluded = {n: False for n in names}
         # random occlusion events: a grey object over part or all of one marker for a few frames
         if names and self.occlusion_rate > 0 and self.rng.random() < self.occlusion_rate:
@@ -265,7 +426,8 @@ class SceneRenderer:
                 R = ev.radius * radius[ev.name]
                 cv2.circle(img, tuple(self._fixed(c)), int(round(R * _ONE)), (105, 108, 110), -1, cv2.LINE_AA, _SHIFT)
                 for n in truth:
-                    if np.hypot(*(truth[n] - c)) < R + radius[n]:
+                    reach = radius[n] * (math.sqrt(2) if n in self._textures else 1.0)  # a square's corners
+                    if np.hypot(*(truth[n] - c)) < R + reach:
                         occluded[n] = True
             ev.frames_left -= 1
         self._events = [e for e in self._events if e.frames_left > 0]
