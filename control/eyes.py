@@ -41,6 +41,15 @@ def tip_speed_bound(robot: Robot) -> float:
     theta = (2 / (N d)) sum Delta_i cos sigma_i, so one tendon at speed v turns
     the tip by 2 v / (N d) rad/s and antagonistic tendons at most double it;
     the tip moves at most ell * theta_dot.
+
+    Parameters
+    ----------
+    robot : Robot
+
+    Returns
+    -------
+    float
+        (m/s).
     """
     seg = robot.segments[0]
     return 2 * 2 * robot.actuators.speed / (seg.n_tendons * seg.tendon_offset) * robot.length
@@ -266,7 +275,7 @@ class MultiCameraTracker:
     ----------
     cameras : sequence of Camera (>= 2), with extrinsics in the same base frame
     robot : Robot
-    sigma_px, q, max_marker_misses, max_coast
+    sigma_px, q, max_marker_misses, max_coast, history
         As for :class:`FrameTracker`.
     """
 

@@ -141,6 +141,14 @@ def planar_cc_pose(robot, kappa: float, n_points: int = 57):
     backbone p(s) = ((1 - cos k s)/k, 0, sin(k s)/k), frame R(s) = Ry(k s),
     markers at p(s) + R(s) offset.
 
+    Parameters
+    ----------
+    robot : Robot
+    kappa : float
+        Curvature (1/m).
+    n_points : int
+        Backbone frames.
+
     Returns
     -------
     markers : dict name -> ndarray (3,)
@@ -210,6 +218,8 @@ class SceneRenderer:
         Relative amplitude of the slow gain drift (period 23 s).
     body_diameter : float
         Diameter of the drawn tube (m).
+    n_noise_frames : int
+        Precomputed noise fields cycled through (drawing fresh noise per frame costs more than rendering).
     """
 
     def __init__(self, camera: Camera, robot, seed: int = 0, *, occlusion_rate: float = 0.004,
