@@ -278,3 +278,25 @@ def test_aruco_session_closes_the_loop(tmp_path):
     true = np.array([[float(r[f"tip_{a}"]) for a in "xyz"] for r in truth])
     e = np.linalg.norm(seen - true, axis=1)
     assert np.mean(np.isfinite(e)) >= 0.9 and np.sqrt(np.nanmean(e ** 2)) <= 0.3e-3
+
+
+def test_the_detector_example_of_docs_extending(tmp_path, monkeypatch):
+    """docs/extending.md's detector plug-in, as written there, replaces the ArUco detector of the eyes."""
+    import re
+    import sys
+    from pathlib import Path
+
+    from tdcr.control.eyes import FrameTracker
+    text = (Path(__file__).resolve().parents[1] / "docs" / "extending.md").read_text(encoding="utf-8")
+    code = next(b for b in re.findall(r"```python\n(.*?)```", text, re.S) if b.startswith("# plain_aruco.py\n"))
+    (tmp_path / "plain_aruco.py").write_text(code, encoding="utf-8")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setitem(DETECTORS, "aruco", DETECTORS["aruco"])  # restored after the test
+    monkeypatch.delitem(sys.modules, "plain_aruco", raising=False)
+    import plain_aruco
+    eyes = FrameTracker(CAM, ARUCO)
+    assert isinstance(eyes.tracker, plain_aruco.PlainAruco)
+    img, truth, _ = _frames(ARUCO, CAM, [4.0])[0]
+    out = eyes.tracker.detect(img)
+    for n in truth:  # OpenCV's corners: 0.079 px RMS, max 0.14 px (test_centre_accuracy_against_the_rendered_truth)
+        assert out[n].ok and np.hypot(*(out[n].uv - truth[n])) < 0.3

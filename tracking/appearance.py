@@ -168,8 +168,9 @@ class ArucoSquare:
         return {"aruco_id": self.marker_id, "aruco_dict": self.dictionary, "size_m": self.side}
 
 
-#: Appearance kinds, each claimed by the key only it has; the last is the default.
+#: Appearance kinds: kind -> (class, the key only it has); the one without a key is the default (last).
 APPEARANCES = {"aruco": (ArucoSquare, "aruco_id"), "colour_disc": (ColourDisc, None)}
+#: The built-in appearance keys (a registered kind adds its own).
 APPEARANCE_KEYS = frozenset().union(*(cls.keys for cls, _ in APPEARANCES.values()))
 
 
@@ -202,11 +203,13 @@ def appearance_from_dict(table: dict, where: str = "marker", path=None):
         An unknown key, keys of two kinds, or a bad value; the message names
         the file and the field.
     """
-    unknown = set(table) - APPEARANCE_KEYS
+    allowed = frozenset().union(*(cls.keys for cls, _ in APPEARANCES.values()))
+    unknown = set(table) - allowed
     if unknown:
         raise FileFormatError(path, where, f"unknown key(s) {sorted(unknown)}; allowed: name, s_m, offset_m, "
-                                           f"{', '.join(sorted(APPEARANCE_KEYS))}")
-    cls = next(c for c, trigger in APPEARANCES.values() if trigger is None or trigger in table)
+                                           f"{', '.join(sorted(allowed))}")
+    kinds = sorted(APPEARANCES.values(), key=lambda ct: ct[1] is None)  # keyed kinds first, the default last
+    cls = next(c for c, trigger in kinds if trigger is None or trigger in table)
     foreign = set(table) - cls.keys
     if foreign:
         raise FileFormatError(path, where, f"key(s) {sorted(foreign)} do not apply to a {cls.kind} marker "

@@ -351,15 +351,17 @@ class SceneRenderer:
         N = tex.shape[0]
         H = cv2.getPerspectiveTransform((cc[:, :2] / cc[:, 2:]).astype(np.float32),
                                         np.float32([[-0.5, -0.5], [N - 0.5, -0.5], [N - 0.5, N - 0.5], [-0.5, N - 0.5]]))
-        # fine pixel i sits at frame coordinate x0 + (i + 0.5) / S - 0.5
+        # texture coordinates at the frame's pixel centres (undistortion interpolated from the grid, then H) ...
         g = self._GRID
-        fx = ((x0 + (np.arange((x1 - x0) * S) + 0.5) / S - 0.5) / g).astype(np.float32)
-        fy = ((y0 + (np.arange((y1 - y0) * S) + 0.5) / S - 0.5) / g).astype(np.float32)
-        X, Y = np.meshgrid(fx, fy)
+        X, Y = np.meshgrid((np.arange(x0, x1) / g).astype(np.float32), (np.arange(y0, y1) / g).astype(np.float32))
         xy = cv2.remap(self._normalised_grid(), X, Y, cv2.INTER_LINEAR).astype(np.float64)
         den = H[2, 0] * xy[..., 0] + H[2, 1] * xy[..., 1] + H[2, 2]
-        mx = ((H[0, 0] * xy[..., 0] + H[0, 1] * xy[..., 1] + H[0, 2]) / den).astype(np.float32)
-        my = ((H[1, 0] * xy[..., 0] + H[1, 1] * xy[..., 1] + H[1, 2]) / den).astype(np.float32)
+        m = np.stack([(H[0, 0] * xy[..., 0] + H[0, 1] * xy[..., 1] + H[0, 2]) / den,
+                      (H[1, 0] * xy[..., 0] + H[1, 1] * xy[..., 1] + H[1, 2]) / den], -1).astype(np.float32)
+        # ... and at the fine pixels: fine pixel i sits at frame coordinate (i + 0.5) / S - 0.5, cv2.resize's
+        # alignment; the map is smooth (a homography of a smooth undistortion), bilinear between pixels is exact enough
+        m_hi = cv2.resize(m, ((x1 - x0) * S, (y1 - y0) * S), interpolation=cv2.INTER_LINEAR)
+        mx, my = m_hi[..., 0], m_hi[..., 1]
         hi = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
         lo = cv2.resize(hi, (x1 - x0, y1 - y0), interpolation=cv2.INTER_AREA)
         ink, cov = lo[..., 0:1], lo[..., 1:2]  # premultiplied ink and coverage
