@@ -54,17 +54,18 @@ def _baseline_full_frame(frame, specs):
 
 
 def _best_ms(fn, frames, rounds=3):
+    """CPU ms per frame (all threads of this process: less sensitive to the shared machine's load), best of rounds."""
     best = np.inf
-    for _ in range(rounds):  # the machine is shared: best of a few rounds
-        t0 = time.perf_counter()
+    for _ in range(rounds):
+        t0 = time.process_time()
         for i, f in enumerate(frames):
             fn(i, f)
-        best = min(best, (time.perf_counter() - t0) / len(frames) * 1e3)
+        best = min(best, (time.process_time() - t0) / len(frames) * 1e3)
     return best
 
 
 def detector_rows(n: int = 40) -> list[dict]:
-    """Detection time per frame and centre accuracy: colour discs vs ArUco squares, same poses and camera.
+    """Detection CPU time per frame and centre accuracy: colour discs vs ArUco squares, same poses and camera.
 
     Each robot's frames are rendered lossless; ``predicted`` detects with the
     true centres as predictions (as in tracking), ``full frame`` without any
@@ -78,10 +79,10 @@ def detector_rows(n: int = 40) -> list[dict]:
     for name in ("mosqueda2018", "mosqueda2018_aruco"):
         kind = "ArUco" if name.endswith("aruco") else "colour"
         render_ms, timings, rms = _detector_figures(builtin_robot(name), cam, n)
-        out.append(_row(f"render {kind} markers", render_ms, "ms/frame", base.get("render")))
+        out.append(_row(f"render {kind} markers (CPU)", render_ms, "ms/frame", base.get("render")))
         base.setdefault("render", render_ms)
         for what, ms in timings.items():
-            out.append(_row(f"detect {kind} ({what})", ms, "ms/frame", base.get(what, base.get("predicted"))))
+            out.append(_row(f"detect {kind} ({what}, CPU)", ms, "ms/frame", base.get(what, base.get("predicted"))))
             base.setdefault(what, ms)
         out.append(_row(f"{kind} centre RMS (lossless, predicted)", rms, "px", base.get("rms")))
         base.setdefault("rms", rms)
@@ -92,9 +93,9 @@ def _detector_figures(robot, cam, n):
     r = SceneRenderer(cam, robot, seed=0, occlusion_rate=0.0)
     poses = [planar_cc_pose(robot, _kappa(i / FPS)) for i in range(n)]
     r.render(*poses[0], 0.0)
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     rendered = [r.render(mk, fr, i / FPS) for i, (mk, fr) in enumerate(poses)]
-    render_ms = (time.perf_counter() - t0) / n * 1e3
+    render_ms = (time.process_time() - t0) / n * 1e3
     frames = [f for f, _, _ in rendered]
     truths = [t for _, t, _ in rendered]
     det = make_detector(marker_targets(robot, cam), camera_matrix=cam.camera_matrix, dist_coeffs=cam.dist_coeffs)
