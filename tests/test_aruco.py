@@ -300,3 +300,34 @@ def test_the_detector_example_of_docs_extending(tmp_path, monkeypatch):
     out = eyes.tracker.detect(img)
     for n in truth:  # OpenCV's corners: 0.079 px RMS, max 0.14 px (test_centre_accuracy_against_the_rendered_truth)
         assert out[n].ok and np.hypot(*(out[n].uv - truth[n])) < 0.3
+
+
+def test_replay_of_an_aruco_video_through_the_cli(tmp_path):
+    """``tdcr replay`` with the ArUco robot on the recording codec: the filtered tip against the truth.
+
+    Measured (45 frames, JPEG q80, one camera, ray-plane): 0.028 mm RMS; bound 0.1 mm, as for the colour robot
+    (tests/test_replay.py).
+    """
+    import csv
+
+    from tdcr.control.cli import main
+    from tdcr.tracking.camera import save_camera
+    from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoWriter
+    r = SceneRenderer(CAM, ARUCO, seed=11, occlusion_rate=0.0)
+    video = tmp_path / ("video" + CODECS[DEFAULT_CODEC][1])
+    truth = []
+    with VideoWriter(video, 30, CAM.size, DEFAULT_CODEC) as w:
+        for i in range(45):
+            mk, fr = planar_cc_pose(ARUCO, 6.0 * np.sin(2 * np.pi * i / 30 / 24.0) + 1.0)
+            w.write(r.render(mk, fr, i / 30)[0])
+            truth.append(mk["tip"])
+    save_camera(CAM, tmp_path / "cam.yaml")
+    assert main(["replay", str(video), "--camera", str(tmp_path / "cam.yaml"), "--robot", "mosqueda2018_aruco",
+                 "--out", str(tmp_path / "out"), "--no-rrd"]) == 0
+    rows = list(csv.DictReader(open(tmp_path / "out" / "track.csv")))
+    tip = np.array([[float(x[f"tip_filt_{a}_m"]) for a in "xyz"] for x in rows])
+    err = np.linalg.norm(tip - np.array(truth), axis=1)[10:]
+    rms = float(np.sqrt(np.mean(err ** 2)))
+    print(f"ArUco {DEFAULT_CODEC} replay: filtered tip RMS {rms * 1e3:.4f} mm")
+    assert len(rows) == 45 and rms <= 1e-4
+    assert all(x["coasting"] in ("0", "False") for x in rows)
