@@ -226,7 +226,25 @@ def _number(table, key, where, path, *, required=True, default=None, positive=Fa
 
 
 def robot_from_dict(data: dict, path=None) -> Robot:
-    """Build a :class:`Robot` from the parsed TOML table (see module docstring)."""
+    """Build a :class:`Robot` from the parsed TOML table (see module docstring).
+
+    Parameters
+    ----------
+    data : dict
+        The file's table (or recording.json's ``robot``).
+    path : path, optional
+        The file, for error messages.
+
+    Returns
+    -------
+    Robot
+
+    Raises
+    ------
+    FileFormatError
+        A missing or bad field; the message names the file and the field.
+        A marker's appearance keys are kept as read, not checked here.
+    """
     _check_keys(data, _TOP_KEYS, "", path)
     name = data.get("name", Path(path).stem if path else "robot")
     if not isinstance(name, str):
@@ -288,7 +306,17 @@ def robot_from_dict(data: dict, path=None) -> Robot:
 
 
 def robot_to_dict(robot: Robot) -> dict:
-    """The TOML table of a robot; ``robot_from_dict(robot_to_dict(r)) == r``."""
+    """The TOML table of a robot; ``robot_from_dict(robot_to_dict(r)) == r``.
+
+    Parameters
+    ----------
+    robot : Robot
+
+    Returns
+    -------
+    dict
+        Markers carry their appearance keys unchanged.
+    """
     out: dict = {"name": robot.name,
                  "actuators": {"stroke_m": robot.actuators.stroke, "speed_m_s": robot.actuators.speed},
                  "segments": []}
