@@ -176,17 +176,28 @@ class ArucoTracker:
         preds = self._predictions(predictions_px or {})
         out = {s.name: _missing(s.name) for s in self.specs}
         self._track(img, preds, out)
-        h, w = img.shape[:2]
         found: dict[str, list] = {s.name: [] for s in self.specs}  # name -> [(corners (4, 2), gray, origin)]
         free = [s for s in self.specs if s.name not in preds and not out[s.name].ok]
         if free:
             gray = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
             for dict_name in {s.dictionary for s in free}:
-                self._collect(gray, dict_name, (0, 0), (w, h), found, gray, (0, 0))
+                self._collect(gray, dict_name, found)
         tiled = [s for s in self.specs if s.name in preds and not out[s.name].ok]
         if tiled:
             self._detect_tiles(img, tiled, preds, found)
-        # one find per marker: nearest its prediction (OpenCV's corners are within 0.5 px), else the first
+        chosen = self._choose(found, preds)
+        for image in {id(g): g for _, _, g, _ in chosen}.values():
+            group = [c for c in chosen if c[2] is image]
+            for det, corners, _ in self._measure(group, image):
+                out[det.name] = det
+                self._last[det.name] = corners
+        for s in self.specs:
+            if not out[s.name].ok:
+                self._last.pop(s.name, None)
+        return out
+
+    def _choose(self, found, preds):
+        """One find per marker: nearest its prediction (OpenCV's corners are within 0.5 px), else the first."""
         chosen = []
         for s in self.specs:
             cands = found[s.name]
@@ -197,15 +208,7 @@ class ArucoTracker:
                 cands = [cands[j]] if dist[j] <= hw + 1.0 else []
             if cands:
                 chosen.append((s, *cands[0]))
-        for image in {id(g): g for _, _, g, _ in chosen}.values():
-            group = [c for c in chosen if c[2] is image]
-            for det, corners, _ in self._measure(group, image):
-                out[det.name] = det
-                self._last[det.name] = corners
-        for s in self.specs:
-            if not out[s.name].ok:
-                self._last.pop(s.name, None)
-        return out
+        return chosen
 
     def _track(self, img, preds, out):
         """The fast path: last frame's corners moved by the prediction, edges measured, bits checked.
@@ -287,14 +290,15 @@ class ArucoTracker:
                         found[spec.name].append((c, mosaic, (ox - mx0, oy - my0)))
                         break
 
-    def _collect(self, gray, dict_name, lo, hi, found, image, org):
+    def _collect(self, gray, dict_name, found):
+        """Whole-frame detection (OpenCV's default three threshold windows): the robot's ids only."""
         corners, ids, _ = self._detectors[dict_name].detectMarkers(gray)
         if ids is None:
             return
         for c, i in zip(corners, ids.ravel()):
             spec = self._by_id[dict_name].get(int(i))
             if spec is not None:
-                found[spec.name].append((c.reshape(4, 2).astype(np.float64), image, org))
+                found[spec.name].append((c.reshape(4, 2).astype(np.float64), gray, (0.0, 0.0)))
 
     # ------------------------------------------------------------ measure
     def _measure(self, group, gray):
