@@ -261,7 +261,7 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     limits = session_limits(rig, robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     if opts.quick:
-        test_traj = quick_trajectory(test_traj, int(opts.quick))
+        test_traj = quick_trajectory(test_traj, int(opts.quick), speed=robot.actuators.speed)
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
     exc = with_lead_in(excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)),
                                              opts.hold_s), opts.lead_in_s)
@@ -351,7 +351,7 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     limits = session_limits(rig, robot)
     exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
-    traj = quick_trajectory(test_traj, int(opts.quick)) if opts.quick else test_traj
+    traj = quick_trajectory(test_traj, int(opts.quick), speed=robot.actuators.speed) if opts.quick else test_traj
     plan = [f"dry run: {rig.kind} rig, robot {robot.name!r}, {robot.n_tendons} tendons, {rig.fps:g} fps"]
     cams = rig.cameras
     problems = []

@@ -319,13 +319,25 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float) -> Trajec
     return from_arcs("excitation", robot, np.arange(n_samples) * hold_s, kappa, phi, ell)
 
 
-def quick_trajectory(traj: Trajectory, every: int = 4) -> Trajectory:
-    """Every ``every``-th sample at the same hold time (a shorter run of the same motion).
+def quick_trajectory(traj: Trajectory, every: int = 4, *, speed: float | None = None,
+                     settle_s: float = 1.0) -> Trajectory:
+    """Every ``every``-th sample: a shorter run of the same motion, with holds the actuators can keep.
+
+    Skipping samples makes each step ``every`` times larger; at the
+    trajectory's own hold the slow actuators would still be travelling when a
+    sample is scored (the seed's 2 s hold at quick 8 leaves under 0.5 s after
+    8.8 mm of travel at 5.7 mm/s), so a quick run would measure the actuator
+    speed, not the accuracy. With ``speed`` the hold grows to the longest
+    step's travel time plus ``settle_s``, never below the original hold.
 
     Parameters
     ----------
     traj : Trajectory
     every : int
+    speed : float, optional
+        Actuator speed (m/s); None keeps the original hold.
+    settle_s : float
+        Time left to settle after the longest step's travel (s).
 
     Returns
     -------
@@ -333,6 +345,9 @@ def quick_trajectory(traj: Trajectory, every: int = 4) -> Trajectory:
     """
     idx = np.arange(0, len(traj.t_s), every)
     hold = float(np.median(np.diff(traj.t_s)))
+    if speed is not None and len(idx) > 1:
+        travel = float(np.max(np.abs(np.diff(traj.q[idx], axis=0)))) / float(speed)
+        hold = max(hold, travel + float(settle_s))
     return replace(traj, name=traj.name + "_quick", t_s=np.arange(len(idx)) * hold, kappa=traj.kappa[idx],
                    phi=traj.phi[idx], ell=traj.ell[idx], tip=traj.tip[idx], q=traj.q[idx])
 

@@ -134,3 +134,17 @@ def test_bad_csv_names_the_file_and_the_line(tmp_path, lines, line, what):
         load_trajectory_csv(path, ROBOT)
     assert e.value.path == path and e.value.line == line
     assert str(e.value).startswith(f"{path}:{line}")
+
+
+def test_a_quick_trajectory_holds_long_enough_to_travel_and_settle():
+    from tdcr.control.trajectories import quick_trajectory
+    full = seed_bend(ROBOT)
+    q8 = quick_trajectory(full, 8, speed=ROBOT.actuators.speed, settle_s=1.0)
+    np.testing.assert_array_equal(q8.q, full.q[::8])
+    step = np.max(np.abs(np.diff(q8.q, axis=0)))
+    hold = float(np.median(np.diff(q8.t_s)))
+    assert hold == pytest.approx(step / ROBOT.actuators.speed + 1.0)
+    assert hold > 2.0                                         # the seed's own hold is too short at quick 8
+    # without a speed, or when the steps are small, the original hold stays
+    assert np.median(np.diff(quick_trajectory(full, 8).t_s)) == pytest.approx(2.0)
+    assert np.median(np.diff(quick_trajectory(full, 1, speed=ROBOT.actuators.speed).t_s)) == pytest.approx(2.0)

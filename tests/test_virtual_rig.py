@@ -279,3 +279,22 @@ def test_random_commands_within_the_stroke_keep_the_plant_solved():
     print(f"\nrandom commands: frames with 0/1/2/3 slack tendons {np.bincount(slack, minlength=4)}")
     assert rig.plant.n_unconverged == 0
     assert min(slack) == 0 and max(slack) >= 1          # the sequence crosses between taut and slack
+
+
+def test_fresh_rigs_render_the_same_run_whatever_ran_before():
+    """Regression: fresh() shared its renderers' noise generator with the rig it came from, so a session's test
+    runs differed with 1 worker (one after another, sharing it) from 2 (a copy each): 4.13 against 1.78 mm."""
+    from tdcr.control.rigs import RigOptions, open_rig
+    rig = open_rig("virtual", ROBOT, RigOptions(n_cameras=1, fps=10.0))
+    first = rig.fresh()
+    first.start()
+    for _ in range(5):                       # a run that draws noise and occlusions
+        first.command(0.0, np.zeros(ROBOT.n_tendons))
+        first.read()
+    a, b = rig.fresh(), first.fresh()
+    frames = []
+    for r in (a, b):
+        r.start()
+        r.command(0.0, np.zeros(ROBOT.n_tendons))
+        frames.append(r.read().frame[0])
+    np.testing.assert_array_equal(frames[0], frames[1])

@@ -21,6 +21,7 @@ at construction (true parameters); the physics has no randomness.
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -98,6 +99,9 @@ class VirtualRig(Rig):
         if cameras:
             from tdcr.control.sim.render import SceneRenderer
             self.renderers = [SceneRenderer(c, robot, seed=self.seed * 100 + k) for k, c in enumerate(cameras)]
+        # their state as built: every fresh() rig starts from it, whether its run goes in this process or another
+        self._renderers0 = copy.deepcopy(self.renderers)
+        self._renderer0 = copy.deepcopy(renderer)
         self.renderer = renderer
         self.render_samples = 8      # backbone frames per section handed to the renderer (a smooth tube)
         self.camera = self.true_cameras[0] if self.true_cameras else None
@@ -120,9 +124,12 @@ class VirtualRig(Rig):
 
     def fresh(self) -> VirtualRig:
         """A new rig with the same robot, true parameters, plant kind and cameras, at t = 0 and straight."""
-        import copy
         new = copy.copy(self)
         new.plant = self.plant.fresh() if hasattr(self.plant, "fresh") else copy.deepcopy(self.plant)
+        # renderers as built (their noise and occlusion draws), not shared with this rig: a run is the same
+        # in a worker process and inline (a shared generator made one worker's runs differ from two workers')
+        new.renderers = copy.deepcopy(self._renderers0)
+        new.renderer = copy.deepcopy(self._renderer0)
         new._faults = Faults()
         new._reset()
         return new
