@@ -294,20 +294,57 @@ class FitResult:
         tb = None if start is None else evaluate(start, q, tip, direction)
         return replace(self, test=evaluate(self.model, q, tip, direction), test_before=tb)
 
+    def identified(self, max_corr: float = 0.99) -> list[str]:
+        """Per free parameter: "yes" if the data identify it, else "no: " and why.
+
+        Not identified: in a rank-deficient direction of the Jacobian, at a bound
+        (the data push it past its physical range), correlated beyond
+        ``max_corr`` with another parameter (only their combination is
+        determined), or with a standard error above a quarter of its range
+        (the warnings' criterion).
+
+        Parameters
+        ----------
+        max_corr : float
+
+        Returns
+        -------
+        list of str, one per entry of :attr:`names`
+        """
+        out = []
+        P = len(self.names)
+        for k, name in enumerate(self.names):
+            tagged = [w for w in self.warnings if name in w]
+            c = np.abs(self.corr[k]).copy()
+            c[k] = 0.0
+            j = int(np.argmax(c)) if P > 1 else 0
+            if any("rank deficient" in w for w in tagged):
+                out.append("no: rank deficient")
+            elif any("at its bound" in w for w in tagged):
+                out.append("no: at its bound")
+            elif P > 1 and c[j] > max_corr:
+                out.append(f"no: correlation {self.corr[k, j]:+.3f} with {self.names[j]}")
+            elif any("poorly determined" in w for w in tagged):
+                out.append("no: standard error > range / 4")
+            else:
+                out.append("yes")
+        return out
+
     def table(self) -> str:
-        """Human-readable report (mm and degrees)."""
+        """Human-readable report (mm and degrees), with which parameters the data identify."""
         lines = [f"model: {self.model.kind}" + (" + slack" if self.model.kind == "inextensible" and
                                                   self.model.slack else ""),
                  f"fit: {self.after['n']} samples, {len(self.names)} parameters, {self.nfev} evaluations, "
                  f"{self.seconds * 1e3:.0f} ms; loss {self.spec.loss} (f_scale {self.spec.f_scale * 1e3:g} mm)",
-                 "", f"{'parameter':<18}{'value':>12}{'std err':>12}  unit"]
-        for name, v, s in zip(self.names, self.values, self.se):
+                 "", f"{'parameter':<18}{'value':>12}{'std err':>12}  unit  identified by the data"]
+        for name, v, s, ident in zip(self.names, self.values, self.se, self.identified()):
             if name.startswith(("rotation", "angle", "base.r")):
-                lines.append(f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg")
+                row = f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg "
             elif name.startswith(("gain", "stiffness", "stiffening", "compression")):
-                lines.append(f"{name:<18}{v:>12.4f}{s:>12.4f}  -")
+                row = f"{name:<18}{v:>12.4f}{s:>12.4f}  -   "
             else:
-                lines.append(f"{name:<18}{v * 1e3:>12.3f}{s * 1e3:>12.3f}  mm")
+                row = f"{name:<18}{v * 1e3:>12.3f}{s * 1e3:>12.3f}  mm  "
+            lines.append(row + "  " + ident)
         lines.append("")
         lines.append(f"Jacobian rank {self.rank} of {len(self.names)}, condition {self.cond:.3g}")
         P = len(self.names)
@@ -340,7 +377,7 @@ class FitResult:
                 "parameters": [{"name": n, "value": float(v), "se": float(s)}
                                for n, v, s in zip(self.names, self.values, self.se)],
                 "correlation": self.corr.tolist(), "condition": self.cond, "rank": self.rank,
-                "warnings": list(self.warnings), "fit": self.after, "fit_start": self.before,
+                "warnings": list(self.warnings), "identified": self.identified(), "fit": self.after, "fit_start": self.before,
                 "test": self.test, "test_start": self.test_before,
                 "residual_histogram_m": {"counts": hist.tolist(), "edges": edges.tolist()},
                 "nfev": self.nfev, "seconds": self.seconds}

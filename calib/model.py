@@ -432,6 +432,29 @@ class CalibratedModel:
         -------
         q : ndarray, shape (..., n)
         """
+        return self.solve_inverse(self.tip, self.jacobian, target, q0, q_min=q_min, q_max=q_max,
+                                  pretension=pretension, iterations=iterations, damping=damping, tol=tol)
+
+    def solve_inverse(self, tip, jacobian, target, q0=None, *, q_min=None, q_max=None, pretension=5e-4,
+                      iterations=60, damping=1e-3, tol=1e-9):
+        """:meth:`inverse` for another forward model of this robot (e.g. physics plus a learned residual).
+
+        The Newton steps use ``tip`` and ``jacobian``; the tendon modes, bounds and
+        pretension are this model's (a property of the tendons, not of the tip map).
+
+        Parameters
+        ----------
+        tip : callable
+            ``tip(q) -> (..., 3)``.
+        jacobian : callable
+            ``jacobian(q) -> (..., 3, n)``.
+        target, q0, q_min, q_max, pretension, iterations, damping, tol
+            As :meth:`inverse`.
+
+        Returns
+        -------
+        q : ndarray, shape (..., n)
+        """
         target = np.asarray(target, dtype=float)
         if target.shape[-1:] != (3,):
             raise InputError(f"target must have shape (..., 3), got {target.shape}")
@@ -456,10 +479,10 @@ class CalibratedModel:
         for _ in range(iterations):
             if self.kind == "inextensible":
                 q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
-            e = target - self.tip(q)
+            e = target - tip(q)
             if np.max(np.abs(e), initial=0.0) < tol:
                 break
-            JB = self.jacobian(q) @ B                                # (..., 3, n')
+            JB = jacobian(q) @ B                                # (..., 3, n')
             JJt = JB @ np.swapaxes(JB, -1, -2) + lam2 * np.eye(3)
             dz = np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, e[..., None])[..., 0])
             q = np.clip(q + dz @ B.T, lo, hi)

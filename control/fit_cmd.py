@@ -13,17 +13,11 @@ from pathlib import Path
 
 from tdcr.calib.exceptions import FileFormatError, InputError
 
+# the option sets live with the recipe in tdcr.calib; re-exported for older imports
+from tdcr.calib.recipe import DEFAULT_EXTENSIONS, EXTENSIONS, PRIORS
+
 __all__ = ["add_fit_arguments", "add_evaluate_arguments", "run_fit", "run_evaluate", "spec_from_args",
            "EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS"]
-
-# Model extensions a user can switch on or off, each a parameter group of the model.
-EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "angle")
-# The default set: what bought held-out accuracy on the real datasets (README). Per-tendon
-# angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in.
-DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression")
-# Priors toward nominal (SI) for the weakly identified groups: a tendon's zero
-# within a few mm, gains near 1, backlash below a mm, the marker near its drawing.
-PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3, "angle": 0.1}
 
 
 def add_fit_arguments(p):
@@ -52,6 +46,13 @@ def add_fit_arguments(p):
                    help="residual scale of the robust loss, mm (default 20)")
     p.add_argument("--starts", type=int, default=1,
                    help="scaled length/offset starts tried on a subsample (default 1: nominal + closed-form base pose)")
+    p.add_argument("--residual", choices=("local", "none"), default="local",
+                   help="learned residual on top of the physics (default local: the hybrid model, which falls "
+                        "back to the physics where the data give no support); none = physics only")
+    p.add_argument("--unconstrained", action="store_true",
+                   help="no physical parameter ranges, gains free with d fixed (the fit before the hybrid recipe)")
+    p.add_argument("--physics-samples", type=int, default=5000, metavar="N",
+                   help="with the residual on, fit the physics on a random N of larger datasets (default 5000; 0 = all)")
     p.add_argument("--json", action="store_true", help="print the result JSON instead of the table")
 
 
@@ -63,29 +64,15 @@ def add_evaluate_arguments(p):
 
 
 def spec_from_args(args, robot):
-    """The :class:`~tdcr.calib.fit.FitSpec` the options describe."""
-    from tdcr.calib.fit import FitSpec
+    """The :class:`~tdcr.calib.fit.FitSpec` the options describe (:func:`tdcr.calib.recipe.default_spec`)."""
+    from tdcr.calib.recipe import default_spec
     ext = [] if args.extensions.strip().lower() in ("", "none") else [e.strip() for e in args.extensions.split(",")]
     bad = [e for e in ext if e not in EXTENSIONS]
     if bad:
         raise InputError(f"--extensions: unknown {bad}; choose from {','.join(EXTENSIONS)} or 'none'")
-    if args.kind == "extensible" or args.no_slack:
-        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression")]   # inextensible only
-    # With per-tendon gains only gain / d is identified (the bend scales with both):
-    # keep d at its nominal value then.
-    free = ["length"] if "gain" in ext else ["length", "offset"]
-    m = len(robot.segments)
-    if args.base_known:
-        free.append("rotation")
-    else:
-        free.append("base")
-        # base yaw and the first segment's pattern rotation are the same motion: free only the others
-        if m > 1:
-            free.append("rotation[" + ",".join(str(j) for j in range(1, m)) + "]")
-    free += ext
-    return FitSpec(kind=args.kind, free=tuple(free), prior={k: v for k, v in PRIORS.items() if k in ext},
-                   loss=args.loss, f_scale=args.f_scale_mm * 1e-3, slack=not args.no_slack,
-                   starts=args.starts)
+    return default_spec(robot, kind=args.kind, extensions=ext, base_known=args.base_known, slack=not args.no_slack,
+                        loss=args.loss, f_scale=args.f_scale_mm * 1e-3, starts=args.starts,
+                        physical=not getattr(args, "unconstrained", False))
 
 
 def _mm(stats):
@@ -93,8 +80,9 @@ def _mm(stats):
 
 
 def run_fit(args) -> int:
-    from tdcr.calib.fit import fit, split
+    from tdcr.calib.fit import split
     from tdcr.calib.model import CalibratedModel
+    from tdcr.calib.recipe import calibrate
     from tdcr.calib.robot import load_robot
     from tdcr.calib.tipdata import load_any
 
@@ -102,6 +90,8 @@ def run_fit(args) -> int:
     data = load_any(args.data)
     if data.n_tendons != robot.n_tendons:
         raise InputError(f"{args.data}: {data.n_tendons} tendon columns, robot {robot.name!r} has {robot.n_tendons}")
+    if args.physics_samples < 0:
+        raise InputError(f"--physics-samples must be >= 0, got {args.physics_samples}")
     spec = spec_from_args(args, robot)
     if args.test:
         train, test = data, load_any(args.test)
@@ -115,21 +105,34 @@ def run_fit(args) -> int:
         split_info = {"holdout": frac, "seed": args.seed}
     if not args.json:
         print(f"fitting {spec.kind} model of {robot.name} on {len(train)} samples "
-              f"({len(test)} held out), free: {', '.join(spec.free)}", flush=True)
-    res = fit(train.q, train.tip, robot, spec, direction=train.direction)
-    start = CalibratedModel.nominal(robot, spec.kind)
-    res = res.with_test(test.q, test.tip, test.direction, start=res_start(res, start, train))
+              f"({len(test)} held out), free: {', '.join(spec.free)}; residual: {args.residual}", flush=True)
+    res = calibrate(train.q, train.tip, robot, direction=train.direction, spec=spec,
+                    residual=args.residual != "none", physics_samples=args.physics_samples)
+    start = res_start(res.physics, CalibratedModel.nominal(robot, spec.kind), train)
+    res = res.with_test(test.q, test.tip, test.direction, start=start)
     out = res.to_dict()
     out["data"] = {"train": str(args.data), **split_info, "n_train": len(train), "n_test": len(test)}
-    Path(args.out).write_text(json.dumps(out, indent=1), encoding="utf-8")
+    write_json_new(args.out, out)
     if args.json:
         json.dump(out, sys.stdout, indent=1)
         print()
     else:
         print(res.table())
         print(f"held-out tip RMSE {res.test['rmse'] * 1e3:.3f} mm (mean-offset-aligned "
-              f"{res.test['aligned_rmse'] * 1e3:.3f} mm); wrote {args.out}")
+              f"{res.test['aligned_rmse'] * 1e3:.3f} mm; physics alone {res.test_physics['rmse'] * 1e3:.3f} mm); "
+              f"wrote {args.out}")
     return 0
+
+
+def write_json_new(path, obj):
+    """Write JSON through a temporary file and an atomic rename (a crash never leaves half a FIT.json)."""
+    p = Path(path)
+    tmp = p.with_name(p.name + ".tmp")
+    try:
+        tmp.write_text(json.dumps(obj, indent=1), encoding="utf-8")
+        tmp.replace(p)
+    except OSError as e:
+        raise InputError(f"--out {path}: cannot write: {e.strerror}") from None
 
 
 def res_start(res, start, train):
@@ -141,8 +144,8 @@ def res_start(res, start, train):
 
 
 def load_params(path):
-    """A CalibratedModel from a fit result JSON or a bare model JSON."""
-    from tdcr.calib.model import CalibratedModel
+    """The model (HybridModel, or CalibratedModel from older files) of a fit result JSON or a bare model JSON."""
+    from tdcr.calib.hybrid import model_from_dict
     p = Path(path)
     if not p.is_file():
         raise FileFormatError(p, None, "no such file")
@@ -151,7 +154,7 @@ def load_params(path):
     except json.JSONDecodeError as e:
         raise FileFormatError(p, None, f"not valid JSON: {e}", line=e.lineno) from None
     try:
-        return CalibratedModel.from_dict(d["model"] if isinstance(d, dict) and "model" in d else d)
+        return model_from_dict(d["model"] if isinstance(d, dict) and "model" in d else d)
     except (KeyError, TypeError) as e:
         raise FileFormatError(p, str(e), "missing or malformed in the model JSON") from None
     except InputError as e:
@@ -159,7 +162,7 @@ def load_params(path):
 
 
 def run_evaluate(args) -> int:
-    from tdcr.calib.fit import evaluate
+    from tdcr.calib.recipe import evaluate_hybrid as evaluate
     from tdcr.calib.robot import load_robot
     from tdcr.calib.tipdata import load_any
 

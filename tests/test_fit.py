@@ -209,7 +209,11 @@ def test_cli_flags_reach_the_fit_spec():
 
     s = spec()
     assert s.kind == "inextensible" and s.slack and s.loss == "soft_l1" and s.f_scale == pytest.approx(0.02)
-    assert "base" in s.free and "rotation[1,2]" in s.free and "offset" not in s.free and "stiffness" in s.free
+    # physical recipe: relative gains per segment, d carries their common scale; ranges bound
+    assert "base" in s.free and "rotation[1,2]" in s.free and "offset" in s.free and "stiffness" in s.free
+    assert "gain[1,2,4,5,7,8]" in s.free and s.bounds["gain"] == (0.7, 1.3)
+    s = spec("--unconstrained")
+    assert "offset" not in s.free and "gain" in s.free and s.bounds == {}
     s = spec("--kind", "extensible", "--extensions", "none", "--base-known", "--loss", "huber", "--f-scale-mm", "3",
              "--starts", "4")
     assert s.kind == "extensible" and s.free == ("length", "offset", "rotation") and s.loss == "huber"

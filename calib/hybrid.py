@@ -1,0 +1,585 @@
+r"""Hybrid calibrated model: the physics model plus a learned residual that falls back to it.
+
+Sits on top of :class:`~tdcr.calib.model.CalibratedModel` (the physics, fitted by
+:mod:`tdcr.calib.fit`) and has its interface (``tip``, ``jacobian``, ``inverse``,
+``markers``, JSON), so the controllers and the session use either unchanged.
+:func:`tdcr.calib.recipe.calibrate` builds one; FIT.json stores it.
+
+The residual r(x) = tip_measured - tip_physics is learned by local kernel
+regression on the inputs x (tendon displacements, optionally the direction of
+each tendon's last move, standardised per column). With d_i the distance from x
+to its i-th nearest training input and
+
+    b(x) = min(d_{k+1}(x), h),   w_i = (1 - (d_i / b)^2)^2   (biweight, i <= k),
+
+    r(x) = s(d_1) sum_i w_i r_i / sum_i w_i,   s = 1 - 3 v^2 + 2 v^3,  v = clip((d_1 / h - 1 + f) / f, 0, 1)
+
+the prediction is the weighted mean of the k nearest residuals where data are
+dense (b = the (k+1)-th neighbour's distance: the weights, and so r, are
+continuous in x). The support s fades it smoothly (C1) to zero over the last
+fraction f of the radius h from the nearest training input: where no
+training input lies within h, r = 0 and **the model is the physics model
+exactly**. k, h and whether the direction is an input are chosen by
+cross-validation (:func:`fit_residual`), h in units of the median
+nearest-neighbour spacing of the training inputs.
+
+Predictive uncertainty (per axis), with v_loc the weighted scatter of the
+neighbours' residuals (one pseudo-sample of the cross-validated error variance
+v_cv added), n_eff = W^2 / sum w_i^2 and v_phys the physics model's own error
+variance on the fit data:
+
+    var(x) = c [ s v_loc (1 + 1 / n_eff) + (1 - s) v_phys ]
+
+c is calibrated on the cross-validation predictions so that 95.45 % of their
+errors lie within 2 sigma. Far from data var = c v_phys: the physics prior.
+
+Why local regression and not a global GP or thin-plate spline: on ARM-Lab the
+residual of the physics has sub-mm structure (backlash, scan order) that a
+Gaussian process with 1000 inducing points did not resolve (0.73 mm held out,
+against 0.33 mm for this estimator, measured in benchmarks/bench_hybrid.py's
+development), and an exact GP on 20,000 samples does not fit in 10 s.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .exceptions import InputError
+from .model import CalibratedModel
+
+__all__ = ["LocalResidual", "HybridModel", "fit_residual", "model_from_dict", "model_from_json",
+           "COVERAGE_2SIGMA"]
+
+_FORMAT = "tdcr.hybrid_model"
+_RES_FORMAT = "tdcr.local_residual"
+COVERAGE_2SIGMA = math.erf(2 / math.sqrt(2))     # 0.9545: P(|z| <= 2) of a normal variable
+
+
+@dataclass(frozen=True, eq=False)
+class LocalResidual:
+    """A fitted local kernel regression of the physics residual (see the module docstring).
+
+    Attributes
+    ----------
+    x : ndarray, shape (N, D)
+        Training inputs, raw (q in m, then the directions when ``use_direction``).
+    r : ndarray, shape (N, 3)
+        Training residuals tip_measured - tip_physics (m), sensor frame.
+    n_tendons : int
+    use_direction : bool
+        The direction of each tendon's last move (-1, 0, +1) is an input.
+    k : int
+        Neighbours averaged.
+    radius : float
+        Support radius h in standardised input units: beyond it, no correction.
+    fade : float
+        Fraction f of the radius over which the correction fades to zero (0 < f <= 1).
+    center, scale : ndarray, shape (D,)
+        Standardisation of the inputs.
+    v_phys, v_cv : ndarray, shape (3,)
+        Physics error variance and cross-validated residual error variance per axis (m^2).
+    var_scale : float
+        Calibration factor c of the variance.
+    """
+
+    x: np.ndarray
+    r: np.ndarray
+    n_tendons: int
+    use_direction: bool
+    k: int
+    radius: float
+    fade: float
+    center: np.ndarray
+    scale: np.ndarray
+    v_phys: np.ndarray
+    v_cv: np.ndarray
+    var_scale: float = 1.0
+    _cache: dict = field(default_factory=dict, repr=False, compare=False)
+
+    def __post_init__(self):
+        x, r = np.asarray(self.x, float), np.asarray(self.r, float)
+        D = self.n_tendons * (2 if self.use_direction else 1)
+        if x.ndim != 2 or x.shape[1] != D or r.shape != (len(x), 3) or len(x) < 2:
+            raise InputError(f"residual: x must be (N >= 2, {D}) and r (N, 3), got {x.shape} and {r.shape}")
+        if not (1 <= self.k < len(x)) or not self.radius > 0 or not 0 < self.fade <= 1 or not self.var_scale > 0:
+            raise InputError(f"residual: need 1 <= k < N, radius > 0, 0 < fade <= 1, var_scale > 0; got k={self.k}, "
+                             f"radius={self.radius}, fade={self.fade}, var_scale={self.var_scale}")
+        for name, v in (("x", x), ("r", r), ("center", self.center), ("scale", self.scale),
+                        ("v_phys", self.v_phys), ("v_cv", self.v_cv)):
+            v = np.array(v, dtype=float)
+            if not np.all(np.isfinite(v)):
+                raise InputError(f"residual: {name} must be finite")
+            v.setflags(write=False)
+            object.__setattr__(self, name, v)
+        if np.any(self.scale <= 0):
+            raise InputError(f"residual: scale must be > 0, got {self.scale}")
+
+    @property
+    def z(self) -> np.ndarray:
+        """Standardised training inputs (N, D)."""
+        if "z" not in self._cache:
+            self._cache["z"] = (self.x - self.center) / self.scale
+        return self._cache["z"]
+
+    def query(self, zq, k):
+        """Distances and indices (B, k) of the k nearest training inputs of standardised queries (B, D)."""
+        return _knn(self.z, zq, k, self._cache)
+
+    def features(self, q, direction=None):
+        """Raw inputs (B, D) from q (..., n) and directions (None = 0, the middle of the backlash)."""
+        q = np.asarray(q, dtype=float).reshape(-1, self.n_tendons)
+        if not self.use_direction:
+            return q
+        d = np.zeros_like(q) if direction is None else np.broadcast_to(
+            np.asarray(direction, float), np.asarray(q).shape).reshape(-1, self.n_tendons)
+        return np.hstack([q, d])
+
+    def predict(self, q, direction=None, *, std=False, grad=False):
+        """Residual mean (..., 3) (m); with ``std`` its standard deviation (..., 3), with ``grad``
+        d mean / d q (..., 3, n).
+
+        Parameters
+        ----------
+        q : array_like, shape (..., n)
+            Tendon displacements (m).
+        direction : array_like, shape (..., n), optional
+            Direction of each tendon's last move (used when ``use_direction``).
+        std, grad : bool
+            Also return the predictive standard deviation / the gradient.
+
+        Returns
+        -------
+        mean : ndarray, shape (..., 3)
+        sigma : ndarray, shape (..., 3), only with ``std``
+        support : ndarray, shape (...), only with ``std``
+            s in [0, 1): 0 = no training data within the radius (pure physics).
+        dmean_dq : ndarray, shape (..., 3, n), only with ``grad``
+        """
+        batch = np.shape(q)[:-1]
+        z = (self.features(q, direction) - self.center) / self.scale
+        d, idx = self.query(z, self.k + 1)
+        w, u, b = _weights(d, self.k, self.radius)
+        ik = idx[:, self.k]
+        d, idx = d[:, : self.k], idx[:, : self.k]
+        rn = self.r[idx]                                              # (B, k, 3)
+        tau, dtau = _support(d[:, 0], self.radius, self.fade)
+        mean, var, s = _moments(w, rn, tau, self.v_cv, self.v_phys, std)
+        out = [mean.reshape(batch + (3,))]
+        if std:
+            out += [np.sqrt(self.var_scale * var).reshape(batch + (3,)), s.reshape(batch)]
+        if grad:
+            out.append(self._grad(z, d, idx, ik, b, w, u, tau, dtau, rn).reshape(batch + (3, self.n_tendons)))
+        return out[0] if len(out) == 1 else tuple(out)
+
+    def _grad(self, z, d, idx, ik, b, w, u, tau, dtau, rn):
+        """d mean / d q (B, 3, n): chain rule through the weights, the adaptive bandwidth b and the support."""
+        diff = z[:, None, :] - self.z[idx]                              # (B, k, D), standardised units
+        # b = d_{k+1} while it is below the radius: it moves with x too
+        dk = z - self.z[ik]
+        dk_norm = np.linalg.norm(dk, axis=1)
+        adaptive = (dk_norm < self.radius) & (dk_norm > 0)
+        db = np.where(adaptive[:, None], dk / np.maximum(dk_norm, 1e-300)[:, None], 0.0)   # (B, D)
+        # u = |x - x_i|^2 / b^2,  du = 2 (x - x_i) / b^2 - 2 |x - x_i|^2 / b^3 db;  dw = -2 (1 - u) du
+        du = 2 * diff / b[:, None, None] ** 2 - 2 * (d ** 2)[:, :, None] / b[:, None, None] ** 3 * db[:, None, :]
+        dw = np.where((u < 1)[:, :, None], -2 * (1 - u)[:, :, None] * du, 0.0)          # (B, k, D)
+        W = np.maximum(w.sum(1), 1e-300)
+        avg = np.einsum("bk,bki->bi", w, rn) / W[:, None]
+        # mean = s(d_1) avg:  d mean = ds avg + s (dN - avg dW) / W,  d d_1 = (x - x_1) / d_1
+        dN = np.einsum("bki,bkd->bid", rn, dw)
+        dW = dw.sum(1)
+        g = tau[:, None, None] * (dN - avg[:, :, None] * dW[:, None, :]) / W[:, None, None]
+        dd1 = diff[:, 0, :] / np.maximum(d[:, 0], 1e-300)[:, None]
+        g = g + (dtau[:, None] * avg)[:, :, None] * dd1[:, None, :]
+        return g[:, :, : self.n_tendons] / self.scale[: self.n_tendons]
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form (SI); the training inputs and residuals rounded to 1e-10 m."""
+        return {"format": _RES_FORMAT, "version": 1, "method": "local kernel regression (adaptive biweight kNN)",
+                "n_tendons": self.n_tendons, "use_direction": self.use_direction, "k": self.k,
+                "radius": self.radius, "fade": self.fade, "center": self.center.tolist(),
+                "scale": self.scale.tolist(), "v_phys_m2": self.v_phys.tolist(), "v_cv_m2": self.v_cv.tolist(),
+                "var_scale": self.var_scale, "x": np.round(self.x, 10).tolist(), "r_m": np.round(self.r, 10).tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LocalResidual":
+        """The residual of :meth:`to_dict`; raises InputError naming a missing or malformed field."""
+        if not isinstance(d, dict) or d.get("format") != _RES_FORMAT:
+            raise InputError(f"not a {_RES_FORMAT} document")
+        try:
+            return cls(x=d["x"], r=d["r_m"], n_tendons=int(d["n_tendons"]), use_direction=bool(d["use_direction"]),
+                       k=int(d["k"]), radius=float(d["radius"]), fade=float(d["fade"]), center=d["center"],
+                       scale=d["scale"], v_phys=d["v_phys_m2"], v_cv=d["v_cv_m2"], var_scale=float(d["var_scale"]))
+        except KeyError as e:
+            raise InputError(f"residual JSON: field {e.args[0]!r} missing") from None
+        except (TypeError, ValueError) as e:
+            raise InputError(f"residual JSON: a field has the wrong type or shape: {e}") from None
+
+
+def _knn(Z, zq, k, cache=None):
+    """k nearest rows of Z (N, D) for each query (B, D): (distances, indices), nearest first.
+
+    A k-d tree in low dimension; in high dimension (opencr: 9 tendons + 9
+    directions) a tree visits most leaves and brute force through one matrix
+    product per chunk is several times faster.
+    """
+    N, D = Z.shape
+    if D <= 6:
+        if cache is None or "tree" not in cache:
+            tree = cKDTree(Z)
+            if cache is not None:
+                cache["tree"] = tree
+        tree = cache["tree"] if cache is not None else tree
+        d, i = tree.query(zq, k)
+        return d.reshape(len(zq), k), i.reshape(len(zq), k)
+    zz = (Z * Z).sum(1)
+    d_out = np.empty((len(zq), k))
+    i_out = np.empty((len(zq), k), dtype=np.intp)
+    step = max(1, 2_000_000 // N)
+    for s in range(0, len(zq), step):
+        c = zq[s:s + step]
+        d2 = np.maximum((c * c).sum(1)[:, None] + zz[None, :] - 2 * c @ Z.T, 0.0)
+        part = np.argpartition(d2, k - 1, axis=1)[:, :k] if k < N else np.tile(np.arange(N), (len(c), 1))
+        dp = np.take_along_axis(d2, part, 1)
+        o = np.argsort(dp, axis=1)
+        i_out[s:s + step] = np.take_along_axis(part, o, 1)
+        d_out[s:s + step] = np.sqrt(np.take_along_axis(dp, o, 1))
+    return d_out, i_out
+
+
+def _weights(d, k, radius):
+    """Biweight weights (B, k) of the k nearest of k + 1 neighbour distances d (B, >= k + 1),
+    bandwidth b = min(d_{k+1}, radius); also u = (d / b)^2 clipped at 1 and b."""
+    b = np.maximum(np.minimum(d[:, k], radius), 1e-300)
+    u = np.minimum((d[:, :k] / b[:, None]) ** 2, 1.0)
+    return (1.0 - u) ** 2, u, b
+
+
+def _support(d1, radius, fade):
+    """Support s (B,) from the nearest distance d1 (B,) and ds / d d1: 1 inside, smoothstep to 0 at the radius."""
+    v = np.clip((d1 / radius - 1 + fade) / fade, 0.0, 1.0)
+    return 1 - v * v * (3 - 2 * v), -6 * v * (1 - v) / (fade * radius)
+
+
+def _moments(w, rn, s, v_cv, v_phys, want_var=True):
+    """Mean (B, 3), uncalibrated variance (B, 3) (c = 1) and support (B,) from weights, neighbour
+    residuals and the support s (B,)."""
+    W = w.sum(1)
+    wr = np.einsum("bk,bki->bi", w, rn)
+    mean = wr * (s / np.maximum(W, 1e-300))[:, None]
+    if not want_var:
+        return mean, None, None
+    dev = rn - (wr / np.maximum(W, 1e-300)[:, None])[:, None, :]
+    # one pseudo-sample of the cross-validated error keeps a lone neighbour from claiming zero variance
+    v_loc = (np.einsum("bk,bki->bi", w, dev ** 2) + v_cv) / (W + 1.0)[:, None]
+    inv_neff = np.divide((w * w).sum(1), W * W, out=np.zeros_like(W), where=W > 0)
+    var = s[:, None] * v_loc * (1 + inv_neff)[:, None] + (1 - s)[:, None] * v_phys
+    return mean, var, s
+
+
+class HybridModel:
+    """Physics model + local residual, with the :class:`CalibratedModel` interface.
+
+    Parameters
+    ----------
+    physics : CalibratedModel
+    residual : LocalResidual or None
+        None: the hybrid is the physics model (the fit found no residual worth learning).
+    """
+
+    def __init__(self, physics: CalibratedModel, residual: LocalResidual | None = None):
+        if not isinstance(physics, CalibratedModel):
+            raise InputError(f"physics must be a CalibratedModel, got {type(physics).__name__}")
+        if residual is not None and residual.n_tendons != physics.n_tendons:
+            raise InputError(f"residual has {residual.n_tendons} tendons, the physics model {physics.n_tendons}")
+        self.physics = physics
+        self.residual = residual
+
+    robot = property(lambda self: self.physics.robot, doc="The nominal robot.")
+    kind = property(lambda self: self.physics.kind, doc="Backbone model of the physics part.")
+    n_tendons = property(lambda self: self.physics.n_tendons)
+
+    def tip(self, q, direction=None):
+        """Tip marker position (..., 3) in the sensor frame (m): physics + residual.
+
+        Parameters
+        ----------
+        q : array_like, shape (..., n)
+            Tendon displacements (m).
+        direction : array_like, shape (..., n), optional
+            Direction of each tendon's last move (hysteresis); None = middle of the backlash.
+
+        Returns
+        -------
+        tip : ndarray, shape (..., 3)
+        """
+        p = self.physics.tip(q, direction)
+        return p if self.residual is None else p + self.residual.predict(q, direction)
+
+    def predict(self, q, direction=None):
+        """Tip (..., 3), its predictive standard deviation per axis (..., 3) (m) and the support (...).
+
+        Parameters
+        ----------
+        q, direction : array_like, shape (..., n)
+
+        Returns
+        -------
+        tip, sigma : ndarray, shape (..., 3)
+        support : ndarray, shape (...)
+            0 where no data support the residual (pure physics), towards 1 where dense.
+        """
+        p = self.physics.tip(q, direction)
+        if self.residual is None:
+            shape = np.shape(p)
+            return p, np.full(shape, np.nan), np.zeros(shape[:-1])
+        r, s, sup = self.residual.predict(q, direction, std=True)
+        return p + r, s, sup
+
+    def jacobian(self, q, direction=None):
+        """d tip / d q, shape (..., 3, n): the physics Jacobian plus the residual's analytic one.
+
+        Parameters
+        ----------
+        q, direction : array_like, shape (..., n)
+
+        Returns
+        -------
+        J : ndarray, shape (..., 3, n)
+        """
+        J = self.physics.jacobian(q, direction)
+        if self.residual is None:
+            return J
+        return J + self.residual.predict(q, direction, grad=True)[1]
+
+    def markers(self, q, direction=None):
+        """Marker positions (..., K, 3): the physics ones, the tip marker corrected by the residual."""
+        p = self.physics.markers(q, direction)
+        tipm = self.robot.tip_marker
+        if self.residual is not None and tipm is not None:
+            p[..., self.robot.markers.index(tipm), :] += self.residual.predict(q, direction)
+        return p
+
+    def inverse(self, target, q0=None, **kw):
+        """Tendon displacements that put the hybrid's tip at ``target``.
+
+        Starts from the physics inverse of the target less the residual there
+        (one fixed-point step: close when the residual varies slowly), then
+        damped least squares on the hybrid itself with its Jacobian
+        (:meth:`CalibratedModel.solve_inverse`: same tendon modes, bounds and
+        pretension as the physics inverse).
+
+        Parameters
+        ----------
+        target : array_like, shape (..., 3)
+        q0 : array_like, shape (..., n), optional
+        **kw
+            As :meth:`CalibratedModel.inverse` (q_min, q_max, pretension, iterations, damping, tol).
+
+        Returns
+        -------
+        q : ndarray, shape (..., n)
+        """
+        target = np.asarray(target, dtype=float)
+        q = self.physics.inverse(target, q0, **kw)
+        if self.residual is None:
+            return q
+        q = self.physics.inverse(target - self.residual.predict(q), q, **kw)
+        return self.physics.solve_inverse(self.tip, self.jacobian, target, q, **kw)
+
+    def to_dict(self) -> dict:
+        """Plain-JSON form (SI)."""
+        return {"format": _FORMAT, "version": 1, "kind": self.kind, "physics": self.physics.to_dict(),
+                "residual": None if self.residual is None else self.residual.to_dict()}
+
+    def to_json(self, **kw) -> str:
+        return json.dumps(self.to_dict(), **kw)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "HybridModel":
+        """A hybrid from :meth:`to_dict`; raises InputError naming what is wrong."""
+        if not isinstance(d, dict) or d.get("format") != _FORMAT:
+            raise InputError(f"not a {_FORMAT} JSON document")
+        if "physics" not in d:
+            raise InputError("hybrid model JSON: field 'physics' missing")
+        res = d.get("residual")
+        return cls(CalibratedModel.from_dict(d["physics"]), None if res is None else LocalResidual.from_dict(res))
+
+    @classmethod
+    def from_json(cls, text: str) -> "HybridModel":
+        return model_from_json(text, cls)
+
+
+def model_from_dict(d: dict):
+    """A :class:`HybridModel` or a :class:`CalibratedModel` (older FIT.json files) from its JSON dict.
+
+    Parameters
+    ----------
+    d : dict
+        A model document (``format`` tdcr.hybrid_model or tdcr.calibrated_model).
+
+    Returns
+    -------
+    HybridModel or CalibratedModel
+    """
+    fmt = d.get("format") if isinstance(d, dict) else None
+    if fmt == _FORMAT:
+        return HybridModel.from_dict(d)
+    return CalibratedModel.from_dict(d)
+
+
+def model_from_json(text: str, cls=None):
+    """:func:`model_from_dict` of JSON text; ``cls`` demands that class. Raises InputError."""
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"not valid JSON: {e}") from None
+    try:
+        m = model_from_dict(d)
+    except KeyError as e:
+        raise InputError(f"model JSON: field {e.args[0]!r} missing") from None
+    except (TypeError, AttributeError) as e:
+        raise InputError(f"model JSON: a field has the wrong type: {e}") from None
+    if cls is not None and not isinstance(m, cls):
+        raise InputError(f"expected a {cls.__name__} document, got {type(m).__name__}")
+    return m
+
+
+# ------------------------------------------------------------------ the fit
+
+def _cv_neighbours(z, schemes, kmax):
+    """Per fold scheme: (held-out index, neighbour distances, neighbour indices into all samples)."""
+    out = {}
+    for name, folds in schemes.items():
+        parts = []
+        for f in folds:
+            keep = np.ones(len(z), bool)
+            keep[f] = False
+            tr = np.flatnonzero(keep)
+            d, i = _knn(z[tr], z[f], kmax + 1)
+            parts.append((f, d, tr[i]))
+        out[name] = parts
+    return out
+
+
+def _cv_errors(parts, r, k, radius, fade, v_cv=None, v_phys=None):
+    """Held-out errors (N, 3) of one candidate (and the uncalibrated variance with v_cv, v_phys)."""
+    err = np.zeros_like(r)
+    var = None if v_cv is None else np.zeros_like(r)
+    for f, d, i in parts:
+        w, _, _ = _weights(d, k, radius)
+        mean, v, _ = _moments(w, r[i[:, :k]], _support(d[:, 0], radius, fade)[0], v_cv, v_phys, v_cv is not None)
+        err[f] = mean - r[f]
+        if var is not None:
+            var[f] = v
+    return err, var
+
+
+def _mse(parts, r, k, radius, fade):
+    return float(np.mean(np.sum(_cv_errors(parts, r, k, radius, fade)[0] ** 2, 1)))
+
+
+def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.0, 4.0, 8.0, 16.0, 32.0),
+                 fades=(0.5, 1.0), n_folds=5, n_blocks=10, seed=0):
+    """Fit a :class:`LocalResidual` to physics residuals, every choice by cross-validation.
+
+    Two fold schemes, both scored: random folds (interpolation between samples) and
+    contiguous blocks of the recording (whole stretches of the workspace left
+    out: extrapolation). A candidate's score is the mean of its two
+    cross-validated mean squared errors; "no residual" (physics alone) is a
+    candidate too, so the residual is used only when it beats the physics in
+    cross-validation.
+
+    Parameters
+    ----------
+    q : array_like, shape (N, n)
+        Tendon displacements (m), in recording order.
+    r : array_like, shape (N, 3)
+        Residuals tip_measured - tip_physics (m).
+    direction : array_like, shape (N, n), optional
+        Directions of the last moves; tried as extra inputs when they vary.
+    ks, radii, fades : sequences
+        Candidate neighbour counts, support radii (in median nearest-neighbour
+        spacings of the training inputs) and fade fractions.
+    n_folds : int
+    seed : int
+        Seed of the random folds.
+
+    Returns
+    -------
+    residual : LocalResidual or None
+        None when no candidate beats the physics model in cross-validation.
+    report : dict
+        Cross-validated RMSE (m) of the physics and of the chosen residual per
+        scheme, the chosen settings, and the 2-sigma coverage of the calibrated
+        variance on the cross-validation errors.
+    """
+    q, r = np.asarray(q, float), np.asarray(r, float)
+    N, n = q.shape
+    if r.shape != (N, 3):
+        raise InputError(f"fit_residual needs r of shape ({N}, 3), got {r.shape}")
+    n_folds = max(2, min(n_folds, N // 2))
+    kmax = min(max(ks), N - N // n_folds - 2)
+    ks = sorted({min(k, kmax) for k in ks if k >= 1})
+    schemes = {"random": np.array_split(np.random.default_rng(seed).permutation(N), n_folds),
+               "blocked": np.array_split(np.arange(N), max(2, min(n_blocks, N // 2)))}
+    base_mse = float(np.mean(np.sum(r ** 2, 1)))
+    report = {"n": N, "physics_cv_rmse_m": math.sqrt(base_mse), "candidates": 0}
+    spaces = [False]
+    if direction is not None and np.ptp(np.asarray(direction, float), axis=0).max() > 0:
+        spaces.append(True)
+    # Stage 1, interpolation: inputs and k by the random folds (the radius is irrelevant where
+    # data are dense). Stage 2, extrapolation: radius and fade by the contiguous blocks, where
+    # the held-out samples are far from the rest and only the reach of the correction matters.
+    stage1 = None
+    cands = {}
+    for use_dir in spaces:
+        x = np.hstack([q, np.asarray(direction, float)]) if use_dir else q
+        center, scale = x.mean(0), x.std(0)
+        scale = np.where(scale > 1e-12, scale, 1.0)
+        z = (x - center) / scale
+        dnn = _knn(z, z, 2)[0][:, 1]
+        spacing = float(np.median(dnn)) or float(np.mean(dnn)) or 1.0
+        parts = _cv_neighbours(z, schemes, kmax)
+        cands[use_dir] = (x, center, scale, spacing, parts)
+        for k in ks:
+            mse = _mse(parts["random"], r, k, max(radii) * spacing, min(fades))
+            report["candidates"] += 1
+            if stage1 is None or mse < stage1[0]:
+                stage1 = (mse, use_dir, k)
+    _, use_dir, k = stage1
+    x, center, scale, spacing, parts = cands[use_dir]
+    stage2 = None
+    for c in radii:
+        for lam in fades:
+            mse = {s: _mse(p, r, k, c * spacing, lam) for s, p in parts.items()}
+            report["candidates"] += 1
+            if stage2 is None or mse["blocked"] < stage2[0]["blocked"]:
+                stage2 = (mse, c, lam)
+    mse, c, lam = stage2
+    radius = c * spacing
+    report.update({"chosen": {"use_direction": use_dir, "k": k, "radius_spacings": c, "fade": lam},
+                   "cv_rmse_m": {s: math.sqrt(v) for s, v in mse.items()}})
+    if mse["random"] >= base_mse or mse["blocked"] > base_mse:
+        report["chosen"] = None        # the correction does not pay in cross-validation: physics alone
+        return None, report
+    v_phys = np.mean(r ** 2, 0)
+    v_cv = np.mean(_cv_errors(parts["random"], r, k, radius, lam)[0] ** 2, 0)
+    cover = {}
+    zs = {}
+    for s, p in parts.items():
+        e, var = _cv_errors(p, r, k, radius, lam, v_cv, v_phys)
+        zs[s] = np.abs(e) / np.sqrt(np.maximum(var, 1e-30))
+    # c such that 95.45 % of the randomly held-out errors fall within 2 sigma
+    var_scale = max(float((np.quantile(zs["random"], COVERAGE_2SIGMA) / 2.0) ** 2), 1e-6)
+    for s, zz in zs.items():
+        cover[s] = float(np.mean(zz <= 2 * math.sqrt(var_scale)))
+    report["var_scale"] = var_scale
+    report["cv_coverage_2sigma"] = cover
+    res = LocalResidual(x=x, r=r, n_tendons=n, use_direction=use_dir, k=k, radius=radius, fade=lam,
+                        center=center, scale=scale, v_phys=v_phys, v_cv=v_cv, var_scale=var_scale)
+    return res, report

@@ -1,0 +1,434 @@
+r"""The calibration recipe: what `tdcr fit` runs, as one call (``calibrate(q, tip, robot)``).
+
+Data flow: tip data (q, tip) and a nominal robot go in; a
+:class:`CalibrationResult` comes out, holding the physics fit
+(:class:`~tdcr.calib.fit.FitResult`: parameters, standard errors,
+identifiability), the :class:`~tdcr.calib.hybrid.HybridModel` (physics plus a
+residual learned where the data support it, what the controllers use) and the
+cross-validation report of the residual. The CLI (tdcr.control.fit_cmd) only
+parses options into these arguments.
+
+Steps:
+
+1. The physics model (:func:`default_spec`): inextensible backbone with slack,
+   per-tendon zero, relative gain, backlash, tip-marker offset, stiffness,
+   stiffening and axial compression, within physical ranges
+   (:func:`physical_bounds`). With more than ``2 * physics_samples`` samples
+   and the residual on, the physics is fitted on a random subsample (the
+   residual then learns from every sample: it absorbs what the subsample
+   leaves, and 30,000 samples fit in seconds).
+2. The residual tip_measured - tip_physics on every fit sample, learned by
+   :func:`tdcr.calib.hybrid.fit_residual` (settings by cross-validation;
+   physics alone when the residual does not pay in cross-validation).
+
+For a session: :func:`fit_excitation` (fit on the excitation pairs with a
+held-out score) and :func:`learning_curve` (held-out error against the number
+of excitation samples).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from .exceptions import InputError
+from .fit import FitResult, FitSpec, evaluate, fit, split
+from .hybrid import HybridModel, fit_residual
+from .model import CalibratedModel
+from .robot import Robot
+
+__all__ = ["EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS", "CalibrationResult", "calibrate", "default_spec",
+           "physical_bounds", "excitation_spec", "fit_excitation", "learning_curve", "evaluate_hybrid"]
+
+# Model extensions a user can switch on or off, each a parameter group of the model.
+EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "angle")
+# The default set: what bought held-out accuracy on the real datasets (docs/calibration.md).
+# Per-tendon angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in.
+DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression")
+# Priors toward nominal (SI) for the weakly identified groups: a tendon's zero
+# within a few mm, gains near 1, backlash below a mm, the marker near its drawing.
+PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3, "angle": 0.1}
+
+
+def physical_bounds(robot: Robot) -> dict:
+    """Physical ranges of the parameter groups (SI), the fit's bounds in the default recipe.
+
+    A tendon's zero within a third of the stroke (a homing error, not a
+    re-threaded tendon), gains 0.7 to 1.3 (a transmission error, not a wrong
+    pulley), the tip marker within 20 mm of its drawing, segment lengths
+    within a factor 2 of nominal. Without them the ARM-Lab fit put a 30 mm
+    bending section under a marker 56 mm off its end with gains of 1.5 and a
+    zero at -9.7 mm: the data cannot tell these apart, the fit spent the
+    freedom on whatever was free.
+
+    Parameters
+    ----------
+    robot : Robot
+
+    Returns
+    -------
+    dict
+        ``group -> (lo, hi)`` for :attr:`FitSpec.bounds`.
+    """
+    stroke = robot.actuators.stroke
+    L = np.array([s.length for s in robot.segments])
+    marker = np.asarray(CalibratedModel.nominal(robot).marker)
+    return {"zero": (-stroke / 3, stroke / 3), "gain": (0.7, 1.3), "marker": (marker - 0.02, marker + 0.02),
+            "length": (0.5 * L, 2.0 * L)}
+
+
+def default_spec(robot: Robot, *, kind: str = "inextensible", extensions=DEFAULT_EXTENSIONS, base_known=False,
+                 slack=True, loss="soft_l1", f_scale=0.02, starts=1, physical=True) -> FitSpec:
+    """The :class:`FitSpec` of the default recipe (what `tdcr fit` fits with its default options).
+
+    Parameters
+    ----------
+    robot : Robot
+    kind : {"inextensible", "extensible"}
+    extensions : sequence of str
+        Model extensions from :data:`EXTENSIONS` (empty: the plain CC fit).
+    base_known : bool
+        The sensor frame is the base frame: no base pose, the first pattern rotation free.
+    slack : bool
+        Inextensible model: tendons only pull.
+    loss, f_scale : str, float
+        Robust loss and its scale (m). soft_l1 at 20 mm: quadratic for every
+        ordinary residual and robust to tracking glitches; at 5 mm it
+        down-weighted opencr's large bends (+0.7 mm val RMSE).
+    starts : int
+        Scaled length/offset starts.
+    physical : bool
+        Bound the parameters to :func:`physical_bounds`; with gains free, only
+        the gains relative to each segment's first tendon are free and the
+        tendon offset d carries their common scale (one parameter, not a
+        perfectly correlated set).
+
+    Returns
+    -------
+    FitSpec
+    """
+    ext = list(extensions)
+    bad = [e for e in ext if e not in EXTENSIONS]
+    if bad:
+        raise InputError(f"extensions: unknown {bad}; choose from {','.join(EXTENSIONS)}")
+    if kind == "extensible" or not slack:
+        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression")]   # inextensible only
+    m = len(robot.segments)
+    if "gain" in ext and physical:
+        # the common gain of a segment's tendons is the same motion as 1/d: free d and relative gains
+        first = {int(np.flatnonzero(robot.tendon_segment == j)[0]) for j in range(m)}
+        rel = [i for i in range(robot.n_tendons) if i not in first]
+        free = ["length", "offset"]
+        ext = [("gain[" + ",".join(map(str, rel)) + "]" if e == "gain" else e) for e in ext]
+    elif "gain" in ext:
+        free = ["length"]            # only gain / d is identified: keep d nominal
+    else:
+        free = ["length", "offset"]
+    if base_known:
+        free.append("rotation")
+    else:
+        free.append("base")
+        # base yaw and the first segment's pattern rotation are the same motion: free only the others
+        if m > 1:
+            free.append("rotation[" + ",".join(str(j) for j in range(1, m)) + "]")
+    free += ext
+    groups = {e.split("[")[0] for e in ext}
+    return FitSpec(kind=kind, free=tuple(free), prior={k: v for k, v in PRIORS.items() if k in groups},
+                   bounds=physical_bounds(robot) if physical else {}, loss=loss, f_scale=f_scale, slack=slack,
+                   starts=starts)
+
+
+@dataclass(frozen=True, eq=False)
+class CalibrationResult:
+    """Outcome of :func:`calibrate`.
+
+    Attributes
+    ----------
+    model : HybridModel
+        The calibrated model (physics + residual; the residual is None when it did not pay).
+    physics : FitResult
+        The physics fit (parameters, standard errors, identifiability).
+    residual : dict or None
+        Cross-validation report of the residual (:func:`tdcr.calib.hybrid.fit_residual`), None if off.
+    n_physics : int
+        Samples the physics was fitted on (a subsample of large datasets).
+    seconds : float
+        Wall time of the whole calibration.
+    test, test_physics, test_start : dict or None
+        Held-out statistics of the hybrid, of its physics part and of the
+        nominal start model (:meth:`with_test`), with the hybrid's 2-sigma coverage.
+    """
+
+    model: HybridModel
+    physics: FitResult
+    residual: dict | None
+    n_physics: int
+    seconds: float
+    test: dict | None = None
+    test_physics: dict | None = None
+    test_start: dict | None = None
+
+    def with_test(self, q, tip, direction=None, start: CalibratedModel | None = None) -> "CalibrationResult":
+        """A copy with held-out statistics of the hybrid, its physics and the nominal start.
+
+        Parameters
+        ----------
+        q : array_like, shape (N, n)
+        tip : array_like, shape (N, 3)
+        direction : array_like, shape (N, n), optional
+        start : CalibratedModel, optional
+            The uncalibrated model to compare with (e.g. nominal with the start base pose).
+
+        Returns
+        -------
+        CalibrationResult
+        """
+        q, tip = np.asarray(q, float), np.asarray(tip, float)
+        t = evaluate_hybrid(self.model, q, tip, direction)
+        phys = evaluate(self.model.physics, q, tip, direction)
+        return replace(self, test=t, test_physics=phys, physics=self.physics.with_test(q, tip, direction, start=start),
+                       test_start=None if start is None else evaluate(start, q, tip, direction))
+
+    def table(self) -> str:
+        """Human-readable report (mm): the physics table, then the residual and the hybrid's errors."""
+        lines = [self.physics.table(), ""]
+        n_fit = self.residual["n"] if self.residual else self.physics.after["n"]
+        if self.n_physics < n_fit:
+            lines.append(f"physics fitted on a random {self.n_physics} of the {n_fit} samples; "
+                         "the residual on all")
+        r = self.residual
+        if r is None:
+            lines.append("residual: off (physics model only)")
+        elif r["chosen"] is None:
+            lines.append(f"residual: not used: it did not beat the physics in cross-validation (random folds "
+                         f"{r['cv_rmse_m']['random'] * 1e3:.3f} mm, contiguous blocks "
+                         f"{r['cv_rmse_m']['blocked'] * 1e3:.3f} mm, physics {r['physics_cv_rmse_m'] * 1e3:.3f} mm)")
+        else:
+            c = r["chosen"]
+            lines.append(f"residual: local kernel regression, k={c['k']}, support radius {c['radius_spacings']:g} "
+                         f"sample spacings (fading over its outer {c['fade']:g}), inputs q" + (" + direction" if c["use_direction"]
+                                                                                 else "")
+                         + f"; {r['candidates']} settings cross-validated")
+            lines.append(f"  cross-validated tip RMSE (mm): random folds {r['cv_rmse_m']['random'] * 1e3:.3f}, "
+                         f"contiguous blocks {r['cv_rmse_m']['blocked'] * 1e3:.3f}; physics alone "
+                         f"{r['physics_cv_rmse_m'] * 1e3:.3f}")
+            cov = r["cv_coverage_2sigma"]
+            lines.append(f"  errors within the predicted 2 sigma (cross-validation): random {100 * cov['random']:.1f} %,"
+                         f" blocks {100 * cov['blocked']:.1f} %")
+        lines.append(f"calibration wall time {self.seconds:.1f} s")
+        if self.test is not None:
+            lines.append("")
+            lines.append(f"{'held out (mm)':<24}{'rmse':>8}{'median':>8}{'p95':>8}{'max':>8}{'aligned':>9}")
+            rows = [("nominal start", self.test_start), ("physics", self.test_physics), ("hybrid", self.test)]
+            for label, s in rows:
+                if s is not None:
+                    lines.append(f"{label:<24}{s['rmse'] * 1e3:>8.3f}{s['median'] * 1e3:>8.3f}{s['p95'] * 1e3:>8.3f}"
+                                 f"{s['max'] * 1e3:>8.3f}{s['aligned_rmse'] * 1e3:>9.3f}")
+            if self.test.get("coverage_2sigma") is not None:
+                lines.append(f"held-out errors within the predicted 2 sigma: {100 * self.test['coverage_2sigma']:.1f} %"
+                             f" (95.4 % expected); residual support {self.test['support_mean']:.2f}")
+            if self.test["rmse"] > self.test_physics["rmse"]:
+                lines.append(f"WARNING: the hybrid is WORSE than its physics model on these data "
+                             f"({self.test['rmse'] * 1e3:.3f} > {self.test_physics['rmse'] * 1e3:.3f} mm)")
+        else:
+            lines.append("(no held-out data: fit error alone overstates accuracy)")
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        """FIT.json content: the physics fit's fields, ``model`` = the hybrid (SI)."""
+        d = self.physics.to_dict()
+        d["physics_model"] = d["model"]
+        d["model"] = self.model.to_dict()
+        d.update({"residual": self.residual, "n_physics": self.n_physics, "seconds_total": self.seconds,
+                  "test": self.test, "test_physics": self.test_physics, "test_start": self.test_start})
+        return d
+
+    def to_json(self, **kw) -> str:
+        return json.dumps(self.to_dict(), **kw)
+
+
+def evaluate_hybrid(model, q, tip, direction=None) -> dict:
+    """:func:`tdcr.calib.fit.evaluate` statistics of any model, plus a hybrid's uncertainty figures.
+
+    Parameters
+    ----------
+    model : HybridModel or CalibratedModel
+    q : array_like, shape (N, n)
+    tip : array_like, shape (N, 3)
+    direction : array_like, shape (N, n), optional
+
+    Returns
+    -------
+    dict
+        ``evaluate``'s keys; with a residual also ``coverage_2sigma`` (fraction
+        of per-axis errors within 2 predicted sigma) and ``support_mean``.
+    """
+    q, tip = np.asarray(q, float), np.asarray(tip, float)
+    s = evaluate(model, q, tip, direction)
+    if isinstance(model, HybridModel) and model.residual is not None:
+        p, sigma, support = model.predict(q, direction)
+        s["coverage_2sigma"] = float(np.mean(np.abs(p - tip) <= 2 * sigma))
+        s["support_mean"] = float(np.mean(support))
+    return s
+
+
+def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = None, residual: bool = True,
+              physics_samples: int = 5000, seed: int = 0, **spec_options) -> CalibrationResult:
+    """Calibrate a robot model on tip data: the default recipe of `tdcr fit`.
+
+    Parameters
+    ----------
+    q : array_like, shape (N, n)
+        Tendon displacements (m), in recording order.
+    tip : array_like, shape (N, 3)
+        Measured tip marker positions (m), sensor frame.
+    robot : Robot
+        The nominal robot.
+    direction : array_like, shape (N, n), optional
+        Direction of each tendon's last move (hysteresis).
+    spec : FitSpec, optional
+        The physics fit; default :func:`default_spec` ``(robot, **spec_options)``.
+    residual : bool
+        Learn the residual (the hybrid); False = physics only.
+    physics_samples : int
+        With the residual on and more than twice this many samples, the physics
+        is fitted on a random subsample of this size (0: always all).
+    seed : int
+        Seed of the subsample and of the residual's cross-validation folds.
+    **spec_options
+        Keyword arguments of :func:`default_spec` (kind, extensions, base_known, ...).
+
+    Returns
+    -------
+    CalibrationResult
+    """
+    t0 = time.perf_counter()
+    q, tip = np.asarray(q, float), np.asarray(tip, float)
+    if q.ndim != 2 or q.shape[1] != robot.n_tendons or tip.shape != (len(q), 3):
+        raise InputError(f"calibrate needs q (N, {robot.n_tendons}) and tip (N, 3), got {q.shape} and {tip.shape}")
+    if spec is None:
+        spec = default_spec(robot, **spec_options)
+    elif spec_options:
+        raise InputError(f"give either spec or default_spec options, not both ({sorted(spec_options)})")
+    d = None if direction is None else np.asarray(direction, float)
+    sub = np.arange(len(q))
+    if residual and physics_samples and len(q) > 2 * physics_samples:
+        sub = np.sort(np.random.default_rng(seed).permutation(len(q))[:physics_samples])
+    phys = fit(q[sub], tip[sub], robot, spec, direction=None if d is None else d[sub])
+    res, report = (None, None)
+    if residual:
+        r = tip - phys.model.tip(q, d)
+        res, report = fit_residual(q, r, d, seed=seed)
+    return CalibrationResult(model=HybridModel(phys.model, res), physics=phys, residual=report,
+                             n_physics=len(sub), seconds=time.perf_counter() - t0)
+
+
+# ------------------------------------------------------------------ sessions
+
+def excitation_spec(kind: str = "inextensible") -> FitSpec:
+    """The physics fit of a session's excitation (a few hundred settled poses seen by a camera).
+
+    Free: effective length, tendon offset, pattern rotation, per-tendon zero
+    offsets and the base pose (the vision frame is the calibrated base target,
+    which is not exactly the robot's base: tilt); a weak prior keeps weakly
+    identified parameters near nominal. The same spec as the session's own
+    physics fit, so the two are comparable.
+
+    Parameters
+    ----------
+    kind : {"inextensible", "extensible"}
+
+    Returns
+    -------
+    FitSpec
+    """
+    return FitSpec(kind=kind, free=("length", "offset", "rotation", "zero", "base"), loss="soft_l1",
+                   f_scale=5e-3, prior={"zero": 5e-3, "rotation": 0.2}, sigma_tip=2e-4)
+
+
+def fit_excitation(q, tip, robot: Robot, *, kind: str = "inextensible", spec: FitSpec | None = None,
+                   holdout: float = 1 / 3, seed: int = 0):
+    """Hybrid model from a session's excitation pairs, with a held-out score.
+
+    Calibrates on ``1 - holdout`` of the pairs, scores the hybrid, its physics
+    and the nominal model on the rest, then recalibrates on all pairs (the
+    returned model uses every sample; the score is that of the smaller fit,
+    so it is if anything pessimistic).
+
+    Parameters
+    ----------
+    q : array_like, shape (N, n)
+        Settled tendon displacements (m), in recording order.
+    tip : array_like, shape (N, 3)
+        Tip positions seen by the camera (m).
+    robot : Robot
+    kind : {"inextensible", "extensible"}
+    spec : FitSpec, optional
+        Physics fit (default :func:`excitation_spec`).
+    holdout : float
+    seed : int
+
+    Returns
+    -------
+    result : CalibrationResult
+        Fitted on all pairs; ``result.model`` is the hybrid for the controllers.
+    score : dict
+        ``held_out`` (hybrid, with its 2-sigma coverage), ``held_out_physics``,
+        ``held_out_nominal`` (:func:`evaluate_hybrid` statistics, m), ``n_train``, ``n_test``.
+    """
+    q, tip = np.asarray(q, float), np.asarray(tip, float)
+    spec = excitation_spec(kind) if spec is None else spec
+    tr, te = split(len(q), holdout, seed)
+    part = calibrate(q[tr], tip[tr], robot, spec=spec, seed=seed).with_test(q[te], tip[te])
+    nominal = evaluate(CalibratedModel.nominal(robot, kind=spec.kind), q[te], tip[te])
+    full = calibrate(q, tip, robot, spec=spec, seed=seed)
+    return full, {"held_out": part.test, "held_out_physics": part.test_physics, "held_out_nominal": nominal,
+                  "n_train": int(len(tr)), "n_test": int(len(te))}
+
+
+def learning_curve(q, tip, robot: Robot, sizes=None, *, kind: str = "inextensible", spec: FitSpec | None = None,
+                   holdout: float = 1 / 3, seed: int = 0) -> list[dict]:
+    """Held-out error of the hybrid and of its physics against the number of excitation samples.
+
+    One held-out set (a random ``holdout`` fraction); each point calibrates on
+    the first ``n`` remaining samples in recording order (a shorter
+    excitation) and scores on that same held-out set, so the points differ
+    only in the amount of data.
+
+    Parameters
+    ----------
+    q : array_like, shape (N, n)
+    tip : array_like, shape (N, 3)
+    robot : Robot
+    sizes : sequence of int, optional
+        Training sizes; default six from 12 to all training samples, geometric.
+    kind : {"inextensible", "extensible"}
+    spec : FitSpec, optional
+        Physics fit (default :func:`excitation_spec`).
+    holdout : float
+    seed : int
+
+    Returns
+    -------
+    list of dict
+        Per size: ``n``, ``rmse_m`` (hybrid), ``rmse_physics_m``,
+        ``coverage_2sigma`` (None without a residual), ``residual_used``, ``seconds``.
+    """
+    q, tip = np.asarray(q, float), np.asarray(tip, float)
+    spec = excitation_spec(kind) if spec is None else spec
+    tr, te = split(len(q), holdout, seed)
+    if sizes is None:
+        sizes = np.unique(np.geomspace(min(12, len(tr)), len(tr), 6).astype(int))
+    out = []
+    for n in sizes:
+        n = int(n)
+        if not 2 <= n <= len(tr):
+            raise InputError(f"learning_curve: size {n} outside 2..{len(tr)} (training samples)")
+        res = calibrate(q[tr[:n]], tip[tr[:n]], robot, spec=spec, seed=seed).with_test(q[te], tip[te])
+        out.append({"n": n, "rmse_m": res.test["rmse"], "rmse_physics_m": res.test_physics["rmse"],
+                    "coverage_2sigma": res.test.get("coverage_2sigma"),
+                    "residual_used": res.model.residual is not None, "seconds": res.seconds})
+    return out

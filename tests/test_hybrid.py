@@ -1,0 +1,184 @@
+"""The hybrid calibrated model (tdcr.calib.hybrid, tdcr.calib.recipe): physics plus a learned
+residual that falls back to the physics away from its data, with calibrated uncertainty."""
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import DATA
+from tdcr.calib import builtin_robot
+from tdcr.calib.fit import split
+from tdcr.calib.hybrid import COVERAGE_2SIGMA, HybridModel, fit_residual, model_from_dict, model_from_json
+from tdcr.calib.model import CalibratedModel
+from tdcr.calib.recipe import calibrate
+from tdcr.calib.tipdata import TipData, load_armlab, save_csv
+from tdcr.control.cli import main
+
+ARMLAB = DATA / "armlab-tdcr" / "Dataset.txt"
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "calibration.md"
+
+
+def true_residual(q):
+    """A smooth unmodelled effect (m) the physics does not have: about 1 mm over the stroke."""
+    a = q / 0.004
+    return 1e-3 * np.stack([np.sin(a[:, 0]) * np.cos(a[:, 1]), np.sin(a[:, 1] + a[:, 2]), 0.5 * np.cos(a[:, 2])], 1)
+
+
+def synthetic(n, rng, noise=2e-4, hi=0.006):
+    """Physics model, samples in [0, hi]^3 and measured tips = physics + true residual + noise (m)."""
+    physics = CalibratedModel.nominal(builtin_robot("armlab_tdcr"), "extensible")
+    q = rng.uniform(0, hi, (n, 3))
+    return physics, q, physics.tip(q) + true_residual(q) + rng.normal(0, noise, (n, 3))
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    rng = np.random.default_rng(0)
+    physics, q, tip = synthetic(3000, rng)
+    res, report = fit_residual(q, tip - physics.tip(q))
+    assert res is not None, report
+    return HybridModel(physics, res), report
+
+
+def test_far_from_data_the_hybrid_is_the_physics_model_exactly(fitted):
+    hybrid, _ = fitted
+    res = hybrid.residual
+    # points beyond the support radius from every training input (standardised units)
+    q_far = res.x.max(0) + np.array([[1.0, 0.5, 2.0], [3.0, 2.0, 1.0]]) * res.radius * res.scale
+    assert np.min(np.linalg.norm((q_far[:, None] - res.x[None]) / res.scale, axis=-1)) > res.radius
+    np.testing.assert_array_equal(hybrid.tip(q_far), hybrid.physics.tip(q_far))
+    np.testing.assert_array_equal(hybrid.jacobian(q_far), hybrid.physics.jacobian(q_far))
+    p, sigma, support = hybrid.predict(q_far)
+    np.testing.assert_array_equal(support, 0.0)
+    # the prior there: the physics' own error on the fit data, calibrated
+    np.testing.assert_allclose(sigma, np.broadcast_to(np.sqrt(res.var_scale * res.v_phys), sigma.shape))
+
+
+def test_the_correction_fades_continuously_to_zero_on_the_way_out(fitted):
+    hybrid, _ = fitted
+    res = hybrid.residual
+    t = np.linspace(0, 1, 400)[:, None]
+    q = res.x.max(0) * 0.5 + t * (res.x.max(0) + 3 * res.radius * res.scale)
+    corr = np.linalg.norm(hybrid.tip(q) - hybrid.physics.tip(q), axis=1)
+    assert corr[0] > 1e-4 and corr[-1] == 0.0
+    # no jump larger than the correction's own scale allows between neighbouring points
+    assert np.max(np.abs(np.diff(corr))) < 0.1 * corr.max()
+
+
+def test_the_hybrid_learns_the_residual_inside_the_data():
+    rng = np.random.default_rng(1)
+    physics, q, tip = synthetic(3000, rng)
+    res, _ = fit_residual(q, tip - physics.tip(q))
+    hybrid = HybridModel(physics, res)
+    _, qt, tipt = synthetic(1000, np.random.default_rng(2), hi=0.005)
+    e_h = np.sqrt(np.mean(np.sum((hybrid.tip(qt) - tipt) ** 2, 1)))
+    e_p = np.sqrt(np.mean(np.sum((physics.tip(qt) - tipt) ** 2, 1)))
+    # noise 0.2 mm per axis = 0.35 mm in 3D: the hybrid gets near it, the physics is off by the residual
+    assert e_p > 0.9e-3 and e_h < 0.5e-3, (e_p, e_h)
+
+
+def test_predicted_two_sigma_covers_95_percent_of_held_out_errors_with_known_noise(fitted):
+    hybrid, report = fitted
+    _, q, tip = synthetic(4000, np.random.default_rng(3), hi=0.0055)
+    p, sigma, support = hybrid.predict(q)
+    inside = np.mean(np.abs(p - tip) <= 2 * sigma)
+    assert 0.93 <= inside <= 0.975, inside
+    # and the sigma is the noise (0.2 mm) inflated only a little by the finite neighbourhood
+    assert 0.9 <= np.median(sigma) / 2e-4 <= 1.5, np.median(sigma)
+    assert report["cv_coverage_2sigma"]["random"] == pytest.approx(COVERAGE_2SIGMA, abs=0.01)
+
+
+def test_jacobian_matches_central_differences(fitted):
+    hybrid, _ = fitted
+    q = np.random.default_rng(4).uniform(0.0005, 0.0055, (40, 3))
+    J = hybrid.jacobian(q)
+    h = 1e-8
+    E = np.eye(3) * h
+    fd = np.stack([(hybrid.tip(q + E[i]) - hybrid.tip(q - E[i])) / (2 * h) for i in range(3)], -1)
+    # the residual part is not small against the physics here: compare it on its own too
+    dres = J - hybrid.physics.jacobian(q)
+    assert np.max(np.abs(dres)) > 0.01
+    np.testing.assert_allclose(J, fd, atol=2e-4 * np.max(np.abs(J)))
+
+
+def test_inverse_reaches_targets_of_the_hybrid(fitted):
+    hybrid, _ = fitted
+    q_true = np.random.default_rng(5).uniform(0.001, 0.005, (10, 3))
+    target = hybrid.tip(q_true)
+    q = hybrid.inverse(target, q_min=0.0, q_max=0.01)
+    assert np.max(np.linalg.norm(hybrid.tip(q) - target, axis=1)) < 2e-5
+
+
+def test_json_round_trip_keeps_every_prediction(fitted, tmp_path):
+    hybrid, _ = fitted
+    back = model_from_json(hybrid.to_json())
+    assert isinstance(back, HybridModel)
+    q = np.random.default_rng(6).uniform(0, 0.006, (200, 3))
+    np.testing.assert_allclose(back.tip(q), hybrid.tip(q), atol=1e-9)
+    np.testing.assert_allclose(back.predict(q)[1], hybrid.predict(q)[1], rtol=1e-6)
+    # older FIT.json files (a bare CalibratedModel under "model") still load, as that class
+    from tdcr.control.fit_cmd import load_params
+    (tmp_path / "old.json").write_text(json.dumps({"format": "tdcr.fit_result", "model": hybrid.physics.to_dict()}))
+    old = load_params(tmp_path / "old.json")
+    assert isinstance(old, CalibratedModel)
+    np.testing.assert_allclose(old.tip(q), hybrid.physics.tip(q), atol=1e-12)
+    with pytest.raises(ValueError, match="residual JSON: field 'k' missing"):
+        d = hybrid.to_dict()
+        del d["residual"]["k"]
+        model_from_dict(d)
+
+
+def _write_synthetic_csv(path, n=300, seed=7):
+    physics, q, tip = synthetic(n, np.random.default_rng(seed), noise=1e-4, hi=0.008)
+    save_csv(TipData(q, physics.replace(base=[0.1, -0.2, 0.3, 0.01, 0.02, 0.2]).tip(q) + true_residual(q)
+                     + np.random.default_rng(seed + 1).normal(0, 1e-4, (n, 3))), path)
+
+
+def test_the_hybrid_is_the_default_of_tdcr_fit(tmp_path, capsys):
+    _write_synthetic_csv(tmp_path / "d.csv")
+    common = [str(tmp_path / "d.csv"), "--robot", "armlab_tdcr", "--kind", "extensible", "--extensions", "none"]
+    assert main(["fit", *common, "--out", str(tmp_path / "h.json")]) == 0
+    assert main(["fit", *common, "--out", str(tmp_path / "p.json"), "--residual", "none"]) == 0
+    h, p = (json.loads((tmp_path / f).read_text()) for f in ("h.json", "p.json"))
+    assert h["model"]["format"] == "tdcr.hybrid_model" and h["model"]["residual"] is not None
+    assert p["model"]["residual"] is None
+    # the same physics under both; the residual is what makes the default better
+    assert h["test_physics"]["rmse"] == pytest.approx(p["test"]["rmse"], rel=1e-9)
+    assert h["test"]["rmse"] < 0.7 * p["test"]["rmse"], (h["test"], p["test"])
+    capsys.readouterr()
+    assert main(["evaluate", str(tmp_path / "d.csv"), "--robot", "armlab_tdcr", "--params", str(tmp_path / "h.json"),
+                 "--json"]) == 0
+    assert "coverage_2sigma" in json.loads(capsys.readouterr().out)
+
+
+def test_docs_python_example_prints_what_the_cli_prints(tmp_path, capsys):
+    """docs/calibration.md's recipe example, run on a synthetic CSV, against `tdcr fit` on the same file."""
+    text = DOCS.read_text(encoding="utf-8")
+    block = re.search(r"```python\n(# same numbers as `tdcr fit.*?)```", text, re.S)
+    assert block, "docs/calibration.md lost its tested API example"
+    code = block.group(1)
+    data_spec = re.search(r'load_any\("([^"]+)"\)', code).group(1)
+    robot = re.search(r'load_robot\("([^"]+)"\)', code).group(1)
+    _write_synthetic_csv(tmp_path / "d.csv", n=240)
+    exec(compile(code.replace(data_spec, str(tmp_path / "d.csv")), "calibration.md", "exec"), {})
+    api = capsys.readouterr().out.strip().splitlines()[-1]
+    assert main(["fit", str(tmp_path / "d.csv"), "--robot", robot, "--out", str(tmp_path / "f.json")]) == 0
+    cli = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("held-out tip RMSE")][0]
+    assert api == cli.split("; wrote")[0]
+
+
+@pytest.mark.skipif(not ARMLAB.is_file(), reason=f"ARM-Lab data not found ({ARMLAB})")
+@pytest.mark.slow
+def test_two_sigma_coverage_on_a_real_random_split():
+    data = load_armlab(ARMLAB)
+    sub = data.subset(np.sort(np.random.default_rng(0).permutation(len(data))[:9000]))
+    tr, te = split(len(sub), 1 / 3, 0)
+    train, test = sub.subset(tr), sub.subset(te)
+    robot = builtin_robot("armlab_tdcr")
+    res = calibrate(train.q, train.tip, robot, direction=train.direction, kind="extensible",
+                    physics_samples=2000).with_test(test.q, test.tip, test.direction)
+    assert res.test["rmse"] < 0.5 * res.test_physics["rmse"], (res.test, res.test_physics)
+    assert 0.92 <= res.test["coverage_2sigma"] <= 0.98, res.test
