@@ -182,3 +182,22 @@ def test_two_sigma_coverage_on_a_real_random_split():
                     physics_samples=2000).with_test(test.q, test.tip, test.direction)
     assert res.test["rmse"] < 0.5 * res.test_physics["rmse"], (res.test, res.test_physics)
     assert 0.92 <= res.test["coverage_2sigma"] <= 0.98, res.test
+
+
+def test_session_helpers_score_the_excitation_and_trace_a_learning_curve():
+    from tdcr.calib.recipe import fit_excitation, learning_curve
+    robot = builtin_robot("armlab_tdcr")
+    rng = np.random.default_rng(8)
+    physics, q, _ = synthetic(600, rng, hi=0.008)
+    truth = physics.replace(length=[0.095], base=[0.05, -0.1, 0.2, 0.0, 0.01, 0.15])
+    tip = truth.tip(q) + true_residual(q) + rng.normal(0, 5e-5, (600, 3))
+    result, score = fit_excitation(q, tip, robot, kind="extensible")
+    assert isinstance(result.model, HybridModel) and score["n_train"] + score["n_test"] == 600
+    # the residual is learned from the excitation and beats its own physics on the held-out third
+    assert score["held_out"]["rmse"] < 0.7 * score["held_out_physics"]["rmse"], score
+    assert score["held_out_physics"]["rmse"] < score["held_out_nominal"]["rmse"]
+    curve = learning_curve(q, tip, robot, sizes=[25, 100, 400], kind="extensible")
+    assert [c["n"] for c in curve] == [25, 100, 400]
+    # more excitation, less held-out error: the residual needs density, the physics does not
+    assert curve[-1]["rmse_m"] < 0.6 * curve[0]["rmse_m"], curve
+    assert curve[-1]["rmse_m"] < curve[-1]["rmse_physics_m"]
