@@ -8,6 +8,8 @@ and field and exit with code 2; ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import logging
 import os
 import sys
 from pathlib import Path
@@ -68,8 +70,9 @@ def _replay(p: argparse.ArgumentParser):
         from tdcr.control.replay import replay_source
         src = Path(args.source)
         if src.is_dir() and (args.camera or args.robot or args.frames_csv):
-            print("tdcr replay: a recording folder brings its own camera, robot and timestamps; "
-                  "--camera/--robot/--frames-csv are ignored", file=sys.stderr)
+            logging.getLogger("tdcr.control.cli").warning(
+                "tdcr replay: a recording folder brings its own camera, robot and timestamps; "
+                "--camera/--robot/--frames-csv are ignored")
         kw = dict(rrd=not args.no_rrd, image_every=args.image_every, max_frames=args.max_frames,
                   sigma_px=args.sigma_px, plane_std=args.plane_std_mm * 1e-3)
         if not src.is_dir():
@@ -101,7 +104,10 @@ def _evaluate(p: argparse.ArgumentParser):
 def _session(p: argparse.ArgumentParser):
     p.add_argument("--out", metavar="DIR", default="tdcr_session", help="session folder (default: tdcr_session)")
     p.add_argument("--robot", default="mosqueda2018", help="robot TOML file or built-in name")
-    p.add_argument("--rig", choices=("virtual", "hardware"), default="virtual", help="which rig to drive")
+    p.add_argument("--rig", default="virtual", metavar="RIG",
+                   help="which rig to drive: virtual (default), hardware, an installed rig, or MODULE:FACTORY")
+    p.add_argument("--plant", default="spring", metavar="PLANT",
+                   help="the virtual rig's plant: spring (default), rod, an installed plant, or MODULE:FACTORY")
     p.add_argument("--config", metavar="RIG.toml", help="hardware rig file (--rig hardware)")
     p.add_argument("--dry-run", action="store_true", help="hardware: print the commands, open nothing")
     p.add_argument("--seed", type=int, default=0, help="virtual rig seed (true parameters, noise)")
@@ -111,8 +117,10 @@ def _session(p: argparse.ArgumentParser):
     p.add_argument("--cameras", type=int, default=2, choices=(1, 2, 3),
                    help="virtual cameras: 1 = the seed's planar measurement, 2+ = triangulated 3D (default 2)")
     p.add_argument("--trajectory", default="seed", help="seed, p2p, circle, or a CSV file (t_s,x_m,y_m,z_m)")
-    p.add_argument("--controller", default="pi", choices=("pi", "resolved_rate", "broyden"),
+    p.add_argument("--controller", default="pi", choices=_closed_loop_controllers(),
                    help="closed-loop controller (default pi)")
+    p.add_argument("--gain", action="append", default=[], metavar="NAME=VALUE",
+                   help="a setting of the controller, e.g. kp=0.5 (repeatable; names: docs/extending.md)")
     p.add_argument("--kind", default="extensible", choices=("extensible", "inextensible"),
                    help="backbone model to fit and control with")
     p.add_argument("--modes", nargs="+", default=None, metavar="MODE",
@@ -137,13 +145,9 @@ def _session(p: argparse.ArgumentParser):
         from tdcr.control.session import run_session
         robot = load_robot(args.robot)
         opts = session_options_from_args(args)
-        rig = None
-        if args.rig == "hardware":
-            if not args.config:
-                raise _ControlInputError("--rig hardware needs --config RIG.toml")
-            from tdcr.control.hardware import open_hardware_rig
-            rig = open_hardware_rig(robot, args.config, dry_run=args.dry_run)
-        report = run_session(args.out, robot, opts, rig=rig, rerun_args=session_rerun_args(args))
+        report = run_session(args.out, robot, opts, rerun_args=session_rerun_args(args))
+        if report.get("dry_run"):
+            return 0
         print(table(compare([args.out])))
         print(f"session folder: {args.out} (report.md, report.json, trajectories.png, errors.png"
               + (", session.rrd" if opts.rerun else "") + f"); {report['wall_s']:.0f} s")
@@ -170,10 +174,25 @@ def session_options_from_args(args: argparse.Namespace):
         raise _ControlInputError(f"--stall TENDON must be a whole tendon index, got {args.stall[0]}")
     faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
                     stall=(int(args.stall[0]), args.stall[1]) if args.stall else None)
+    gains = []
+    for g in args.gain:
+        name, eq, value = g.partition("=")
+        try:
+            gains.append((name.strip(), float(value)))
+        except ValueError:
+            raise _ControlInputError(f"--gain {g!r}: expected NAME=VALUE with a number") from None
+        if not eq or not name.strip():
+            raise _ControlInputError(f"--gain {g!r}: expected NAME=VALUE")
     return SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
-                          controller=args.controller, kind=args.kind, quick=args.quick, codec=args.codec,
-                          modes=tuple(args.modes) if args.modes else MODES, video=not args.no_video,
-                          rerun=not args.no_rerun, faults=faults)
+                          controller=args.controller, gains=tuple(gains), kind=args.kind, quick=args.quick,
+                          codec=args.codec, modes=tuple(args.modes) if args.modes else MODES,
+                          video=not args.no_video, rerun=not args.no_rerun, faults=faults, rig=args.rig,
+                          plant=args.plant, config=args.config, dry_run=args.dry_run)
+
+
+def _closed_loop_controllers():
+    from tdcr.control.controllers import CONTROLLERS
+    return tuple(sorted(set(CONTROLLERS) - {"open_loop"}))
 
 
 def session_rerun_args(args: argparse.Namespace) -> dict:
@@ -200,6 +219,7 @@ def _compare(p: argparse.ArgumentParser):
 
     def run(args):
         import json as _json
+
         from tdcr.control.compare import compare, find_runs, load_run, plot_runs, table
         rows = compare(args.paths)
         print(_json.dumps(rows, indent=2) if args.json else table(rows))
@@ -214,6 +234,45 @@ def _compare(p: argparse.ArgumentParser):
     return run
 
 
+# --- public datasets (issue 13): tdcr data fetch, see control/data_cmd.py
+@command("data", "download the public real-robot datasets (tdcr data fetch armlab|opencr-v4 [DIR])")
+def _data(p: argparse.ArgumentParser):
+    from tdcr.control.data_cmd import add_data_arguments, run_data
+    add_data_arguments(p, add_common_options)
+    return run_data
+
+
+# --- options of every subcommand (issue 13): accepted before and after the subcommand's name
+def add_common_options(p: argparse.ArgumentParser, top: bool = False) -> None:
+    """Add ``--debug`` and ``--log-file`` to ``p``.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The top-level parser or a subcommand's.
+    top : bool
+        The top-level parser sets the defaults; a subcommand's parser
+        (``default=SUPPRESS``) only sets what was given after its name, so
+        ``tdcr --debug fit ...`` is not undone by the subcommand.
+    """
+    kw = {} if top else {"default": argparse.SUPPRESS}
+    p.add_argument("--debug", action="store_true", help="show tracebacks for user errors", **kw)
+    p.add_argument("--log-file", metavar="PATH", help="also append the log (INFO and up) and progress lines "
+                   "to PATH", **kw)
+
+
+class _Version(argparse.Action):
+    """``--version``: the installed package's version (imported only when asked)."""
+
+    def __init__(self, option_strings, dest=argparse.SUPPRESS, default=argparse.SUPPRESS, help=None):
+        super().__init__(option_strings, dest=dest, default=default, nargs=0, help=help)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        from tdcr.control.recording import software_version
+        print(f"tdcr {software_version()}")
+        parser.exit()
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tdcr",
@@ -221,11 +280,13 @@ def build_parser() -> argparse.ArgumentParser:
                     "Jobs: `tdcr session` runs a calibration session, `tdcr replay` tracks a recorded video, "
                     "`tdcr compare` tabulates open- and closed-loop RMSE.",
         formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--debug", action="store_true", help="show tracebacks for user errors")
+    parser.add_argument("--version", action=_Version, help="print the version and exit")
+    add_common_options(parser, top=True)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, (help_, fn) in COMMANDS.items():
         sp = sub.add_parser(name, help=help_, description=help_)
         sp.set_defaults(_run=fn(sp))
+        add_common_options(sp)
     return parser
 
 
@@ -235,16 +296,38 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "_run", None):
         parser.print_help()
         return 2
-    try:
-        return int(args._run(args) or 0)
-    except USER_ERRORS as e:
-        if args.debug:
+    with contextlib.ExitStack() as stack:
+        try:
+            _logging(stack, args.log_file)
+            return int(args._run(args) or 0)
+        except USER_ERRORS as e:
+            if args.debug:
+                raise
+            _say(f"tdcr {args.command}: error: {e}", args.log_file)
+            return 2
+        except KeyboardInterrupt:
+            _say(f"tdcr {args.command}: interrupted", args.log_file)
+            return 130
+        except Exception:
+            _say(f"tdcr {args.command}: internal error (traceback on stderr)", args.log_file, exc_info=True)
             raise
-        print(f"tdcr {args.command}: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"tdcr {args.command}: interrupted", file=sys.stderr)
-        return 130
+
+
+def _logging(stack: contextlib.ExitStack, path: str | None) -> None:
+    from tdcr.control.console import cli_logging
+    try:
+        stack.enter_context(cli_logging(path))
+    except OSError as e:
+        raise _ControlInputError(f"--log-file {path}: cannot append to it: {e.strerror or e}") from e
+
+
+def _say(line: str, log_file: str | None, exc_info: bool = False) -> None:
+    """The final line on stderr (unless a traceback follows), and in the --log-file if there is one."""
+    if not exc_info:
+        print(line, file=sys.stderr)
+    if log_file:
+        from tdcr.control.console import log_file_only
+        log_file_only(logging.getLogger("tdcr.control.cli"), logging.ERROR, line, exc_info=exc_info)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,6 @@ import json
 import sys
 from pathlib import Path
 
-
 from tdcr.calib.exceptions import FileFormatError, InputError
 
 # the option sets live with the recipe in tdcr.calib; re-exported for older imports

@@ -2,7 +2,7 @@
 it when gravity is on, is in static equilibrium, shows friction hysteresis and
 is deterministic.
 
-Independent formulations used here (not the plant's code): the DESIGN.md CC
+Independent formulations used here (not the plant's code): the docs/kinematics.md CC
 transform and chord-length formula written out with sin/cos, scipy's rotation
 vectors for the joint frames, and a Newton-Euler force sum with
 finite-difference virtual displacements for the statics check.
@@ -14,20 +14,19 @@ import numpy as np
 import pytest
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
-
 from tdcr.calib import kinematics as K
 from tdcr.calib.robot import builtin_robot
 from tdcr.control.exceptions import InputError
-from tdcr.control.plant import DEFAULT_RANGES, Plant, draw_true_params, nominal_params
+from tdcr.control.sim.plant import DEFAULT_RANGES, Plant, draw_true_params, nominal_params
 
 ROBOT = builtin_robot()
 KAPPA_SEED = 1 / 0.14     # the seed's test bend (1/m)
 
 
-# ----------------------------------------------------------------- independent CC (DESIGN.md)
+# ----------------------------------------------------------------- independent CC (docs/kinematics.md)
 
 def cc_transform(kappa, phi, s):
-    """DESIGN.md's T(kappa, phi, s) matrix, written out (kappa > 0)."""
+    """docs/kinematics.md's T(kappa, phi, s) matrix, written out (kappa > 0)."""
     c, sn = math.cos(phi), math.sin(phi)
     C, S = math.cos(kappa * s), math.sin(kappa * s)
     return np.array([
@@ -38,7 +37,7 @@ def cc_transform(kappa, phi, s):
 
 
 def chord_lengths(kappa, phi, ell, d, sigma, n):
-    """l_i = 2 n sin(kappa ell / 2n) (1/kappa - d cos(sigma_i - phi)) (DESIGN.md)."""
+    """l_i = 2 n sin(kappa ell / 2n) (1/kappa - d cos(sigma_i - phi)) (docs/kinematics.md)."""
     return 2 * n * math.sin(kappa * ell / (2 * n)) * (1 / kappa - np.asarray(d) * np.cos(np.asarray(sigma) - phi))
 
 
@@ -522,7 +521,7 @@ def test_every_seed_bend_target_is_reachable_by_the_true_robot(seed):
     (With the inextensible backbone this floor was 4.3, 9.6 and 3.9 mm RMS for seeds 0-2: a
     3-tendon segment then has 2 DOF, and a +-5 % length mismatch puts the targets off its surface.)
     """
-    from tdcr.control.actuators import ActuatorParams
+    from tdcr.control.sim.actuators import ActuatorParams
     from tdcr.control.trajectories import seed_bend
     traj = seed_bend(ROBOT)
     half_stroke = ActuatorParams.from_robot(ROBOT).stroke / 2
@@ -537,7 +536,7 @@ def test_every_seed_bend_target_is_reachable_by_the_true_robot(seed):
     q = traj.q[0].copy()
     dist, qs, t_min = [], [], np.inf
     for k in range(half):
-        sol = least_squares(lambda v: (tip(v) - traj.tip[k]) * 1e3, q, diff_step=1e-4, x_scale=0.01,
+        sol = least_squares(lambda v, k=k: (tip(v) - traj.tip[k]) * 1e3, q, diff_step=1e-4, x_scale=0.01,
                             xtol=1e-12, ftol=1e-12, gtol=1e-12)
         q = sol.x
         dist.append(float(np.linalg.norm(tip(q) - traj.tip[k])))
