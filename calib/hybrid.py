@@ -127,11 +127,34 @@ class LocalResidual:
         return self._cache["z"]
 
     def query(self, zq, k):
-        """Distances and indices (B, k) of the k nearest training inputs of standardised queries (B, D)."""
+        """Distances and indices of the k nearest training inputs of standardised queries.
+
+        Parameters
+        ----------
+        zq : ndarray, shape (B, D)
+            Queries in standardised units.
+        k : int
+
+        Returns
+        -------
+        d, idx : ndarray, shape (B, k)
+        """
         return _knn(self.z, zq, k, self._cache)
 
     def features(self, q, direction=None):
-        """Raw inputs (B, D) from q (..., n) and directions (None = 0, the middle of the backlash)."""
+        """Raw inputs (B, D) of the regression.
+
+        Parameters
+        ----------
+        q : array_like, shape (..., n)
+            Tendon displacements (m).
+        direction : array_like, shape (..., n), optional
+            Directions of the last moves; None = 0, the middle of the backlash.
+
+        Returns
+        -------
+        x : ndarray, shape (B, D)
+        """
         q = np.asarray(q, dtype=float).reshape(-1, self.n_tendons)
         if not self.use_direction:
             return q
@@ -357,7 +380,16 @@ class HybridModel:
         return J + self.residual.predict(q, direction, grad=True)[1]
 
     def markers(self, q, direction=None):
-        """Marker positions (..., K, 3): the physics ones, the tip marker corrected by the residual."""
+        """Marker positions (..., K, 3) in the sensor frame: the physics ones, the tip marker corrected.
+
+        Parameters
+        ----------
+        q, direction : array_like, shape (..., n)
+
+        Returns
+        -------
+        markers : ndarray, shape (..., K, 3)
+        """
         p = self.physics.markers(q, direction)
         tipm = self.robot.tip_marker
         if self.residual is not None and tipm is not None:
@@ -397,6 +429,17 @@ class HybridModel:
                 "residual": None if self.residual is None else self.residual.to_dict()}
 
     def to_json(self, **kw) -> str:
+        """:meth:`to_dict` as JSON text.
+
+        Parameters
+        ----------
+        **kw
+            Passed to :func:`json.dumps`.
+
+        Returns
+        -------
+        str
+        """
         return json.dumps(self.to_dict(), **kw)
 
     @classmethod
@@ -433,7 +476,18 @@ def model_from_dict(d: dict):
 
 
 def model_from_json(text: str, cls=None):
-    """:func:`model_from_dict` of JSON text; ``cls`` demands that class. Raises InputError."""
+    """:func:`model_from_dict` of JSON text.
+
+    Parameters
+    ----------
+    text : str
+    cls : type, optional
+        Demand this class (InputError otherwise).
+
+    Returns
+    -------
+    HybridModel or CalibratedModel
+    """
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
@@ -484,15 +538,16 @@ def _mse(parts, r, k, radius, fade):
 
 
 def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.0, 4.0, 8.0, 16.0, 32.0),
-                 fades=(0.5, 1.0), n_folds=5, n_blocks=10, seed=0):
+                 fades=(0.5, 1.0), n_folds=5, n_blocks=10, min_gain=0.02, seed=0):
     """Fit a :class:`LocalResidual` to physics residuals, every choice by cross-validation.
 
     Two fold schemes, both scored: random folds (interpolation between samples) and
     contiguous blocks of the recording (whole stretches of the workspace left
-    out: extrapolation). A candidate's score is the mean of its two
-    cross-validated mean squared errors; "no residual" (physics alone) is a
-    candidate too, so the residual is used only when it beats the physics in
-    cross-validation.
+    out: extrapolation). The inputs and k are chosen on the random folds
+    (where data are dense the reach does not matter), the support radius and
+    fade on the blocks (away from the data only the reach matters). The
+    residual is used only when it beats the physics alone in both, by
+    ``min_gain`` on the blocks; else the hybrid is the physics model.
 
     Parameters
     ----------
@@ -506,6 +561,15 @@ def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.
         Candidate neighbour counts, support radii (in median nearest-neighbour
         spacings of the training inputs) and fade fractions.
     n_folds : int
+        Random folds.
+    n_blocks : int
+        Contiguous blocks of the recording (each left out in turn).
+    min_gain : float
+        Relative RMSE improvement over the physics the residual must show in
+        the contiguous-block cross-validation to be used. A smaller gain is
+        within the noise of the estimate: on opencr's half -> half split
+        (benchmarks/bench_hybrid.py) a 1.7 % gain in that cross-validation
+        became a 0.5 % loss on the other half of the workspace.
     seed : int
         Seed of the random folds.
 
@@ -564,7 +628,7 @@ def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.
     radius = c * spacing
     report.update({"chosen": {"use_direction": use_dir, "k": k, "radius_spacings": c, "fade": lam},
                    "cv_rmse_m": {s: math.sqrt(v) for s, v in mse.items()}})
-    if mse["random"] >= base_mse or mse["blocked"] > base_mse:
+    if mse["random"] >= base_mse or math.sqrt(mse["blocked"]) > (1 - min_gain) * math.sqrt(base_mse):
         report["chosen"] = None        # the correction does not pay in cross-validation: physics alone
         return None, report
     v_phys = np.mean(r ** 2, 0)

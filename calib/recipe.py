@@ -247,6 +247,17 @@ class CalibrationResult:
         return d
 
     def to_json(self, **kw) -> str:
+        """:meth:`to_dict` as JSON text.
+
+        Parameters
+        ----------
+        **kw
+            Passed to :func:`json.dumps`.
+
+        Returns
+        -------
+        str
+        """
         return json.dumps(self.to_dict(), **kw)
 
 

@@ -20,6 +20,12 @@ __all__ = ["add_fit_arguments", "add_evaluate_arguments", "run_fit", "run_evalua
 
 
 def add_fit_arguments(p):
+    """Add `tdcr fit`'s options to an argparse parser.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+    """
     p.add_argument("data", help="tip data: generic CSV, or armlab:PATH / opencr:PATH (else detected by content)")
     p.add_argument("--robot", required=True, help="robot TOML file or built-in name")
     p.add_argument("--out", required=True, help="fit result JSON (SI) to write")
@@ -56,6 +62,12 @@ def add_fit_arguments(p):
 
 
 def add_evaluate_arguments(p):
+    """Add `tdcr evaluate`'s options to an argparse parser.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+    """
     p.add_argument("data", help="tip data: generic CSV, or armlab:PATH / opencr:PATH")
     p.add_argument("--robot", required=True, help="robot TOML file or built-in name (must match the fit's)")
     p.add_argument("--params", required=True, help="FIT.json written by `tdcr fit` (or a model JSON)")
@@ -63,7 +75,18 @@ def add_evaluate_arguments(p):
 
 
 def spec_from_args(args, robot):
-    """The :class:`~tdcr.calib.fit.FitSpec` the options describe (:func:`tdcr.calib.recipe.default_spec`)."""
+    """The :class:`~tdcr.calib.fit.FitSpec` the options describe (:func:`tdcr.calib.recipe.default_spec`).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed `tdcr fit` options.
+    robot : Robot
+
+    Returns
+    -------
+    FitSpec
+    """
     from tdcr.calib.recipe import default_spec
     ext = [] if args.extensions.strip().lower() in ("", "none") else [e.strip() for e in args.extensions.split(",")]
     bad = [e for e in ext if e not in EXTENSIONS]
@@ -79,6 +102,17 @@ def _mm(stats):
 
 
 def run_fit(args) -> int:
+    """`tdcr fit`: calibrate with :func:`tdcr.calib.recipe.calibrate`, score held out, write FIT.json.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+
+    Returns
+    -------
+    int
+        Exit status (0).
+    """
     from tdcr.calib.fit import split
     from tdcr.calib.model import CalibratedModel
     from tdcr.calib.recipe import calibrate
@@ -161,6 +195,17 @@ def load_params(path):
 
 
 def run_evaluate(args) -> int:
+    """`tdcr evaluate`: score a FIT.json (hybrid or older physics-only) on data.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+
+    Returns
+    -------
+    int
+        Exit status (0).
+    """
     from tdcr.calib.recipe import evaluate_hybrid as evaluate
     from tdcr.calib.robot import load_robot
     from tdcr.calib.tipdata import load_any

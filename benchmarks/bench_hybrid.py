@@ -1,0 +1,206 @@
+"""Hybrid calibration against physics alone and pure learning, on every split of the real datasets.
+
+    python benchmarks/bench_hybrid.py [--quick] [--markdown OUT.md]
+    python benchmarks/run.py --only hybrid
+
+Splits (held-out tip RMSE, mm, all methods measured in the same run):
+
+- ARM-Lab random third (seed 0): interpolation, what `tdcr fit` holds out;
+- opencr ftdcr_v4 train -> val: patterns not seen in training;
+- two extrapolation splits per dataset (train on part of the workspace, score
+  on the rest): "inner -> outer" (train on the half with the smaller bends,
+  |q - per-segment mean of q| summed over segments, score on the larger bends)
+  and "half -> half" (train on the tips below the median along the tip cloud's
+  first principal axis, score on the other half). opencr's use train + val.
+
+Methods: k-nearest neighbours (k = 4, raw tips on q), thin-plate spline on the
+raw data (scipy RBFInterpolator, smoothing 1e-3 on q in mm, on a random 3,000
+of larger training sets), the physics of the default recipe alone
+(`tdcr fit --residual none`), the unconstrained physics fit of before
+(`--residual none --unconstrained`), and the hybrid (`tdcr fit`, the default).
+Also: hybrid fit time on all 30,000 ARM-Lab samples (target <= 10 s), its
+evaluation time per sample (target <= 0.05 ms) and its 2-sigma coverage.
+--quick uses 6,000 of the ARM-Lab samples and skips the unconstrained fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.interpolate import RBFInterpolator
+from scipy.spatial import cKDTree
+
+from tdcr.calib import builtin_robot
+from tdcr.calib.fit import evaluate, split
+from tdcr.calib.recipe import calibrate, default_spec
+from tdcr.calib.tipdata import load_armlab, load_opencr
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = next((p / "shared" / "data" for p in ROOT.parents if (p / "shared" / "data").is_dir()),
+            ROOT.parent / "shared" / "data")
+ARMLAB = DATA / "armlab-tdcr" / "Dataset.txt"
+OPENCR = DATA / "opencr-ftdcr" / "ftdcr_v4" / "tdcr_sysid_20260511-183002_{}.csv"
+
+
+def _rmse(p, tip):
+    return float(np.sqrt(np.mean(np.sum((p - tip) ** 2, 1))))
+
+
+def knn(train, test, k=4):
+    """Mean tip of the k nearest training q (the issue's anchor)."""
+    _, i = cKDTree(train.q).query(test.q, k)
+    return train.tip[i].mean(1)
+
+
+def tps(train, test, n_max=3000):
+    """Thin-plate spline on the raw data (q in mm), on a random 3,000 of larger training sets.
+
+    (A local spline on neighbours fails on ARM-Lab: its inputs lie on three planes, one
+    cable always at 0, and 64 neighbours on one plane leave the linear term singular.)
+    """
+    sub = np.sort(np.random.default_rng(0).permutation(len(train))[:n_max])
+    f = RBFInterpolator(train.q[sub] * 1e3, train.tip[sub], kernel="thin_plate_spline", smoothing=1e-3)
+    return f(test.q * 1e3)
+
+
+def _bend(robot, q):
+    seg = robot.tendon_segment
+    return sum(np.linalg.norm(q[:, seg == j] - q[:, seg == j].mean(1, keepdims=True), axis=1)
+               for j in range(len(robot.segments)))
+
+
+def extrapolation_splits(robot, data):
+    """{"inner -> outer": (train idx, test idx), "half -> half": ...} (see the module docstring)."""
+    b = _bend(robot, data.q)
+    inner = b <= np.median(b)
+    c = data.tip - data.tip.mean(0)
+    axis = np.linalg.svd(c, full_matrices=False)[2][0]
+    s = c @ axis
+    low = s < np.median(s)
+    return {"inner -> outer": (np.flatnonzero(inner), np.flatnonzero(~inner)),
+            "half -> half": (np.flatnonzero(low), np.flatnonzero(~low))}
+
+
+def run_split(name, robot, train, test, quick):
+    """Every method on one split: dict of held-out RMSE (m) and timings."""
+    row = {"split": name, "n_train": len(train), "n_test": len(test)}
+    row["knn"] = _rmse(knn(train, test), test.tip)
+    row["tps"] = _rmse(tps(train, test), test.tip)
+    t0 = time.perf_counter()
+    hyb = calibrate(train.q, train.tip, robot, direction=train.direction).with_test(test.q, test.tip, test.direction)
+    row["hybrid_fit_s"] = time.perf_counter() - t0
+    row["hybrid"] = hyb.test["rmse"]
+    row["hybrid_aligned"] = hyb.test["aligned_rmse"]
+    row["coverage"] = hyb.test.get("coverage_2sigma")
+    row["residual_used"] = hyb.model.residual is not None
+    phys = calibrate(train.q, train.tip, robot, direction=train.direction, residual=False)
+    row["physics"] = evaluate(phys.model, test.q, test.tip, test.direction)["rmse"]
+    row["physics_aligned"] = evaluate(phys.model, test.q, test.tip, test.direction)["aligned_rmse"]
+    if not quick:
+        old = calibrate(train.q, train.tip, robot, direction=train.direction, residual=False,
+                        spec=default_spec(robot, physical=False))
+        row["physics_old"] = evaluate(old.model, test.q, test.tip, test.direction)["rmse"]
+    reps = max(1, 2000 // len(test))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        hyb.model.tip(test.q)
+    row["eval_ms"] = (time.perf_counter() - t0) / (reps * len(test)) * 1e3
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        hyb.model.physics.tip(test.q)
+    row["eval_physics_ms"] = (time.perf_counter() - t0) / (reps * len(test)) * 1e3
+    print(f"  {name}: " + ", ".join(f"{k} {v * 1e3:.3f}" for k, v in row.items()
+                                    if k in ("knn", "tps", "physics", "physics_old", "hybrid")), file=sys.stderr,
+          flush=True)
+    return row
+
+
+def measure(quick=False):
+    """All splits: list of row dicts, plus the 30,000-sample fit time."""
+    rows, extra = [], {}
+    if ARMLAB.is_file():
+        robot = builtin_robot("armlab_tdcr")
+        data = load_armlab(ARMLAB)
+        if quick:
+            data = data.subset(np.sort(np.random.default_rng(0).permutation(len(data))[:6000]))
+        tr, te = split(len(data), 1 / 3, 0)
+        rows.append(run_split("ARM-Lab, random third", robot, data.subset(tr), data.subset(te), quick))
+        for name, (a, b) in extrapolation_splits(robot, data).items():
+            rows.append(run_split(f"ARM-Lab, {name}", robot, data.subset(a), data.subset(b), quick))
+        t0 = time.perf_counter()
+        calibrate(data.q, data.tip, robot, direction=data.direction)
+        extra["fit_all_s"] = (time.perf_counter() - t0, len(data))
+    if OPENCR.parent.is_dir():
+        robot = builtin_robot("opencr_ftdcr_v4")
+        train, val = load_opencr(str(OPENCR).format("train")), load_opencr(str(OPENCR).format("val"))
+        rows.append(run_split("opencr v4, train -> val", robot, train, val, quick))
+        both = load_opencr(str(OPENCR).format("keypoints"))
+        for name, (a, b) in extrapolation_splits(robot, both).items():
+            rows.append(run_split(f"opencr v4, {name}", robot, both.subset(a), both.subset(b), quick))
+    return rows, extra
+
+
+def markdown(rows, extra) -> str:
+    """The table of docs/calibration.md."""
+    old = any("physics_old" in r for r in rows)
+    head = ["split", "train / test", "kNN (k=4)", "thin-plate spline", "physics"] + (
+        ["physics, unconstrained (before)"] if old else []) + ["**hybrid (default)**", "hybrid 2-sigma coverage",
+                                                               "residual used"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        cells = [r["split"], f"{r['n_train']} / {r['n_test']}", f"{r['knn'] * 1e3:.3f}", f"{r['tps'] * 1e3:.3f}",
+                 f"{r['physics'] * 1e3:.3f}"] + ([f"{r['physics_old'] * 1e3:.3f}"] if old else []) + [
+            f"**{r['hybrid'] * 1e3:.3f}**", "-" if r["coverage"] is None else f"{100 * r['coverage']:.1f} %",
+            "yes" if r["residual_used"] else "no (physics)"]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines.append("")
+    for r in rows:
+        lines.append(f"- {r['split']}: hybrid fit {r['hybrid_fit_s']:.1f} s, evaluation {r['eval_ms']:.4f} ms per "
+                     f"sample (its physics alone {r['eval_physics_ms']:.4f} ms)")
+    if "fit_all_s" in extra:
+        s, n = extra["fit_all_s"]
+        lines.append(f"- hybrid fit on all {n} ARM-Lab samples: {s:.1f} s")
+    return "\n".join(lines)
+
+
+def rows(quick: bool = False) -> list[dict]:
+    """benchmarks/run.py interface: one row per split and method (mm), ratio = hybrid / physics."""
+    measured, extra = measure(quick)
+    out = []
+    for r in measured:
+        out.append({"figure": f"hybrid held-out RMSE, {r['split']} (physics / kNN / TPS: "
+                              f"{r['physics'] * 1e3:.2f} / {r['knn'] * 1e3:.2f} / {r['tps'] * 1e3:.2f} mm)",
+                    "value": r["hybrid"] * 1e3, "unit": "mm", "baseline": r["physics"] * 1e3,
+                    "ratio": r["hybrid"] / r["physics"]})
+        out.append({"figure": f"hybrid evaluation per sample, {r['split']} (target <= 0.05 ms)",
+                    "value": r["eval_ms"], "unit": "ms", "baseline": r["eval_physics_ms"],
+                    "ratio": r["eval_ms"] / r["eval_physics_ms"]})
+    if "fit_all_s" in extra:
+        s, n = extra["fit_all_s"]
+        out.append({"figure": f"hybrid fit time, {n} ARM-Lab samples (target <= 10 s)", "value": s, "unit": "s",
+                    "baseline": None, "ratio": None})
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--markdown", type=Path, help="also write the markdown table here")
+    args = ap.parse_args(argv)
+    measured, extra = measure(args.quick)
+    table = markdown(measured, extra)
+    print(table)
+    if args.markdown:
+        args.markdown.write_text(table + "\n", encoding="utf-8")
+    worse = [r["split"] for r in measured if r["hybrid"] > r["physics"]]
+    if worse:
+        print(f"WORSE than physics alone on: {', '.join(worse)}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
