@@ -53,6 +53,8 @@ def run(which, rows=ROWS):
     print("|---|---|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
         for label, extra in rows:
+            # the physics terms alone, as measured before the hybrid recipe (docs/calibration.md)
+            extra = [*extra, "--residual", "none", "--unconstrained"]
             out = Path(tmp) / "fit.json"
             t0 = time.perf_counter()
             import contextlib

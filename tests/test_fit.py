@@ -85,6 +85,25 @@ def test_base_yaw_and_first_pattern_rotation_are_flagged_as_one_motion():
                                              loss="linear", starts=1))
     assert res.rank == 8
     assert any("rank deficient" in w and "rotation[s0]" in w for w in res.warnings), res.warnings
+    ident = dict(zip(res.names, res.identified()))
+    assert ident["rotation[s0]"] == "no: rank deficient" and ident["base.rx"] == "yes", ident
+    # 60 samples of one segment: length and the base distance move the tip alike, and the table says so
+    i, j = res.names.index("length[s0]"), res.names.index("base.tz")
+    if abs(res.corr[i, j]) > 0.99:
+        assert ident["length[s0]"] == f"no: correlation {res.corr[i, j]:+.3f} with base.tz"
+    assert "identified by the data" in res.table()
+
+
+def test_a_parameter_pushed_against_its_physical_range_is_not_identified():
+    robot = builtin_robot("armlab_tdcr")
+    rng = np.random.default_rng(5)
+    truth = synthetic_truth(robot, rng, "extensible")
+    q = rng.uniform(0, 0.01, (80, 3))
+    true_len = truth.length[0]
+    res = fit(q, truth.tip(q), robot, FitSpec(kind="extensible", free=("length", "offset", "base"), loss="linear",
+                                             bounds={"length": (0.5 * true_len, 0.9 * true_len)}))
+    ident = dict(zip(res.names, res.identified()))
+    assert ident["length[s0]"] == "no: at its bound", ident
 
 
 def test_planar_data_are_flagged():
