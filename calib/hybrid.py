@@ -42,6 +42,7 @@ development), and an exact GP on 20,000 samples does not fit in 10 s.
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 from dataclasses import dataclass, field
@@ -221,12 +222,12 @@ class LocalResidual:
         return g[:, :, : self.n_tendons] / self.scale[: self.n_tendons]
 
     def to_dict(self) -> dict:
-        """Plain-JSON form (SI); the training inputs and residuals rounded to 1e-10 m."""
+        """Plain-JSON form (SI); the training inputs and residuals as base64 float64 (exact, compact)."""
         return {"format": _RES_FORMAT, "version": 1, "method": "local kernel regression (adaptive biweight kNN)",
                 "n_tendons": self.n_tendons, "use_direction": self.use_direction, "k": self.k,
                 "radius": self.radius, "fade": self.fade, "center": self.center.tolist(),
                 "scale": self.scale.tolist(), "v_phys_m2": self.v_phys.tolist(), "v_cv_m2": self.v_cv.tolist(),
-                "var_scale": self.var_scale, "x": np.round(self.x, 10).tolist(), "r_m": np.round(self.r, 10).tolist()}
+                "var_scale": self.var_scale, "x": _pack(self.x), "r_m": _pack(self.r)}
 
     @classmethod
     def from_dict(cls, d: dict) -> "LocalResidual":
@@ -234,13 +235,32 @@ class LocalResidual:
         if not isinstance(d, dict) or d.get("format") != _RES_FORMAT:
             raise InputError(f"not a {_RES_FORMAT} document")
         try:
-            return cls(x=d["x"], r=d["r_m"], n_tendons=int(d["n_tendons"]), use_direction=bool(d["use_direction"]),
+            return cls(x=_unpack(d["x"], "x"), r=_unpack(d["r_m"], "r_m"), n_tendons=int(d["n_tendons"]), use_direction=bool(d["use_direction"]),
                        k=int(d["k"]), radius=float(d["radius"]), fade=float(d["fade"]), center=d["center"],
                        scale=d["scale"], v_phys=d["v_phys_m2"], v_cv=d["v_cv_m2"], var_scale=float(d["var_scale"]))
         except KeyError as e:
             raise InputError(f"residual JSON: field {e.args[0]!r} missing") from None
         except (TypeError, ValueError) as e:
             raise InputError(f"residual JSON: a field has the wrong type or shape: {e}") from None
+
+
+def _pack(a):
+    """An (N, D) float array as JSON: little-endian float64 in base64 (exact; a tenth of a number list)."""
+    a = np.ascontiguousarray(a, dtype="<f8")
+    return {"dtype": "<f8", "shape": list(a.shape), "base64": base64.b64encode(a.tobytes()).decode("ascii")}
+
+
+def _unpack(d, name):
+    """Inverse of :func:`_pack`; a plain nested list is accepted too."""
+    if isinstance(d, list):
+        return np.asarray(d, dtype=float)
+    if not isinstance(d, dict) or d.get("dtype") != "<f8" or "base64" not in d or "shape" not in d:
+        raise InputError(f"residual JSON: {name} must be a base64 float64 array {{dtype, shape, base64}}")
+    try:
+        raw = base64.b64decode(d["base64"], validate=True)
+        return np.frombuffer(raw, dtype="<f8").reshape([int(v) for v in d["shape"]]).astype(float)
+    except (ValueError, TypeError) as e:
+        raise InputError(f"residual JSON: {name}: {e}") from None
 
 
 def _knn(Z, zq, k, cache=None):

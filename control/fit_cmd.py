@@ -145,7 +145,11 @@ def run_fit(args) -> int:
     res = res.with_test(test.q, test.tip, test.direction, start=start)
     out = res.to_dict()
     out["data"] = {"train": str(args.data), **split_info, "n_train": len(train), "n_test": len(test)}
-    write_json_new(args.out, out)
+    from tdcr.control.recording import write_json_atomic
+    try:
+        write_json_atomic(args.out, out)       # a crash never leaves half a FIT.json
+    except OSError as e:
+        raise InputError(f"--out {args.out}: cannot write: {e.strerror}") from None
     if args.json:
         json.dump(out, sys.stdout, indent=1)
         print()
@@ -155,17 +159,6 @@ def run_fit(args) -> int:
               f"{res.test['aligned_rmse'] * 1e3:.3f} mm; physics alone {res.test_physics['rmse'] * 1e3:.3f} mm); "
               f"wrote {args.out}")
     return 0
-
-
-def write_json_new(path, obj):
-    """Write JSON through a temporary file and an atomic rename (a crash never leaves half a FIT.json)."""
-    p = Path(path)
-    tmp = p.with_name(p.name + ".tmp")
-    try:
-        tmp.write_text(json.dumps(obj, indent=1), encoding="utf-8")
-        tmp.replace(p)
-    except OSError as e:
-        raise InputError(f"--out {path}: cannot write: {e.strerror}") from None
 
 
 def res_start(res, start, train):

@@ -117,7 +117,7 @@ def test_json_round_trip_keeps_every_prediction(fitted, tmp_path):
     back = model_from_json(hybrid.to_json())
     assert isinstance(back, HybridModel)
     q = np.random.default_rng(6).uniform(0, 0.006, (200, 3))
-    np.testing.assert_allclose(back.tip(q), hybrid.tip(q), atol=1e-9)
+    np.testing.assert_allclose(back.tip(q), hybrid.tip(q), rtol=0, atol=1e-12)   # the residual is stored exactly
     np.testing.assert_allclose(back.predict(q)[1], hybrid.predict(q)[1], rtol=1e-6)
     # older FIT.json files (a bare CalibratedModel under "model") still load, as that class
     from tdcr.control.fit_cmd import load_params
