@@ -557,6 +557,28 @@ def _mse(parts, r, k, radius, fade):
     return float(np.mean(np.sum(_cv_errors(parts, r, k, radius, fade)[0] ** 2, 1)))
 
 
+def _space(q, direction, schemes, kmax):
+    """One input space: raw inputs, standardisation, median nearest-neighbour spacing, CV neighbours."""
+    x = q if direction is None else np.hstack([q, np.asarray(direction, float)])
+    center, scale = x.mean(0), x.std(0)
+    scale = np.where(scale > 1e-12, scale, 1.0)
+    z = (x - center) / scale
+    dnn = _knn(z, z, 2)[0][:, 1]
+    spacing = float(np.median(dnn)) or float(np.mean(dnn)) or 1.0
+    return x, center, scale, spacing, _cv_neighbours(z, schemes, kmax)
+
+
+def _variance_scale(parts, r, k, radius, fade, v_cv, v_phys):
+    """Variance factor c that puts 95.45 % of the randomly held-out errors within 2 sigma, and the
+    resulting 2-sigma coverage per fold scheme."""
+    zs = {}
+    for s, p in parts.items():
+        e, var = _cv_errors(p, r, k, radius, fade, v_cv, v_phys)
+        zs[s] = np.abs(e) / np.sqrt(np.maximum(var, 1e-30))
+    c = max(float((np.quantile(zs["random"], COVERAGE_2SIGMA) / 2.0) ** 2), 1e-6)
+    return c, {s: float(np.mean(z <= 2 * math.sqrt(c))) for s, z in zs.items()}
+
+
 def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.0, 4.0, 8.0, 16.0, 32.0),
                  fades=(0.5, 1.0), n_folds=5, n_blocks=10, min_gain=0.02, seed=0):
     """Fit a :class:`LocalResidual` to physics residuals, every choice by cross-validation.
@@ -612,58 +634,31 @@ def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.
     schemes = {"random": np.array_split(np.random.default_rng(seed).permutation(N), n_folds),
                "blocked": np.array_split(np.arange(N), max(2, min(n_blocks, N // 2)))}
     base_mse = float(np.mean(np.sum(r ** 2, 1)))
-    report = {"n": N, "physics_cv_rmse_m": math.sqrt(base_mse), "candidates": 0}
+    report = {"n": N, "physics_cv_rmse_m": math.sqrt(base_mse)}
     spaces = [False]
     if direction is not None and np.ptp(np.asarray(direction, float), axis=0).max() > 0:
         spaces.append(True)
     # Stage 1, interpolation: inputs and k by the random folds (the radius is irrelevant where
     # data are dense). Stage 2, extrapolation: radius and fade by the contiguous blocks, where
     # the held-out samples are far from the rest and only the reach of the correction matters.
-    stage1 = None
-    cands = {}
-    for use_dir in spaces:
-        x = np.hstack([q, np.asarray(direction, float)]) if use_dir else q
-        center, scale = x.mean(0), x.std(0)
-        scale = np.where(scale > 1e-12, scale, 1.0)
-        z = (x - center) / scale
-        dnn = _knn(z, z, 2)[0][:, 1]
-        spacing = float(np.median(dnn)) or float(np.mean(dnn)) or 1.0
-        parts = _cv_neighbours(z, schemes, kmax)
-        cands[use_dir] = (x, center, scale, spacing, parts)
-        for k in ks:
-            mse = _mse(parts["random"], r, k, max(radii) * spacing, min(fades))
-            report["candidates"] += 1
-            if stage1 is None or mse < stage1[0]:
-                stage1 = (mse, use_dir, k)
-    _, use_dir, k = stage1
+    cands = {use_dir: _space(q, direction if use_dir else None, schemes, kmax) for use_dir in spaces}
+    scores = {(use_dir, k): _mse(c[4]["random"], r, k, max(radii) * c[3], min(fades))
+              for use_dir, c in cands.items() for k in ks}
+    use_dir, k = min(scores, key=scores.get)
     x, center, scale, spacing, parts = cands[use_dir]
-    stage2 = None
-    for c in radii:
-        for lam in fades:
-            mse = {s: _mse(p, r, k, c * spacing, lam) for s, p in parts.items()}
-            report["candidates"] += 1
-            if stage2 is None or mse["blocked"] < stage2[0]["blocked"]:
-                stage2 = (mse, c, lam)
-    mse, c, lam = stage2
-    radius = c * spacing
-    report.update({"chosen": {"use_direction": use_dir, "k": k, "radius_spacings": c, "fade": lam},
+    stage2 = {(c, f): {s: _mse(p, r, k, c * spacing, f) for s, p in parts.items()} for c in radii for f in fades}
+    c, fade = min(stage2, key=lambda key: stage2[key]["blocked"])
+    mse, radius = stage2[(c, fade)], c * spacing
+    report.update({"candidates": len(scores) + len(stage2),
+                   "chosen": {"use_direction": use_dir, "k": k, "radius_spacings": c, "fade": fade},
                    "cv_rmse_m": {s: math.sqrt(v) for s, v in mse.items()}})
     if mse["random"] >= base_mse or math.sqrt(mse["blocked"]) > (1 - min_gain) * math.sqrt(base_mse):
         report["chosen"] = None        # the correction does not pay in cross-validation: physics alone
         return None, report
     v_phys = np.mean(r ** 2, 0)
-    v_cv = np.mean(_cv_errors(parts["random"], r, k, radius, lam)[0] ** 2, 0)
-    cover = {}
-    zs = {}
-    for s, p in parts.items():
-        e, var = _cv_errors(p, r, k, radius, lam, v_cv, v_phys)
-        zs[s] = np.abs(e) / np.sqrt(np.maximum(var, 1e-30))
-    # c such that 95.45 % of the randomly held-out errors fall within 2 sigma
-    var_scale = max(float((np.quantile(zs["random"], COVERAGE_2SIGMA) / 2.0) ** 2), 1e-6)
-    for s, zz in zs.items():
-        cover[s] = float(np.mean(zz <= 2 * math.sqrt(var_scale)))
+    v_cv = np.mean(_cv_errors(parts["random"], r, k, radius, fade)[0] ** 2, 0)
+    var_scale, report["cv_coverage_2sigma"] = _variance_scale(parts, r, k, radius, fade, v_cv, v_phys)
     report["var_scale"] = var_scale
-    report["cv_coverage_2sigma"] = cover
-    res = LocalResidual(x=x, r=r, n_tendons=n, use_direction=use_dir, k=k, radius=radius, fade=lam,
+    res = LocalResidual(x=x, r=r, n_tendons=n, use_direction=use_dir, k=k, radius=radius, fade=fade,
                         center=center, scale=scale, v_phys=v_phys, v_cv=v_cv, var_scale=var_scale)
     return res, report
