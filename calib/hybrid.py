@@ -35,9 +35,10 @@ errors lie within 2 sigma. Far from data var = c v_phys: the physics prior.
 
 Why local regression and not a global GP or thin-plate spline: on ARM-Lab the
 residual of the physics has sub-mm structure (backlash, scan order) that a
-Gaussian process with 1000 inducing points did not resolve (0.73 mm held out,
-against 0.33 mm for this estimator, measured in benchmarks/bench_hybrid.py's
-development), and an exact GP on 20,000 samples does not fit in 10 s.
+Gaussian process with 1000 inducing points did not resolve (0.73 mm held out
+on the random third, against 0.33 mm for this estimator; a development
+measurement, not kept as a benchmark), and an exact GP on 20,000 samples does
+not fit in 10 s.
 """
 
 from __future__ import annotations

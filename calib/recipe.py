@@ -209,7 +209,7 @@ class CalibrationResult:
         else:
             c = r["chosen"]
             lines.append(f"residual: local kernel regression, k={c['k']}, support radius {c['radius_spacings']:g} "
-                         f"sample spacings (fading over its outer {c['fade']:g}), inputs q" + (" + direction" if c["use_direction"]
+                         f"sample spacings (fading over its outer {100 * c['fade']:.0f} %), inputs q" + (" + direction" if c["use_direction"]
                                                                                  else "")
                          + f"; {r['candidates']} settings cross-validated")
             lines.append(f"  cross-validated tip RMSE (mm): random folds {r['cv_rmse_m']['random'] * 1e3:.3f}, "
