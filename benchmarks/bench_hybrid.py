@@ -94,6 +94,7 @@ def run_split(name, robot, train, test, quick):
     hyb = calibrate(train.q, train.tip, robot, direction=train.direction).with_test(test.q, test.tip, test.direction)
     row["hybrid_fit_s"] = time.perf_counter() - t0
     row["hybrid"] = hyb.test["rmse"]
+    row["hybrid_physics"] = hyb.test_physics["rmse"]
     row["hybrid_aligned"] = hyb.test["aligned_rmse"]
     row["coverage"] = hyb.test.get("coverage_2sigma")
     row["residual_used"] = hyb.model.residual is not None
@@ -114,7 +115,8 @@ def run_split(name, robot, train, test, quick):
         hyb.model.physics.tip(test.q)
     row["eval_physics_ms"] = (time.perf_counter() - t0) / (reps * len(test)) * 1e3
     print(f"  {name}: " + ", ".join(f"{k} {v * 1e3:.3f}" for k, v in row.items()
-                                    if k in ("knn", "tps", "physics", "physics_old", "hybrid")), file=sys.stderr,
+                                    if k in ("knn", "tps", "physics", "physics_old", "hybrid", "hybrid_physics")),
+          file=sys.stderr,
           flush=True)
     return row
 
@@ -134,6 +136,9 @@ def measure(quick=False):
         t0 = time.perf_counter()
         calibrate(data.q, data.tip, robot, direction=data.direction)
         extra["fit_all_s"] = (time.perf_counter() - t0, len(data))
+        t0 = time.perf_counter()
+        calibrate(data.q, data.tip, robot, direction=data.direction, physics_samples=5000)
+        extra["fit_all_fast_s"] = (time.perf_counter() - t0, len(data))
     if OPENCR.parent.is_dir():
         robot = builtin_robot("opencr_ftdcr_v4")
         train, val = load_opencr(str(OPENCR).format("train")), load_opencr(str(OPENCR).format("val"))
@@ -163,7 +168,8 @@ def markdown(rows, extra) -> str:
                      f"sample (its physics alone {r['eval_physics_ms']:.4f} ms)")
     if "fit_all_s" in extra:
         s, n = extra["fit_all_s"]
-        lines.append(f"- hybrid fit on all {n} ARM-Lab samples: {s:.1f} s")
+        lines.append(f"- hybrid fit on all {n} ARM-Lab samples: {s:.1f} s (default: physics on all samples); "
+                     f"{extra['fit_all_fast_s'][0]:.1f} s with `--physics-samples 5000`")
     return "\n".join(lines)
 
 
@@ -183,6 +189,9 @@ def rows(quick: bool = False) -> list[dict]:
         s, n = extra["fit_all_s"]
         out.append({"figure": f"hybrid fit time, {n} ARM-Lab samples (target <= 10 s)", "value": s, "unit": "s",
                     "baseline": None, "ratio": None})
+        out.append({"figure": f"hybrid fit time, {n} ARM-Lab samples, physics on 5000 (target <= 10 s)",
+                    "value": extra["fit_all_fast_s"][0], "unit": "s", "baseline": s,
+                    "ratio": extra["fit_all_fast_s"][0] / s})
     return out
 
 

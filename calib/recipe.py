@@ -13,10 +13,9 @@ Steps:
 1. The physics model (:func:`default_spec`): inextensible backbone with slack,
    per-tendon zero, relative gain, backlash, tip-marker offset, stiffness,
    stiffening and axial compression, within physical ranges
-   (:func:`physical_bounds`). With more than ``2 * physics_samples`` samples
-   and the residual on, the physics is fitted on a random subsample (the
-   residual then learns from every sample: it absorbs what the subsample
-   leaves, and 30,000 samples fit in seconds).
+   (:func:`physical_bounds`), on all samples (``physics_samples`` trades
+   that for speed: a random subsample for the physics, every sample for the
+   residual).
 2. The residual tip_measured - tip_physics on every fit sample, learned by
    :func:`tdcr.calib.hybrid.fit_residual` (settings by cross-validation;
    physics alone when the residual does not pay in cross-validation).
@@ -287,7 +286,7 @@ def evaluate_hybrid(model, q, tip, direction=None) -> dict:
 
 
 def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = None, residual: bool = True,
-              physics_samples: int = 5000, seed: int = 0, **spec_options) -> CalibrationResult:
+              physics_samples: int = 0, seed: int = 0, **spec_options) -> CalibrationResult:
     """Calibrate a robot model on tip data: the default recipe of `tdcr fit`.
 
     Parameters
@@ -305,8 +304,14 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
     residual : bool
         Learn the residual (the hybrid); False = physics only.
     physics_samples : int
-        With the residual on and more than twice this many samples, the physics
-        is fitted on a random subsample of this size (0: always all).
+        With the residual on and more than twice this many samples, fit the
+        physics on a random subsample of this size (faster: ARM-Lab's 20,000
+        samples in seconds); 0, the default, fits it on all samples, so that
+        the hybrid's physics is the physics-only fit and the residual's
+        cross-validation gate is what stands between the hybrid and a loss
+        against it. A subsample fit matched the full fit held out on ARM-Lab's
+        random third (2.276 against 2.275 mm) but extrapolated 0.9 mm worse on
+        its half -> half split (benchmarks/bench_hybrid.py).
     seed : int
         Seed of the subsample and of the residual's cross-validation folds.
     **spec_options

@@ -56,8 +56,9 @@ def add_fit_arguments(p):
                         "back to the physics where the data give no support); none = physics only")
     p.add_argument("--unconstrained", action="store_true",
                    help="no physical parameter ranges, gains free with d fixed (the fit before the hybrid recipe)")
-    p.add_argument("--physics-samples", type=int, default=5000, metavar="N",
-                   help="with the residual on, fit the physics on a random N of larger datasets (default 5000; 0 = all)")
+    p.add_argument("--physics-samples", type=int, default=0, metavar="N",
+                   help="with the residual on, fit the physics on a random N of datasets larger than 2N (faster; "
+                        "default 0 = all samples, so the hybrid's physics is the physics-only fit)")
     p.add_argument("--json", action="store_true", help="print the result JSON instead of the table")
 
 
