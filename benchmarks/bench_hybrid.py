@@ -98,9 +98,13 @@ def run_split(name, robot, train, test, quick):
     row["hybrid_aligned"] = hyb.test["aligned_rmse"]
     row["coverage"] = hyb.test.get("coverage_2sigma")
     row["residual_used"] = hyb.model.residual is not None
-    phys = calibrate(train.q, train.tip, robot, direction=train.direction, residual=False)
-    row["physics"] = evaluate(phys.model, test.q, test.tip, test.direction)["rmse"]
-    row["physics_aligned"] = evaluate(phys.model, test.q, test.tip, test.direction)["aligned_rmse"]
+    # physics alone = `tdcr fit --residual none`: the same fit as the hybrid's physics (same spec, all
+    # samples, deterministic), so it is the hybrid's physics part; checked, not assumed
+    phys = calibrate(train.q, train.tip, robot, direction=train.direction, residual=False) if quick else None
+    if phys is not None:
+        assert np.allclose(phys.model.tip(test.q), hyb.model.physics.tip(test.q), atol=1e-9)
+    row["physics"] = hyb.test_physics["rmse"]
+    row["physics_aligned"] = hyb.test_physics["aligned_rmse"]
     if not quick:
         old = calibrate(train.q, train.tip, robot, direction=train.direction, residual=False,
                         spec=default_spec(robot, physical=False))
