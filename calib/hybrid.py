@@ -629,12 +629,15 @@ def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.
     N, n = q.shape
     if r.shape != (N, 3):
         raise InputError(f"fit_residual needs r of shape ({N}, 3), got {r.shape}")
+    base_mse = float(np.mean(np.sum(r ** 2, 1)))
+    if N < 8:           # too few to cross-validate anything: the physics alone
+        return None, {"n": N, "physics_cv_rmse_m": math.sqrt(base_mse), "chosen": None, "candidates": 0,
+                      "cv_rmse_m": {"random": math.sqrt(base_mse), "blocked": math.sqrt(base_mse)}}
     n_folds = max(2, min(n_folds, N // 2))
-    kmax = min(max(ks), N - N // n_folds - 2)
+    kmax = max(1, min(max(ks), N - N // n_folds - 2))
     ks = sorted({min(k, kmax) for k in ks if k >= 1})
     schemes = {"random": np.array_split(np.random.default_rng(seed).permutation(N), n_folds),
                "blocked": np.array_split(np.arange(N), max(2, min(n_blocks, N // 2)))}
-    base_mse = float(np.mean(np.sum(r ** 2, 1)))
     report = {"n": N, "physics_cv_rmse_m": math.sqrt(base_mse)}
     spaces = [False]
     if direction is not None and np.ptp(np.asarray(direction, float), axis=0).max() > 0:

@@ -201,3 +201,9 @@ def test_session_helpers_score_the_excitation_and_trace_a_learning_curve():
     # more excitation, less held-out error: the residual needs density, the physics does not
     assert curve[-1]["rmse_m"] < 0.6 * curve[0]["rmse_m"], curve
     assert curve[-1]["rmse_m"] < curve[-1]["rmse_physics_m"]
+
+
+def test_too_few_samples_leave_the_physics_alone():
+    physics, q, tip = synthetic(6, np.random.default_rng(9))
+    res, report = fit_residual(q, tip - physics.tip(q))
+    assert res is None and report["chosen"] is None
