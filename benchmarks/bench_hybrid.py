@@ -17,7 +17,9 @@ Methods: k-nearest neighbours (k = 4, raw tips on q), thin-plate spline on the
 raw data (scipy RBFInterpolator, smoothing 1e-3 on q in mm, on a random 3,000
 of larger training sets), the physics of the default recipe alone
 (`tdcr fit --residual none`), the unconstrained physics fit of before
-(`--residual none --unconstrained`), and the hybrid (`tdcr fit`, the default).
+(`--residual none --unconstrained`), and the hybrid (`tdcr fit`, the default),
+scored with the direction of each tendon's last move (as `tdcr fit` scores) and
+on q alone ("q only": what a controller's ``model.tip(q)`` gets).
 Also: hybrid fit time on all 30,000 ARM-Lab samples (target <= 10 s), its
 evaluation time per sample (target <= 0.05 ms) and its 2-sigma coverage.
 --quick uses 6,000 of the ARM-Lab samples and skips the unconstrained fit.
@@ -95,6 +97,8 @@ def run_split(name, robot, train, test, quick):
     row["hybrid_fit_s"] = time.perf_counter() - t0
     row["hybrid"] = hyb.test["rmse"]
     row["hybrid_physics"] = hyb.test_physics["rmse"]
+    # what a controller gets: tip(q) with no direction of the last move
+    row["hybrid_q_only"] = _rmse(hyb.model.tip(test.q), test.tip)
     row["hybrid_aligned"] = hyb.test["aligned_rmse"]
     row["coverage"] = hyb.test.get("coverage_2sigma")
     row["residual_used"] = hyb.model.residual is not None
@@ -157,13 +161,13 @@ def markdown(rows, extra) -> str:
     """The table of docs/calibration.md."""
     old = any("physics_old" in r for r in rows)
     head = ["split", "train / test", "kNN (k=4)", "thin-plate spline", "physics"] + (
-        ["physics, unconstrained (before)"] if old else []) + ["**hybrid (default)**", "hybrid 2-sigma coverage",
+        ["physics, unconstrained (before)"] if old else []) + ["**hybrid (default)**", "hybrid, q only", "hybrid 2-sigma coverage",
                                                                "residual used"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["split"], f"{r['n_train']} / {r['n_test']}", f"{r['knn'] * 1e3:.3f}", f"{r['tps'] * 1e3:.3f}",
                  f"{r['physics'] * 1e3:.3f}"] + ([f"{r['physics_old'] * 1e3:.3f}"] if old else []) + [
-            f"**{r['hybrid'] * 1e3:.3f}**", "-" if r["coverage"] is None else f"{100 * r['coverage']:.1f} %",
+            f"**{r['hybrid'] * 1e3:.3f}**", f"{r['hybrid_q_only'] * 1e3:.3f}", "-" if r["coverage"] is None else f"{100 * r['coverage']:.1f} %",
             "yes" if r["residual_used"] else "no (physics)"]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")

@@ -128,20 +128,29 @@ class LocalResidual:
             self._cache["z"] = (self.x - self.center) / self.scale
         return self._cache["z"]
 
-    def query(self, zq, k):
+    def query(self, zq, k, q_only=False):
         """Distances and indices of the k nearest training inputs of standardised queries.
 
         Parameters
         ----------
-        zq : ndarray, shape (B, D)
+        zq : ndarray, shape (B, D) or (B, n) with ``q_only``
             Queries in standardised units.
         k : int
+        q_only : bool
+            Search on the displacement columns only (no direction given).
 
         Returns
         -------
         d, idx : ndarray, shape (B, k)
         """
-        return _knn(self.z, zq, k, self._cache)
+        return _knn(self._train(q_only), zq, k, self._cache.setdefault("q" if q_only else "full", {}))
+
+    def _train(self, q_only):
+        if not q_only:
+            return self.z
+        if "zq" not in self._cache:
+            self._cache["zq"] = np.ascontiguousarray(self.z[:, : self.n_tendons])
+        return self._cache["zq"]
 
     def features(self, q, direction=None):
         """Raw inputs (B, D) of the regression.
@@ -151,17 +160,18 @@ class LocalResidual:
         q : array_like, shape (..., n)
             Tendon displacements (m).
         direction : array_like, shape (..., n), optional
-            Directions of the last moves; None = 0, the middle of the backlash.
+            Directions of the last moves; None: q alone (see :meth:`predict`).
 
         Returns
         -------
-        x : ndarray, shape (B, D)
+        x : ndarray, shape (B, D) or (B, n) without directions
         """
         q = np.asarray(q, dtype=float).reshape(-1, self.n_tendons)
         if not self.use_direction:
             return q
-        d = np.zeros_like(q) if direction is None else np.broadcast_to(
-            np.asarray(direction, float), np.asarray(q).shape).reshape(-1, self.n_tendons)
+        if direction is None:
+            return q
+        d = np.broadcast_to(np.asarray(direction, float), np.asarray(q).shape).reshape(-1, self.n_tendons)
         return np.hstack([q, d])
 
     def predict(self, q, direction=None, *, std=False, grad=False):
@@ -174,6 +184,9 @@ class LocalResidual:
             Tendon displacements (m).
         direction : array_like, shape (..., n), optional
             Direction of each tendon's last move (used when ``use_direction``).
+            None (what the controllers give): the neighbours are searched on q
+            alone, so the correction averages both sides of the backlash, as
+            the physics' hysteresis term does with no direction.
         std, grad : bool
             Also return the predictive standard deviation / the gradient.
 
@@ -186,8 +199,11 @@ class LocalResidual:
         dmean_dq : ndarray, shape (..., 3, n), only with ``grad``
         """
         batch = np.shape(q)[:-1]
-        z = (self.features(q, direction) - self.center) / self.scale
-        d, idx = self.query(z, self.k + 1)
+        q_only = self.use_direction and direction is None
+        D = self.n_tendons if q_only else len(self.center)
+        z = (self.features(q, direction) - self.center[:D]) / self.scale[:D]
+        Z = self._train(q_only)
+        d, idx = self.query(z, self.k + 1, q_only)
         w, u, b = _weights(d, self.k, self.radius)
         ik = idx[:, self.k]
         d, idx = d[:, : self.k], idx[:, : self.k]
@@ -198,14 +214,14 @@ class LocalResidual:
         if std:
             out += [np.sqrt(self.var_scale * var).reshape(batch + (3,)), s.reshape(batch)]
         if grad:
-            out.append(self._grad(z, d, idx, ik, b, w, u, tau, dtau, rn).reshape(batch + (3, self.n_tendons)))
+            out.append(self._grad(Z, z, d, idx, ik, b, w, u, tau, dtau, rn).reshape(batch + (3, self.n_tendons)))
         return out[0] if len(out) == 1 else tuple(out)
 
-    def _grad(self, z, d, idx, ik, b, w, u, tau, dtau, rn):
+    def _grad(self, Z, z, d, idx, ik, b, w, u, tau, dtau, rn):
         """d mean / d q (B, 3, n): chain rule through the weights, the adaptive bandwidth b and the support."""
-        diff = z[:, None, :] - self.z[idx]                              # (B, k, D), standardised units
+        diff = z[:, None, :] - Z[idx]                                   # (B, k, D), standardised units
         # b = d_{k+1} while it is below the radius: it moves with x too
-        dk = z - self.z[ik]
+        dk = z - Z[ik]
         dk_norm = np.linalg.norm(dk, axis=1)
         adaptive = (dk_norm < self.radius) & (dk_norm > 0)
         db = np.where(adaptive[:, None], dk / np.maximum(dk_norm, 1e-300)[:, None], 0.0)   # (B, D)

@@ -207,3 +207,26 @@ def test_too_few_samples_leave_the_physics_alone():
     physics, q, tip = synthetic(6, np.random.default_rng(9))
     res, report = fit_residual(q, tip - physics.tip(q))
     assert res is None and report["chosen"] is None
+
+
+def test_without_directions_the_correction_averages_both_sides_of_the_backlash():
+    rng = np.random.default_rng(10)
+    physics, q, _ = synthetic(4000, rng)
+    direction = rng.choice([-1.0, 1.0], (4000, 3))
+    backlash = 4e-4 * direction[:, [0, 1, 2]]                 # 0.4 mm per axis against the last move
+    r = true_residual(q) + backlash + rng.normal(0, 5e-5, (4000, 3))
+    res, report = fit_residual(q, r, direction)
+    assert res is not None and res.use_direction, report
+    qt = np.random.default_rng(11).uniform(0.0005, 0.0055, (500, 3))
+    dt = np.random.default_rng(12).choice([-1.0, 1.0], (500, 3))
+    with_dir = res.predict(qt, dt) - (true_residual(qt) + 4e-4 * dt)
+    no_dir = res.predict(qt) - true_residual(qt)               # what a controller gets: the mean of both sides
+    assert np.sqrt(np.mean(with_dir ** 2)) < 1.5e-4
+    # neighbours from either side: the mean carries backlash noise, about 0.4 mm / sqrt(n_eff) per axis
+    # (n_eff ~ k / 2 under the biweight), but it sits between the sides, not on one (0.4 mm off)
+    assert np.sqrt(np.mean(no_dir ** 2)) < 0.5 * 4e-4, (res.k, np.sqrt(np.mean(no_dir ** 2)))
+    assert np.sqrt(np.mean(no_dir ** 2)) < 0.3 * np.sqrt(np.mean(true_residual(qt) ** 2))    # physics: 1.0
+    # the no-direction Jacobian is the derivative of that mean
+    h = 1e-8
+    fd = (res.predict(qt[:20] + [h, 0, 0]) - res.predict(qt[:20] - [h, 0, 0])) / (2 * h)
+    np.testing.assert_allclose(res.predict(qt[:20], grad=True)[1][..., 0], fd, atol=1e-4)
