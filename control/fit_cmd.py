@@ -218,7 +218,11 @@ def run_evaluate(args) -> int:
         print()
     else:
         mm = _mm(s)
-        print(f"{args.data}: {s['n']} samples, {model.kind} model")
+        from tdcr.calib.hybrid import HybridModel
+        hybrid = isinstance(model, HybridModel) and model.residual is not None
+        print(f"{args.data}: {s['n']} samples, {model.kind} model" + (" + learned residual (hybrid)" if hybrid else ""))
         print(f"tip error (mm): rmse {mm['rmse']:.3f}  median {mm['median']:.3f}  p95 {mm['p95']:.3f}  "
               f"max {mm['max']:.3f}  mean-offset-aligned rmse {mm['aligned_rmse']:.3f}")
+        if "coverage_2sigma" in s:
+            print(f"errors within the predicted 2 sigma: {100 * s['coverage_2sigma']:.1f} % (95.4 % expected)")
     return 0
