@@ -30,11 +30,12 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 from tdcr.calib.fit import FitSpec, evaluate, fit, split
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
 from tdcr.control.controllers import Limits, OpenLoop, make_controller
-from tdcr.control.exceptions import InputError
+from tdcr.control.exceptions import InputError, RigFault
 from tdcr.control.eyes import make_eyes
 from tdcr.control.recording import jsonable, write_json_atomic, write_text_atomic
 from tdcr.control.rigs import Faults, RigOptions, open_rig
@@ -44,6 +45,9 @@ from tdcr.control.trajectories import excitation_trajectory, load_test_trajector
 log = logging.getLogger(__name__)
 
 __all__ = ["SessionOptions", "Faults", "run_session", "dry_run", "MODES", "fit_session_model"]
+
+#: Fewer settled excitation holds than this cannot identify the session model's parameters.
+MIN_FIT_SAMPLES = 12
 
 #: The test runs of a session, in report order.
 MODES = ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
@@ -224,7 +228,9 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     # a bad trajectory file fails now, before any rig starts or anything is written
     test_traj = load_test_trajectory(opts.trajectory, robot)
     if rig is None:
-        rig = open_rig(opts.rig, robot, opts.rig_options())
+        # the session opened the rig, so it releases it (motors stopped and channels closed on hardware)
+        with open_rig(opts.rig, robot, opts.rig_options()) as own:
+            return run_session(out, robot, opts, rig=own, rerun_args=rerun_args)
     unsupported = [k for k in opts.faults.kinds() if k not in rig.faults]
     if unsupported:
         raise InputError(f"the {rig.kind} rig cannot inject {', '.join(unsupported)} "
@@ -252,7 +258,7 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
         print(msg, file=sys.stderr)
 
     cameras = _calibrate(rig, out, opts, report, say, viz)
-    limits = Limits.from_robot(robot)
+    limits = session_limits(rig, robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick))
@@ -266,6 +272,11 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
                              video=opts.video, viz=viz, progress=opts.progress, codec=opts.codec)
     q_fit, tip_fit = settled_pairs(exc_run)
     say(f"excitation: {len(q_fit)} settled samples")
+    if len(q_fit) < MIN_FIT_SAMPLES:
+        # a fit on fewer holds than parameters is meaningless: stop here, with what the excitation recorded
+        raise RigFault(f"the excitation gave {len(q_fit)} settled samples, the fit needs at least {MIN_FIT_SAMPLES}"
+                       + (f" ({exc_run.fault})" if exc_run.fault else " (tracking lost on most holds?)")
+                       + f"; its recording is in {out / 'excitation'}")
 
     # 3. fit
     t0 = time.perf_counter()
@@ -293,6 +304,26 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
     return report
 
 
+def session_limits(rig, robot: Robot) -> Limits:
+    """The controllers' limits: the robot's stroke, narrowed to what the rig accepts (:meth:`Rig.limits`).
+
+    Parameters
+    ----------
+    rig : Rig
+    robot : Robot
+
+    Returns
+    -------
+    Limits
+    """
+    limits = Limits.from_robot(robot)
+    declared = rig.limits()
+    if declared is None:
+        return limits
+    lo, hi = (np.asarray(v, float) for v in declared)
+    return Limits(np.maximum(limits.q_min, lo), np.minimum(limits.q_max, hi), limits.pretension, limits.speed)
+
+
 def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
     """Check a session without moving anything or writing a file; print its plan.
 
@@ -318,7 +349,7 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
         What is not ready (e.g. a camera without its calibration file or base2camera).
     """
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
-    limits = Limits.from_robot(robot)
+    limits = session_limits(rig, robot)
     exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
     traj = quick_trajectory(test_traj, int(opts.quick)) if opts.quick else test_traj
     plan = [f"dry run: {rig.kind} rig, robot {robot.name!r}, {robot.n_tendons} tendons, {rig.fps:g} fps"]
