@@ -87,6 +87,8 @@ class LocalResidual:
         Physics error variance and cross-validated residual error variance per axis (m^2).
     var_scale : float
         Calibration factor c of the variance.
+    _cache : dict
+        Derived arrays and search trees, built on first use (not a setting).
     """
 
     x: np.ndarray
