@@ -34,8 +34,9 @@ def _cli_spec(robot_name, *extra):
     return spec_from_args(args, builtin_robot(robot_name))
 
 
-ARMLAB_FULL = _cli_spec("armlab_tdcr", "--kind", "extensible")
-OPENCR_FULL = _cli_spec("opencr_ftdcr_v4")
+# the physics fits of docs/calibration.md's tables (before the physical ranges; the hybrid is bench_hybrid.py)
+ARMLAB_FULL = _cli_spec("armlab_tdcr", "--kind", "extensible", "--unconstrained")
+OPENCR_FULL = _cli_spec("opencr_ftdcr_v4", "--unconstrained")
 
 
 def _timed(fn, repeats=1):
