@@ -12,22 +12,23 @@ from pathlib import Path
 
 from tdcr.calib.exceptions import FileFormatError, InputError
 
+# the option sets live with the recipe in tdcr.calib; re-exported for older imports
+from tdcr.calib.recipe import DEFAULT_EXTENSIONS, EXTENSIONS, PRIORS
+
 __all__ = ["add_fit_arguments", "add_evaluate_arguments", "run_fit", "run_evaluate", "spec_from_args",
            "EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS"]
 
-# Model extensions a user can switch on or off, each a parameter group of the model.
-EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "angle")
-# The default set: what bought held-out accuracy on the real datasets (README). Per-tendon
-# angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in.
-DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression")
-# Priors toward nominal (SI) for the weakly identified groups: a tendon's zero
-# within a few mm, gains near 1, backlash below a mm, the marker near its drawing.
-PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3, "angle": 0.1}
-
 
 def add_fit_arguments(p):
+    """Add `tdcr fit`'s options to an argparse parser.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+    """
     p.add_argument("data", nargs="+", help="tip data: generic CSV, or armlab:PATH / opencr:PATH (else detected by "
-                   "content); several datasets or a folder of them run as a batch (control/batch.py)")
+                   "content), or a recording or session folder; several datasets or a folder of them run as a batch "
+                   "(control/batch.py)")
     p.add_argument("--robot", required=True, help="robot TOML file or built-in name")
     p.add_argument("--out", required=True, help="fit result JSON (SI) to write; for a batch, a folder that gets "
                    "one NAME.json per dataset")
@@ -53,10 +54,24 @@ def add_fit_arguments(p):
                    help="residual scale of the robust loss, mm (default 20)")
     p.add_argument("--starts", type=int, default=1,
                    help="scaled length/offset starts tried on a subsample (default 1: nominal + closed-form base pose)")
+    p.add_argument("--residual", choices=("local", "none"), default="local",
+                   help="learned residual on top of the physics (default local: the hybrid model, which falls "
+                        "back to the physics where the data give no support); none = physics only")
+    p.add_argument("--unconstrained", action="store_true",
+                   help="no physical parameter ranges, gains free with d fixed (the fit before the hybrid recipe)")
+    p.add_argument("--physics-samples", type=int, default=0, metavar="N",
+                   help="with the residual on, fit the physics on a random N of datasets larger than 2N (faster; "
+                        "default 0 = all samples, so the hybrid's physics is the physics-only fit)")
     p.add_argument("--json", action="store_true", help="print the result JSON instead of the table")
 
 
 def add_evaluate_arguments(p):
+    """Add `tdcr evaluate`'s options to an argparse parser.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+    """
     p.add_argument("data", help="tip data: generic CSV, or armlab:PATH / opencr:PATH")
     p.add_argument("--robot", required=True, help="robot TOML file or built-in name (must match the fit's)")
     p.add_argument("--params", required=True, help="FIT.json written by `tdcr fit` (or a model JSON)")
@@ -64,29 +79,26 @@ def add_evaluate_arguments(p):
 
 
 def spec_from_args(args, robot):
-    """The :class:`~tdcr.calib.fit.FitSpec` the options describe."""
-    from tdcr.calib.fit import FitSpec
+    """The :class:`~tdcr.calib.fit.FitSpec` the options describe (:func:`tdcr.calib.recipe.default_spec`).
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed `tdcr fit` options.
+    robot : Robot
+
+    Returns
+    -------
+    FitSpec
+    """
+    from tdcr.calib.recipe import default_spec
     ext = [] if args.extensions.strip().lower() in ("", "none") else [e.strip() for e in args.extensions.split(",")]
     bad = [e for e in ext if e not in EXTENSIONS]
     if bad:
         raise InputError(f"--extensions: unknown {bad}; choose from {','.join(EXTENSIONS)} or 'none'")
-    if args.kind == "extensible" or args.no_slack:
-        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression")]   # inextensible only
-    # With per-tendon gains only gain / d is identified (the bend scales with both):
-    # keep d at its nominal value then.
-    free = ["length"] if "gain" in ext else ["length", "offset"]
-    m = len(robot.segments)
-    if args.base_known:
-        free.append("rotation")
-    else:
-        free.append("base")
-        # base yaw and the first segment's pattern rotation are the same motion: free only the others
-        if m > 1:
-            free.append("rotation[" + ",".join(str(j) for j in range(1, m)) + "]")
-    free += ext
-    return FitSpec(kind=args.kind, free=tuple(free), prior={k: v for k, v in PRIORS.items() if k in ext},
-                   loss=args.loss, f_scale=args.f_scale_mm * 1e-3, slack=not args.no_slack,
-                   starts=args.starts)
+    return default_spec(robot, kind=args.kind, extensions=ext, base_known=args.base_known, slack=not args.no_slack,
+                        loss=args.loss, f_scale=args.f_scale_mm * 1e-3, starts=args.starts,
+                        physical=not getattr(args, "unconstrained", False))
 
 
 def _mm(stats):
@@ -116,13 +128,27 @@ def load_fit_data(spec):
 
 
 def run_fit(args) -> int:
-    from tdcr.calib.fit import fit, split
+    """`tdcr fit`: calibrate with :func:`tdcr.calib.recipe.calibrate`, score held out, write FIT.json.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+
+    Returns
+    -------
+    int
+        Exit status (0).
+    """
+    from tdcr.calib.fit import split
     from tdcr.calib.model import CalibratedModel
+    from tdcr.calib.recipe import calibrate
     from tdcr.calib.robot import load_robot
     robot = load_robot(args.robot)
     data = load_fit_data(args.data)
     if data.n_tendons != robot.n_tendons:
         raise InputError(f"{args.data}: {data.n_tendons} tendon columns, robot {robot.name!r} has {robot.n_tendons}")
+    if args.physics_samples < 0:
+        raise InputError(f"--physics-samples must be >= 0, got {args.physics_samples}")
     spec = spec_from_args(args, robot)
     if args.test:
         train, test = data, load_fit_data(args.test)
@@ -136,20 +162,26 @@ def run_fit(args) -> int:
         split_info = {"holdout": frac, "seed": args.seed}
     if not args.json:
         print(f"fitting {spec.kind} model of {robot.name} on {len(train)} samples "
-              f"({len(test)} held out), free: {', '.join(spec.free)}", flush=True)
-    res = fit(train.q, train.tip, robot, spec, direction=train.direction)
-    start = CalibratedModel.nominal(robot, spec.kind)
-    res = res.with_test(test.q, test.tip, test.direction, start=res_start(res, start, train))
+              f"({len(test)} held out), free: {', '.join(spec.free)}; residual: {args.residual}", flush=True)
+    res = calibrate(train.q, train.tip, robot, direction=train.direction, spec=spec,
+                    residual=args.residual != "none", physics_samples=args.physics_samples)
+    start = res_start(res.physics, CalibratedModel.nominal(robot, spec.kind), train)
+    res = res.with_test(test.q, test.tip, test.direction, start=start)
     out = res.to_dict()
     out["data"] = {"train": str(args.data), **split_info, "n_train": len(train), "n_test": len(test)}
-    Path(args.out).write_text(json.dumps(out, indent=1), encoding="utf-8")
+    from tdcr.control.recording import write_json_atomic
+    try:
+        write_json_atomic(args.out, out)       # a crash never leaves half a FIT.json
+    except OSError as e:
+        raise InputError(f"--out {args.out}: cannot write: {e.strerror}") from None
     if args.json:
         json.dump(out, sys.stdout, indent=1)
         print()
     else:
         print(res.table())
         print(f"held-out tip RMSE {res.test['rmse'] * 1e3:.3f} mm (mean-offset-aligned "
-              f"{res.test['aligned_rmse'] * 1e3:.3f} mm); wrote {args.out}")
+              f"{res.test['aligned_rmse'] * 1e3:.3f} mm; physics alone {res.test_physics['rmse'] * 1e3:.3f} mm); "
+              f"wrote {args.out}")
     return 0
 
 
@@ -162,8 +194,8 @@ def res_start(res, start, train):
 
 
 def load_params(path):
-    """A CalibratedModel from a fit result JSON or a bare model JSON."""
-    from tdcr.calib.model import CalibratedModel
+    """The model (HybridModel, or CalibratedModel from older files) of a fit result JSON or a bare model JSON."""
+    from tdcr.calib.hybrid import model_from_dict
     p = Path(path)
     if not p.is_file():
         raise FileFormatError(p, None, "no such file")
@@ -172,7 +204,7 @@ def load_params(path):
     except json.JSONDecodeError as e:
         raise FileFormatError(p, None, f"not valid JSON: {e}", line=e.lineno) from None
     try:
-        return CalibratedModel.from_dict(d["model"] if isinstance(d, dict) and "model" in d else d)
+        return model_from_dict(d["model"] if isinstance(d, dict) and "model" in d else d)
     except (KeyError, TypeError) as e:
         raise FileFormatError(p, str(e), "missing or malformed in the model JSON") from None
     except InputError as e:
@@ -180,7 +212,18 @@ def load_params(path):
 
 
 def run_evaluate(args) -> int:
-    from tdcr.calib.fit import evaluate
+    """`tdcr evaluate`: score a FIT.json (hybrid or older physics-only) on data.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+
+    Returns
+    -------
+    int
+        Exit status (0).
+    """
+    from tdcr.calib.recipe import evaluate_hybrid as evaluate
     from tdcr.calib.robot import load_robot
 
     robot = load_robot(args.robot)
@@ -197,7 +240,11 @@ def run_evaluate(args) -> int:
         print()
     else:
         mm = _mm(s)
-        print(f"{args.data}: {s['n']} samples, {model.kind} model")
+        from tdcr.calib.hybrid import HybridModel
+        hybrid = isinstance(model, HybridModel) and model.residual is not None
+        print(f"{args.data}: {s['n']} samples, {model.kind} model" + (" + learned residual (hybrid)" if hybrid else ""))
         print(f"tip error (mm): rmse {mm['rmse']:.3f}  median {mm['median']:.3f}  p95 {mm['p95']:.3f}  "
               f"max {mm['max']:.3f}  mean-offset-aligned rmse {mm['aligned_rmse']:.3f}")
+        if "coverage_2sigma" in s:
+            print(f"errors within the predicted 2 sigma: {100 * s['coverage_2sigma']:.1f} % (95.4 % expected)")
     return 0
