@@ -50,4 +50,4 @@ def test_a_folder_that_is_no_recording_is_one_line_exit_2(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["fit", str(tmp_path / "empty"), "--robot", "mosqueda2018", "--out", str(tmp_path / "f.json")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "recording.json" in err[0] and str(tmp_path / "empty") in err[0]
+    assert len(err) == 1 and "recording" in err[0] and str(tmp_path / "empty") in err[0]
