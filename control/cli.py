@@ -97,6 +97,13 @@ def _evaluate(p: argparse.ArgumentParser):
     return run_evaluate
 
 
+@command("camera", "calibrate a real camera from board images, and locate it on the robot (base2camera)")
+def _camera(p: argparse.ArgumentParser):
+    from tdcr.control.camera_cmd import add_camera_arguments, run_camera
+    add_camera_arguments(p)
+    return run_camera
+
+
 @command("session", "run a calibration session: cameras, excitation, fit, open- and closed-loop test runs, report")
 def _session(p: argparse.ArgumentParser):
     p.add_argument("--out", metavar="DIR", default="tdcr_session", help="session folder (default: tdcr_session)")

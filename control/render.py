@@ -14,8 +14,8 @@ frame, so it must cost a few ms per 1280x720 frame:
   drawn centre is exactly the projected centre) are drawn per frame.
 
 Calibration images: :meth:`SceneRenderer.render_board_view` draws a chessboard
-at 4x resolution (polygons with sub-pixel ``shift``, edges subdivided so lens
-distortion bends them) and area-downsamples it.
+or a ChArUco board at 4x resolution (polygons with sub-pixel ``shift``, edges
+subdivided so lens distortion bends them), area-downsamples it and blurs it.
 """
 
 from __future__ import annotations
@@ -26,10 +26,10 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from tdcr.tracking.camera import BoardTarget, Camera, Chessboard, project
+from tdcr.tracking.camera import BoardTarget, Camera, project
 from tdcr.tracking.exceptions import InputError
 
-__all__ = ["SceneRenderer", "planar_cc_pose", "marker_bgr"]
+__all__ = ["SceneRenderer", "board_pose", "board_poses_covering", "marker_bgr", "planar_cc_pose"]
 
 _SHIFT = 4  # cv2 fixed-point bits: 1/16 px vertex resolution
 _ONE = 1 << _SHIFT
@@ -95,6 +95,84 @@ def board_pose(rng, board, *, distance=(0.45, 0.7)) -> np.ndarray:
     T[:3, :3] = R
     T[:3, 3] = t - R @ c
     return T
+
+
+def board_poses_covering(camera: Camera, board, n: int, rng, *, tilt_deg=(20.0, 40.0),
+                         distance=(0.4, 0.6)) -> list[np.ndarray]:
+    """``n`` calibration poses ``board2camera`` the way a lab is told to take them (docs/vision.md).
+
+    The board's centre visits a 3 x 3 grid over the image (the corners, where
+    distortion is largest, and the centre), cycling; each pose is tilted by
+    ``tilt_deg`` about an axis at a random angle in the board plane (so views
+    disagree on the focal length's direction of trade-off with depth) and
+    rolled up to 20 degrees. Poses that leave the board partly out of view
+    are drawn again.
+
+    Parameters
+    ----------
+    camera : Camera
+    board : Chessboard or CharucoBoard
+        Anything with ``object_points()``.
+    n : int
+    rng : numpy.random.Generator
+    tilt_deg, distance : (float, float)
+        Ranges of the tilt (degrees) and of the board centre's depth (m).
+
+    Returns
+    -------
+    list of ndarray, shape (4, 4)
+    """
+    obj = board.object_points()
+    lo, hi = obj.min(axis=0), obj.max(axis=0)
+    centre = (lo + hi) / 2
+    outline = np.array([[lo[0], lo[1], 0], [hi[0], lo[1], 0], [hi[0], hi[1], 0], [lo[0], hi[1], 0]])
+    outline = centre + 1.25 * (outline - centre)  # the margin must be in view too
+    K, w, h = camera.camera_matrix, camera.width, camera.height
+    grid = [(gx, gy) for gy in (0.25, 0.5, 0.75) for gx in (0.22, 0.5, 0.78)]
+    poses = []
+    while len(poses) < n:
+        gx, gy = grid[len(poses) % len(grid)]
+        z = rng.uniform(*distance)
+        ray = np.linalg.solve(K, [gx * w, gy * h, 1.0])
+        a = rng.uniform(0, 2 * np.pi)
+        tilt = np.radians(rng.uniform(*tilt_deg)) * np.array([np.cos(a), np.sin(a), 0.0])
+        R = cv2.Rodrigues(tilt)[0] @ cv2.Rodrigues(np.array([0.0, 0.0, np.radians(rng.uniform(-20, 20))]))[0]
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = ray * z - R @ centre
+        uv, _ = cv2.projectPoints(outline.reshape(-1, 1, 3), cv2.Rodrigues(R)[0], T[:3, 3].copy(), K,
+                                  camera.dist_coeffs)
+        uv = uv.reshape(-1, 2)
+        if uv.min() >= 2 and uv[:, 0].max() <= w - 3 and uv[:, 1].max() <= h - 3:
+            poses.append(T)
+    return poses
+
+
+def _shrink_for_fillpoly(poly: np.ndarray) -> np.ndarray:
+    """Move the edges of polygons (q, n, 2) inward by what cv2.fillPoly adds.
+
+    fillPoly fills every pixel an edge touches (measured: x from 10.3 to 20.3
+    fills pixels 10 to 20), so a polygon grows by half a pixel square,
+    0.5 (|n_x| + |n_y|) along an edge of unit normal n: black squares drawn
+    so came out 0.125 px too large at 4x supersampling.
+    """
+    nxt = np.roll(poly, -1, axis=1)
+    e = nxt - poly
+    area = np.sum(poly[..., 0] * nxt[..., 1] - nxt[..., 0] * poly[..., 1], axis=1)
+    # inward normal of edge i (from vertex i to i+1): left of e for counter-clockwise (area > 0)
+    n = np.stack([-e[..., 1], e[..., 0]], axis=-1) * np.sign(area)[:, None, None]
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    d = 0.5 * (np.abs(n[..., 0]) + np.abs(n[..., 1]))
+    # vertex i joins edges i-1 and i: move it so both lines shift by their own d (miter)
+    n0, d0 = np.roll(n, 1, axis=1), np.roll(d, 1, axis=1)
+    A = np.stack([n0, n], axis=-2)  # rows: the two normals
+    b = np.stack([d0, d], axis=-1)
+    det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+    parallel = np.abs(det) < 1e-6
+    A[parallel] = np.eye(2)  # collinear edges: solved below instead
+    shift = np.linalg.solve(A, b[..., None])[..., 0]
+    shift[parallel] = (n * d[..., None])[parallel]
+    return poly + shift
 
 
 @dataclass
@@ -286,44 +364,65 @@ class SceneRenderer:
         return cv2.addWeighted(img, gain, bank[oy:oy + h, ox:ox + w], 1.0, -128.0)
 
     # ------------------------------------------------------------ calibration
-    def render_board_view(self, board: Chessboard, board2camera, *, supersample: int = 4) -> np.ndarray:
-        """A calibration image of a chessboard at the pose ``board2camera`` (4x4).
+    def render_board_view(self, board, board2camera, *, supersample: int = 4, passes: int = 1,
+                          blur_px: float = 0.0) -> np.ndarray:
+        """A calibration image of a board at the pose ``board2camera`` (4x4).
 
-        The board has a one-square white margin; squares are drawn at
-        ``supersample`` x resolution with edges subdivided 4 times (distortion
-        curves them) and area-downsampled, so corners are accurate to ~0.01 px.
+        Parameters
+        ----------
+        board : Chessboard or tdcr.tracking.calibration.CharucoBoard
+            Anything with ``printed_quads()``: quads in the board plane, in
+            painting order (white sheet first, then ink and white cells).
+        board2camera : array_like, shape (4, 4)
+        supersample : int
+            Quads are drawn at this many times the resolution (edges
+            subdivided 4 times, so distortion curves them) and
+            area-downsampled.
+        passes : int
+            Draw ``passes`` x ``passes`` times, shifted by fractions of a
+            high-resolution pixel, and average. cv2.fillPoly snaps each edge
+            to whole pixels (and fills both end pixels), so one pass leaves
+            edges on a 1/``supersample`` px staircase: measured on a straight
+            edge, up to 0.25 px off at ``supersample`` 4, 0.07 px at 16;
+            4 passes at 4 are the same grid as 16.
+        blur_px : float
+            Standard deviation of a Gaussian optical blur (px), applied before
+            the sensor noise.
+
+        Returns
+        -------
+        ndarray, shape (height, width, 3), uint8
         """
         cam = self.camera
         T = np.asarray(board2camera, dtype=np.float64)
-        S = int(supersample)
-        W, H = cam.width * S, cam.height * S
-        hi = np.full((H, W), 90, np.uint8)
+        S, m = int(supersample), int(passes)
         rvec, _ = cv2.Rodrigues(T[:3, :3])
-        tvec = T[:3, 3].copy()
-
-        def proj(pts_board):
-            uv, _ = cv2.projectPoints(np.asarray(pts_board, np.float64).reshape(-1, 1, 3), rvec, tvec,
-                                      cam.camera_matrix, cam.dist_coeffs)
-            # low-res pixel centre u sits at high-res coordinate (u + 0.5) S - 0.5
-            return np.rint(((uv.reshape(-1, 2) + 0.5) * S - 0.5) * _ONE).astype(np.int32)
-
-        def poly(x0, y0, x1, y1):
-            t = np.linspace(0, 1, 5)[:-1]
-            e = [np.stack([x0 + (x1 - x0) * t, np.full(4, y0)], 1), np.stack([np.full(4, x1), y0 + (y1 - y0) * t], 1),
-                 np.stack([x1 - (x1 - x0) * t, np.full(4, y1)], 1), np.stack([np.full(4, x0), y1 - (y1 - y0) * t], 1)]
-            xy = np.concatenate(e)
-            return proj(np.concatenate([xy, np.zeros((len(xy), 1))], 1))
-
-        sq = board.square
-        cv2.fillPoly(hi, [poly(-2 * sq, -2 * sq, (board.cols + 1) * sq, (board.rows + 1) * sq).reshape(-1, 1, 2)],
-                     235, cv2.LINE_8, _SHIFT)
-        polys = []
-        for j in range(-1, board.rows):
-            for i in range(-1, board.cols):
-                if (i + j) % 2 == 0:
-                    polys.append(poly(i * sq, j * sq, (i + 1) * sq, (j + 1) * sq).reshape(-1, 1, 2))
-        cv2.fillPoly(hi, polys, 25, cv2.LINE_8, _SHIFT)
-        lo = cv2.resize(hi, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+        t = np.linspace(0, 1, 5)[:-1, None]
+        quads = board.printed_quads()
+        # every quad's 4 edges subdivided 4 times, projected in one call
+        xy = np.stack([np.concatenate([q[k] + t * (q[(k + 1) % 4] - q[k]) for k in range(4)]) for q, _ in quads])
+        pts = np.concatenate([xy, np.zeros(xy.shape[:2] + (1,))], axis=-1).reshape(-1, 1, 3)
+        uv, _ = cv2.projectPoints(pts, rvec, T[:3, 3].copy(), cam.camera_matrix, cam.dist_coeffs)
+        # low-res pixel centre u sits at high-res coordinate (u + 0.5) S - 0.5
+        hi_uv = _shrink_for_fillpoly((uv.reshape(len(quads), -1, 2) + 0.5) * S - 0.5)[:, :, None, :]
+        runs, k = [], 0
+        while k < len(quads):  # runs of one colour go to one fillPoly call (they never overlap)
+            j = k
+            while j < len(quads) and quads[j][1] == quads[k][1]:
+                j += 1
+            runs.append((k, j, 25 if quads[k][1] else 235))
+            k = j
+        acc = np.zeros((cam.height, cam.width), np.float32)
+        for dy in (np.arange(m) + 0.5) / m - 0.5:
+            for dx in (np.arange(m) + 0.5) / m - 0.5:
+                fixed = np.rint((hi_uv + (dx, dy)) * _ONE).astype(np.int32)
+                hi = np.full((cam.height * S, cam.width * S), 90, np.uint8)
+                for k, j, value in runs:
+                    cv2.fillPoly(hi, list(fixed[k:j]), value, cv2.LINE_8, _SHIFT)
+                acc += cv2.resize(hi, (cam.width, cam.height), interpolation=cv2.INTER_AREA).astype(np.float32)
+        lo = np.clip(np.rint(acc / (m * m)), 0, 255).astype(np.uint8)
+        if blur_px > 0:
+            lo = cv2.GaussianBlur(lo, (0, 0), blur_px)
         return self._finish(cv2.cvtColor(lo, cv2.COLOR_GRAY2BGR), 1.0)
 
     def render_target(self, target: BoardTarget) -> np.ndarray:

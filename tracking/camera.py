@@ -469,6 +469,25 @@ class Chessboard:
         j, i = np.mgrid[0:self.rows, 0:self.cols]
         return np.stack([i.ravel() * self.square, j.ravel() * self.square, np.zeros(i.size)], axis=-1)
 
+    def printed_quads(self) -> list[tuple[np.ndarray, bool]]:
+        """The printed pattern as quads in the board plane, in painting order, with a one-square margin.
+
+        Returns
+        -------
+        list of (ndarray (4, 2), bool)
+            Corners (m, board x-y, around the quad) and whether the quad is
+            ink (black); the first is the white sheet.
+        """
+        s = self.square
+
+        def rect(x0, y0, x1, y1):
+            return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+        quads = [(rect(-2 * s, -2 * s, (self.cols + 1) * s, (self.rows + 1) * s), False)]
+        quads += [(rect(i * s, j * s, (i + 1) * s, (j + 1) * s), True)
+                  for j in range(-1, self.rows) for i in range(-1, self.cols) if (i + j) % 2 == 0]
+        return quads
+
 
 @dataclass(frozen=True, eq=False)
 class BoardTarget:
@@ -526,8 +545,14 @@ def _gray(image):
 def detect_board(image, board: Chessboard) -> np.ndarray | None:
     """Inner chessboard corners, shape (n, 2) (px), or None when not found.
 
-    findChessboardCornersSB (the sector-based detector) is used because it is
-    more accurate than findChessboardCorners + cornerSubPix on sharp images.
+    findChessboardCornersSB (the sector-based detector: it finds boards
+    findChessboardCorners misses under blur and strong distortion), then
+    cornerSubPix in a window of about half a square (at most 23 x 23 px). The
+    sector detector's own corners are off by 0.05-0.17 px RMS per view on
+    rendered views (the most at the distorted, tilted image corners), the
+    saddle-point refinement's 0.03-0.045 px (blur 0.8 px, noise 2 DN); on
+    small squares the sector detector scatters 0.4 px RMS (17 px squares),
+    the refinement 0.1 px.
     """
     gray = _gray(image)
     ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size,
@@ -536,11 +561,9 @@ def detect_board(image, board: Chessboard) -> np.ndarray | None:
         return None
     c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)  # OpenCV 5 may return (n, 2) or (n, 1, 2)
     spacing = float(np.median(np.linalg.norm(np.diff(c.reshape(-1, 2), axis=0), axis=1)))
-    if spacing < 25:
-        # on small squares the sector detector's corners scatter (~0.4 px RMS
-        # measured at 17 px squares); the saddle-point refinement gets ~0.1 px
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
-        c = cv2.cornerSubPix(gray, c, (5, 5), (-1, -1), crit)
+    half = int(np.clip(round(0.25 * spacing), 3, 11))  # the window must not reach the next corner
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+    c = cv2.cornerSubPix(gray, c, (half, half), (-1, -1), crit)
     return np.asarray(c, dtype=np.float64).reshape(-1, 2)
 
 

@@ -1,0 +1,422 @@
+"""``tdcr camera calibrate`` and ``tdcr camera locate``: a real camera's model from board images.
+
+The command-line glue around :mod:`tdcr.tracking.calibration`: where the
+frames come from (image files, or a live camera through ``cv2.VideoCapture``:
+:class:`ImageFiles`, :class:`CaptureFrames`), what is printed and which
+files are written. Nothing here is an algorithm.
+
+Files written by ``calibrate --out CAMERA.yaml``: ``CAMERA.yaml`` (OpenCV
+FileStorage, :func:`~tdcr.tracking.camera.save_camera`), ``CAMERA.ros.yaml``
+(ROS camera_info) and ``CAMERA.calibration.json`` (per-view table, rejected
+views with the reason). ``locate --out`` writes the camera file with
+``base2camera``. Existing files are never overwritten without ``--force``,
+and ``locate`` never writes over its ``--camera`` input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Protocol
+
+import cv2
+import numpy as np
+from tdcr.control.exceptions import InputError
+from tdcr.tracking.calibration import (
+    BoardPoints,
+    board_spec,
+    calibrate_views,
+    detect_points,
+    load_board2base,
+    locate_camera,
+    parse_board,
+    save_camera_info,
+)
+from tdcr.tracking.camera import camera_center, load_camera, save_camera
+from tdcr.tracking.exceptions import InputError as TrackingInputError
+
+__all__ = [
+    "CaptureFrames",
+    "FrameSource",
+    "ImageFiles",
+    "add_camera_arguments",
+    "calibration_outputs",
+    "collect_views",
+    "run_camera",
+]
+
+
+class FrameSource(Protocol):
+    """Where calibration frames come from: named BGR images, in order."""
+
+    def frames(self) -> Iterator[tuple[str, np.ndarray]]:
+        """Yield ``(name, image)`` pairs (image: (h, w, 3) uint8 BGR)."""
+        ...
+
+
+class ImageFiles:
+    """Image files, each checked for existence and a known format before any is read.
+
+    Parameters
+    ----------
+    paths : sequence of str or Path
+    """
+
+    def __init__(self, paths):
+        self.paths = [Path(p) for p in paths]
+        if not self.paths:
+            raise InputError("no images given (IMAGE... or --device)")
+        for p in self.paths:
+            if not p.is_file():
+                raise InputError(f"{p}: no such image file")
+            if not cv2.haveImageReader(str(p)):
+                raise InputError(f"{p}: not an image OpenCV can read (expected PNG, JPEG, TIFF, BMP, ...)")
+
+    def frames(self):
+        for p in self.paths:
+            image = cv2.imread(str(p), cv2.IMREAD_COLOR)
+            if image is None:
+                raise InputError(f"{p}: cannot be decoded as an image")
+            yield p.name, image
+
+
+def _capture_source(device: str):
+    """A ``--device`` value: a device index, else a URL or video file path."""
+    return int(device) if str(device).isdigit() else str(device)
+
+
+class CaptureFrames:
+    """Frames of a live camera (or a video file or stream) through ``cv2.VideoCapture``.
+
+    Parameters
+    ----------
+    device : str
+        A device index (``"0"``), or a URL or video file.
+    interval_s : float
+        Least time between two frames yielded (s). A video file is timed by
+        its own timestamps (``CAP_PROP_POS_MSEC``), so it plays as a camera
+        would; a camera by the wall clock.
+    timeout_s : float, optional
+        Stop after this long (s) of the source's time.
+    clock : callable
+        Monotonic clock (s) for live cameras.
+    """
+
+    def __init__(self, device: str, interval_s: float = 1.0, timeout_s: float | None = None,
+                 clock=time.monotonic):
+        if not (interval_s >= 0 and math.isfinite(interval_s)):
+            raise InputError(f"--interval must be >= 0 s, got {interval_s}")
+        self.source = _capture_source(device)
+        self.is_file = isinstance(self.source, str) and Path(self.source).is_file()
+        self.interval_s, self.timeout_s, self._clock = float(interval_s), timeout_s, clock
+        self._cap = cv2.VideoCapture(self.source)
+        if not self._cap.isOpened():
+            raise InputError(f"--device {device}: cannot open (expected a camera index, a URL or a video file)")
+
+    def _now(self, t0):
+        if self.is_file:
+            return self._cap.get(cv2.CAP_PROP_POS_MSEC) / 1e3
+        return self._clock() - t0
+
+    def frames(self):
+        t0, last, k = self._clock(), -math.inf, 0
+        try:
+            while True:
+                ok, image = self._cap.read()
+                if not ok:
+                    return
+                t = self._now(t0)
+                if self.timeout_s is not None and t > self.timeout_s:
+                    return
+                if t - last >= self.interval_s:
+                    last = t
+                    yield f"frame{k:04d}@{t:.2f}s", image
+                k += 1
+        finally:
+            self._cap.release()
+
+
+# ------------------------------------------------------------------ arguments
+
+def add_camera_arguments(p: argparse.ArgumentParser) -> None:
+    """The ``tdcr camera calibrate|locate`` options.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The ``camera`` subcommand's parser.
+    """
+    sub = p.add_subparsers(dest="camera_command", metavar="calibrate|locate", required=True)
+    board_help = ("chessboard:COLSxROWS:SQUARE_M (COLSxROWS inner corners, OpenCV's pattern size: "
+                  "chessboard:9x6:0.025 is 10 x 7 squares of 25 mm) or charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT] "
+                  "(COLSxROWS squares; DICT default DICT_5X5_100)")
+    c = sub.add_parser("calibrate", help="intrinsics and distortion from images of a board",
+                       description="Intrinsics and distortion from 10-20 images of a board in different poses.")
+    c.add_argument("images", nargs="*", metavar="IMAGE", help="board images (or --device)")
+    c.add_argument("--board", required=True, metavar="SPEC", help=board_help)
+    c.add_argument("--out", required=True, metavar="CAMERA.yaml",
+                   help="camera file; CAMERA.ros.yaml and CAMERA.calibration.json are written beside it")
+    c.add_argument("--device", metavar="N|URL|VIDEO", help="take the views from a live camera instead of IMAGE...")
+    c.add_argument("--frames", type=int, default=20, metavar="N", help="--device: views to take (default 20)")
+    c.add_argument("--interval", type=float, default=1.0, metavar="S",
+                   help="--device: at least S seconds between views (default 1)")
+    c.add_argument("--timeout", type=float, default=300.0, metavar="S", help="--device: give up after S s (default 300)")
+    c.add_argument("--save-views", metavar="DIR", help="--device: also save the views taken as PNG files here")
+    c.add_argument("--fix-k3", action="store_true", help="fit k1, k2, p1, p2 only (k3 = 0): lenses with little "
+                   "distortion, or few views")
+    c.add_argument("--name", metavar="NAME", help="camera_name in the ROS file (default: the --out file's stem)")
+    c.add_argument("--force", action="store_true", help="overwrite existing output files")
+    c.set_defaults(_camera_run=run_calibrate)
+
+    loc = sub.add_parser("locate", help="base2camera from an image of a board fixed to the robot's base",
+                         description="base2camera from one image of a board fixed to the robot's base.")
+    loc.add_argument("image", nargs="?", metavar="IMAGE", help="image of the base-fixed board (or --device)")
+    loc.add_argument("--camera", required=True, metavar="CAMERA.yaml", help="calibrated camera file (not modified)")
+    loc.add_argument("--board", metavar="SPEC", help=board_help + "; default: the board2base file's board")
+    loc.add_argument("--board2base", required=True, metavar="BOARD.toml",
+                     help="the board's pose on the robot (4x4, m): docs/vision.md")
+    loc.add_argument("--out", required=True, metavar="CAMERA.yaml", help="camera file with base2camera")
+    loc.add_argument("--device", metavar="N|URL|VIDEO", help="take the image from a live camera instead of IMAGE")
+    loc.add_argument("--frames", type=int, default=10, metavar="N",
+                     help="--device: average N frames (the board and camera are still; default 10)")
+    loc.add_argument("--force", action="store_true", help="overwrite an existing --out file")
+    loc.set_defaults(_camera_run=run_locate)
+
+
+def run_camera(args: argparse.Namespace) -> int:
+    """Run ``tdcr camera calibrate`` or ``tdcr camera locate``.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+
+    Returns
+    -------
+    int
+        Exit code.
+    """
+    return args._camera_run(args)
+
+
+def _board(spec: str):
+    try:
+        return parse_board(spec)
+    except TrackingInputError as e:
+        raise InputError(f"--board: {e}") from None
+
+
+def _source(args) -> FrameSource:
+    if args.device is not None and getattr(args, "images", None):
+        raise InputError("give IMAGE... or --device, not both")
+    if args.device is not None:
+        if args.frames < 1:
+            raise InputError(f"--frames must be >= 1, got {args.frames}")
+        return CaptureFrames(args.device, getattr(args, "interval", 0.0), getattr(args, "timeout", None))
+    images = args.images if hasattr(args, "images") else ([args.image] if args.image else [])
+    return ImageFiles(images)
+
+
+def _refuse_overwrite(paths, force: bool) -> None:
+    existing = [str(p) for p in paths if Path(p).exists()]
+    if existing and not force:
+        raise InputError(f"{existing[0]}: exists; --force to overwrite")
+
+
+# ------------------------------------------------------------------ calibrate
+
+def calibration_outputs(out) -> tuple[Path, Path, Path]:
+    """The files ``calibrate --out CAMERA.yaml`` writes.
+
+    Parameters
+    ----------
+    out : str or Path
+
+    Returns
+    -------
+    camera, ros, report : Path
+        ``CAMERA.yaml``, ``CAMERA.ros.yaml``, ``CAMERA.calibration.json``.
+    """
+    p = Path(out)
+    return p, p.with_suffix(".ros.yaml"), p.with_suffix(".calibration.json")
+
+
+def _moved(prev: BoardPoints | None, cur: BoardPoints, min_px: float = 20.0) -> bool:
+    """Whether the board moved since the last view kept (mean shift of the points both have > min_px)."""
+    if prev is None:
+        return True
+    a = {tuple(o): i for o, i in zip(prev.object_points.round(9), prev.image_points)}
+    shifts = [np.linalg.norm(i - a[tuple(o)]) for o, i in zip(cur.object_points.round(9), cur.image_points)
+              if tuple(o) in a]
+    return not shifts or float(np.mean(shifts)) > min_px
+
+
+def collect_views(source: FrameSource, board, *, live: bool, n_views: int, save_dir=None):
+    """Detect the board in every frame of a source.
+
+    Parameters
+    ----------
+    source : FrameSource
+    board : Chessboard or CharucoBoard
+    live : bool
+        A live source: keep only frames in which the board is found and has
+        moved since the last view kept, until ``n_views``; files: every frame,
+        with the reason where the board is not usable.
+    n_views : int
+    save_dir : Path, optional
+        Save the views kept here (PNG).
+
+    Returns
+    -------
+    names : list of str
+    views : list of (BoardPoints or str, (width, height))
+    """
+    names, views, last, seen = [], [], None, 0
+    for name, image in source.frames():
+        seen += 1
+        pts = detect_points(image, board)
+        size = (image.shape[1], image.shape[0])
+        if live:
+            if isinstance(pts, str) or not _moved(last, pts):
+                continue
+            last = pts
+            print(f"view {len(views) + 1}/{n_views}: {name}, {len(pts.image_points)} points", flush=True)
+            if save_dir is not None:
+                cv2.imwrite(str(Path(save_dir) / f"view{len(views):03d}.png"), image)
+        names.append(name)
+        views.append((pts, size))
+        if live and len(views) >= n_views:
+            break
+    if live and len(views) < n_views:
+        print(f"warning: the source ended after {seen} frames with {len(views)} of {n_views} views "
+              f"(the board must be found and move by > 20 px between views)", flush=True)
+    return names, views
+
+
+def _table(result) -> str:
+    w = max([len(v.name) for v in result.views] + [4])
+    lines = [f"{'view':<{w}}  points  rms px  status"]
+    for v in result.views:
+        rms = "-" if math.isnan(v.rms_px) else f"{v.rms_px:.3f}"
+        lines.append(f"{v.name:<{w}}  {v.n_points:>6}  {rms:>6}  " + ("used" if v.used else f"rejected: {v.reason}"))
+    return "\n".join(lines)
+
+
+def run_calibrate(args: argparse.Namespace) -> int:
+    """``tdcr camera calibrate``: see :func:`add_camera_arguments`.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+
+    Returns
+    -------
+    int
+        Exit code.
+    """
+    board = _board(args.board)
+    outs = calibration_outputs(args.out)
+    if outs[0].suffix.lower() not in (".yaml", ".yml"):
+        raise InputError(f"--out {args.out}: expected a .yaml file name")
+    _refuse_overwrite(outs, args.force)
+    if args.save_views and args.device is None:
+        raise InputError("--save-views only applies to --device")
+    source = _source(args)
+    if args.save_views:
+        Path(args.save_views).mkdir(parents=True, exist_ok=True)
+    names, views = collect_views(source, board, live=args.device is not None, n_views=args.frames,
+                                 save_dir=args.save_views)
+    if not any(isinstance(p, BoardPoints) for p, _ in views):
+        where = f"--device {args.device}" if args.device is not None else f"{len(views)} images"
+        raise InputError(f"no board {args.board} found in any view ({where})")
+    cam, result = calibrate_views(views, names=names, flags=cv2.CALIB_FIX_K3 if args.fix_k3 else 0)
+    print(_table(result))
+    K = cam.camera_matrix
+    print(f"calibrated from {result.n_used} of {len(result.views)} views: RMS {result.rms_px:.3f} px; "
+          f"fx {K[0, 0]:.2f} fy {K[1, 1]:.2f} (+-{result.std_focal_px:.2f}) cx {K[0, 2]:.2f} cy {K[1, 2]:.2f} "
+          f"(+-{max(result.std_principal_px):.2f}) px; distortion {np.array2string(cam.dist_coeffs, precision=5)}")
+    if result.n_used < 10:
+        print(f"warning: only {result.n_used} views used; 10-20 in different poses are needed for a reliable model")
+    if result.rms_px > 0.5:
+        print(f"warning: reprojection RMS {result.rms_px:.2f} px is high (expect < 0.3 px): blur, a bent board, "
+              "or the wrong --board")
+    save_camera(cam, outs[0])
+    save_camera_info(cam, outs[1], args.name or outs[0].stem)
+    report = {"board": board_spec(board), "image_width": cam.width, "image_height": cam.height,
+              "rms_px": result.rms_px, "views_used": result.n_used, "std_focal_px": result.std_focal_px,
+              "std_principal_px": list(result.std_principal_px),
+              "camera_matrix": K.tolist(), "distortion_coefficients": cam.dist_coeffs.tolist(),
+              "views": [{"name": v.name, "points": v.n_points, "rms_px": None if math.isnan(v.rms_px) else v.rms_px,
+                         "used": v.used, "reason": v.reason} for v in result.views]}
+    outs[2].write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    print(f"wrote {outs[0]}, {outs[1]} and {outs[2]}")
+    return 0
+
+
+# --------------------------------------------------------------------- locate
+
+def _same_file(a, b) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return Path(a).resolve() == Path(b).resolve()
+
+
+def _mean_image(source: FrameSource, n: int) -> tuple[str, np.ndarray]:
+    acc, name, k = None, "", 0
+    for name, image in source.frames():
+        acc = image.astype(np.float64) if acc is None else acc + image
+        k += 1
+        if k >= n:
+            break
+    if acc is None:
+        raise InputError("--device: no frame could be read")
+    return f"mean of {k} frames", np.clip(np.rint(acc / k), 0, 255).astype(np.uint8)
+
+
+def run_locate(args: argparse.Namespace) -> int:
+    """``tdcr camera locate``: see :func:`add_camera_arguments`.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+
+    Returns
+    -------
+    int
+        Exit code.
+    """
+    out = Path(args.out)
+    if Path(args.camera).exists() and _same_file(args.camera, out):
+        raise InputError(f"--out {out}: is the --camera input, which is never modified; choose another file")
+    _refuse_overwrite([out], args.force)
+    camera = load_camera(args.camera)
+    board2base, file_board = load_board2base(args.board2base)
+    if args.board is None and file_board is None:
+        raise InputError(f"--board: not given and {args.board2base} has no board = \"...\"")
+    board = _board(args.board if args.board is not None else file_board)
+    if args.board is not None and file_board is not None and parse_board(file_board) != board:
+        raise InputError(f"--board {args.board} differs from {args.board2base}'s board {file_board}")
+    if args.device is not None:
+        name, image = _mean_image(_source(args), args.frames)
+    else:
+        name, image = next(_source(args).frames())
+    try:
+        r = locate_camera(camera, image, board, board2base)
+    except TrackingInputError as e:
+        raise InputError(f"{args.image or '--device ' + str(args.device)}: {e}") from None
+    located = camera.with_extrinsics(r.base2camera)
+    c = camera_center(located)
+    view = r.base2camera[2, :3]  # the optical axis in {B}
+    print(f"{name}: {r.n_points} board points, reprojection RMS {r.rms_px:.3f} px; camera centre in the base frame "
+          f"({c[0]:+.4f}, {c[1]:+.4f}, {c[2]:+.4f}) m, {np.linalg.norm(c):.3f} m from the base, looking along "
+          f"({view[0]:+.3f}, {view[1]:+.3f}, {view[2]:+.3f})")
+    if r.rms_px > 1.0:
+        print(f"warning: reprojection RMS {r.rms_px:.2f} px is high: wrong camera file, board spec or a moved board")
+    save_camera(located, out)
+    print(f"wrote {out}")
+    return 0

@@ -1,0 +1,731 @@
+"""Camera calibration from images of a real board: intrinsics, then the camera's place on the robot.
+
+Sits before everything else in the data flow: a lab photographs a printed board
+(:class:`~tdcr.tracking.camera.Chessboard` or :class:`CharucoBoard`) in 10-20
+poses, :func:`calibrate_views` gives the :class:`~tdcr.tracking.camera.Camera`
+intrinsics and distortion, and :func:`locate_camera` gives ``base2camera`` from
+one image of a board fixed to the robot's base (``board2base`` from a small
+TOML file, :func:`load_board2base`). The CLI (``tdcr camera``) is
+:mod:`tdcr.control.camera_cmd`; the file formats are
+:func:`~tdcr.tracking.camera.save_camera` (OpenCV FileStorage) and
+:func:`save_camera_info` (ROS ``camera_info`` YAML).
+
+Board frames (SI, right-handed, z into the board, away from a viewer in front):
+
+- chessboard ``chessboard:COLSxROWS:SQUARE``: COLS x ROWS *inner corners*
+  (OpenCV's pattern size; the board has COLS+1 x ROWS+1 squares), origin at the
+  first inner corner, x along a row of corners;
+- ChArUco ``charuco:COLSxROWS:SQUARE:MARKER[:DICT]``: COLS x ROWS *squares*
+  (OpenCV's ``CharucoBoard`` size; (COLS-1) x (ROWS-1) inner corners), origin
+  at the board's outer corner next to square (0, 0), which is black; markers
+  in the white squares, ids from 0 in row-major order (what
+  ``cv2.aruco.CharucoBoard.generateImage`` prints).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .camera import Camera, Chessboard, detect_board
+from .exceptions import FileFormatError, InputError
+
+__all__ = [
+    "DEFAULT_DICTIONARY",
+    "MIN_POINTS",
+    "BoardPoints",
+    "CharucoBoard",
+    "IntrinsicsResult",
+    "LocateResult",
+    "ViewResult",
+    "board_spec",
+    "calibrate_views",
+    "camera_info",
+    "detect_points",
+    "load_board2base",
+    "load_camera_info",
+    "locate_camera",
+    "parse_board",
+    "save_camera_info",
+]
+
+DEFAULT_DICTIONARY = "DICT_5X5_100"
+#: fewest board points a view needs: 6 point pairs give 12 equations for a
+#: pose's 6 unknowns, twice what the view costs the calibration
+MIN_POINTS = 6
+
+
+@dataclass(frozen=True)
+class CharucoBoard:
+    """A ChArUco board: a chessboard with ArUco markers in its white squares.
+
+    Attributes
+    ----------
+    cols, rows : int
+        Squares along the board's x and y (OpenCV's ``CharucoBoard`` size).
+    square : float
+        Side of a chessboard square (m).
+    marker : float
+        Side of a marker, black border included (m), < ``square``.
+    dictionary : str
+        Name of an OpenCV predefined dictionary, e.g. ``"DICT_5X5_100"``.
+    """
+
+    cols: int
+    rows: int
+    square: float
+    marker: float
+    dictionary: str = DEFAULT_DICTIONARY
+
+    def __post_init__(self):
+        if not (int(self.cols) >= 3 and int(self.rows) >= 3):
+            raise InputError(f"a ChArUco board needs >= 3x3 squares, got {self.cols}x{self.rows}")
+        if not 0 < self.marker < self.square:
+            raise InputError(f"ChArUco marker side must be in (0, square = {self.square}) m, got {self.marker}")
+        if not hasattr(cv2.aruco, self.dictionary) or not self.dictionary.startswith("DICT_"):
+            raise InputError(f"unknown ArUco dictionary {self.dictionary!r} (expected e.g. {DEFAULT_DICTIONARY})")
+        n_markers = (self.cols * self.rows) // 2
+        if n_markers > self.cv_dictionary.bytesList.shape[0]:
+            raise InputError(f"{self.cols}x{self.rows} squares need {n_markers} markers; {self.dictionary} has "
+                             f"{self.cv_dictionary.bytesList.shape[0]}")
+
+    @cached_property
+    def cv_dictionary(self):
+        """The ``cv2.aruco.Dictionary``."""
+        return cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+
+    @cached_property
+    def cv_board(self):
+        """The ``cv2.aruco.CharucoBoard``."""
+        return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square, self.marker, self.cv_dictionary)
+
+    @property
+    def n_corners(self) -> int:
+        """Inner chessboard corners, (cols - 1) (rows - 1)."""
+        return (self.cols - 1) * (self.rows - 1)
+
+    def object_points(self) -> np.ndarray:
+        """Inner corners in the board frame, by ChArUco id, shape (n, 3) (m)."""
+        return np.asarray(self.cv_board.getChessboardCorners(), dtype=np.float64).reshape(-1, 3)
+
+    def printed_quads(self) -> list[tuple[np.ndarray, bool]]:
+        """The printed pattern as quads in the board plane, in painting order.
+
+        Returns
+        -------
+        list of (ndarray (4, 2), bool)
+            Corners (m, board x-y, around the quad) and whether the quad is
+            ink (black); the first is the white sheet with a one-square margin.
+        """
+        s = self.square
+        quads = [(_rect(-s, -s, (self.cols + 1) * s, (self.rows + 1) * s), False)]
+        markers = np.asarray(self.cv_board.getObjPoints(), dtype=np.float64)[..., :2]  # (m, 4, 2): TL TR BR BL
+        white = {(int(m[:, 0].mean() // s), int(m[:, 1].mean() // s)) for m in markers}
+        quads += [(_rect(i * s, j * s, (i + 1) * s, (j + 1) * s), True)
+                  for j in range(self.rows) for i in range(self.cols) if (i, j) not in white]
+        bits = self.cv_dictionary.markerSize + 2  # one border cell each side
+        for m, marker_id in zip(markers, np.asarray(self.cv_board.getIds()).ravel()):
+            quads.append((m, True))
+            cells = cv2.aruco.generateImageMarker(self.cv_dictionary, int(marker_id), bits, borderBits=1)
+            ex, ey = (m[1] - m[0]) / bits, (m[3] - m[0]) / bits
+            for r, c in zip(*np.nonzero(cells > 127)):
+                o = m[0] + c * ex + r * ey
+                quads.append((np.stack([o, o + ex, o + ex + ey, o + ey]), False))
+        return quads
+
+
+def _rect(x0, y0, x1, y1) -> np.ndarray:
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+
+_SPEC_HELP = ("expected chessboard:COLSxROWS:SQUARE_M (inner corners) or "
+              "charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT] (squares), e.g. chessboard:9x6:0.025")
+
+
+def parse_board(spec: str) -> Chessboard | CharucoBoard:
+    """A board from its command-line spec.
+
+    Parameters
+    ----------
+    spec : str
+        ``chessboard:COLSxROWS:SQUARE_M`` (COLS x ROWS inner corners, OpenCV's
+        pattern size: ``chessboard:9x6:0.025`` is 10 x 7 squares of 25 mm) or
+        ``charuco:COLSxROWS:SQUARE_M:MARKER_M[:DICT]`` (COLS x ROWS squares,
+        ``DICT`` an OpenCV dictionary name, default ``DICT_5X5_100``).
+
+    Returns
+    -------
+    Chessboard or CharucoBoard
+
+    Raises
+    ------
+    InputError
+        Naming the spec and what was expected.
+    """
+    parts = str(spec).strip().split(":")
+    kind = parts[0].lower()
+    n_num = {"chessboard": 3, "charuco": 4}.get(kind)
+    if n_num is None or not (len(parts) == n_num or (kind == "charuco" and len(parts) == 5)):
+        raise InputError(f"board spec {spec!r}: {_SPEC_HELP}")
+    m = re.fullmatch(r"(\d+)[xX](\d+)", parts[1])
+    if m is None:
+        raise InputError(f"board spec {spec!r}: COLSxROWS must be two whole numbers like 9x6, got {parts[1]!r}")
+    cols, rows = int(m.group(1)), int(m.group(2))
+    try:
+        sizes = [float(v) for v in parts[2:n_num]]
+    except ValueError:
+        raise InputError(f"board spec {spec!r}: sizes must be numbers in metres, got {parts[2:n_num]}") from None
+    for v in sizes:
+        if not (math.isfinite(v) and 0 < v <= 0.5):
+            raise InputError(f"board spec {spec!r}: sizes are in metres (0 < size <= 0.5; 25 mm is 0.025), got {v}")
+    if kind == "chessboard":
+        if cols < 3 or rows < 3:
+            raise InputError(f"board spec {spec!r}: a chessboard needs >= 3x3 inner corners, got {cols}x{rows}")
+        return Chessboard(cols, rows, sizes[0])
+    dictionary = parts[4].upper() if len(parts) == 5 else DEFAULT_DICTIONARY
+    if not dictionary.startswith("DICT_"):
+        dictionary = "DICT_" + dictionary
+    try:
+        return CharucoBoard(cols, rows, sizes[0], sizes[1], dictionary)
+    except InputError as e:
+        raise InputError(f"board spec {spec!r}: {e}") from None
+
+
+def board_spec(board: Chessboard | CharucoBoard) -> str:
+    """The spec string :func:`parse_board` reads back to ``board``.
+
+    Parameters
+    ----------
+    board : Chessboard or CharucoBoard
+
+    Returns
+    -------
+    str
+    """
+    if isinstance(board, CharucoBoard):
+        return f"charuco:{board.cols}x{board.rows}:{board.square!r}:{board.marker!r}:{board.dictionary}"
+    return f"chessboard:{board.cols}x{board.rows}:{board.square!r}"
+
+
+# ------------------------------------------------------------- detection
+
+@dataclass(frozen=True)
+class BoardPoints:
+    """Board points found in one image.
+
+    Attributes
+    ----------
+    object_points : ndarray, shape (n, 3)
+        In the board frame (m).
+    image_points : ndarray, shape (n, 2)
+        Pixels (px).
+    of : int
+        Points the whole board has.
+    """
+
+    object_points: np.ndarray
+    image_points: np.ndarray
+    of: int
+
+
+def _gray(image) -> np.ndarray:
+    image = np.asarray(image)
+    if image.ndim == 3:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
+    if image.ndim != 2:
+        raise InputError(f"image must be (h, w) or (h, w, 3), got {image.shape}")
+    return image
+
+
+def _markers_painted_out(gray: np.ndarray, marker_corners) -> np.ndarray:
+    """A copy of the image with each detected marker filled with its square's white level.
+
+    The quad is grown by 2.5 px (the blurred edge) about its centre; the
+    white level is the 90th percentile in the quad grown to twice its size
+    (its white square and beyond).
+    """
+    out = gray.copy()
+    for quad in marker_corners:
+        q = np.asarray(quad, np.float64).reshape(4, 2)
+        centre = q.mean(axis=0)
+        r = np.linalg.norm(q - centre, axis=1).mean()
+        grown = centre + (q - centre) * (1 + 2.5 / max(r, 1e-9))
+        x0, y0 = np.maximum(np.floor(centre - 2 * r), 0).astype(int)
+        x1, y1 = np.minimum(np.ceil(centre + 2 * r), gray.shape[::-1]).astype(int)
+        white = float(np.percentile(gray[y0:y1, x0:x1], 90)) if x1 > x0 and y1 > y0 else 255.0
+        cv2.fillConvexPoly(out, np.rint(grown * 16).astype(np.int32), round(white), cv2.LINE_8, 4)
+    return out
+
+
+def detect_points(image, board: Chessboard | CharucoBoard) -> BoardPoints | str:
+    """Find the board's points in an image.
+
+    Chessboards: :func:`~tdcr.tracking.camera.detect_board` (all corners or
+    none). ChArUco: ``cv2.aruco.CharucoDetector`` (any subset of the corners,
+    each identified by its markers), then ``cornerSubPix``.
+
+    Parameters
+    ----------
+    image : ndarray, shape (h, w) or (h, w, 3)
+    board : Chessboard or CharucoBoard
+
+    Returns
+    -------
+    BoardPoints, or str
+        The reason when the view cannot be used: ``"no board found"`` or
+        ``"too few corners (k of n)"`` (fewer than :data:`MIN_POINTS`, or all on one line).
+    """
+    gray = _gray(image)
+    if isinstance(board, Chessboard):
+        c = detect_board(gray, board)
+        if c is None:
+            return "no board found"
+        return BoardPoints(board.object_points(), c, board.cols * board.rows)
+    corners, ids, marker_corners, marker_ids = cv2.aruco.CharucoDetector(board.cv_board).detectBoard(gray)
+    n = 0 if ids is None else len(ids)
+    if n == 0:
+        return "no board found" if marker_ids is None or len(marker_ids) == 0 else "too few corners (0 of " \
+            f"{board.n_corners})"
+    if n < MIN_POINTS or board.cv_board.checkCharucoCornersCollinear(ids):
+        return f"too few corners ({n} of {board.n_corners}{', on one line' if n >= MIN_POINTS else ''})"
+    c = np.asarray(corners, np.float32).reshape(-1, 1, 2)
+    gaps = np.linalg.norm(c[:, None, 0] - c[None, :, 0], axis=-1)
+    np.fill_diagonal(gaps, np.inf)
+    spacing = float(np.median(gaps.min(axis=1)))  # px per square, foreshortened
+    # saddle-point refinement as for chessboards, on a copy with the markers
+    # painted white, so that the window can be as large: a window kept in
+    # the white margin beside the markers scattered 0.04-0.07 px, twice a
+    # chessboard's (taking in the markers' borders: 2-3x worse again)
+    half = int(np.clip(round(0.25 * spacing), 3, 11))
+    corners = cv2.cornerSubPix(_markers_painted_out(gray, marker_corners), c, (half, half), (-1, -1),
+                               (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4))
+    ids = np.asarray(ids).ravel()
+    return BoardPoints(board.object_points()[ids], np.asarray(corners, np.float64).reshape(-1, 2), board.n_corners)
+
+
+# ----------------------------------------------------------- intrinsics
+
+@dataclass(frozen=True)
+class ViewResult:
+    """One view of an intrinsic calibration.
+
+    Attributes
+    ----------
+    name : str
+        File name or frame label.
+    n_points : int
+        Board points found (0 when none).
+    rms_px : float
+        RMS reprojection error under the final calibration (px); NaN when the board was not found.
+    used : bool
+        Whether the final calibration used this view.
+    reason : str
+        Why it was rejected (empty when used).
+    """
+
+    name: str
+    n_points: int
+    rms_px: float
+    used: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class IntrinsicsResult:
+    """What :func:`calibrate_views` did.
+
+    Attributes
+    ----------
+    rms_px : float
+        RMS reprojection error over all points of the views used (px).
+    views : tuple of ViewResult
+        In input order.
+    image_size : tuple of int
+        (width, height) (px).
+    std_focal_px : float
+        One-sigma uncertainty of fx from OpenCV's covariance estimate (px).
+    std_principal_px : tuple of float
+        One-sigma uncertainty of (cx, cy) (px).
+    """
+
+    rms_px: float
+    views: tuple[ViewResult, ...]
+    image_size: tuple[int, int]
+    std_focal_px: float = float("nan")
+    std_principal_px: tuple[float, float] = (float("nan"), float("nan"))
+
+    @property
+    def n_used(self) -> int:
+        """Views the final calibration used."""
+        return sum(v.used for v in self.views)
+
+
+def _view_rms(obj, img, rvec, tvec, K, d) -> float:
+    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, d)
+    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
+
+
+def _calibrate(points: list[BoardPoints], size, flags):
+    obj = [p.object_points.astype(np.float32) for p in points]
+    img = [p.image_points.astype(np.float32) for p in points]
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    _, K, d, rv, tv, std_in, _, _ = cv2.calibrateCameraExtended(obj, img, size, None, None, flags=flags,
+                                                                 criteria=crit)
+    errs = [_view_rms(o, i, r, t, K, d) for o, i, r, t in zip(obj, img, rv, tv)]
+    return K, np.asarray(d, np.float64).reshape(-1), errs, np.asarray(std_in, np.float64).reshape(-1)
+
+
+def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min_px: float = 0.5,
+                    flags: int = 0, min_views: int = 3) -> tuple[Camera, IntrinsicsResult]:
+    """Intrinsics and distortion from the board points of several views.
+
+    Calibrates (``cv2.calibrateCamera``, OpenCV's 5-coefficient plumb-bob
+    model unless ``flags`` say otherwise) on every usable view; while the
+    worst view's RMS reprojection error exceeds
+    ``max(reject_factor * median, reject_min_px)`` (a moved board, a wrong
+    detection, a frame through another lens), rejects it and calibrates again.
+
+    Parameters
+    ----------
+    views : sequence of (BoardPoints or str, (width, height))
+        Per view, :func:`detect_points`' result and the image size (px).
+    names : sequence of str, optional
+        View names for the report (default ``view0``, ``view1``, ...).
+    reject_factor, reject_min_px : float
+        Outlier threshold, see above.
+    flags : int
+        ``cv2.calibrateCamera`` flags (e.g. ``cv2.CALIB_FIX_K3``).
+    min_views : int
+        Fewest usable views.
+
+    Returns
+    -------
+    camera : Camera
+        Without extrinsics.
+    result : IntrinsicsResult
+
+    Raises
+    ------
+    InputError
+        Fewer than ``min_views`` views have the board.
+    """
+    views = list(views)
+    names = [f"view{i}" for i in range(len(views))] if names is None else [str(n) for n in names]
+    if len(names) != len(views):
+        raise InputError(f"{len(names)} names for {len(views)} views")
+    sizes = [tuple(int(v) for v in s) for _, s in views if not isinstance(_, str)]
+    size = sizes[0] if sizes else None
+    reasons = {}
+    for i, (pts, s) in enumerate(views):
+        if isinstance(pts, str):
+            reasons[i] = pts
+        elif tuple(s) != size:
+            reasons[i] = f"image size {s[0]}x{s[1]}, the others are {size[0]}x{size[1]}"
+    good = [i for i in range(len(views)) if i not in reasons]
+    if len(good) < min_views:
+        raise InputError(f"the board was found in {len(good)} of {len(views)} views; calibration needs >= "
+                         f"{min_views}" + (f" (first problem: {names[min(reasons)]}: {reasons[min(reasons)]})"
+                                           if reasons else ""))
+    # drop the worst view while it is an outlier: one bad view inflates every
+    # other view's error, so rejecting all above the limit at once also threw
+    # out good views (measured: a view at 0.03 px in the end, 0.99 px before)
+    outliers = []
+    while True:
+        K, d, errs, std = _calibrate([views[i][0] for i in good], size, flags)
+        limit = max(reject_factor * float(np.median(errs)), reject_min_px)
+        worst = int(np.argmax(errs))
+        if errs[worst] <= limit or len(good) - 1 < min_views:
+            break
+        outliers.append(good.pop(worst))
+    results = []
+    for i, (pts, _) in enumerate(views):
+        if isinstance(pts, str):
+            results.append(ViewResult(names[i], 0, float("nan"), False, reasons[i]))
+            continue
+        if i in good:
+            e = errs[good.index(i)]
+        else:  # its error under the final model, for the report
+            ok, rv, tv = cv2.solvePnP(pts.object_points, pts.image_points, K, d)
+            e = _view_rms(pts.object_points, pts.image_points, rv, tv, K, d) if ok else float("nan")
+            if i in outliers:
+                reasons[i] = f"outlier reprojection ({e:.2f} px > {limit:.2f} px)"
+        results.append(ViewResult(names[i], len(pts.image_points), e, i in good, reasons.get(i, "")))
+    n = np.array([len(views[i][0].image_points) for i in good])
+    rms = float(np.sqrt(np.sum(n * np.square(errs)) / n.sum()))
+    return (Camera(K, d, size[0], size[1]),
+            IntrinsicsResult(rms, tuple(results), size, float(std[0]), (float(std[2]), float(std[3]))))
+
+
+# ------------------------------------------------------------ extrinsics
+
+@dataclass(frozen=True)
+class LocateResult:
+    """What :func:`locate_camera` found.
+
+    Attributes
+    ----------
+    base2camera : ndarray, shape (4, 4)
+    board2camera : ndarray, shape (4, 4)
+    rms_px : float
+        RMS reprojection error of the board points (px).
+    n_points : int
+        Board points used.
+    """
+
+    base2camera: np.ndarray
+    board2camera: np.ndarray
+    rms_px: float
+    n_points: int
+
+
+def locate_camera(camera: Camera, image, board: Chessboard | CharucoBoard, board2base) -> LocateResult:
+    """``base2camera`` from one image of a board fixed to the robot's base.
+
+    solvePnP with IPPE (exact for planar targets, no initial guess), then
+    Levenberg-Marquardt refinement of the reprojection error;
+    ``base2camera = board2camera @ inv(board2base)``. A chessboard looks the
+    same turned by 180 degrees, so it must be seen upright (its x axis toward
+    the image's right); a ChArUco board's markers say which corner is which.
+
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics (its extrinsics are ignored).
+    image : ndarray, shape (h, w) or (h, w, 3)
+        The camera's size.
+    board : Chessboard or CharucoBoard
+    board2base : array_like, shape (4, 4)
+        Maps points in the board frame to {B} (m).
+
+    Returns
+    -------
+    LocateResult
+
+    Raises
+    ------
+    InputError
+        Wrong image size, or the board not found (with the reason).
+    """
+    h, w = np.asarray(image).shape[:2]
+    if (w, h) != camera.size:
+        raise InputError(f"image is {w}x{h} px, the camera was calibrated at {camera.width}x{camera.height}")
+    pts = detect_points(image, board)
+    if isinstance(pts, str):
+        raise InputError(f"the base-fixed board: {pts}")
+    obj, img = pts.object_points, pts.image_points
+    if isinstance(board, Chessboard) and img[board.cols - 1, 0] < img[0, 0]:
+        img = img[::-1].copy()  # the detector started from the other end: put the first corner on the left
+    K, d = camera.camera_matrix, camera.dist_coeffs
+    ok, rvec, tvec = cv2.solvePnP(obj, img, K, d, flags=cv2.SOLVEPNP_IPPE)
+    if not ok:
+        raise InputError("solvePnP failed on the base-fixed board")
+    rvec, tvec = cv2.solvePnPRefineLM(obj, img, K, d, rvec, tvec)
+    board2camera = np.eye(4)
+    board2camera[:3, :3] = cv2.Rodrigues(rvec)[0]
+    board2camera[:3, 3] = tvec.reshape(3)
+    base2camera = board2camera @ np.linalg.inv(_check_rigid(board2base, "board2base"))
+    return LocateResult(base2camera, board2camera, _view_rms(obj, img, rvec, tvec, K, d), len(img))
+
+
+def _check_rigid(T, name, tol=1e-9) -> np.ndarray:
+    T = np.asarray(T, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise InputError(f"{name} must be a finite 4x4 matrix, got shape {T.shape}")
+    R = T[:3, :3]
+    if not (np.abs(R @ R.T - np.eye(3)).max() <= tol and np.linalg.det(R) > 0 and np.allclose(T[3], [0, 0, 0, 1])):
+        raise InputError(f"{name} must be a rigid transform (rotation orthonormal to {tol:g}, last row 0 0 0 1)")
+    return T
+
+
+def load_board2base(path) -> tuple[np.ndarray, str | None]:
+    """Read a base-fixed board's pose from TOML.
+
+    Format (SI units)::
+
+        # maps points in the board frame to the robot's base frame {B}
+        board2base = [[1.0, 0.0, 0.0, -0.048],
+                      [0.0, -0.5736, -0.8192, -0.011],
+                      [0.0, 0.8192, -0.5736, -0.020],
+                      [0.0, 0.0, 0.0, 1.0]]
+        board = "chessboard:9x6:0.012"   # optional, the --board spec
+
+    The rotation may be typed to 4 decimals: it must be orthonormal to 1e-3
+    and is replaced by the nearest rotation (SVD).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    board2base : ndarray, shape (4, 4)
+    board : str or None
+        The ``board`` spec when the file has one.
+
+    Raises
+    ------
+    FileFormatError
+        Naming the file, the key and what was expected.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileFormatError(p, None, "no such board2base file")
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise FileFormatError(p, None, f"not TOML: {e}") from None
+    unknown = set(data) - {"board2base", "board"}
+    if unknown:
+        raise FileFormatError(p, min(unknown), "unknown key (expected board2base and optionally board)")
+    try:
+        T = np.array(data["board2base"], dtype=np.float64)
+    except KeyError:
+        raise FileFormatError(p, "board2base", "missing (expected a 4x4 list of lists, m)") from None
+    except (TypeError, ValueError):
+        raise FileFormatError(p, "board2base", "expected a 4x4 list of lists of numbers (m)") from None
+    try:
+        T = _check_rigid(T, "board2base", tol=1e-3)
+    except InputError as e:
+        raise FileFormatError(p, "board2base", str(e).removeprefix("board2base ")) from None
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    T[:3, :3] = U @ Vt
+    board = data.get("board")
+    if board is not None and not isinstance(board, str):
+        raise FileFormatError(p, "board", "expected a board spec string like \"chessboard:9x6:0.012\"")
+    return T, board
+
+
+# -------------------------------------------------------- ROS camera_info
+
+def camera_info(camera: Camera, name: str = "camera") -> dict:
+    """A ROS ``sensor_msgs/CameraInfo`` as the camera_calibration_parsers YAML holds it.
+
+    ``rectification_matrix`` is the identity (one camera); the projection
+    matrix is the camera matrix of the rectified image,
+    ``cv2.getOptimalNewCameraMatrix`` with alpha = 0 (only valid pixels), as
+    ROS's ``cameracalibrator`` writes it.
+
+    Parameters
+    ----------
+    camera : Camera
+    name : str
+        ``camera_name``.
+
+    Returns
+    -------
+    dict
+        Keys ``image_width``, ``image_height``, ``camera_name``, ``camera_matrix``,
+        ``distortion_model``, ``distortion_coefficients``, ``rectification_matrix``,
+        ``projection_matrix`` (matrices as ``{"rows", "cols", "data"}``).
+    """
+    d = camera.dist_coeffs
+    model = "plumb_bob" if d.size <= 5 else "rational_polynomial"
+    d = np.concatenate([d, np.zeros(5 - d.size)]) if d.size < 5 else d[:8]
+    P = np.zeros((3, 4))
+    P[:, :3], _ = cv2.getOptimalNewCameraMatrix(camera.camera_matrix, camera.dist_coeffs, camera.size, 0.0)
+
+    def mat(a):
+        a = np.atleast_2d(np.asarray(a, np.float64))
+        return {"rows": a.shape[0], "cols": a.shape[1], "data": [float(v) for v in a.ravel()]}
+
+    return {"image_width": camera.width, "image_height": camera.height, "camera_name": str(name),
+            "camera_matrix": mat(camera.camera_matrix), "distortion_model": model,
+            "distortion_coefficients": mat(d.reshape(1, -1)), "rectification_matrix": mat(np.eye(3)),
+            "projection_matrix": mat(P)}
+
+
+def save_camera_info(camera: Camera, path, name: str = "camera") -> None:
+    """Write a ROS camera_info YAML file (the format ``camera_calibration_parsers`` reads).
+
+    Parameters
+    ----------
+    camera : Camera
+    path : str or Path
+    name : str
+        ``camera_name``.
+    """
+    info = camera_info(camera, name)
+    lines = []
+    for key, v in info.items():
+        if isinstance(v, dict):
+            data = ", ".join(repr(x) for x in v["data"])
+            lines += [f"{key}:", f"  rows: {v['rows']}", f"  cols: {v['cols']}", f"  data: [{data}]"]
+        else:
+            lines.append(f"{key}: {v}")
+    Path(path).write_text("\n".join(lines) + "\n", encoding="utf-8")
+
+
+def _ros_matrix(p, key, block, rows, cols):
+    try:
+        r, c = int(block["rows"]), int(block["cols"])
+        text = block["data"].strip()
+        if not (text.startswith("[") and text.endswith("]")):
+            raise ValueError
+        data = [float(x) for x in text[1:-1].split(",") if x.strip()]
+    except (KeyError, ValueError):
+        raise FileFormatError(p, key, "expected rows, cols and data: [numbers]") from None
+    if (rows is not None and r != rows) or (cols is not None and c != cols) or len(data) != r * c:
+        raise FileFormatError(p, key, f"expected a {rows or 'n'}x{cols or 'n'} matrix, got {r}x{c} with "
+                                      f"{len(data)} numbers")
+    return np.array(data).reshape(r, c)
+
+
+def load_camera_info(path) -> Camera:
+    """Read a ROS camera_info YAML file (what :func:`save_camera_info` or ROS's calibrator writes).
+
+    Parameters
+    ----------
+    path : str or Path
+
+    Returns
+    -------
+    Camera
+        Without extrinsics (camera_info has none).
+
+    Raises
+    ------
+    FileFormatError
+        Naming the file, the key and what was expected.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FileFormatError(p, None, "no such camera_info file")
+    top, cur = {}, None
+    for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
+        s = line.split("#", 1)[0].rstrip()
+        if not s.strip():
+            continue
+        key, sep, val = s.strip().partition(":")
+        if not sep:
+            raise FileFormatError(p, None, f"expected 'key: value', got {s.strip()[:40]!r}", line=n)
+        if line[:1].isspace():
+            if cur is None:
+                raise FileFormatError(p, key, "indented line outside a matrix", line=n)
+            cur[key] = val.strip()
+        elif val.strip():
+            top[key], cur = val.strip(), None
+        else:
+            top[key] = cur = {}
+    try:
+        w, h = int(top["image_width"]), int(top["image_height"])
+    except (KeyError, ValueError, TypeError):
+        raise FileFormatError(p, "image_width", "image_width and image_height must be integers (px)") from None
+    if top.get("distortion_model") not in ("plumb_bob", "rational_polynomial"):
+        raise FileFormatError(p, "distortion_model", f"expected plumb_bob or rational_polynomial, "
+                                                     f"got {top.get('distortion_model')!r}")
+    mats = {}
+    for key, shape in (("camera_matrix", (3, 3)), ("distortion_coefficients", (1, None))):
+        if not isinstance(top.get(key), dict):
+            raise FileFormatError(p, key, "missing (expected rows, cols, data)")
+        mats[key] = _ros_matrix(p, key, top[key], *shape)
+    try:
+        return Camera(mats["camera_matrix"], mats["distortion_coefficients"].ravel(), w, h)
+    except InputError as e:
+        raise FileFormatError(p, None, str(e)) from None
