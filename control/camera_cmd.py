@@ -78,6 +78,7 @@ class ImageFiles:
                 raise InputError(f"{p}: not an image OpenCV can read (expected PNG, JPEG, TIFF, BMP, ...)")
 
     def frames(self):
+        """Yield ``(file name, image)`` (:class:`FrameSource`)."""
         for p in self.paths:
             image = cv2.imread(str(p), cv2.IMREAD_COLOR)
             if image is None:
@@ -124,6 +125,7 @@ class CaptureFrames:
         return self._clock() - t0
 
     def frames(self):
+        """Yield ``(frame label, image)`` every ``interval_s`` until the source ends (:class:`FrameSource`)."""
         t0, last, k = self._clock(), -math.inf, 0
         try:
             while True:

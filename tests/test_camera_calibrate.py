@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from tdcr.calib.robot import load_robot
 from tdcr.control.cli import main
-from tdcr.control.render import SceneRenderer, board_poses_covering
+from tdcr.control.sim.render import SceneRenderer, board_poses_covering
 from tdcr.tracking.calibration import (
     CharucoBoard,
     load_board2base,
