@@ -213,13 +213,13 @@ def _board(spec: str):
 
 
 def _source(args) -> FrameSource:
-    if args.device is not None and getattr(args, "images", None):
-        raise InputError("give IMAGE... or --device, not both")
+    images = args.images if hasattr(args, "images") else ([args.image] if args.image else [])
+    if args.device is not None and images:
+        raise InputError("give IMAGE or --device, not both")
     if args.device is not None:
         if args.frames < 1:
             raise InputError(f"--frames must be >= 1, got {args.frames}")
         return CaptureFrames(args.device, getattr(args, "interval", 0.0), getattr(args, "timeout", None))
-    images = args.images if hasattr(args, "images") else ([args.image] if args.image else [])
     return ImageFiles(images)
 
 

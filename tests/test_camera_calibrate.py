@@ -300,3 +300,16 @@ def test_board2base_file(tmp_path, robot):
     p.write_text("board2base = [[1, 0, 0, 0], [0, 1, 0.1, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n")
     with pytest.raises(InputError, match="rigid"):
         load_board2base(p)
+
+
+def test_the_docs_board2base_example_is_the_default_target(tmp_path, robot):
+    """docs/vision.md's board2base.toml example reads, and is the virtual rig's base target to 1e-4."""
+    import re
+    from pathlib import Path
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "vision.md").read_text()
+    block = re.search(r"```toml\n(.*?)```", doc, re.S).group(1)
+    (tmp_path / "b.toml").write_text(block)
+    T, spec = load_board2base(tmp_path / "b.toml")
+    target = default_target(robot.length)
+    assert parse_board(spec) == target.board
+    assert np.abs(T - target.target2base).max() < 1e-4

@@ -551,8 +551,8 @@ def load_board2base(path) -> tuple[np.ndarray, str | None]:
 
         # maps points in the board frame to the robot's base frame {B}
         board2base = [[1.0, 0.0, 0.0, -0.048],
-                      [0.0, -0.5736, -0.8192, -0.011],
-                      [0.0, 0.8192, -0.5736, -0.020],
+                      [0.0, -0.5736, 0.8192, -0.011],
+                      [0.0, -0.8192, -0.5736, -0.020],
                       [0.0, 0.0, 0.0, 1.0]]
         board = "chessboard:9x6:0.012"   # optional, the --board spec
 

@@ -103,7 +103,20 @@ def planar_cc_pose(robot, kappa: float, n_points: int = 57):
 
 
 def board_pose(rng, board, *, distance=(0.45, 0.7)) -> np.ndarray:
-    """A random calibration pose ``board2camera`` (4x4): tilted up to ~30 degrees, centred in view."""
+    """A random calibration pose ``board2camera`` (4x4): tilted up to ~30 degrees, centred in view.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    board : Chessboard or CharucoBoard
+        Anything with ``cols``, ``rows`` and ``square``.
+    distance : (float, float)
+        Range of the board's depth (m).
+
+    Returns
+    -------
+    ndarray, shape (4, 4)
+    """
     ang = rng.uniform(-0.5, 0.5, 3)
     ang[2] = rng.uniform(-0.3, 0.3)
     R = cv2.Rodrigues(ang)[0]
