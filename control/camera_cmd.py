@@ -19,6 +19,7 @@ import argparse
 import json
 import math
 import os
+import re
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -327,6 +328,8 @@ def run_calibrate(args: argparse.Namespace) -> int:
     _refuse_overwrite(outs, args.force)
     if args.save_views and args.device is None:
         raise InputError("--save-views only applies to --device")
+    if args.name is not None and not re.fullmatch(r"[\w.\-/]+", args.name):
+        raise InputError(f"--name {args.name!r}: letters, digits and _ . - / only (a ROS camera name)")
     source = _source(args)
     if args.save_views:
         Path(args.save_views).mkdir(parents=True, exist_ok=True)
@@ -347,12 +350,16 @@ def run_calibrate(args: argparse.Namespace) -> int:
         print(f"warning: reprojection RMS {result.rms_px:.2f} px is high (expect < 0.3 px): blur, a bent board, "
               "or the wrong --board")
     save_camera(cam, outs[0])
-    save_camera_info(cam, outs[1], args.name or outs[0].stem)
+    save_camera_info(cam, outs[1], args.name or re.sub(r"[^\w.\-]", "_", outs[0].stem))
+
+    def finite(v):
+        return None if not math.isfinite(v) else float(v)
+
     report = {"board": board_spec(board), "image_width": cam.width, "image_height": cam.height,
-              "rms_px": result.rms_px, "views_used": result.n_used, "std_focal_px": result.std_focal_px,
-              "std_principal_px": list(result.std_principal_px),
+              "rms_px": result.rms_px, "views_used": result.n_used, "std_focal_px": finite(result.std_focal_px),
+              "std_principal_px": [finite(v) for v in result.std_principal_px],
               "camera_matrix": K.tolist(), "distortion_coefficients": cam.dist_coeffs.tolist(),
-              "views": [{"name": v.name, "points": v.n_points, "rms_px": None if math.isnan(v.rms_px) else v.rms_px,
+              "views": [{"name": v.name, "points": v.n_points, "rms_px": finite(v.rms_px),
                          "used": v.used, "reason": v.reason} for v in result.views]}
     outs[2].write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
     print(f"wrote {outs[0]}, {outs[1]} and {outs[2]}")
@@ -369,8 +376,8 @@ def _same_file(a, b) -> bool:
 
 
 def _mean_image(source: FrameSource, n: int) -> tuple[str, np.ndarray]:
-    acc, name, k = None, "", 0
-    for name, image in source.frames():
+    acc, k = None, 0
+    for _, image in source.frames():
         acc = image.astype(np.float64) if acc is None else acc + image
         k += 1
         if k >= n:

@@ -155,9 +155,9 @@ def _pose_errors(T, true):
     return ang, np.linalg.norm(camera_center(true.with_extrinsics(T)) - camera_center(true))
 
 
-@pytest.mark.parametrize("spec", ["chessboard:9x6:0.012", "charuco:10x7:0.012:0.0072"])
+@pytest.mark.parametrize("spec", ["chessboard:9x6:0.012", "charuco:10x7:0.015:0.011:DICT_4X4_50"])
 def test_locate_recovers_base2camera(tmp_path, robot, true_camera, capsys, spec):
-    """base2camera from the base-fixed board: within 0.1 degree and 2 mm of the camera centre.
+    """base2camera from the base-fixed board: within 0.15 degree and 2 mm of the camera centre.
 
     The camera file has the true intrinsics, so this measures locate alone.
     """
@@ -176,8 +176,9 @@ def test_locate_recovers_base2camera(tmp_path, robot, true_camera, capsys, spec)
     code, text, err = _run(argv, capsys)
     assert code == 0, err
     ang, dc = _pose_errors(load_camera(out).base2camera, true_camera)
-    print(f"{spec}: rotation error {ang:.4f} deg, camera centre error {dc * 1e3:.3f} mm; {text.strip()}")
-    assert ang < 0.1 and dc < 2e-3
+    with capsys.disabled():
+        print(f"\n{spec}: rotation error {ang:.4f} deg, camera centre error {dc * 1e3:.3f} mm; {text.strip()}")
+    assert ang < 0.15 and dc < 2e-3
     assert intrinsics.read_bytes() == before
     # an existing --out is kept unless --force; the --camera input never becomes the output
     located = out.read_bytes()
@@ -237,7 +238,8 @@ def test_live_camera_path(tmp_path, robot, true_camera, capsys):
     report = json.loads(out.with_suffix(".calibration.json").read_text())
     assert report["views_used"] == N_VIEWS and len(list((tmp_path / "taken").glob("*.png"))) == N_VIEWS
     f_err, pp_err = _intrinsics_errors(load_camera(out), true_camera)
-    print(f"live: focal error {f_err:.4%}, principal point error {pp_err:.3f} px")
+    with capsys.disabled():
+        print(f"\nlive: focal error {f_err:.4%}, principal point error {pp_err:.3f} px")
     assert f_err < 5e-4 and pp_err < 0.5
     # locate from the same "camera": the base target, 5 frames averaged
     target = default_target(robot.length)

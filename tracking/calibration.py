@@ -649,8 +649,10 @@ def save_camera_info(camera: Camera, path, name: str = "camera") -> None:
     camera : Camera
     path : str or Path
     name : str
-        ``camera_name``.
+        ``camera_name``: letters, digits and ``_ . - /``.
     """
+    if not re.fullmatch(r"[\w.\-/]+", str(name)):
+        raise InputError(f"camera name {name!r}: letters, digits and _ . - / only")
     info = camera_info(camera, name)
     lines = []
     for key, v in info.items():
