@@ -566,24 +566,25 @@ def detect_board(image, board: Chessboard) -> np.ndarray | None:
     return np.asarray(c, dtype=np.float64).reshape(-1, 2)
 
 
-def _view_rms(obj, img, rvec, tvec, K, d):
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, d)
-    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
-
-
 def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0, reject_min_px: float = 0.5,
                          flags: int = 0) -> tuple[Camera, CalibrationReport]:
     """Intrinsic calibration from chessboard views.
 
-    Calibrates on all views where the board is found, then rejects views whose
-    RMS reprojection error exceeds ``max(reject_factor * median, reject_min_px)``
-    and calibrates again on the rest.
+    :func:`tdcr.tracking.calibration.calibrate_views` on the corners of
+    :func:`detect_board`: calibrates on all views where the board is found,
+    then, while the worst view's RMS reprojection error exceeds
+    ``max(reject_factor * median, reject_min_px)``, rejects it and calibrates
+    again.
 
     Parameters
     ----------
     views : sequence of ndarray (h, w[, 3])
         Images, all of the same size.
     board : Chessboard
+    reject_factor, reject_min_px : float
+        Outlier threshold, see above.
+    flags : int
+        ``cv2.calibrateCamera`` flags.
 
     Returns
     -------
@@ -591,50 +592,23 @@ def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0
         Without extrinsics.
     report : CalibrationReport
     """
+    from .calibration import calibrate_views, detect_points  # calibration builds on this module
+
     views = list(views)
     if not views:
         raise InputError("calibrate_intrinsics needs at least one view")
     h, w = np.asarray(views[0]).shape[:2]
-    obj = board.object_points().astype(np.float32)
-    found, not_found = {}, []
+    detections = []
     for i, im in enumerate(views):
         if np.asarray(im).shape[:2] != (h, w):
             raise InputError(f"view {i} is {np.asarray(im).shape[:2]}, expected {(h, w)}")
-        c = detect_board(im, board)
-        if c is None:
-            not_found.append(i)
-        else:
-            found[i] = c.astype(np.float32)
-    if len(found) < 3:
-        raise InputError(f"the board was found in {len(found)} of {len(views)} views; calibration needs >= 3")
-
-    def run(idx):
-        _, K, d, rv, tv = cv2.calibrateCamera([obj] * len(idx), [found[i] for i in idx], (w, h), None, None,
-                                              flags=flags)
-        errs = [_view_rms(obj, found[i], rv[k], tv[k], K, d) for k, i in enumerate(idx)]
-        return K, d, errs
-
-    idx = sorted(found)
-    K, d, errs = run(idx)
-    med = float(np.median(errs))
-    limit = max(reject_factor * med, reject_min_px)
-    rejected = [i for i, e in zip(idx, errs) if e > limit]
-    if rejected and len(idx) - len(rejected) >= 3:
-        idx = [i for i in idx if i not in rejected]
-        K, d, errs = run(idx)
-    else:
-        rejected = []
-    per_view = [float("nan")] * len(views)
-    for i, e in zip(idx, errs):
-        per_view[i] = e
-    # per-view errors of rejected views under the final model, for the report
-    for i in rejected:
-        ok, rv, tv = cv2.solvePnP(obj, found[i], K, d)
-        per_view[i] = _view_rms(obj, found[i], rv, tv, K, d) if ok else float("nan")
-    all_res = np.concatenate([[e] * len(obj) for e in errs])
-    rms = float(np.sqrt(np.mean(all_res ** 2)))
-    cam = Camera(K, np.asarray(d).reshape(-1), w, h, None)
-    return cam, CalibrationReport(rms, tuple(per_view), tuple(idx), tuple(rejected), tuple(not_found))
+        detections.append((detect_points(im, board), (w, h)))
+    cam, res = calibrate_views(detections, reject_factor=reject_factor, reject_min_px=reject_min_px, flags=flags)
+    v = res.views
+    return cam, CalibrationReport(
+        res.rms_px, tuple(r.rms_px for r in v), tuple(i for i, r in enumerate(v) if r.used),
+        tuple(i for i, r in enumerate(v) if not r.used and r.n_points),
+        tuple(i for i, r in enumerate(v) if not r.n_points))
 
 
 def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.ndarray:

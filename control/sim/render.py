@@ -397,7 +397,7 @@ class SceneRenderer:
         return cv2.addWeighted(img, gain, bank[oy:oy + h, ox:ox + w], 1.0, -128.0)
 
     # ------------------------------------------------------------ calibration
-    def render_board_view(self, board, board2camera, *, supersample: int = 4, passes: int = 1,
+    def render_board_view(self, board, board2camera, *, supersample: int = 4, passes: int = 4,
                           blur_px: float = 0.0) -> np.ndarray:
         """A calibration image of a board at the pose ``board2camera`` (4x4).
 
@@ -417,7 +417,9 @@ class SceneRenderer:
             to whole pixels (and fills both end pixels), so one pass leaves
             edges on a 1/``supersample`` px staircase: measured on a straight
             edge, up to 0.25 px off at ``supersample`` 4, 0.07 px at 16;
-            4 passes at 4 are the same grid as 16.
+            4 passes at 4 are the same grid as 16 (0.16 s CPU per 1280x720
+            view). One pass calibrated the seed-0 views of
+            tests/test_camera.py to 0.26 % in focal length, 4 passes to 0.03 %.
         blur_px : float
             Standard deviation of a Gaussian optical blur (px), applied before
             the sensor noise.
