@@ -14,24 +14,13 @@ import json
 import cv2
 import numpy as np
 import pytest
+
 from tdcr.calib.robot import load_robot
 from tdcr.control.cli import main
 from tdcr.control.sim.render import SceneRenderer, board_poses_covering
-from tdcr.tracking.calibration import (
-    CharucoBoard,
-    load_board2base,
-    load_camera_info,
-    parse_board,
-    save_camera_info,
-)
-from tdcr.tracking.camera import (
-    Camera,
-    camera_center,
-    default_camera,
-    default_target,
-    load_camera,
-    save_camera,
-)
+from tdcr.tracking.calibration import CharucoBoard, load_board2base, parse_board
+from tdcr.tracking.camera import Camera, camera_center, default_camera, default_target, load_camera, save_camera
+from tdcr.tracking.camera_info import load_camera_info, save_camera_info
 from tdcr.tracking.exceptions import InputError
 
 DIST = (-0.25, 0.09, 0.0008, -0.0005, 0.0)
