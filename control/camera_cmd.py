@@ -103,7 +103,13 @@ class CaptureFrames:
         self.source = _capture_source(device)
         self.is_file = isinstance(self.source, str) and Path(self.source).is_file()
         self.interval_s, self.timeout_s, self._clock = float(interval_s), timeout_s, clock
-        self._cap = cv2.VideoCapture(self.source)
+        # a source that does not open is our one-line error, not OpenCV's backend warnings
+        level = cv2.utils.logging.getLogLevel()
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+        try:
+            self._cap = cv2.VideoCapture(self.source)
+        finally:
+            cv2.utils.logging.setLogLevel(level)
         if not self._cap.isOpened():
             raise InputError(f"--device {device}: cannot open (expected a camera index, a URL or a video file)")
 

@@ -267,6 +267,7 @@ def test_bad_inputs_exit_2_naming_the_file_or_option(tmp_path, capsys):
         (["camera", "calibrate", str(blank), str(blank), "--board", CHESS, "--out", out], "no board"),
         (["camera", "calibrate", "--device", str(tmp_path / "nocam.avi"), "--board", CHESS, "--out", out],
          "--device"),
+        (["camera", "calibrate", "--device", "97", "--board", CHESS, "--out", out], "--device 97"),  # no such camera
         (["camera", "locate", str(blank), "--camera", str(tmp_path / "none.yaml"), "--board", CHESS,
           "--board2base", str(tmp_path / "b.toml"), "--out", str(tmp_path / "o.yaml")], "none.yaml"),
     ]
