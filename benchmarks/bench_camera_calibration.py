@@ -18,7 +18,6 @@ import argparse
 
 import cv2
 import numpy as np
-
 from tdcr.calib.robot import load_robot
 from tdcr.control.sim.render import SceneRenderer, board_poses_covering
 from tdcr.tracking.calibration import BoardPoints, calibrate_views, detect_points, parse_board

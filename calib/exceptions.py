@@ -19,6 +19,17 @@ class FileFormatError(InputError):
     The message names the file, the field (and line where known) and what was
     expected, e.g. ``robot.toml: segments[0].tendon_offset_m: expected a number
     > 0, got -0.01``.
+
+    Parameters
+    ----------
+    path : path or None
+        The file.
+    field : str or None
+        The field (key, column) at fault.
+    problem : str
+        What was expected and what was found.
+    line : int, optional
+        1-based line of the file.
     """
 
     def __init__(self, path, field: str | None, problem: str, line: int | None = None):

@@ -130,7 +130,18 @@ def _parse_free(entry: str):
 
 
 def param_names(model: CalibratedModel, group: str) -> list[str]:
-    """Human names of a group's elements (e.g. ``zero[t3]``, ``base.rx``)."""
+    """Human names of a group's elements (e.g. ``zero[t3]``, ``base.rx``).
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    group : str
+        A parameter group (``zero``, ``base``, ...).
+
+    Returns
+    -------
+    list of str
+    """
     n = model.group(group).size
     if group == "base":
         return ["base.rx", "base.ry", "base.rz", "base.tx", "base.ty", "base.tz"]
@@ -207,6 +218,18 @@ def split(n: int, fraction: float, seed: int = 0):
     """Random held-out split: ``(train_index, test_index)``, test = ``round(fraction n)`` samples.
 
     Both sorted, so that each keeps the recording order.
+
+    Parameters
+    ----------
+    n : int
+        Samples.
+    fraction : float
+        Held-out fraction, in (0, 1).
+    seed : int
+
+    Returns
+    -------
+    train, test : ndarray of int
     """
     if not 0 < fraction < 1:
         raise InputError(f"holdout fraction must be in (0, 1), got {fraction}")
@@ -217,6 +240,21 @@ def split(n: int, fraction: float, seed: int = 0):
 
 def evaluate(model: CalibratedModel, q, tip, direction=None) -> dict:
     """Tip error statistics of ``model`` on (q, tip), in m.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    q : array_like (n, n_tendons)
+        Displacements (m).
+    tip : array_like (n, 3)
+        Measured tips (m, sensor frame).
+    direction : array_like (n, n_tendons), optional
+        Direction each tendon last moved (backlash).
+
+    Returns
+    -------
+    dict
+        n, rmse, median, p95, max, aligned_rmse, mean_offset (m).
 
     Returns
     -------
@@ -269,6 +307,8 @@ class FitResult:
         Wall time of the fit.
     test : dict or None
         Held-out statistics, filled by the caller (:meth:`with_test`).
+    test_before : dict or None
+        The same statistics of the starting (nominal) model.
     """
 
     model: CalibratedModel
@@ -369,6 +409,7 @@ class FitResult:
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
+        """FIT.json's content: model, spec, parameters with standard errors, correlations, errors (SI)."""
         hist, edges = np.histogram(self.residuals, bins=10)
         return {"format": "tdcr.fit_result", "version": 1, "model": self.model.to_dict(),
                 "spec": {"kind": self.spec.kind, "free": list(self.spec.free), "loss": self.spec.loss,
@@ -383,6 +424,7 @@ class FitResult:
                 "nfev": self.nfev, "seconds": self.seconds}
 
     def to_json(self, **kw) -> str:
+        """:meth:`to_dict` as JSON text (``json.dumps`` keywords in ``kw``)."""
         return json.dumps(self.to_dict(), **kw)
 
 
@@ -489,7 +531,20 @@ class _Problem:
 
 
 def initial_base(model, q, tip, direction=None):
-    """base2sensor (6,) from a Kabsch alignment of the model's base-frame tips to the measured ones (N, 3)."""
+    """base2sensor (6,) from a Kabsch alignment of the model's base-frame tips to the measured ones (N, 3).
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    q : array_like (n, n_tendons)
+    tip : array_like (n, 3)
+    direction : array_like, optional
+
+    Returns
+    -------
+    ndarray (6,)
+        Rotation vector (rad) and translation (m).
+    """
     p = model.replace(base=np.zeros(6)).tip(q, direction)
     R, t = kabsch(p, tip)
     return np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])

@@ -139,7 +139,21 @@ def _path_matrix(d, sigma):
 # ------------------------------------------------------- arcs <-> coordinates
 
 def coords_from_arc(kappa, phi, ell):
-    """Arc coordinates (ell, a, b) from arc parameters, shape (..., 3)."""
+    """Arc coordinates (ell, a, b) from arc parameters, shape (..., 3).
+
+    Parameters
+    ----------
+    kappa : array_like (...)
+        Curvature (1/m).
+    phi : array_like (...)
+        Bending-plane angle (rad).
+    ell : array_like (...)
+        Arc length (m).
+
+    Returns
+    -------
+    ndarray (..., 3)
+    """
     kappa, phi, ell = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in (kappa, phi, ell)))
     theta = kappa * ell
     return np.stack([ell, theta * np.cos(phi), theta * np.sin(phi)], axis=-1)
@@ -150,6 +164,15 @@ def arc_from_coords(x):
 
     kappa >= 0; phi = atan2(b, a) in (-pi, pi], and phi = 0 at kappa = 0 (a
     straight robot has no bending plane: a convention, documented here).
+
+    Parameters
+    ----------
+    x : array_like (..., 3)
+        Arc coordinates (ell, theta cos phi, theta sin phi).
+
+    Returns
+    -------
+    kappa, phi, ell : ndarray (...)
     """
     x = np.asarray(x, dtype=float)
     ell, a, b = x[..., 0], x[..., 1], x[..., 2]
@@ -219,7 +242,21 @@ def transform_from_arc(kappa, phi, ell):
 
 
 def position_from_arc(kappa, phi, ell):
-    """Tip position of one arc, shape (..., 3): the last column of :func:`transform_from_arc`."""
+    """Tip position of one arc, shape (..., 3): the last column of :func:`transform_from_arc`.
+
+    Parameters
+    ----------
+    kappa : array_like (...)
+        Curvature (1/m).
+    phi : array_like (...)
+        Bending-plane angle (rad).
+    ell : array_like (...)
+        Arc length (m).
+
+    Returns
+    -------
+    ndarray (..., 3)
+    """
     return _position_from_coords(coords_from_arc(_finite("kappa", kappa), _finite("phi", phi),
                                                  _finite("ell", ell)))
 
@@ -368,6 +405,11 @@ def arcs_from_tendon_lengths(lengths, robot, *, tol=1e-9):
 
     Parameters
     ----------
+    tol : float or None
+        Convergence tolerance of the chord inverse (m); None for the default iteration count.
+
+    Parameters
+    ----------
     lengths : array_like, shape (..., n_tendons)
         Tendon path lengths (m), ordered segment by segment from the base.
     robot : tdcr.calib.Robot
@@ -411,22 +453,68 @@ def tendon_lengths_from_arcs(kappa, phi, ell, robot):
 
 
 def lengths_from_displacements(q, robot):
-    """Tendon lengths from displacements: ``l = rest_lengths - q`` (q > 0 pulls), (..., n)."""
+    """Tendon lengths from displacements: ``l = rest_lengths - q`` (q > 0 pulls), (..., n).
+
+    Parameters
+    ----------
+    q : array_like (..., n_tendons)
+        Displacements (m, pulled > 0).
+    robot : Robot
+
+    Returns
+    -------
+    ndarray (..., n_tendons)
+    """
     return robot.rest_lengths - _check_lengths(q, robot, "q")
 
 
 def displacements_from_lengths(lengths, robot):
-    """Tendon displacements (positive = pulled) from lengths, (..., n)."""
+    """Tendon displacements (positive = pulled) from lengths, (..., n).
+
+    Parameters
+    ----------
+    lengths : array_like (..., n_tendons)
+        (m).
+    robot : Robot
+
+    Returns
+    -------
+    ndarray (..., n_tendons)
+    """
     return robot.rest_lengths - _check_lengths(lengths, robot)
 
 
 def displacements_from_arcs(kappa, phi, ell, robot):
-    """Tendon displacements that produce the given arcs, (..., n_tendons)."""
+    """Tendon displacements that produce the given arcs, (..., n_tendons).
+
+    Parameters
+    ----------
+    kappa, phi, ell : array_like (..., n_segments)
+        Curvature (1/m), bending-plane angle (rad), arc length (m) per segment.
+    robot : Robot
+
+    Returns
+    -------
+    ndarray (..., n_tendons)
+    """
     return robot.rest_lengths - tendon_lengths_from_arcs(kappa, phi, ell, robot)
 
 
 def arcs_from_displacements(q, robot, *, tol=1e-9):
-    """Every segment's arc from tendon displacements, (kappa, phi, ell) each (..., n_segments)."""
+    """Every segment's arc from tendon displacements, (kappa, phi, ell) each (..., n_segments).
+
+    Parameters
+    ----------
+    q : array_like (..., n_tendons)
+        (m, pulled > 0).
+    robot : Robot
+    tol : float or None
+        Convergence tolerance of the chord inverse (m); None for the default iteration count.
+
+    Returns
+    -------
+    kappa, phi, ell : ndarray (..., n_segments)
+    """
     return arcs_from_tendon_lengths(lengths_from_displacements(q, robot), robot, tol=tol)
 
 
@@ -445,6 +533,15 @@ def segment_transforms(kappa, phi, ell):
     """Frames at the segments' ends, base first: shape (..., m + 1, 4, 4), ``[..., 0]`` = identity.
 
     ``[..., j]`` maps points in the frame at the end of segment j to the base frame.
+
+    Parameters
+    ----------
+    kappa, phi, ell : array_like (..., n_segments)
+        Curvature (1/m), bending-plane angle (rad), arc length (m) per segment.
+
+    Returns
+    -------
+    ndarray (..., n_segments + 1, 4, 4)
     """
     x = coords_from_arc(_finite("kappa", kappa), _finite("phi", phi), _finite("ell", ell))
     return _compose(_transform_from_coords(x))
@@ -488,6 +585,18 @@ def marker_positions(kappa, phi, ell, robot, markers=None):
     Each marker sits at its offset in the local backbone frame at its arc
     length ``s`` (Marker.s, Marker.offset); ``markers`` defaults to all of the
     robot's markers in file order.
+
+    Parameters
+    ----------
+    kappa, phi, ell : array_like (..., n_segments)
+        Curvature (1/m), bending-plane angle (rad), arc length (m) per segment.
+    robot : Robot
+    markers : sequence of Marker, optional
+        Default all of the robot's markers.
+
+    Returns
+    -------
+    ndarray (..., n_markers, 3)
     """
     markers = robot.markers if markers is None else markers
     if not markers:
@@ -498,7 +607,21 @@ def marker_positions(kappa, phi, ell, robot, markers=None):
 
 
 def tip_transform_from_lengths(lengths, robot, *, tol=1e-9):
-    """Tip frame in the base frame from all tendon lengths, (..., 4, 4)."""
+    """Tip frame in the base frame from all tendon lengths, (..., 4, 4).
+
+    Parameters
+    ----------
+    lengths : array_like (..., n_tendons)
+        (m).
+    robot : Robot
+    tol : float or None
+        Convergence tolerance of the chord inverse (m); None for the default iteration count.
+
+    Returns
+    -------
+    ndarray (..., 4, 4)
+        tip2base.
+    """
     x = _coords_from_tendon_lengths(_check_lengths(lengths, robot), robot, tol)
     return _compose(_transform_from_coords(x))[..., -1, :, :]
 
@@ -507,6 +630,18 @@ def tip_from_lengths(lengths, robot, *, tol=1e-9):
     """Tip position in the base frame from all tendon lengths, (..., 3).
 
     The single-segment case takes a fast path that never forms 4x4 matrices.
+
+    Parameters
+    ----------
+    lengths : array_like (..., n_tendons)
+        (m).
+    robot : Robot
+    tol : float or None
+        Convergence tolerance of the chord inverse (m); None for the default iteration count.
+
+    Returns
+    -------
+    ndarray (..., 3)
     """
     lengths = _check_lengths(lengths, robot)
     if np.any(lengths < 0):
@@ -518,7 +653,20 @@ def tip_from_lengths(lengths, robot, *, tol=1e-9):
 
 
 def tip_from_displacements(q, robot, *, tol=1e-9):
-    """Tip position from tendon displacements (positive = pulled), (..., 3)."""
+    """Tip position from tendon displacements (positive = pulled), (..., 3).
+
+    Parameters
+    ----------
+    q : array_like (..., n_tendons)
+        (m, pulled > 0).
+    robot : Robot
+    tol : float or None
+        Convergence tolerance of the chord inverse (m); None for the default iteration count.
+
+    Returns
+    -------
+    ndarray (..., 3)
+    """
     return tip_from_lengths(lengths_from_displacements(q, robot), robot, tol=tol)
 
 

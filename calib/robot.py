@@ -89,7 +89,15 @@ class Segment:
 
 @dataclass(frozen=True)
 class Actuators:
-    """Linear tendon actuators: stroke (m) and speed limit (m/s)."""
+    """Linear tendon actuators: stroke (m) and speed limit (m/s).
+
+    Attributes
+    ----------
+    stroke : float
+        (m).
+    speed : float
+        (m/s).
+    """
 
     stroke: float = 0.150
     speed: float = 0.0057
@@ -137,6 +145,14 @@ class Robot:
 
     Tendons are numbered base segment first: segment 1's tendons, then segment
     2's, ... (the order of displacement vectors everywhere in tdcr).
+
+    Attributes
+    ----------
+    name : str
+    segments : tuple of Segment
+        Base to tip.
+    actuators : Actuators
+    markers : tuple of Marker
     """
 
     name: str
@@ -180,6 +196,7 @@ class Robot:
         return cum[self.tendon_segment]
 
     def marker(self, name: str) -> Marker:
+        """The marker called ``name`` (InputError if there is none)."""
         for m in self.markers:
             if m.name == name:
                 return m
@@ -333,7 +350,17 @@ def robot_to_dict(robot: Robot) -> dict:
 
 
 def load_robot(path) -> Robot:
-    """Read a robot TOML file, or a built-in robot by name (e.g. ``mosqueda2018``)."""
+    """Read a robot TOML file, or a built-in robot by name (e.g. ``mosqueda2018``).
+
+    Parameters
+    ----------
+    path : path or str
+        A TOML file, or a built-in name.
+
+    Returns
+    -------
+    Robot
+    """
     p = Path(path)
     if not p.exists() and str(path) in BUILTIN_ROBOTS:
         p = _ROBOT_DIR / f"{path}.toml"
@@ -341,7 +368,18 @@ def load_robot(path) -> Robot:
 
 
 def read_toml(path, missing: str = "no such file") -> dict:
-    """A TOML file's table; a missing, non-UTF-8 or invalid file raises FileFormatError naming it."""
+    """A TOML file's table; a missing, non-UTF-8 or invalid file raises FileFormatError naming it.
+
+    Parameters
+    ----------
+    path : path
+    missing : str
+        The message when the file does not exist.
+
+    Returns
+    -------
+    dict
+    """
     p = Path(path)
     if not p.is_file():
         raise FileFormatError(p, None, missing)
@@ -354,7 +392,13 @@ def read_toml(path, missing: str = "no such file") -> dict:
 
 
 def save_robot(robot: Robot, path) -> None:
-    """Write a robot TOML file atomically."""
+    """Write a robot TOML file atomically.
+
+    Parameters
+    ----------
+    robot : Robot
+    path : path
+    """
     p = Path(path)
     tmp = p.with_name(p.name + ".tmp")
     tmp.write_text(tomli_w.dumps(robot_to_dict(robot)), encoding="utf-8")
@@ -365,5 +409,15 @@ BUILTIN_ROBOTS = tuple(sorted(f.stem for f in _ROBOT_DIR.glob("*.toml")))
 
 
 def builtin_robot(name: str = "mosqueda2018") -> Robot:
-    """A robot shipped with tdcr (the seed paper's prototype by default)."""
+    """A robot shipped with tdcr (the seed paper's prototype by default).
+
+    Parameters
+    ----------
+    name : str
+        A file in calib/robots/ without .toml.
+
+    Returns
+    -------
+    Robot
+    """
     return load_robot(_ROBOT_DIR / f"{name}.toml")

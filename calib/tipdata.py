@@ -149,6 +149,14 @@ def _read_rows(path):
 def load_csv(path) -> TipData:
     """Read a generic tip-dataset CSV (header ``q0_m,...,x_m,y_m,z_m[,label]``).
 
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    TipData
+
     Raises
     ------
     FileFormatError
@@ -180,7 +188,13 @@ def load_csv(path) -> TipData:
 
 
 def save_csv(data: TipData, path) -> None:
-    """Write ``data`` as a generic tip-dataset CSV (SI, full precision)."""
+    """Write ``data`` as a generic tip-dataset CSV (SI, full precision).
+
+    Parameters
+    ----------
+    data : TipData
+    path : path
+    """
     n = data.n_tendons
     header = [f"q{i}_m" for i in range(n)] + ["x_m", "y_m", "z_m"] + (["label"] if data.labels else [])
     p = Path(path)
@@ -199,6 +213,14 @@ def load_armlab(path) -> TipData:
 
     ``a_i`` are integers 0..100 meaning 0..10 mm of cable shortening; x, y, z
     the tip in mm in the sensor frame. Returned in SI (m).
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    TipData
     """
     p, rows = _read_rows(path)
     names = ("a1", "a2", "a3", "x", "y", "z")
@@ -222,6 +244,14 @@ def load_opencr(path, *, settled_only=False) -> TipData:
     marker in mm (it sits 8 mm along the tip z axis; that offset belongs to
     the model, see ``robots/opencr_ftdcr_v4.toml``). Labels keep the
     ``pattern_label``; ``_hold`` marks settled samples.
+
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    TipData
 
     Parameters
     ----------
@@ -260,6 +290,15 @@ def load_any(spec) -> TipData:
 
     Detection: a header starting ``timestamp,pattern_label`` is opencr, a header
     of ``q0_m,...`` the generic CSV, six numeric columns without a header ARM-Lab.
+
+    Parameters
+    ----------
+    spec : str or path
+        With a ``armlab:``, ``opencr:`` or ``csv:`` prefix, or a bare path.
+
+    Returns
+    -------
+    TipData
     """
     s = str(spec)
     for prefix, loader in (("armlab:", load_armlab), ("opencr:", load_opencr), ("csv:", load_csv)):

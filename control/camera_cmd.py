@@ -27,10 +27,8 @@ from typing import Protocol
 
 import cv2
 import numpy as np
-
 from tdcr.control.exceptions import InputError
-from tdcr.tracking.calibration import (BoardPoints, board_spec, calibrate_views, detect_points, load_board2base,
-                                       locate_camera, parse_board)
+from tdcr.tracking.calibration import BoardPoints, board_spec, calibrate_views, detect_points, load_board2base, locate_camera, parse_board
 from tdcr.tracking.camera import camera_center, load_camera, save_camera
 from tdcr.tracking.camera_info import save_camera_info
 from tdcr.tracking.exceptions import InputError as TrackingInputError

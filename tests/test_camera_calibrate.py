@@ -14,7 +14,6 @@ import json
 import cv2
 import numpy as np
 import pytest
-
 from tdcr.calib.robot import load_robot
 from tdcr.control.cli import main
 from tdcr.control.sim.render import SceneRenderer, board_poses_covering

@@ -94,6 +94,7 @@ class Camera:
         return (self.width, self.height)
 
     def with_extrinsics(self, base2camera) -> Camera:
+        """The same intrinsics with ``base2camera`` (4x4) as the extrinsics."""
         return Camera(self.camera_matrix, self.dist_coeffs, self.width, self.height, base2camera)
 
     def same_as(self, other: Camera) -> bool:
@@ -113,7 +114,17 @@ def _need_extrinsics(camera: Camera) -> np.ndarray:
 
 
 def camera_center(camera: Camera) -> np.ndarray:
-    """Camera centre in the base frame, shape (3,) (m)."""
+    """Camera centre in the base frame, shape (3,) (m).
+
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
+
+    Returns
+    -------
+    ndarray (3,)
+    """
     T = _need_extrinsics(camera)
     return -T[:3, :3].T @ T[:3, 3]
 
@@ -121,7 +132,13 @@ def camera_center(camera: Camera) -> np.ndarray:
 # ------------------------------------------------------------------ files
 
 def save_camera(camera: Camera, path) -> None:
-    """Write an OpenCV FileStorage YAML camera file (standard keys + base2camera)."""
+    """Write an OpenCV FileStorage YAML camera file (standard keys + base2camera).
+
+    Parameters
+    ----------
+    camera : Camera
+    path : path
+    """
     p = Path(path)
     fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
     if not fs.isOpened():
@@ -234,6 +251,14 @@ def read_filestorage_yaml(path) -> dict:
 def load_camera(path) -> Camera:
     """Read a camera file written by OpenCV's calibration tools or :func:`save_camera`.
 
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    Camera
+
     Raises
     ------
     FileFormatError
@@ -290,6 +315,8 @@ def project(camera: Camera, points_base) -> np.ndarray:
 
     Parameters
     ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
     points_base : array_like, shape (..., 3)
         Points in {B} (m).
 
@@ -320,6 +347,8 @@ def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray
 
     Parameters
     ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
     uv : array_like, shape (..., 2)
         Distorted pixel coordinates (px).
     normalized : bool
@@ -348,6 +377,13 @@ def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray
 def rays_from_pixels(camera: Camera, uv) -> tuple[np.ndarray, np.ndarray]:
     """Rays through pixels in the base frame.
 
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
+    uv : array_like (..., 2)
+        Pixels (px).
+
     Returns
     -------
     origin : ndarray, shape (3,)
@@ -371,6 +407,8 @@ def plane_from_pixels(camera: Camera, uv, plane_point_base, plane_normal_base) -
 
     Parameters
     ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
     uv : array_like, shape (..., 2)
         Distorted pixel coordinates (px).
     plane_point_base, plane_normal_base : array_like, shape (3,)
@@ -552,6 +590,12 @@ def detect_board(image, board: Chessboard) -> np.ndarray | None:
     saddle-point refinement's 0.03-0.045 px (blur 0.8 px, noise 2 DN); on
     small squares the sector detector scatters 0.4 px RMS (17 px squares),
     the refinement 0.1 px.
+
+    Parameters
+    ----------
+    image : ndarray
+        BGR or grey image.
+    board : Chessboard or CharucoBoard
     """
     gray = _gray(image)
     ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size,
@@ -620,6 +664,19 @@ def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.nda
     solvePnP with IPPE (exact for planar targets, no initial guess needed),
     then Levenberg-Marquardt refinement of the reprojection error.
 
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics.
+    image : ndarray
+        An image of the target.
+    target : BoardTarget
+
+    Returns
+    -------
+    ndarray (4, 4)
+        base2camera.
+
     Returns
     -------
     base2camera : ndarray, shape (4, 4)
@@ -652,7 +709,22 @@ def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.nda
 # ----------------------------------------------------------- defaults
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """``base2camera`` of a camera at ``eye`` looking at ``target`` (OpenCV axes, y down)."""
+    """``base2camera`` of a camera at ``eye`` looking at ``target`` (OpenCV axes, y down).
+
+    Parameters
+    ----------
+    eye : array_like (3,)
+        Camera centre in {B} (m).
+    target : array_like (3,)
+        Point looked at (m).
+    up : array_like (3,)
+        The direction that appears up in the image.
+
+    Returns
+    -------
+    ndarray (4, 4)
+        base2camera.
+    """
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
     z = target - eye
     z /= np.linalg.norm(z)
@@ -679,6 +751,22 @@ def default_camera(robot_length: float = 0.22, *, azimuth_deg: float = 0.0, dist
 
     Parameters
     ----------
+    azimuth_deg : float
+        Camera turned about the base z axis (deg).
+    distance : float
+        From the robot's middle (m).
+    focal_px : float
+    width, height : int
+        (px).
+    dist_coeffs : array_like (5,)
+        OpenCV distortion coefficients.
+
+    Returns
+    -------
+    Camera
+
+    Parameters
+    ----------
     robot_length : float or Robot
         Length of the robot (m); a Robot-like object with ``.length`` is accepted.
     """
@@ -699,6 +787,19 @@ def default_target(robot_length: float = 0.22, plane_y: float = -0.041, *, tilt_
     its worst: the rotation about the board's in-plane axes trades against
     depth and focal length (measured on the virtual rig: 0.75 degree and 8 mm
     of camera-pose error face-on with a 70 x 40 mm board).
+
+    Parameters
+    ----------
+    robot_length : float
+        (m).
+    plane_y : float
+        The markers' plane y in {B} (m).
+    tilt_deg : float
+        Wedge tilt (deg).
+
+    Returns
+    -------
+    BoardTarget
     """
     board = Chessboard(cols=9, rows=6, square=0.012)
     a = math.radians(tilt_deg)

@@ -13,6 +13,17 @@ class FileFormatError(InputError):
     """A camera file or video that cannot be read as what it claims to be.
 
     The message names the file, the field and what was expected.
+
+    Parameters
+    ----------
+    path : path or None
+        The file.
+    field : str or None
+        The field (key, column) at fault.
+    problem : str
+        What was expected and what was found.
+    line : int, optional
+        1-based line of the file.
     """
 
     def __init__(self, path, field: str | None, problem: str, line: int | None = None):

@@ -47,6 +47,17 @@ def process_noise_from_speed(speed_max: float, tau: float = 1.0) -> float:
     White acceleration of density q makes the velocity a random walk with
     variance q t; letting it reach speed_max^2 in ``tau`` seconds gives
     q = speed_max^2 / tau.
+
+    Parameters
+    ----------
+    speed_max : float
+        (m/s).
+    tau : float
+        Time to reach it (s).
+
+    Returns
+    -------
+    float
     """
     if not (speed_max > 0 and tau > 0):
         raise InputError(f"speed_max and tau must be > 0, got {speed_max}, {tau}")
@@ -58,6 +69,17 @@ def cv_model(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
 
     Q per axis = q [[dt^3/3, dt^2/2], [dt^2/2, dt]] (continuous white acceleration,
     discretised exactly).
+
+    Parameters
+    ----------
+    dt : float
+        Step (s).
+    q : float
+        Acceleration noise density (m^2/s^3).
+
+    Returns
+    -------
+    F, Q : ndarray (6, 6)
     """
     F = np.eye(6)
     F[:3, 3:] = dt * np.eye(3)
@@ -69,7 +91,20 @@ def cv_model(dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
 
 
 def nees_band(n_runs: int, dof: int = 6, p: float = 0.95) -> tuple[float, float]:
-    """Two-sided chi-square band of the NEES averaged over ``n_runs`` Monte-Carlo runs."""
+    """Two-sided chi-square band of the NEES averaged over ``n_runs`` Monte-Carlo runs.
+
+    Parameters
+    ----------
+    n_runs : int
+    dof : int
+        State dimension.
+    p : float
+        Coverage of the band.
+
+    Returns
+    -------
+    lo, hi : float
+    """
     lo, hi = chi2.ppf([(1 - p) / 2, (1 + p) / 2], n_runs * dof)
     return float(lo / n_runs), float(hi / n_runs)
 

@@ -93,7 +93,19 @@ def _missing(name):
 
 
 def hsv_mask(hsv, ranges) -> np.ndarray:
-    """Binary mask (uint8 0/255) of pixels inside any of the HSV ranges."""
+    """Binary mask (uint8 0/255) of pixels inside any of the HSV ranges.
+
+    Parameters
+    ----------
+    hsv : ndarray
+        HSV image.
+    ranges : sequence of (lo, hi)
+        OpenCV HSV triples.
+
+    Returns
+    -------
+    ndarray of uint8
+    """
     m = None
     for r in ranges:
         mi = cv2.inRange(hsv, r[:3], r[3:])
@@ -555,6 +567,20 @@ def propose_hsv_range(image_bgr, u: float, v: float, *, radius: int = 3, hue_mar
     Takes the median colour of a (2 radius + 1)^2 patch, widens hue by
     ``hue_margin`` and accepts saturation and value down to 60 % / 45 % of the
     median (lighting drifts). A hue range crossing 0/180 is split in two.
+
+    Parameters
+    ----------
+    image_bgr : ndarray
+    u, v : float
+        Pixel under the marker.
+    radius : float
+        Of the sampled disc (px).
+    hue_margin : int
+        Added around the sampled hues (OpenCV hue units).
+
+    Returns
+    -------
+    list of (lo, hi)
 
     Returns
     -------

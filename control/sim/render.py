@@ -30,7 +30,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-
 from tdcr.control.robots import marker_appearances
 from tdcr.tracking.appearance import ArucoSquare, aruco_dictionary
 from tdcr.tracking.camera import BoardTarget, Camera, project

@@ -18,7 +18,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from tdcr.calib import builtin_robot
 from tdcr.control.rigs.virtual import virtual_cameras
 from tdcr.control.sim.render import SceneRenderer, board_pose

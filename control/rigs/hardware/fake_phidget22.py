@@ -77,6 +77,9 @@ import time
 import types
 from enum import IntEnum
 
+# the module's own API; Phidget, DCMotor and Encoder are the vendor's API, reached as ``FakeBench().api``
+__all__ = ["FakeBench", "FakeBoard", "ErrorCode", "ErrorEventCode", "PhidgetException"]
+
 
 class ErrorCode(IntEnum):
     """Subset of the real ``Phidget22.ErrorCode`` (same values)."""
@@ -130,7 +133,12 @@ _DESCRIPTIONS = {
 
 
 class PhidgetException(Exception):
-    """Like the real one: ``PhidgetException(code)``; ``.code``, ``.details``, ``.description``."""
+    """Like the real one: ``PhidgetException(code)``; ``.code``, ``.details``, ``.description``.
+
+    Parameters
+    ----------
+    code : int or ErrorCode
+    """
 
     def __init__(self, code):
         self.code = ErrorCode(code)
@@ -152,6 +160,8 @@ class FakeBoard:
 
     Parameters
     ----------
+    bench : FakeBench
+        The bench it belongs to (its lock and event thread).
     serial : int
     x0 : float
         Initial rod position (m) in [0, stroke]; 0 is the release end stop.
@@ -162,6 +172,8 @@ class FakeBoard:
         +1 if the counts increase with x.
     stroke, speed : float
         (m), (m/s) at duty 1.
+    failsafe : bool
+        The board has a failsafe (the 1065 has none).
     """
 
     sku = "1065"
@@ -215,6 +227,7 @@ class FakeBoard:
         self.x = min(max(self.x + self.motor_sign * self.speed * ds, 0.0), self.stroke)
 
     def raw_counts(self):
+        """The encoder's count for the rod's position now."""
         return int(round(self.encoder_sign * self.x * self.counts_per_m))
 
     # ---- test hooks
@@ -230,6 +243,7 @@ class FakeBoard:
         self.bench._fire([(c._onDetach, (c,)) for c in chans])
 
     def reattach(self):
+        """Plug the board back in (channels must be reopened)."""
         with self.bench.lock:
             self.attached = True
 
@@ -605,11 +619,13 @@ class FakeBench:
         )
 
     def add_board(self, serial, **kw) -> FakeBoard:
+        """A new board with this serial (keywords as :class:`FakeBoard`'s)."""
         b = FakeBoard(self, serial, **kw)
         self.boards.append(b)
         return b
 
     def board(self, serial) -> FakeBoard:
+        """The board with this serial."""
         return next(b for b in self.boards if b.serial == serial)
 
     def _fire(self, calls):
@@ -646,6 +662,7 @@ class FakeBench:
                     print(f"fake phidget22: exception in an event handler: {e!r}")
 
     def shutdown(self):
+        """Stop the library's event thread."""
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=1.0)
