@@ -1,5 +1,13 @@
 """Vision benchmarks: render/encode cost, codec accuracy and size, replay throughput.
 
+The codec table of docs/vision.md comes from two parts: rendered frames of
+the planar disc scene (centroid RMS against the renderer's pixel truth, bytes,
+encode and decode time per frame), and a two-camera virtual-rig run at the
+session's 15 frames/s recorded with every codec at once from the same frames,
+then replayed (``replay_video``, triangulated with the rig's true cameras) and
+scored against the rig's true tip: the codec's share of the replay error, with
+no camera-calibration error on top.
+
 ``rows(quick)`` returns dicts with keys figure, value, unit, baseline, ratio
 (ratio = value / baseline). Run ``python benchmarks/bench_vision.py [--full]``
 to print them. Everything runs in one process on the same rendered frames,
@@ -14,6 +22,8 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import csv
+import shutil
 import sys
 import tempfile
 import time
@@ -75,7 +85,7 @@ def rows(quick: bool = True) -> list[dict]:
     tmp = Path(tempfile.mkdtemp(prefix="bench_vision_"))
     lossless_bytes = None
     videos = {}
-    for codec in ("FFV1", "MJPG", "MJPG-HQ", "JPEG", "mp4v", "VP9"):
+    for codec in ("FFV1", "MJPG", "MJPG-HQ", "JPEG", "H264", "mp4v", "VP9"):
         m = n if codec != "VP9" else min(n, 8)  # VP9 encodes at ~0.5 s/frame
         p = tmp / ("v_" + codec + CODECS[codec][1])
         t0 = time.perf_counter()
@@ -84,8 +94,11 @@ def rows(quick: bool = True) -> list[dict]:
                 w.write(f)
         enc_ms = (time.perf_counter() - t0) / m * 1e3
         size = p.stat().st_size / m
+        t0 = time.perf_counter()
+        decoded = [f for _, _, f in VideoReader(p)]
+        dec_ms = (time.perf_counter() - t0) / max(len(decoded), 1) * 1e3
         errs = []
-        for (i, _, f), truth in zip(VideoReader(p), truths[:m]):
+        for f, truth in zip(decoded, truths[:m]):
             det = tracker.detect(f, {k: truth[k] for k in truth})
             errs += [np.hypot(*(det[k].uv - truth[k])) if det[k].ok else np.nan for k in truth]
         errs = np.array(errs)
@@ -93,6 +106,7 @@ def rows(quick: bool = True) -> list[dict]:
         if codec == "FFV1":
             lossless_bytes = size
         out.append(_row(f"encode {codec}", enc_ms, "ms/frame", budget_ms))
+        out.append(_row(f"decode {codec}", dec_ms, "ms/frame", budget_ms))
         out.append(_row(f"codec {codec} centroid RMS", rms, "px", 0.05))
         out.append(_row(f"codec {codec} size", size, "bytes/frame", lossless_bytes))
         out.append(_row(f"codec {codec} missed detections", float(np.mean(~np.isfinite(errs))), "fraction"))
@@ -164,10 +178,71 @@ def rows(quick: bool = True) -> list[dict]:
                     cpu_dec / (cpu_dec + cpu_track), "ratio", 0.8))
     e = np.linalg.norm(np.array(tip_err)[10:], axis=1)
     out.append(_row(f"filtered tip RMS error ({DEFAULT_CODEC})", float(np.sqrt(np.mean(e ** 2))) * 1e3, "mm", 0.1))
-    for f in tmp.iterdir():
-        f.unlink()
-    tmp.rmdir()
+    out += _rig_replay_rows(robot, tmp, 120 if quick else 375)
+    shutil.rmtree(tmp)
     return out
+
+
+#: codecs recorded in the rig run (VP9 through OpenCV takes ~0.4 s a frame: left out)
+RIG_CODECS = ("FFV1", "JPEG", "MJPG", "H264", "mp4v")
+
+
+def _rig_replay_rows(robot, tmp: Path, n_frames: int) -> list[dict]:
+    """Record one two-camera virtual-rig run with every codec of :data:`RIG_CODECS`, replay each, score vs truth."""
+    from tdcr.control.replay import replay_video
+    from tdcr.control.session import (
+        SessionOptions,
+        load_test_trajectory,
+        make_virtual_rig,
+        quick_trajectory,
+    )
+
+    opts = SessionOptions(seed=0, fps=15.0, n_cameras=2, video=False, rerun=False)
+    rig = make_virtual_rig(robot, opts)
+    traj = quick_trajectory(load_test_trajectory("seed", robot), 8)
+    folder = tmp / "rig"
+    folder.mkdir()
+    writers = {c: [VideoWriter(folder / f"{c}_cam{k}{CODECS[c][1]}", rig.fps, cam.size, c, threaded=True)
+                   for k, cam in enumerate(rig.true_cameras)] for c in RIG_CODECS}
+    times, tips = [], []
+    rig.start()
+    try:
+        for i in range(n_frames):
+            t = i / rig.fps
+            rig.command(t, traj.at(t)[1])
+            s = rig.read()
+            for ws in writers.values():
+                for w, f in zip(ws, s.frame):
+                    w.write(f)
+            times.append(s.t_s)
+            tips.append(s.truth["tip"])
+    finally:
+        for ws in writers.values():
+            for w in ws:
+                w.close()
+    frames_csv = folder / "frames.csv"
+    frames_csv.write_text("frame,t_s\n" + "".join(f"{i},{t!r}\n" for i, t in enumerate(times)))
+    tips = np.array(tips)
+    out = []
+    for c in RIG_CODECS:
+        videos = [w.path for w in writers[c]]
+        size = sum(v.stat().st_size for v in videos) / (len(videos) * n_frames)
+        res = replay_video(videos, list(rig.true_cameras), robot, folder / f"replay_{c}", frames_csv=frames_csv,
+                           rrd=False, progress=False)
+        tip = _track_tips(res.track_csv)
+        e = np.linalg.norm(tip[10:] - tips[10:len(tip)], axis=1)  # after the filter's first frames
+        out.append(_row(f"rig run {c} size", size, "bytes/frame", 20e3))
+        out.append(_row(f"rig run {c} replay tip RMS vs truth", float(np.sqrt(np.nanmean(e ** 2))) * 1e3, "mm"))
+        out.append(_row(f"rig run {c} replayed frames", len(tip), "frames", n_frames))
+    return out
+
+
+def _track_tips(path) -> np.ndarray:
+    """The filtered tip (m) of every row of a replay's track.csv."""
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    cols = [rows[0].index(f"tip_filt_{a}_m") for a in "xyz"]
+    return np.array([[float(r[j]) for j in cols] for r in rows[1:]])
 
 
 if __name__ == "__main__":

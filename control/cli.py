@@ -119,8 +119,8 @@ def _session(p: argparse.ArgumentParser):
                    help="subset of open_loop_nominal open_loop_calibrated closed_loop")
     p.add_argument("--quick", type=int, nargs="?", const=4, default=0, metavar="N",
                    help="a shortened session: every N-th trajectory sample (default N = 4), half the excitation")
-    p.add_argument("--codec", default="JPEG", help="video codec: JPEG (default), MJPG, mp4v, FFV1 "
-                   "(accuracy and size: docs/vision.md)")
+    p.add_argument("--codec", default=None, help="video codec: H264 (default), JPEG, MJPG, MJPG-HQ, mp4v, FFV1, "
+                   "VP9 (accuracy and size: docs/vision.md)")
     p.add_argument("--no-video", action="store_true", help="do not record videos")
     p.add_argument("--no-rerun", action="store_true", help="do not write session.rrd")
     p.add_argument("--spawn", action="store_true", help="rerun: also stream to a spawned viewer")
@@ -171,7 +171,8 @@ def session_options_from_args(args: argparse.Namespace):
     faults = Faults(lost_tracking=tuple(args.lose_tracking) if args.lose_tracking else None,
                     stall=(int(args.stall[0]), args.stall[1]) if args.stall else None)
     return SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
-                          controller=args.controller, kind=args.kind, quick=args.quick, codec=args.codec,
+                          controller=args.controller, kind=args.kind, quick=args.quick,
+                          **({"codec": args.codec} if args.codec is not None else {}),  # else the options' default
                           modes=tuple(args.modes) if args.modes else MODES, video=not args.no_video,
                           rerun=not args.no_rerun, faults=faults)
 

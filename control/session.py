@@ -96,8 +96,9 @@ class SessionOptions:
     video : bool
         Record videos (one per camera).
     codec : str
-        Video codec (tdcr.tracking.video.CODECS): JPEG by default (see its table
-        for accuracy and size); mp4v is 10x smaller and 2-3x less accurate.
+        Video codec (tdcr.tracking.video.CODECS): H264 by default, about 4 kB a
+        camera frame against 120 kB for JPEG at the same replay accuracy
+        (table and method in docs/vision.md); JPEG and the others stay selectable.
     rerun : bool
         Write ``session.rrd``.
     image_every : int
@@ -122,7 +123,7 @@ class SessionOptions:
     hold_s: float = 1.2
     quick: int = 0
     modes: tuple = MODES
-    codec: str = "JPEG"
+    codec: str = "H264"
     video: bool = True
     rerun: bool = True
     image_every: int = 15

@@ -28,6 +28,7 @@ from __future__ import annotations
 import csv
 import queue
 import threading
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -37,18 +38,32 @@ from .exceptions import FileFormatError, InputError
 
 __all__ = ["VideoReader", "VideoWriter", "CODECS", "DEFAULT_CODEC", "read_frames_csv"]
 
-# name -> (fourcc, extension, backend, quality or None)
-CODECS: dict[str, tuple[str, str, int, int | None]] = {
+# name -> (fourcc, extension, backend, quality or None); backend None: written in Python (JPEG, PyAV)
+CODECS: dict[str, tuple[str, str, int | None, int | None]] = {
     "FFV1": ("FFV1", ".mkv", cv2.CAP_FFMPEG, None),
     "MJPG": ("MJPG", ".avi", cv2.CAP_FFMPEG, None),
     "MJPG-HQ": ("MJPG", ".avi", cv2.CAP_OPENCV_MJPEG, 95),
     "mp4v": ("mp4v", ".mp4", cv2.CAP_FFMPEG, None),
     "VP9": ("vp09", ".mp4", cv2.CAP_FFMPEG, None),
     "JPEG": ("", ".mjpeg", None, 80),
+    "H264": ("", ".mkv", None, None),
 }
 
-#: Chosen by measurement (benchmarks/bench_vision.py codec rows): see the module docstring and the report.
-DEFAULT_CODEC = "JPEG"
+# Codecs written through PyAV: name -> (encoder, pixel format, encoder options). OpenCV reads them back.
+_PYAV: dict[str, tuple[str, str, dict[str, str]]] = {
+    # x264, chosen by measurement (benchmarks/bench_vision.py, docs/vision.md): 4:4:4 chroma, since colour is
+    # what the centroid weights use, and the chroma coded finer than the luma (chroma-qp-offset -12: at crf 23
+    # without it 0.089 px centroid RMS, with it 0.03 px). aq-mode=0: adaptive quantisation moves bits from
+    # high-contrast blocks, the markers, to flat ones (0.068 -> 0.049 px at crf 18). No B-frames, so frames
+    # decode in display order and a cut file is an exact prefix. crf 26 rather than 22-24: the size has a
+    # cliff where the chroma quantiser gets fine enough to code the sensor noise (crf 24: 12 kB a frame at
+    # 2 DN noise, 98 kB at 3 DN; crf 26: 3.8 and 17 kB). veryfast: its mb-tree codes the static wall once.
+    "H264": ("libx264", "yuv444p", {"crf": "26", "preset": "veryfast",
+                                    "x264-params": "aq-mode=0:chroma-qp-offset=-12:bframes=0"}),
+}
+
+#: Chosen by measurement (benchmarks/bench_vision.py codec rows, docs/vision.md): see the module docstring.
+DEFAULT_CODEC = "H264"
 
 
 def read_frames_csv(path) -> np.ndarray:
@@ -213,6 +228,55 @@ class _JpegStream:
             self._f.close()
 
 
+class _PyAVStream:
+    """A PyAV-encoded stream in Matroska, one encoder thread (the rig runs one writer per camera).
+
+    Matroska rather than MP4: an MP4 is unreadable until its index is written
+    at close, where a Matroska file reads up to its last complete cluster.
+    Every frame is its own cluster (``cluster_time_limit`` 0, a few bytes each)
+    and is flushed to the file when muxed, so a killed writer loses only the
+    frames still in the encoder's lookahead (13-15 at veryfast, about 1 s at
+    15 frames/s; tests/test_video.py).
+    """
+
+    def __init__(self, path: Path, fps: float, size, name: str):
+        import av  # PyAV: imported only by the codecs that need it
+
+        encoder, pix_fmt, options = _PYAV[name]
+        self._av = av
+        try:
+            self._c = av.open(str(path), "w", format="matroska",
+                              container_options={"cluster_time_limit": "0", "flush_packets": "1"})
+            self._s = self._c.add_stream(encoder, rate=Fraction(float(fps)).limit_denominator(1001))
+        except (OSError, av.FFmpegError) as e:
+            raise FileFormatError(path, None, f"PyAV cannot write {name} here: {e}") from None
+        self._s.width, self._s.height = int(size[0]), int(size[1])
+        self._s.pix_fmt = pix_fmt
+        self._s.options = dict(options)
+        self._s.codec_context.thread_count = 1
+        self._i = 0
+
+    def isOpened(self):  # noqa: N802 - the cv2.VideoWriter interface
+        return self._c is not None
+
+    def write(self, frame):
+        vf = self._av.VideoFrame.from_ndarray(frame, format="bgr24")
+        vf.pts = self._i  # in the stream's time base, 1 / fps
+        self._i += 1
+        for pk in self._s.encode(vf):
+            self._c.mux(pk)
+
+    def release(self):
+        if self._c is None:
+            return
+        try:
+            for pk in self._s.encode(None):  # the frames still in the encoder's lookahead
+                self._c.mux(pk)
+        finally:
+            self._c.close()
+            self._c = None
+
+
 class VideoWriter:
     """Write BGR frames with one of :data:`CODECS`.
 
@@ -242,6 +306,8 @@ class VideoWriter:
         self.codec = codec
         if codec == "JPEG":
             self._w = _JpegStream(self.path, quality)
+        elif codec in _PYAV:
+            self._w = _PyAVStream(self.path, fps, self.size, codec)
         else:
             self._w = cv2.VideoWriter(str(self.path), backend, cv2.VideoWriter_fourcc(*fourcc), float(fps), self.size)
             if not self._w.isOpened():
