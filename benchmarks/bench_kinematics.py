@@ -10,13 +10,12 @@ import math
 import time
 
 import numpy as np
-
 from tdcr.calib import builtin_robot
 from tdcr.calib import kinematics as K
 
 
 def _loop_tip(lengths, d, n):
-    """Per-configuration closed forms (DESIGN.md): arc from 3 lengths, then p."""
+    """Per-configuration closed forms (docs/kinematics.md): arc from 3 lengths, then p."""
     out = []
     for l1, l2, l3 in lengths:
         g = math.sqrt(l1 * l1 + l2 * l2 + l3 * l3 - l1 * l2 - l1 * l3 - l2 * l3)

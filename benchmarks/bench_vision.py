@@ -31,10 +31,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.render import SceneRenderer, planar_cc_pose
-from tdcr.control.replay import FrameTracker, marker_specs
+from tdcr.control.eyes import FrameTracker, marker_specs
+from tdcr.control.sim.render import SceneRenderer, planar_cc_pose
 from tdcr.tracking.camera import default_camera
 from tdcr.tracking.markers import MarkerTracker, hsv_mask
 from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoReader, VideoWriter
@@ -128,7 +127,7 @@ def rows(quick: bool = True) -> list[dict]:
     def timed(fn, prefetch=0):
         t0 = time.perf_counter()
         k = 0
-        for i, t_s, f in VideoReader(p, prefetch=prefetch):
+        for _i, t_s, f in VideoReader(p, prefetch=prefetch):
             fn(f, t_s)
             k += 1
         return k / (time.perf_counter() - t0)
@@ -190,15 +189,11 @@ RIG_CODECS = ("FFV1", "JPEG", "MJPG", "H264", "mp4v")
 def _rig_replay_rows(robot, tmp: Path, n_frames: int) -> list[dict]:
     """Record one two-camera virtual-rig run with every codec of :data:`RIG_CODECS`, replay each, score vs truth."""
     from tdcr.control.replay import replay_video
-    from tdcr.control.session import (
-        SessionOptions,
-        load_test_trajectory,
-        make_virtual_rig,
-        quick_trajectory,
-    )
+    from tdcr.control.rigs import RigOptions
+    from tdcr.control.rigs.virtual import open_virtual_rig
+    from tdcr.control.trajectories import load_test_trajectory, quick_trajectory
 
-    opts = SessionOptions(seed=0, fps=15.0, n_cameras=2, video=False, rerun=False)
-    rig = make_virtual_rig(robot, opts)
+    rig = open_virtual_rig(robot, RigOptions(fps=15.0, seed=0, n_cameras=2))  # the session's rig
     traj = quick_trajectory(load_test_trajectory("seed", robot), 8)
     folder = tmp / "rig"
     folder.mkdir()

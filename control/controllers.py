@@ -8,7 +8,7 @@ with the interface of :class:`tdcr.calib.model.CalibratedModel`:
 - ``tip(q) -> (..., 3)``, ``jacobian(q) -> (..., 3, n)``,
 - ``inverse(target, q0=None, *, q_min, q_max, pretension) -> q``.
 
-Three kinds, simplest first (DESIGN.md, "Closed-loop options"):
+Three kinds, simplest first:
 
 - :class:`OpenLoop`: the model's inverse kinematics, nothing fed back;
 - :class:`TaskSpacePI`: the inverse of a corrected target ``p* + Kp e + Ki int e``,
@@ -22,17 +22,72 @@ raise :class:`~tdcr.control.exceptions.RigFault` after ``lost_timeout_s``), tend
 slack (a minimum pretension on each segment's least-pulled tendon, applied by
 the model's inverse or by shifting each segment's common mode) and actuator
 limits (commands clamped to [q_min, q_max]; clamping counted).
+
+A new controller is one class with the :class:`Controller` interface,
+registered in one place with :func:`register_controller`; the CLI's
+``--controller`` choices are :data:`CONTROLLERS`, and ``--gain NAME=VALUE``
+sets any keyword argument of its constructor.
 """
 
 from __future__ import annotations
 
+import inspect
 from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
 
 import numpy as np
-
 from tdcr.control.exceptions import InputError, RigFault
 
-__all__ = ["Limits", "OpenLoop", "TaskSpacePI", "ResolvedRate", "make_controller", "CONTROLLERS"]
+__all__ = ["Controller", "Limits", "ControllerStats", "OpenLoop", "TaskSpacePI", "ResolvedRate", "Broyden",
+           "make_controller", "register_controller", "controller_gains", "CONTROLLERS"]
+
+#: Closed-loop controllers by name: name -> class (filled by :func:`register_controller`).
+CONTROLLERS: dict = {}
+
+
+def register_controller(name: str):
+    """Class decorator: make a controller available as ``--controller NAME``.
+
+    Parameters
+    ----------
+    name : str
+
+    Returns
+    -------
+    callable
+        The decorator (returns the class unchanged).
+    """
+    def deco(cls):
+        if name in CONTROLLERS:
+            raise ValueError(f"controller {name!r} is registered twice")
+        CONTROLLERS[name] = cls
+        return cls
+    return deco
+
+
+@runtime_checkable
+class Controller(Protocol):
+    """What a run needs of a controller (tdcr.control.run).
+
+    Attributes
+    ----------
+    kind : str
+        Recorded in recording.json.
+    model : object
+        The model it inverts (tip, jacobian, inverse); the rerun layer draws its prediction.
+    stats : ControllerStats
+        Steps, saturation, lost-tracking episodes and events, read at the end of a run.
+    """
+
+    kind: str
+    model: object
+    stats: ControllerStats
+
+    def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """The command for this frame (m, (n_tendons,)), given the desired and the measured tip (m, base frame)."""
+
+    def reset(self) -> None:
+        """Forget the state of the last run."""
 
 
 @dataclass(frozen=True)
@@ -41,6 +96,15 @@ class Limits:
 
     ``pretension`` is the displacement kept on the least-pulled tendon of each
     segment beyond the straight pose, so that no tendon goes slack.
+
+    Attributes
+    ----------
+    q_min, q_max : ndarray (n_tendons,)
+        Actuator limits (m).
+    pretension : float
+        Minimum pull of each segment's least-pulled tendon (m).
+    speed : float
+        Actuator speed limit (m/s).
     """
 
     q_min: np.ndarray
@@ -56,6 +120,7 @@ class Limits:
         return cls(np.full(n, -half), np.full(n, robot.actuators.stroke - half), pretension, robot.actuators.speed)
 
     def clamp(self, q):
+        """``q`` clipped into [q_min, q_max]."""
         return np.clip(q, self.q_min, self.q_max)
 
     def slew(self, q, q_prev, dt):
@@ -70,7 +135,19 @@ class Limits:
 
 @dataclass
 class ControllerStats:
-    """What a run reports about its controller."""
+    """What a run reports about its controller.
+
+    Attributes
+    ----------
+    steps : int
+    saturated_steps : int
+        Steps whose command was clamped or whose target was out of reach.
+    lost_steps, lost_episodes : int
+        Steps without tracking, and runs of them.
+    windup_frozen_steps : int
+        Steps the integral was frozen (anti-windup).
+    events : list of (t_s or None, str)
+    """
 
     steps: int = 0
     saturated_steps: int = 0
@@ -118,15 +195,18 @@ class _Controller:
         return self.limits.slew(qc, self.q, self.dt)
 
     def reset(self):
+        """Forget the last command (the next step starts from the homed zero)."""
         self.q = None
 
 
+@register_controller("open_loop")
 class OpenLoop(_Controller):
     """Open loop: q = model.inverse(target). Measurements are ignored."""
 
     kind = "open_loop"
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """q = model.inverse(target), clamped and slewed; the measurements are ignored."""
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
         self.q = self._clamped(self._inverse(target, self.q))
@@ -185,6 +265,7 @@ class _Feedback(_Controller):
         self.integral = np.clip(self.integral + e * self.dt, -self.integral_limit, self.integral_limit)
 
 
+@register_controller("pi")
 class TaskSpacePI(_Feedback):
     """Task-space correction of the model's inverse kinematics by the tracked tip.
 
@@ -204,6 +285,22 @@ class TaskSpacePI(_Feedback):
     taken only once the actuators have arrived (anti-windup), bounded, and
     reset when the target moves. Without encoder readings the observer falls
     back to ``b <- b + kp (p_measured - p*)``, the plain task-space integral.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+        What it inverts.
+    limits : Limits
+    kp, ki : float
+        Proportional and integral gains on the observed model error.
+    integral_limit : float
+        (m).
+    lost_timeout_s : float
+        Hold this long without tracking, then fault (s).
+    dt : float
+        Control period (s).
+    arrived_m : float
+        Within this distance (m) of the target the correction stops growing.
     """
 
     kind = "closed_loop_pi"
@@ -224,6 +321,7 @@ class TaskSpacePI(_Feedback):
         self.bias[:] = 0
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """The command for this frame: see :class:`Controller`."""
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
         if self.q is None:
@@ -257,6 +355,7 @@ class TaskSpacePI(_Feedback):
         return self.q
 
 
+@register_controller("resolved_rate")
 class ResolvedRate(_Feedback):
     """Resolved-rate control: dq = J^+_lambda (Kp e + Ki int e) dt.
 
@@ -268,6 +367,25 @@ class ResolvedRate(_Feedback):
     and is corrected online from observed motion (Broyden's rank-one update),
     ``J += (dp - J dq) dq^T / (dq^T dq)``, applied only when dq is large enough
     to be seen above tracking noise.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    limits : Limits
+    kp, ki : float
+        Gains (1/s).
+    integral_limit : float
+        (m).
+    damping : float
+        Damped least squares factor.
+    lost_timeout_s : float
+        (s).
+    dt : float
+        (s).
+    broyden : bool
+        Estimate the Jacobian online.
+    broyden_min_step : float
+        Smallest actuator step that updates the estimate (m).
     """
 
     def __init__(self, model, limits, *, kp=2.0, ki=0.0, integral_limit=0.01, damping=0.02,
@@ -285,6 +403,7 @@ class ResolvedRate(_Feedback):
         return "closed_loop_broyden" if self.broyden else "closed_loop_rr"
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
+        """The command for this frame: see :class:`Controller`."""
         self.stats.steps += 1
         target = np.asarray(target, dtype=float)
         if self.q is None:
@@ -332,18 +451,69 @@ class ResolvedRate(_Feedback):
         return q
 
 
-CONTROLLERS = {
-    "open_loop": OpenLoop,
-    "pi": TaskSpacePI,
-    "resolved_rate": ResolvedRate,
-    "broyden": lambda model, limits, **kw: ResolvedRate(model, limits, broyden=True, **kw),
-}
+@register_controller("broyden")
+class Broyden(ResolvedRate):
+    """Resolved rate with the Jacobian estimated online by Broyden's update (see :class:`ResolvedRate`).
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    limits : Limits
+    **options
+        As :class:`ResolvedRate`.
+    """
+
+    def __init__(self, model, limits, **options):
+        super().__init__(model, limits, broyden=True, **options)
+
+
+def controller_gains(name: str) -> dict:
+    """The settable keyword arguments (gains and limits) of controller ``name`` and their defaults.
+
+    Parameters
+    ----------
+    name : str
+
+    Returns
+    -------
+    dict
+    """
+    cls = CONTROLLERS[name]
+    sig = inspect.signature(cls.__init__)
+    if cls is Broyden:
+        sig = inspect.signature(ResolvedRate.__init__)
+    return {k: p.default for k, p in sig.parameters.items()
+            if p.kind == p.KEYWORD_ONLY and k not in ("dt", "broyden") and p.default is not inspect.Parameter.empty}
 
 
 def make_controller(name: str, model, limits: Limits, **options):
-    """A controller by name: ``open_loop``, ``pi``, ``resolved_rate`` or ``broyden``."""
+    """A controller by its registered name (:data:`CONTROLLERS`).
+
+    Parameters
+    ----------
+    name : str
+    model : object
+        The model it inverts.
+    limits : Limits
+    **options
+        Constructor keywords: ``dt`` and the gains of :func:`controller_gains`.
+
+    Returns
+    -------
+    Controller
+
+    Raises
+    ------
+    InputError
+        Unknown name or gain.
+    """
     try:
         cls = CONTROLLERS[name]
     except KeyError:
         raise InputError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}") from None
+    known = set(controller_gains(name)) | {"dt"} if name != "open_loop" else {"dt"}
+    bad = sorted(set(options) - known)
+    if bad:
+        raise InputError(f"--gain {bad[0]}: controller {name!r} has no such setting; it takes "
+                         f"{sorted(known - {'dt'})}")
     return cls(model, limits, **options)

@@ -1,7 +1,7 @@
 """A live camera for the hardware rig: OpenCV VideoCapture with settings locked and checked.
 
-Sits between the camera and :class:`tdcr.control.hardware.HardwareRig`'s
-``read()``. Two things the field taught (DESIGN.md, "Live cameras"):
+Sits between the camera and :class:`tdcr.control.rigs.hardware.HardwareRig`'s
+``read()``. Two things the field taught (docs/hardware.md):
 
 - lock exposure and white balance, or the marker colours drift with the
   auto loops; and check that the backend accepted each setting, because
@@ -23,7 +23,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
-
 from tdcr.control.exceptions import InputError, RigFault
 
 __all__ = ["LiveCamera", "SettingCheck"]
@@ -36,6 +35,17 @@ class SettingCheck:
     """One property set on the capture and read back.
 
     ``accepted`` is whether the read-back value matches the requested one.
+
+    Attributes
+    ----------
+    name : str
+        The setting (exposure, white balance).
+    requested : float
+    set_returned : bool
+        What the backend's set() said.
+    read_back : float
+    accepted : bool
+        The value read back is the one requested.
     """
 
     name: str
