@@ -23,6 +23,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import csv
+import logging
 import shutil
 import sys
 import tempfile
@@ -87,15 +88,17 @@ def rows(quick: bool = True) -> list[dict]:
     for codec in ("FFV1", "MJPG", "MJPG-HQ", "JPEG", "H264", "mp4v", "VP9"):
         m = n if codec != "VP9" else min(n, 8)  # VP9 encodes at ~0.5 s/frame
         p = tmp / ("v_" + codec + CODECS[codec][1])
-        t0 = time.perf_counter()
+        # wall and CPU time (all threads): CPU time is the steadier figure on a shared machine
+        t0, c0 = time.perf_counter(), time.process_time()
         with VideoWriter(p, FPS, cam.size, codec) as w:
             for f in frames[:m]:
                 w.write(f)
-        enc_ms = (time.perf_counter() - t0) / m * 1e3
+        enc_ms, enc_cpu = (time.perf_counter() - t0) / m * 1e3, (time.process_time() - c0) / m * 1e3
         size = p.stat().st_size / m
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         decoded = [f for _, _, f in VideoReader(p)]
         dec_ms = (time.perf_counter() - t0) / max(len(decoded), 1) * 1e3
+        dec_cpu = (time.process_time() - c0) / max(len(decoded), 1) * 1e3
         errs = []
         for f, truth in zip(decoded, truths[:m]):
             det = tracker.detect(f, {k: truth[k] for k in truth})
@@ -105,7 +108,9 @@ def rows(quick: bool = True) -> list[dict]:
         if codec == "FFV1":
             lossless_bytes = size
         out.append(_row(f"encode {codec}", enc_ms, "ms/frame", budget_ms))
+        out.append(_row(f"encode {codec} CPU", enc_cpu, "ms/frame", budget_ms))
         out.append(_row(f"decode {codec}", dec_ms, "ms/frame", budget_ms))
+        out.append(_row(f"decode {codec} CPU", dec_cpu, "ms/frame", budget_ms))
         out.append(_row(f"codec {codec} centroid RMS", rms, "px", 0.05))
         out.append(_row(f"codec {codec} size", size, "bytes/frame", lossless_bytes))
         out.append(_row(f"codec {codec} missed detections", float(np.mean(~np.isfinite(errs))), "fraction"))
@@ -200,6 +205,10 @@ def _rig_replay_rows(robot, tmp: Path, n_frames: int) -> list[dict]:
     writers = {c: [VideoWriter(folder / f"{c}_cam{k}{CODECS[c][1]}", rig.fps, cam.size, c, threaded=True)
                    for k, cam in enumerate(rig.true_cameras)] for c in RIG_CODECS}
     times, tips = [], []
+    # the held samples are steps the actuators take at their speed limit: its warnings are expected here
+    act_log = logging.getLogger("tdcr.control.sim.actuators")
+    level = act_log.level
+    act_log.setLevel(logging.ERROR)
     rig.start()
     try:
         for i in range(n_frames):
@@ -212,6 +221,7 @@ def _rig_replay_rows(robot, tmp: Path, n_frames: int) -> list[dict]:
             times.append(s.t_s)
             tips.append(s.truth["tip"])
     finally:
+        act_log.setLevel(level)
         for ws in writers.values():
             for w in ws:
                 w.close()
