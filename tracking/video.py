@@ -4,8 +4,9 @@ Reads anything OpenCV's FFMPEG backend reads. Timestamps come from a
 ``frames.csv`` (``frame,t_s``, written beside every recording) when one is
 given, else from the container (CAP_PROP_POS_MSEC), else from index / fps.
 
-Codecs the pip OpenCV wheel can write (measured in benchmarks/bench_vision.py
-on rendered 1280x720 rig frames; see :data:`CODECS`):
+Codecs (measured in benchmarks/bench_vision.py on rendered 1280x720 rig
+frames; see :data:`CODECS` and docs/vision.md). All but H264 are written by
+the pip OpenCV wheel; H264 by PyAV (its wheel's FFmpeg has libx264):
 
 ========  ==========  =====================================================
 name      container   notes
@@ -13,13 +14,16 @@ name      container   notes
 FFV1      .mkv        lossless; ~1.3 MB/frame on noisy frames, slow to decode
 MJPG      .avi        intra-frame JPEG (FFMPEG encoder, its default quality)
 MJPG-HQ   .avi        OpenCV's own MJPEG encoder at quality 95
-mp4v      .mp4        MPEG-4 part 2, inter-frame; smallest, least accurate
-VP9       .mp4        rerun-compatible, but ~0.5 s/frame to encode
+mp4v      .mp4        MPEG-4 part 2, inter-frame; small, least accurate
+VP9       .mp4        rerun-compatible, but ~0.3 s/frame to encode
 JPEG      .mjpeg      a raw MJPEG stream (concatenated JPEGs, libjpeg-turbo via
-                      cv2.imencode, quality 80, 4:4:4 chroma): 3.7 ms/frame and
-                      0.032 px centroid RMS against 6.7 ms and 0.044 px for MJPG
-                      through FFMPEG, at 120 kB against 85 kB a frame; FFMPEG
-                      reads it back. The recordings' default.
+                      cv2.imencode, quality 80, 4:4:4 chroma): 3.5 ms/frame and
+                      0.031 px centroid RMS at 120 kB a frame; FFMPEG reads it
+                      back. The writer's default (:data:`DEFAULT_CODEC`).
+H264      .mkv        x264 crf 26, 4:4:4, chroma finer than luma, no B-frames
+                      (:data:`_PYAV`): 2.5-3.9 kB a frame, 0.031-0.042 px,
+                      13.5 ms/frame; a replayed rig run's tip 0.016 mm from the
+                      truth against JPEG's 0.020 mm. The sessions' default.
 ========  ==========  =====================================================
 """
 
@@ -62,8 +66,10 @@ _PYAV: dict[str, tuple[str, str, dict[str, str]]] = {
                                     "x264-params": "aq-mode=0:chroma-qp-offset=-12:bframes=0"}),
 }
 
-#: Chosen by measurement (benchmarks/bench_vision.py codec rows, docs/vision.md): see the module docstring.
-DEFAULT_CODEC = "H264"
+#: The writer's default: fast to encode (3.5 ms a frame, within the virtual rig's 6.7 ms budget at 5x real
+#: time and 30 frames/s). Sessions record H264 (control/session.py's SessionOptions.codec): 35x smaller,
+#: 4x the encoding CPU. Measured in benchmarks/bench_vision.py; table in docs/vision.md.
+DEFAULT_CODEC = "JPEG"
 
 
 def read_frames_csv(path) -> np.ndarray:
