@@ -60,7 +60,7 @@ _PYAV: dict[str, tuple[str, str, dict[str, str]]] = {
     # without it 0.089 px centroid RMS, with it 0.03 px). aq-mode=0: adaptive quantisation moves bits from
     # high-contrast blocks, the markers, to flat ones (0.068 -> 0.049 px at crf 18). No B-frames, so frames
     # decode in display order and a cut file is an exact prefix. crf 26 rather than 22-24: the size has a
-    # cliff where the chroma quantiser gets fine enough to code the sensor noise (crf 24: 12 kB a frame at
+    # cliff where the chroma quantiser gets fine enough to code the sensor noise (crf 24: 12-18 kB a frame at
     # 2 DN noise, 98 kB at 3 DN; crf 26: 3.8 and 17 kB). veryfast: its mb-tree codes the static wall once.
     "H264": ("libx264", "yuv444p", {"crf": "26", "preset": "veryfast",
                                     "x264-params": "aq-mode=0:chroma-qp-offset=-12:bframes=0"}),
