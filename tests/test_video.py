@@ -181,7 +181,8 @@ def test_h264_centroids_stay_close_to_lossless(tmp_path):
     rms_h264 = _centroid_rms(tmp_path / "h.mkv", truths, tracker)
     rms_lossless = _centroid_rms(tmp_path / "l.mkv", truths, tracker)
     print(f"H264 {rms_h264:.4f} px, lossless {rms_lossless:.4f} px")
-    # benchmarks/bench_vision.py: 0.026 px against 0.012 px lossless (JPEG q80: 0.031 px)
+    # measured here 0.031 px against 0.013 px lossless; benchmarks/bench_vision.py 0.031-0.042 px at 15-30
+    # frames/s (JPEG q80: 0.031 px): the bounds leave 1.2x and 1.6x margin
     assert rms_lossless < 0.03
     assert rms_h264 < 0.05
     assert rms_h264 - rms_lossless < 0.03
