@@ -73,7 +73,23 @@ DEFAULT_CODEC = "JPEG"
 
 
 def read_frames_csv(path) -> np.ndarray:
-    """Timestamps (s) from a ``frames.csv`` with columns ``frame,t_s``, indexed by frame."""
+    """Timestamps (s) from a ``frames.csv`` with columns ``frame,t_s``, indexed by frame.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``frames.csv``.
+
+    Returns
+    -------
+    ndarray, (max frame + 1,)
+        t_s of each frame; NaN for frames without a row.
+
+    Raises
+    ------
+    FileFormatError
+        Missing file, a header without ``frame,t_s``, or a value that is not a number.
+    """
     p = Path(path)
     if not p.is_file():
         raise FileFormatError(p, None, "no such frames.csv")
@@ -195,6 +211,7 @@ class VideoReader:
                     th.join(0.05)
 
     def close(self):
+        """Release the decoder (iteration releases it too when it ends)."""
         self._cap.release()
 
     def __enter__(self):
@@ -296,6 +313,8 @@ class VideoWriter:
         A key of :data:`CODECS`.
     threaded : bool
         Encode in a background thread; frames must not be modified after ``write``.
+    queue_size : int
+        Frames the threaded writer holds before ``write`` blocks.
     """
 
     def __init__(self, path, fps: float, size, codec: str = DEFAULT_CODEC, *, threaded: bool = False,
@@ -351,6 +370,7 @@ class VideoWriter:
         self.frames += 1
 
     def close(self) -> None:
+        """Encode what is queued, finish the file, and raise an error the encoder thread met."""
         if self._q is not None:
             self._q.put(None)
             self._thread.join()
