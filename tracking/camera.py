@@ -468,6 +468,25 @@ class Chessboard:
         j, i = np.mgrid[0:self.rows, 0:self.cols]
         return np.stack([i.ravel() * self.square, j.ravel() * self.square, np.zeros(i.size)], axis=-1)
 
+    def printed_quads(self) -> list[tuple[np.ndarray, bool]]:
+        """The printed pattern as quads in the board plane, in painting order, with a one-square margin.
+
+        Returns
+        -------
+        list of (ndarray (4, 2), bool)
+            Corners (m, board x-y, around the quad) and whether the quad is
+            ink (black); the first is the white sheet.
+        """
+        s = self.square
+
+        def rect(x0, y0, x1, y1):
+            return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+        quads = [(rect(-2 * s, -2 * s, (self.cols + 1) * s, (self.rows + 1) * s), False)]
+        quads += [(rect(i * s, j * s, (i + 1) * s, (j + 1) * s), True)
+                  for j in range(-1, self.rows) for i in range(-1, self.cols) if (i + j) % 2 == 0]
+        return quads
+
 
 @dataclass(frozen=True, eq=False)
 class BoardTarget:
@@ -525,8 +544,14 @@ def _gray(image):
 def detect_board(image, board: Chessboard) -> np.ndarray | None:
     """Inner chessboard corners, shape (n, 2) (px), or None when not found.
 
-    findChessboardCornersSB (the sector-based detector) is used because it is
-    more accurate than findChessboardCorners + cornerSubPix on sharp images.
+    findChessboardCornersSB (the sector-based detector: it finds boards
+    findChessboardCorners misses under blur and strong distortion), then
+    cornerSubPix in a window of about half a square (at most 23 x 23 px). The
+    sector detector's own corners are off by 0.05-0.17 px RMS per view on
+    rendered views (the most at the distorted, tilted image corners), the
+    saddle-point refinement's 0.03-0.045 px (blur 0.8 px, noise 2 DN); on
+    small squares the sector detector scatters 0.4 px RMS (17 px squares),
+    the refinement 0.1 px.
     """
     gray = _gray(image)
     ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size,
@@ -535,32 +560,31 @@ def detect_board(image, board: Chessboard) -> np.ndarray | None:
         return None
     c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)  # OpenCV 5 may return (n, 2) or (n, 1, 2)
     spacing = float(np.median(np.linalg.norm(np.diff(c.reshape(-1, 2), axis=0), axis=1)))
-    if spacing < 25:
-        # on small squares the sector detector's corners scatter (~0.4 px RMS
-        # measured at 17 px squares); the saddle-point refinement gets ~0.1 px
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
-        c = cv2.cornerSubPix(gray, c, (5, 5), (-1, -1), crit)
+    half = int(np.clip(round(0.25 * spacing), 3, 11))  # the window must not reach the next corner
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+    c = cv2.cornerSubPix(gray, c, (half, half), (-1, -1), crit)
     return np.asarray(c, dtype=np.float64).reshape(-1, 2)
-
-
-def _view_rms(obj, img, rvec, tvec, K, d):
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, d)
-    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
 
 
 def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0, reject_min_px: float = 0.5,
                          flags: int = 0) -> tuple[Camera, CalibrationReport]:
     """Intrinsic calibration from chessboard views.
 
-    Calibrates on all views where the board is found, then rejects views whose
-    RMS reprojection error exceeds ``max(reject_factor * median, reject_min_px)``
-    and calibrates again on the rest.
+    :func:`tdcr.tracking.calibration.calibrate_views` on the corners of
+    :func:`detect_board`: calibrates on all views where the board is found,
+    then, while the worst view's RMS reprojection error exceeds
+    ``max(reject_factor * median, reject_min_px)``, rejects it and calibrates
+    again.
 
     Parameters
     ----------
     views : sequence of ndarray (h, w[, 3])
         Images, all of the same size.
     board : Chessboard
+    reject_factor, reject_min_px : float
+        Outlier threshold, see above.
+    flags : int
+        ``cv2.calibrateCamera`` flags.
 
     Returns
     -------
@@ -568,50 +592,23 @@ def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0
         Without extrinsics.
     report : CalibrationReport
     """
+    from .calibration import calibrate_views, detect_points  # calibration builds on this module
+
     views = list(views)
     if not views:
         raise InputError("calibrate_intrinsics needs at least one view")
     h, w = np.asarray(views[0]).shape[:2]
-    obj = board.object_points().astype(np.float32)
-    found, not_found = {}, []
+    detections = []
     for i, im in enumerate(views):
         if np.asarray(im).shape[:2] != (h, w):
             raise InputError(f"view {i} is {np.asarray(im).shape[:2]}, expected {(h, w)}")
-        c = detect_board(im, board)
-        if c is None:
-            not_found.append(i)
-        else:
-            found[i] = c.astype(np.float32)
-    if len(found) < 3:
-        raise InputError(f"the board was found in {len(found)} of {len(views)} views; calibration needs >= 3")
-
-    def run(idx):
-        _, K, d, rv, tv = cv2.calibrateCamera([obj] * len(idx), [found[i] for i in idx], (w, h), None, None,
-                                              flags=flags)
-        errs = [_view_rms(obj, found[i], rv[k], tv[k], K, d) for k, i in enumerate(idx)]
-        return K, d, errs
-
-    idx = sorted(found)
-    K, d, errs = run(idx)
-    med = float(np.median(errs))
-    limit = max(reject_factor * med, reject_min_px)
-    rejected = [i for i, e in zip(idx, errs) if e > limit]
-    if rejected and len(idx) - len(rejected) >= 3:
-        idx = [i for i in idx if i not in rejected]
-        K, d, errs = run(idx)
-    else:
-        rejected = []
-    per_view = [float("nan")] * len(views)
-    for i, e in zip(idx, errs):
-        per_view[i] = e
-    # per-view errors of rejected views under the final model, for the report
-    for i in rejected:
-        ok, rv, tv = cv2.solvePnP(obj, found[i], K, d)
-        per_view[i] = _view_rms(obj, found[i], rv, tv, K, d) if ok else float("nan")
-    all_res = np.concatenate([[e] * len(obj) for e in errs])
-    rms = float(np.sqrt(np.mean(all_res ** 2)))
-    cam = Camera(K, np.asarray(d).reshape(-1), w, h, None)
-    return cam, CalibrationReport(rms, tuple(per_view), tuple(idx), tuple(rejected), tuple(not_found))
+        detections.append((detect_points(im, board), (w, h)))
+    cam, res = calibrate_views(detections, reject_factor=reject_factor, reject_min_px=reject_min_px, flags=flags)
+    v = res.views
+    return cam, CalibrationReport(
+        res.rms_px, tuple(r.rms_px for r in v), tuple(i for i, r in enumerate(v) if r.used),
+        tuple(i for i, r in enumerate(v) if not r.used and r.n_points),
+        tuple(i for i, r in enumerate(v) if not r.n_points))
 
 
 def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.ndarray:
