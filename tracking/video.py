@@ -4,8 +4,9 @@ Reads anything OpenCV's FFMPEG backend reads. Timestamps come from a
 ``frames.csv`` (``frame,t_s``, written beside every recording) when one is
 given, else from the container (CAP_PROP_POS_MSEC), else from index / fps.
 
-Codecs the pip OpenCV wheel can write (measured in benchmarks/bench_vision.py
-on rendered 1280x720 rig frames; see :data:`CODECS`):
+Codecs (measured in benchmarks/bench_vision.py on rendered 1280x720 rig
+frames; see :data:`CODECS` and docs/vision.md). All but H264 are written by
+the pip OpenCV wheel; H264 by PyAV (its wheel's FFmpeg has libx264):
 
 ========  ==========  =====================================================
 name      container   notes
@@ -13,13 +14,16 @@ name      container   notes
 FFV1      .mkv        lossless; ~1.3 MB/frame on noisy frames, slow to decode
 MJPG      .avi        intra-frame JPEG (FFMPEG encoder, its default quality)
 MJPG-HQ   .avi        OpenCV's own MJPEG encoder at quality 95
-mp4v      .mp4        MPEG-4 part 2, inter-frame; smallest, least accurate
-VP9       .mp4        rerun-compatible, but ~0.5 s/frame to encode
+mp4v      .mp4        MPEG-4 part 2, inter-frame; small, least accurate
+VP9       .mp4        rerun-compatible, but ~0.3 s/frame to encode
 JPEG      .mjpeg      a raw MJPEG stream (concatenated JPEGs, libjpeg-turbo via
-                      cv2.imencode, quality 80, 4:4:4 chroma): 3.7 ms/frame and
-                      0.032 px centroid RMS against 6.7 ms and 0.044 px for MJPG
-                      through FFMPEG, at 120 kB against 85 kB a frame; FFMPEG
-                      reads it back. The recordings' default.
+                      cv2.imencode, quality 80, 4:4:4 chroma): 3.5 ms/frame and
+                      0.031 px centroid RMS at 120 kB a frame; FFMPEG reads it
+                      back. The writer's default (:data:`DEFAULT_CODEC`).
+H264      .mkv        x264 crf 26, 4:4:4, chroma finer than luma, no B-frames
+                      (:data:`_PYAV`): 2.5-3.9 kB a frame, 0.031-0.042 px,
+                      13.5 ms/frame; a replayed rig run's tip 0.016 mm from the
+                      truth against JPEG's 0.020 mm. The sessions' default.
 ========  ==========  =====================================================
 """
 
@@ -28,6 +32,7 @@ from __future__ import annotations
 import csv
 import queue
 import threading
+from fractions import Fraction
 from pathlib import Path
 
 import cv2
@@ -37,22 +42,54 @@ from .exceptions import FileFormatError, InputError
 
 __all__ = ["VideoReader", "VideoWriter", "CODECS", "DEFAULT_CODEC", "read_frames_csv"]
 
-# name -> (fourcc, extension, backend, quality or None)
-CODECS: dict[str, tuple[str, str, int, int | None]] = {
+# name -> (fourcc, extension, backend, quality or None); backend None: written in Python (JPEG, PyAV)
+CODECS: dict[str, tuple[str, str, int | None, int | None]] = {
     "FFV1": ("FFV1", ".mkv", cv2.CAP_FFMPEG, None),
     "MJPG": ("MJPG", ".avi", cv2.CAP_FFMPEG, None),
     "MJPG-HQ": ("MJPG", ".avi", cv2.CAP_OPENCV_MJPEG, 95),
     "mp4v": ("mp4v", ".mp4", cv2.CAP_FFMPEG, None),
     "VP9": ("vp09", ".mp4", cv2.CAP_FFMPEG, None),
     "JPEG": ("", ".mjpeg", None, 80),
+    "H264": ("", ".mkv", None, None),
 }
 
-#: Chosen by measurement (benchmarks/bench_vision.py codec rows): see the module docstring and the report.
+# Codecs written through PyAV: name -> (encoder, pixel format, encoder options). OpenCV reads them back.
+_PYAV: dict[str, tuple[str, str, dict[str, str]]] = {
+    # x264, chosen by measurement (benchmarks/bench_vision.py, docs/vision.md): 4:4:4 chroma, since colour is
+    # what the centroid weights use, and the chroma coded finer than the luma (chroma-qp-offset -12: at crf 23
+    # without it 0.089 px centroid RMS, with it 0.03 px). aq-mode=0: adaptive quantisation moves bits from
+    # high-contrast blocks, the markers, to flat ones (0.068 -> 0.049 px at crf 18). No B-frames, so frames
+    # decode in display order and a cut file is an exact prefix. crf 26 rather than 22-24: the size has a
+    # cliff where the chroma quantiser gets fine enough to code the sensor noise (crf 24: 12-18 kB a frame at
+    # 2 DN noise, 98 kB at 3 DN; crf 26: 3.8 and 17 kB). veryfast: its mb-tree codes the static wall once.
+    "H264": ("libx264", "yuv444p", {"crf": "26", "preset": "veryfast",
+                                    "x264-params": "aq-mode=0:chroma-qp-offset=-12:bframes=0"}),
+}
+
+#: The writer's default: fast to encode (3.5 ms a frame, within the virtual rig's 6.7 ms budget at 5x real
+#: time and 30 frames/s). Sessions record H264 (control/session.py's SessionOptions.codec): 35x smaller,
+#: 4x the encoding CPU. Measured in benchmarks/bench_vision.py; table in docs/vision.md.
 DEFAULT_CODEC = "JPEG"
 
 
 def read_frames_csv(path) -> np.ndarray:
-    """Timestamps (s) from a ``frames.csv`` with columns ``frame,t_s``, indexed by frame."""
+    """Timestamps (s) from a ``frames.csv`` with columns ``frame,t_s``, indexed by frame.
+
+    Parameters
+    ----------
+    path : str or Path
+        The ``frames.csv``.
+
+    Returns
+    -------
+    ndarray, (max frame + 1,)
+        t_s of each frame; NaN for frames without a row.
+
+    Raises
+    ------
+    FileFormatError
+        Missing file, a header without ``frame,t_s``, or a value that is not a number.
+    """
     p = Path(path)
     if not p.is_file():
         raise FileFormatError(p, None, "no such frames.csv")
@@ -174,6 +211,7 @@ class VideoReader:
                     th.join(0.05)
 
     def close(self):
+        """Release the decoder (iteration releases it too when it ends)."""
         self._cap.release()
 
     def __enter__(self):
@@ -213,6 +251,55 @@ class _JpegStream:
             self._f.close()
 
 
+class _PyAVStream:
+    """A PyAV-encoded stream in Matroska, one encoder thread (the rig runs one writer per camera).
+
+    Matroska rather than MP4: an MP4 is unreadable until its index is written
+    at close, where a Matroska file reads up to its last complete cluster.
+    Every frame is its own cluster (``cluster_time_limit`` 0, a few bytes each)
+    and is flushed to the file when muxed, so a killed writer loses only the
+    frames still in the encoder's lookahead (13-15 at veryfast, about 1 s at
+    15 frames/s; tests/test_video.py).
+    """
+
+    def __init__(self, path: Path, fps: float, size, name: str):
+        import av  # PyAV: imported only by the codecs that need it
+
+        encoder, pix_fmt, options = _PYAV[name]
+        self._av = av
+        try:
+            self._c = av.open(str(path), "w", format="matroska",
+                              container_options={"cluster_time_limit": "0", "flush_packets": "1"})
+            self._s = self._c.add_stream(encoder, rate=Fraction(float(fps)).limit_denominator(1001))
+        except (OSError, av.FFmpegError) as e:
+            raise FileFormatError(path, None, f"PyAV cannot write {name} here: {e}") from None
+        self._s.width, self._s.height = int(size[0]), int(size[1])
+        self._s.pix_fmt = pix_fmt
+        self._s.options = dict(options)
+        self._s.codec_context.thread_count = 1
+        self._i = 0
+
+    def isOpened(self):  # noqa: N802 - the cv2.VideoWriter interface
+        return self._c is not None
+
+    def write(self, frame):
+        vf = self._av.VideoFrame.from_ndarray(frame, format="bgr24")
+        vf.pts = self._i  # in the stream's time base, 1 / fps
+        self._i += 1
+        for pk in self._s.encode(vf):
+            self._c.mux(pk)
+
+    def release(self):
+        if self._c is None:
+            return
+        try:
+            for pk in self._s.encode(None):  # the frames still in the encoder's lookahead
+                self._c.mux(pk)
+        finally:
+            self._c.close()
+            self._c = None
+
+
 class VideoWriter:
     """Write BGR frames with one of :data:`CODECS`.
 
@@ -226,6 +313,8 @@ class VideoWriter:
         A key of :data:`CODECS`.
     threaded : bool
         Encode in a background thread; frames must not be modified after ``write``.
+    queue_size : int
+        Frames the threaded writer holds before ``write`` blocks.
     """
 
     def __init__(self, path, fps: float, size, codec: str = DEFAULT_CODEC, *, threaded: bool = False,
@@ -242,6 +331,8 @@ class VideoWriter:
         self.codec = codec
         if codec == "JPEG":
             self._w = _JpegStream(self.path, quality)
+        elif codec in _PYAV:
+            self._w = _PyAVStream(self.path, fps, self.size, codec)
         else:
             self._w = cv2.VideoWriter(str(self.path), backend, cv2.VideoWriter_fourcc(*fourcc), float(fps), self.size)
             if not self._w.isOpened():
@@ -279,6 +370,7 @@ class VideoWriter:
         self.frames += 1
 
     def close(self) -> None:
+        """Encode what is queued, finish the file, and raise an error the encoder thread met."""
         if self._q is not None:
             self._q.put(None)
             self._thread.join()
