@@ -372,7 +372,18 @@ def build_parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=help_, description=help_)
         sp.set_defaults(_run=fn(sp))
         add_common_options(sp)
+        for leaf in _nested_parsers(sp):   # `tdcr camera calibrate ... --debug` too
+            if "--debug" not in leaf._option_string_actions:
+                add_common_options(leaf)
     return parser
+
+
+def _nested_parsers(p: argparse.ArgumentParser):
+    for action in p._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                yield child
+                yield from _nested_parsers(child)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -37,6 +37,9 @@ def _bad_inputs(tmp: Path) -> dict[str, list[str]]:
         "session": ["session", "--out", str(tmp / "s"), "--robot", str(tmp / "no_robot.toml")],
         "compare": ["compare", str(tmp / "no_session")],
         "data": ["data", "fetch", "no-such-dataset", str(tmp / "d")],
+        "camera": ["camera", "calibrate", str(tmp / "no_view.png"), "--board", "chessboard:9x6:0.025",
+                   "--out", str(tmp / "cam.yaml")],
+        "sweep": ["sweep", str(tmp / "no_sweep.toml")],
     }
 
 
