@@ -1,9 +1,18 @@
-"""Vision benchmarks: render/encode cost, codec accuracy and size, replay throughput.
+"""Vision benchmarks: render/encode cost, codec accuracy and size, replay throughput, detectors.
+
+The codec table of docs/vision.md comes from two parts: rendered frames of
+the planar disc scene (centroid RMS against the renderer's pixel truth, bytes,
+encode and decode time per frame), and a two-camera virtual-rig run at the
+session's 15 frames/s recorded with every codec at once from the same frames,
+then replayed (``replay_video``, triangulated with the rig's true cameras) and
+scored against the rig's true tip: the codec's share of the replay error, with
+no camera-calibration error on top.
 
 ``rows(quick)`` returns dicts with keys figure, value, unit, baseline, ratio
 (ratio = value / baseline). Run ``python benchmarks/bench_vision.py [--full]``
-to print them. Everything runs in one process on the same rendered frames,
-so the throughput ratios compare like with like.
+to print them (``--detectors``: only the detector rows, colour discs against
+ArUco squares on the same poses). Everything runs in one process on the same
+rendered frames, so the throughput ratios compare like with like.
 """
 
 from __future__ import annotations
@@ -14,6 +23,9 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+import csv
+import logging
+import shutil
 import sys
 import tempfile
 import time
@@ -22,9 +34,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 from tdcr.calib.robot import builtin_robot
-from tdcr.control.eyes import FrameTracker, marker_specs
+from tdcr.control.eyes import FrameTracker, marker_specs, marker_targets
 from tdcr.control.sim.render import SceneRenderer, planar_cc_pose
 from tdcr.tracking.camera import default_camera
+from tdcr.tracking.detectors import make_detector
 from tdcr.tracking.markers import MarkerTracker, hsv_mask
 from tdcr.tracking.video import CODECS, DEFAULT_CODEC, VideoReader, VideoWriter
 
@@ -51,6 +64,63 @@ def _baseline_full_frame(frame, specs):
     return out
 
 
+def _best_ms(fn, frames, rounds=3):
+    """CPU ms per frame (all threads of this process: less sensitive to the shared machine's load), best of rounds."""
+    best = np.inf
+    for _ in range(rounds):
+        t0 = time.process_time()
+        for i, f in enumerate(frames):
+            fn(i, f)
+        best = min(best, (time.process_time() - t0) / len(frames) * 1e3)
+    return best
+
+
+def detector_rows(n: int = 40) -> list[dict]:
+    """Detection CPU time per frame and centre accuracy: colour discs vs ArUco squares, same poses and camera.
+
+    Each robot's frames are rendered lossless; ``predicted`` detects with the
+    true centres as predictions (as in tracking), ``full frame`` without any
+    (start-up, reacquisition). ArUco's tracking path starts from the last
+    frame's corners; its ``tiles`` path is what a marker takes when it has a
+    prediction but was not seen in the last frame.
+    """
+    cam = default_camera(builtin_robot())
+    out = []
+    base = {}
+    for name in ("mosqueda2018", "mosqueda2018_aruco"):
+        kind = "ArUco" if name.endswith("aruco") else "colour"
+        render_ms, timings, rms = _detector_figures(builtin_robot(name), cam, n)
+        out.append(_row(f"render {kind} markers (CPU)", render_ms, "ms/frame", base.get("render")))
+        base.setdefault("render", render_ms)
+        for what, ms in timings.items():
+            out.append(_row(f"detect {kind} ({what}, CPU)", ms, "ms/frame", base.get(what, base.get("predicted"))))
+            base.setdefault(what, ms)
+        out.append(_row(f"{kind} centre RMS (lossless, predicted)", rms, "px", base.get("rms")))
+        base.setdefault("rms", rms)
+    return out
+
+
+def _detector_figures(robot, cam, n):
+    r = SceneRenderer(cam, robot, seed=0, occlusion_rate=0.0)
+    poses = [planar_cc_pose(robot, _kappa(i / FPS)) for i in range(n)]
+    r.render(*poses[0], 0.0)
+    t0 = time.process_time()
+    rendered = [r.render(mk, fr, i / FPS) for i, (mk, fr) in enumerate(poses)]
+    render_ms = (time.process_time() - t0) / n * 1e3
+    frames = [f for f, _, _ in rendered]
+    truths = [t for _, t, _ in rendered]
+    det = make_detector(marker_targets(robot, cam), camera_matrix=cam.camera_matrix, dist_coeffs=cam.dist_coeffs)
+    timings = {"predicted": _best_ms(lambda i, f: det.detect(f, truths[i]), frames),
+               "full frame": _best_ms(lambda i, f: det.detect(f), frames[: max(n // 4, 4)])}
+    if hasattr(det, "forget"):
+        def tiles(i, f):
+            det.forget()
+            det.detect(f, truths[i])
+        timings["predicted, tiles (not seen last frame)"] = _best_ms(tiles, frames)
+    errs = [det.detect(f, truths[i])[k].uv - truths[i][k] for i, f in enumerate(frames) for k in truths[i]]
+    return render_ms, timings, float(np.sqrt(np.nanmean(np.sum(np.square(errs), 1))))
+
+
 def rows(quick: bool = True) -> list[dict]:
     n = 40 if quick else 300
     robot = builtin_robot()
@@ -74,17 +144,22 @@ def rows(quick: bool = True) -> list[dict]:
     tmp = Path(tempfile.mkdtemp(prefix="bench_vision_"))
     lossless_bytes = None
     videos = {}
-    for codec in ("FFV1", "MJPG", "MJPG-HQ", "JPEG", "mp4v", "VP9"):
+    for codec in ("FFV1", "MJPG", "MJPG-HQ", "JPEG", "H264", "mp4v", "VP9"):
         m = n if codec != "VP9" else min(n, 8)  # VP9 encodes at ~0.5 s/frame
         p = tmp / ("v_" + codec + CODECS[codec][1])
-        t0 = time.perf_counter()
+        # wall and CPU time (all threads): CPU time is the steadier figure on a shared machine
+        t0, c0 = time.perf_counter(), time.process_time()
         with VideoWriter(p, FPS, cam.size, codec) as w:
             for f in frames[:m]:
                 w.write(f)
-        enc_ms = (time.perf_counter() - t0) / m * 1e3
+        enc_ms, enc_cpu = (time.perf_counter() - t0) / m * 1e3, (time.process_time() - c0) / m * 1e3
         size = p.stat().st_size / m
+        t0, c0 = time.perf_counter(), time.process_time()
+        decoded = [f for _, _, f in VideoReader(p)]
+        dec_ms = (time.perf_counter() - t0) / max(len(decoded), 1) * 1e3
+        dec_cpu = (time.process_time() - c0) / max(len(decoded), 1) * 1e3
         errs = []
-        for (_i, _, f), truth in zip(VideoReader(p), truths[:m]):
+        for f, truth in zip(decoded, truths[:m]):
             det = tracker.detect(f, {k: truth[k] for k in truth})
             errs += [np.hypot(*(det[k].uv - truth[k])) if det[k].ok else np.nan for k in truth]
         errs = np.array(errs)
@@ -92,6 +167,9 @@ def rows(quick: bool = True) -> list[dict]:
         if codec == "FFV1":
             lossless_bytes = size
         out.append(_row(f"encode {codec}", enc_ms, "ms/frame", budget_ms))
+        out.append(_row(f"encode {codec} CPU", enc_cpu, "ms/frame", budget_ms))
+        out.append(_row(f"decode {codec}", dec_ms, "ms/frame", budget_ms))
+        out.append(_row(f"decode {codec} CPU", dec_cpu, "ms/frame", budget_ms))
         out.append(_row(f"codec {codec} centroid RMS", rms, "px", 0.05))
         out.append(_row(f"codec {codec} size", size, "bytes/frame", lossless_bytes))
         out.append(_row(f"codec {codec} missed detections", float(np.mean(~np.isfinite(errs))), "fraction"))
@@ -163,14 +241,76 @@ def rows(quick: bool = True) -> list[dict]:
                     cpu_dec / (cpu_dec + cpu_track), "ratio", 0.8))
     e = np.linalg.norm(np.array(tip_err)[10:], axis=1)
     out.append(_row(f"filtered tip RMS error ({DEFAULT_CODEC})", float(np.sqrt(np.mean(e ** 2))) * 1e3, "mm", 0.1))
-    for f in tmp.iterdir():
-        f.unlink()
-    tmp.rmdir()
+    out += _rig_replay_rows(robot, tmp, 120 if quick else 375)
+    shutil.rmtree(tmp)
+    return out + detector_rows(n)
+
+
+#: codecs recorded in the rig run (VP9 through OpenCV takes ~0.4 s a frame: left out)
+RIG_CODECS = ("FFV1", "JPEG", "MJPG", "H264", "mp4v")
+
+
+def _rig_replay_rows(robot, tmp: Path, n_frames: int) -> list[dict]:
+    """Record one two-camera virtual-rig run with every codec of :data:`RIG_CODECS`, replay each, score vs truth."""
+    from tdcr.control.replay import replay_video
+    from tdcr.control.rigs import RigOptions
+    from tdcr.control.rigs.virtual import open_virtual_rig
+    from tdcr.control.trajectories import load_test_trajectory, quick_trajectory
+
+    rig = open_virtual_rig(robot, RigOptions(fps=15.0, seed=0, n_cameras=2))  # the session's rig
+    traj = quick_trajectory(load_test_trajectory("seed", robot), 8)
+    folder = tmp / "rig"
+    folder.mkdir()
+    writers = {c: [VideoWriter(folder / f"{c}_cam{k}{CODECS[c][1]}", rig.fps, cam.size, c, threaded=True)
+                   for k, cam in enumerate(rig.true_cameras)] for c in RIG_CODECS}
+    times, tips = [], []
+    # the held samples are steps the actuators take at their speed limit: its warnings are expected here
+    act_log = logging.getLogger("tdcr.control.sim.actuators")
+    level = act_log.level
+    act_log.setLevel(logging.ERROR)
+    rig.start()
+    try:
+        for i in range(n_frames):
+            t = i / rig.fps
+            rig.command(t, traj.at(t)[1])
+            s = rig.read()
+            for ws in writers.values():
+                for w, f in zip(ws, s.frame):
+                    w.write(f)
+            times.append(s.t_s)
+            tips.append(s.truth["tip"])
+    finally:
+        act_log.setLevel(level)
+        for ws in writers.values():
+            for w in ws:
+                w.close()
+    frames_csv = folder / "frames.csv"
+    frames_csv.write_text("frame,t_s\n" + "".join(f"{i},{t!r}\n" for i, t in enumerate(times)))
+    tips = np.array(tips)
+    out = []
+    for c in RIG_CODECS:
+        videos = [w.path for w in writers[c]]
+        size = sum(v.stat().st_size for v in videos) / (len(videos) * n_frames)
+        res = replay_video(videos, list(rig.true_cameras), robot, folder / f"replay_{c}", frames_csv=frames_csv,
+                           rrd=False, progress=False)
+        tip = _track_tips(res.track_csv)
+        e = np.linalg.norm(tip[10:] - tips[10:len(tip)], axis=1)  # after the filter's first frames
+        out.append(_row(f"rig run {c} size", size, "bytes/frame", 20e3))
+        out.append(_row(f"rig run {c} replay tip RMS vs truth", float(np.sqrt(np.nanmean(e ** 2))) * 1e3, "mm"))
+        out.append(_row(f"rig run {c} replayed frames", len(tip), "frames", n_frames))
     return out
 
 
+def _track_tips(path) -> np.ndarray:
+    """The filtered tip (m) of every row of a replay's track.csv."""
+    with open(path, newline="", encoding="utf-8") as f:
+        rows = list(csv.reader(f))
+    cols = [rows[0].index(f"tip_filt_{a}_m") for a in "xyz"]
+    return np.array([[float(r[j]) for j in cols] for r in rows[1:]])
+
+
 if __name__ == "__main__":
-    for row in rows(quick="--full" not in sys.argv):
+    for row in (detector_rows() if "--detectors" in sys.argv else rows(quick="--full" not in sys.argv)):
         ratio = "" if row["ratio"] is None else f"  ratio {row['ratio']:.3f}"
         base = "" if row["baseline"] is None else f"  (baseline {row['baseline']:.4g})"
         print(f"{row['figure']:<58} {row['value']:>12.4f} {row['unit']:<12}{base}{ratio}")

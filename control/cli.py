@@ -65,14 +65,32 @@ def _model(p: argparse.ArgumentParser):
     return run
 
 
-@command("replay", "track the markers of a video or recording folder: DIR/track.csv and DIR/replay.rrd")
+def add_scheduler_arguments(p: argparse.ArgumentParser, default_help: str) -> None:
+    """``--scheduler`` and ``--workers``: where a batch's jobs run (control/executor.py).
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+    default_help : str
+        What the default is for this command.
+    """
+    p.add_argument("--scheduler", metavar="WHERE",
+                   help="serial (this process), local (a Dask LocalCluster on 127.0.0.1) or tcp://HOST:PORT "
+                        f"(an existing Dask scheduler; its workers must see the paths); {default_help}")
+    p.add_argument("--workers", type=int, metavar="N",
+                   help="worker processes of --scheduler local (default: min(inputs, CPUs)); alone, it implies local")
+
+
+@command("replay", "track the markers of videos or recording folders: DIR/track.csv and DIR/replay.rrd")
 def _replay(p: argparse.ArgumentParser):
-    p.add_argument("source", metavar="VIDEO", help="a video file, or a recording folder (with recording.json)")
+    p.add_argument("source", metavar="VIDEO", nargs="+",
+                   help="video files or recording folders (with recording.json); several run as a batch")
     p.add_argument("--camera", metavar="CAMERA.yaml", help="OpenCV FileStorage camera file with base2camera "
                    "(plain videos only)")
     p.add_argument("--robot", metavar="ROBOT.toml", help="robot file or built-in name, for marker colours "
                    "(plain videos only)")
-    p.add_argument("--out", metavar="DIR", help="output folder (default: the recording folder, or VIDEO_replay)")
+    p.add_argument("--out", metavar="DIR", help="output folder (default: the recording folder, or VIDEO_replay); "
+                   "with several inputs, DIR/NAME for each")
     p.add_argument("--frames-csv", metavar="CSV", help="per-frame timestamps (frame,t_s) for a plain video")
     p.add_argument("--max-frames", type=int, metavar="N", help="stop after N frames")
     p.add_argument("--image-every", type=int, default=10, metavar="N",
@@ -81,14 +99,16 @@ def _replay(p: argparse.ArgumentParser):
     p.add_argument("--sigma-px", type=float, default=0.05, help="centroid noise of a clean detection (px)")
     p.add_argument("--plane-std-mm", type=float, default=2.0,
                    help="how far the markers may be off their plane, 1 sigma (mm; default 2)")
+    add_scheduler_arguments(p, "default: local for several inputs, serial for one")
 
     def run(args):
-        from tdcr.control.replay import replay_source
-        src = Path(args.source)
-        if src.is_dir() and (args.camera or args.robot or args.frames_csv):
+        from tdcr.control.executor import check_scheduler
+        many = len(args.source) > 1
+        scheduler = check_scheduler(args.scheduler or ("local" if many or args.workers else "serial"), args.workers)
+        if any(Path(s).is_dir() for s in args.source) and (args.camera or args.robot or args.frames_csv):
             logging.getLogger("tdcr.control.cli").warning(
                 "tdcr replay: a recording folder brings its own camera, robot and timestamps; "
-                "--camera/--robot/--frames-csv are ignored")
+                "--camera/--robot/--frames-csv are ignored for it")
         _check_replay_options(args)
         if args.out:
             from tdcr.control.outputs import check_output_dir, refuse_data_folder
@@ -96,9 +116,17 @@ def _replay(p: argparse.ArgumentParser):
             check_output_dir(args.out, "--out", min_free=1 << 20)
         kw = dict(rrd=not args.no_rrd, image_every=args.image_every, max_frames=args.max_frames,
                   sigma_px=args.sigma_px, plane_std=args.plane_std_mm * 1e-3)
+        if many or scheduler != "serial":
+            if args.frames_csv:
+                raise _ControlInputError("--frames-csv names one video's timestamps; replay such videos one at a time")
+            from tdcr.control.batch import run_replay_batch
+            return run_replay_batch(args.source, scheduler=scheduler, workers=args.workers, camera=args.camera,
+                                    robot=args.robot, out=args.out, debug=args.debug, **kw)
+        from tdcr.control.replay import replay_source
+        src = Path(args.source[0])
         if not src.is_dir():
             kw["frames_csv"] = args.frames_csv
-        r = replay_source(args.source, camera=args.camera, robot=args.robot, out=args.out, **kw)
+        r = replay_source(src, camera=args.camera, robot=args.robot, out=args.out, **kw)
         print(f"{r.n_frames} frames in {r.seconds:.1f} s ({r.n_frames / max(r.seconds, 1e-9):.0f} frames/s): "
               f"tip accepted in {r.n_accepted}, coasting in {r.n_coasting}, lost in {r.n_lost}")
         print(f"wrote {r.track_csv}" + (f" and {r.rrd}" if r.rrd else ""))
@@ -124,7 +152,25 @@ def _check_replay_options(args) -> None:
 def _fit(p: argparse.ArgumentParser):
     from tdcr.control.fit_cmd import add_fit_arguments, run_fit
     add_fit_arguments(p)
-    return run_fit
+    add_scheduler_arguments(p, "default: local for several datasets, serial for one")
+
+    def run(args):
+        from tdcr.control.executor import check_scheduler
+        if args.workers and not args.scheduler:
+            args.scheduler = "local"   # --workers N alone means a LocalCluster of N
+        check_scheduler(args.scheduler, args.workers)
+        from tdcr.control.batch import is_recorded_dataset
+        # a batch: several inputs, or one folder of datasets (a recording or session folder is one dataset)
+        one = args.data[0].split(":", 1)[-1] if len(args.data) == 1 else None
+        if one is None or args.scheduler or (Path(one).is_dir() and not is_recorded_dataset(one)):
+            if args.test or args.json:
+                raise _ControlInputError("--test and --json take one dataset; a batch writes one FIT.json "
+                                         "per dataset into --out DIR")
+            from tdcr.control.batch import run_fit_batch
+            return run_fit_batch(args)
+        args.data = args.data[0]
+        return run_fit(args)
+    return run
 
 
 @command("evaluate", "tip error of a fitted model on tip data (RMSE, median, p95, max in mm)")
@@ -132,6 +178,13 @@ def _evaluate(p: argparse.ArgumentParser):
     from tdcr.control.fit_cmd import add_evaluate_arguments, run_evaluate
     add_evaluate_arguments(p)
     return run_evaluate
+
+
+@command("camera", "calibrate a real camera from board images, and locate it on the robot (base2camera)")
+def _camera(p: argparse.ArgumentParser):
+    from tdcr.control.camera_cmd import add_camera_arguments, run_camera
+    add_camera_arguments(p)
+    return run_camera
 
 
 @command("session", "run a calibration session: cameras, excitation, fit, open- and closed-loop test runs, report")
@@ -169,8 +222,8 @@ def _session(p: argparse.ArgumentParser):
                    help="subset of open_loop_nominal open_loop_calibrated closed_loop")
     p.add_argument("--quick", type=int, nargs="?", const=4, default=0, metavar="N",
                    help="a shortened session: every N-th trajectory sample (default N = 4), half the excitation")
-    p.add_argument("--codec", default="JPEG", help="video codec: JPEG (default), MJPG, mp4v, FFV1 "
-                   "(accuracy and size: docs/vision.md)")
+    p.add_argument("--codec", default=None, help="video codec: H264 (default), JPEG, MJPG, MJPG-HQ, mp4v, FFV1, "
+                   "VP9 (accuracy and size: docs/vision.md)")
     p.add_argument("--no-video", action="store_true", help="do not record videos")
     p.add_argument("--no-rerun", action="store_true", help="do not write session.rrd")
     p.add_argument("--spawn", action="store_true", help="rerun: also stream to a spawned viewer")
@@ -194,13 +247,13 @@ def _session(p: argparse.ArgumentParser):
     p.set_defaults(_session_meta=(option_actions(p), defaults))
 
     def run(args):
-        from tdcr.calib.robot import load_robot
         from tdcr.control.compare import compare, table
+        from tdcr.control.robots import open_robot
         from tdcr.control.session import run_session
         from tdcr.control.session_config import command_line, to_toml
         args = resolved_session_args(args)
         opts = session_options_from_args(args)
-        robot = load_robot(args.robot)
+        robot = open_robot(args.robot)
         provenance = {"session.toml": to_toml(args, args._session_meta[0]),
                       "command.txt": command_line(getattr(args, "_argv", None))}
         report = run_session(args.out, robot, opts, rerun_args=session_rerun_args(args),
@@ -269,7 +322,8 @@ def session_options_from_args(args: argparse.Namespace):
             raise _ControlInputError(f"--gain {g!r}: expected NAME=VALUE")
     return SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
                           controller=args.controller, gains=tuple(gains), kind=args.kind, quick=args.quick,
-                          codec=args.codec, modes=tuple(args.modes) if args.modes else MODES,
+                          **({"codec": args.codec} if args.codec is not None else {}),  # else the options' default
+                          modes=tuple(args.modes) if args.modes else MODES,
                           video=not args.no_video, rerun=not args.no_rerun, faults=faults, rig=args.rig,
                           plant=args.plant, config=args.rig_config, dry_run=args.dry_run)
 
@@ -300,6 +354,22 @@ def session_rerun_args(args: argparse.Namespace) -> dict:
     elif args.keep_serving:
         raise _ControlInputError("--keep-serving needs --serve")
     return out
+
+
+@command("sweep", "a grid of sessions (seeds x controllers x trajectories x plants), then one comparison")
+def _sweep(p: argparse.ArgumentParser):
+    p.add_argument("sweep", metavar="SWEEP.toml", help="the grid and the session options (control/sweep.py "
+                   "documents the keys)")
+    p.add_argument("--out", metavar="DIR", help="one session folder per cell and the comparison "
+                   "(default: SWEEP_sweep beside the file)")
+    add_scheduler_arguments(p, "default: local")
+
+    def run(args):
+        from tdcr.control.executor import check_scheduler
+        from tdcr.control.sweep import run_sweep
+        scheduler = check_scheduler(args.scheduler or "local", args.workers)
+        return run_sweep(args.sweep, args.out, scheduler=scheduler, workers=args.workers, debug=args.debug)
+    return run
 
 
 @command("compare", "RMSE table of sessions or recordings (vision-measured and true), with plots")
@@ -385,7 +455,18 @@ def build_parser() -> argparse.ArgumentParser:
         sp = sub.add_parser(name, help=help_, description=help_)
         sp.set_defaults(_run=fn(sp))
         add_common_options(sp)
+        for leaf in _nested_parsers(sp):   # `tdcr camera calibrate ... --debug` too
+            if "--debug" not in leaf._option_string_actions:
+                add_common_options(leaf)
     return parser
+
+
+def _nested_parsers(p: argparse.ArgumentParser):
+    for action in p._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in action.choices.values():
+                yield child
+                yield from _nested_parsers(child)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -99,8 +99,9 @@ class SessionOptions:
     video : bool
         Record videos (one per camera).
     codec : str
-        Video codec (tdcr.tracking.video.CODECS): JPEG by default (see its table
-        for accuracy and size); mp4v is 10x smaller and 2-3x less accurate.
+        Video codec (tdcr.tracking.video.CODECS): H264 by default, about 4 kB a
+        camera frame against 120 kB for JPEG at the same replay accuracy
+        (table and method in docs/vision.md); JPEG and the others stay selectable.
     rerun : bool
         Write ``session.rrd``.
     image_every : int
@@ -130,7 +131,7 @@ class SessionOptions:
     hold_s: float = 1.2
     quick: int = 0
     modes: tuple = MODES
-    codec: str = "JPEG"
+    codec: str = "H264"
     video: bool = True
     rerun: bool = True
     image_every: int = 15
@@ -368,7 +369,7 @@ def _steps(out, robot, opts, rig, test_traj, rerun_args, manifest, keys, reused,
     limits = session_limits(rig, robot)
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     if opts.quick:
-        test_traj = quick_trajectory(test_traj, int(opts.quick))
+        test_traj = quick_trajectory(test_traj, int(opts.quick), speed=robot.actuators.speed)
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
     q_fit, tip_fit = _excitation_step(step, rig, robot, opts, cameras, nominal, limits, viz)
     model = _fit_step(step, robot, opts, q_fit, tip_fit)
@@ -534,7 +535,7 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
     nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     limits = session_limits(rig, robot)
     exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
-    traj = quick_trajectory(test_traj, int(opts.quick)) if opts.quick else test_traj
+    traj = quick_trajectory(test_traj, int(opts.quick), speed=robot.actuators.speed) if opts.quick else test_traj
     plan = [f"dry run: {rig.kind} rig, robot {robot.name!r}, {robot.n_tendons} tendons, {rig.fps:g} fps"]
     cams = rig.cameras
     problems = []
@@ -597,12 +598,18 @@ def _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, traj, viz
                      viz.recording_id if viz is not None else None,
                      {**(rerun_args or {}), "serve_url": served} if served else rerun_args))
     workers = min(len(jobs), os.cpu_count() or 1, opts.workers) if rig.parallel else 1
-    if workers > 1:
-        from tdcr.control.workers import run_in_workers
-        results = run_in_workers(_run_mode, jobs, workers)
-    else:
-        results = [_run_mode(job, viz=viz) for job in jobs]
-    return dict(zip(opts.modes, results))
+    from tdcr.control.executor import Executor, Job
+    # the batch layer every command shares (control/executor.py): a LocalCluster here;
+    # inline, the runs log into the session's own viz
+    named = [Job(job[0], (job,), {} if workers > 1 else {"viz": viz}) for job in jobs]
+    with Executor("local" if workers > 1 else "serial", workers if workers > 1 else None, progress=False) as ex:
+        # capture=False: the runs' progress and warnings reach the terminal as they happen
+        done = {o.name: o for o in ex.map(_run_mode, named, capture=False)}
+    for mode in opts.modes:
+        o = done[mode]
+        if not o.ok:
+            raise o.exception if o.exception is not None else RuntimeError(f"{mode} run failed: {o.error}")
+    return {mode: done[mode].value for mode in opts.modes}
 
 
 def _write_report(out, report, runs, opts, viz, t_start):

@@ -85,6 +85,25 @@ def test_base_yaw_and_first_pattern_rotation_are_flagged_as_one_motion():
                                              loss="linear", starts=1))
     assert res.rank == 8
     assert any("rank deficient" in w and "rotation[s0]" in w for w in res.warnings), res.warnings
+    ident = dict(zip(res.names, res.identified()))
+    assert ident["rotation[s0]"] == "no: rank deficient" and ident["base.rx"] == "yes", ident
+    # 60 samples of one segment: length and the base distance move the tip alike, and the table says so
+    i, j = res.names.index("length[s0]"), res.names.index("base.tz")
+    if abs(res.corr[i, j]) > 0.99:
+        assert ident["length[s0]"] == f"no: correlation {res.corr[i, j]:+.3f} with base.tz"
+    assert "identified by the data" in res.table()
+
+
+def test_a_parameter_pushed_against_its_physical_range_is_not_identified():
+    robot = builtin_robot("armlab_tdcr")
+    rng = np.random.default_rng(5)
+    truth = synthetic_truth(robot, rng, "extensible")
+    q = rng.uniform(0, 0.01, (80, 3))
+    true_len = truth.length[0]
+    res = fit(q, truth.tip(q), robot, FitSpec(kind="extensible", free=("length", "offset", "base"), loss="linear",
+                                             bounds={"length": (0.5 * true_len, 0.9 * true_len)}))
+    ident = dict(zip(res.names, res.identified()))
+    assert ident["length[s0]"] == "no: at its bound", ident
 
 
 def test_planar_data_are_flagged():
@@ -208,7 +227,11 @@ def test_cli_flags_reach_the_fit_spec():
 
     s = spec()
     assert s.kind == "inextensible" and s.slack and s.loss == "soft_l1" and s.f_scale == pytest.approx(0.02)
-    assert "base" in s.free and "rotation[1,2]" in s.free and "offset" not in s.free and "stiffness" in s.free
+    # physical recipe: relative gains per segment, d carries their common scale; ranges bound
+    assert "base" in s.free and "rotation[1,2]" in s.free and "offset" in s.free and "stiffness" in s.free
+    assert "gain[1,2,4,5,7,8]" in s.free and s.bounds["gain"] == (0.7, 1.3)
+    s = spec("--unconstrained")
+    assert "offset" not in s.free and "gain" in s.free and s.bounds == {}
     s = spec("--kind", "extensible", "--extensions", "none", "--base-known", "--loss", "huber", "--f-scale-mm", "3",
              "--starts", "4")
     assert s.kind == "extensible" and s.free == ("length", "offset", "rotation") and s.loss == "huber"

@@ -97,6 +97,7 @@ class Camera:
         return (self.width, self.height)
 
     def with_extrinsics(self, base2camera) -> Camera:
+        """The same intrinsics with ``base2camera`` (4x4) as the extrinsics."""
         return Camera(self.camera_matrix, self.dist_coeffs, self.width, self.height, base2camera)
 
     def same_as(self, other: Camera) -> bool:
@@ -116,7 +117,17 @@ def _need_extrinsics(camera: Camera) -> np.ndarray:
 
 
 def camera_center(camera: Camera) -> np.ndarray:
-    """Camera centre in the base frame, shape (3,) (m)."""
+    """Camera centre in the base frame, shape (3,) (m).
+
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
+
+    Returns
+    -------
+    ndarray (3,)
+    """
     T = _need_extrinsics(camera)
     return -T[:3, :3].T @ T[:3, 3]
 
@@ -124,7 +135,13 @@ def camera_center(camera: Camera) -> np.ndarray:
 # ------------------------------------------------------------------ files
 
 def save_camera(camera: Camera, path) -> None:
-    """Write an OpenCV FileStorage YAML camera file (standard keys + base2camera)."""
+    """Write an OpenCV FileStorage YAML camera file (standard keys + base2camera).
+
+    Parameters
+    ----------
+    camera : Camera
+    path : path
+    """
     p = Path(path)
     fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_WRITE)
     if not fs.isOpened():
@@ -237,6 +254,14 @@ def read_filestorage_yaml(path) -> dict:
 def load_camera(path) -> Camera:
     """Read a camera file written by OpenCV's calibration tools or :func:`save_camera`.
 
+    Parameters
+    ----------
+    path : path
+
+    Returns
+    -------
+    Camera
+
     Raises
     ------
     FileFormatError
@@ -293,6 +318,8 @@ def project(camera: Camera, points_base) -> np.ndarray:
 
     Parameters
     ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
     points_base : array_like, shape (..., 3)
         Points in {B} (m).
 
@@ -323,6 +350,8 @@ def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray
 
     Parameters
     ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
     uv : array_like, shape (..., 2)
         Distorted pixel coordinates (px).
     normalized : bool
@@ -351,6 +380,13 @@ def undistort_pixels(camera: Camera, uv, normalized: bool = False) -> np.ndarray
 def rays_from_pixels(camera: Camera, uv) -> tuple[np.ndarray, np.ndarray]:
     """Rays through pixels in the base frame.
 
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
+    uv : array_like (..., 2)
+        Pixels (px).
+
     Returns
     -------
     origin : ndarray, shape (3,)
@@ -374,6 +410,8 @@ def plane_from_pixels(camera: Camera, uv, plane_point_base, plane_normal_base) -
 
     Parameters
     ----------
+    camera : Camera
+        Intrinsics, distortion and base2camera.
     uv : array_like, shape (..., 2)
         Distorted pixel coordinates (px).
     plane_point_base, plane_normal_base : array_like, shape (3,)
@@ -471,6 +509,25 @@ class Chessboard:
         j, i = np.mgrid[0:self.rows, 0:self.cols]
         return np.stack([i.ravel() * self.square, j.ravel() * self.square, np.zeros(i.size)], axis=-1)
 
+    def printed_quads(self) -> list[tuple[np.ndarray, bool]]:
+        """The printed pattern as quads in the board plane, in painting order, with a one-square margin.
+
+        Returns
+        -------
+        list of (ndarray (4, 2), bool)
+            Corners (m, board x-y, around the quad) and whether the quad is
+            ink (black); the first is the white sheet.
+        """
+        s = self.square
+
+        def rect(x0, y0, x1, y1):
+            return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], dtype=np.float64)
+
+        quads = [(rect(-2 * s, -2 * s, (self.cols + 1) * s, (self.rows + 1) * s), False)]
+        quads += [(rect(i * s, j * s, (i + 1) * s, (j + 1) * s), True)
+                  for j in range(-1, self.rows) for i in range(-1, self.cols) if (i + j) % 2 == 0]
+        return quads
+
 
 @dataclass(frozen=True, eq=False)
 class BoardTarget:
@@ -528,8 +585,20 @@ def _gray(image):
 def detect_board(image, board: Chessboard) -> np.ndarray | None:
     """Inner chessboard corners, shape (n, 2) (px), or None when not found.
 
-    findChessboardCornersSB (the sector-based detector) is used because it is
-    more accurate than findChessboardCorners + cornerSubPix on sharp images.
+    findChessboardCornersSB (the sector-based detector: it finds boards
+    findChessboardCorners misses under blur and strong distortion), then
+    cornerSubPix in a window of about half a square (at most 23 x 23 px). The
+    sector detector's own corners are off by 0.05-0.17 px RMS per view on
+    rendered views (the most at the distorted, tilted image corners), the
+    saddle-point refinement's 0.03-0.045 px (blur 0.8 px, noise 2 DN); on
+    small squares the sector detector scatters 0.4 px RMS (17 px squares),
+    the refinement 0.1 px.
+
+    Parameters
+    ----------
+    image : ndarray
+        BGR or grey image.
+    board : Chessboard or CharucoBoard
     """
     gray = _gray(image)
     ok, corners = cv2.findChessboardCornersSB(gray, board.pattern_size,
@@ -538,32 +607,31 @@ def detect_board(image, board: Chessboard) -> np.ndarray | None:
         return None
     c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)  # OpenCV 5 may return (n, 2) or (n, 1, 2)
     spacing = float(np.median(np.linalg.norm(np.diff(c.reshape(-1, 2), axis=0), axis=1)))
-    if spacing < 25:
-        # on small squares the sector detector's corners scatter (~0.4 px RMS
-        # measured at 17 px squares); the saddle-point refinement gets ~0.1 px
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
-        c = cv2.cornerSubPix(gray, c, (5, 5), (-1, -1), crit)
+    half = int(np.clip(round(0.25 * spacing), 3, 11))  # the window must not reach the next corner
+    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+    c = cv2.cornerSubPix(gray, c, (half, half), (-1, -1), crit)
     return np.asarray(c, dtype=np.float64).reshape(-1, 2)
-
-
-def _view_rms(obj, img, rvec, tvec, K, d):
-    proj, _ = cv2.projectPoints(obj, rvec, tvec, K, d)
-    return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
 
 
 def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0, reject_min_px: float = 0.5,
                          flags: int = 0) -> tuple[Camera, CalibrationReport]:
     """Intrinsic calibration from chessboard views.
 
-    Calibrates on all views where the board is found, then rejects views whose
-    RMS reprojection error exceeds ``max(reject_factor * median, reject_min_px)``
-    and calibrates again on the rest.
+    :func:`tdcr.tracking.calibration.calibrate_views` on the corners of
+    :func:`detect_board`: calibrates on all views where the board is found,
+    then, while the worst view's RMS reprojection error exceeds
+    ``max(reject_factor * median, reject_min_px)``, rejects it and calibrates
+    again.
 
     Parameters
     ----------
     views : sequence of ndarray (h, w[, 3])
         Images, all of the same size.
     board : Chessboard
+    reject_factor, reject_min_px : float
+        Outlier threshold, see above.
+    flags : int
+        ``cv2.calibrateCamera`` flags.
 
     Returns
     -------
@@ -571,50 +639,23 @@ def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0
         Without extrinsics.
     report : CalibrationReport
     """
+    from .calibration import calibrate_views, detect_points  # calibration builds on this module
+
     views = list(views)
     if not views:
         raise InputError("calibrate_intrinsics needs at least one view")
     h, w = np.asarray(views[0]).shape[:2]
-    obj = board.object_points().astype(np.float32)
-    found, not_found = {}, []
+    detections = []
     for i, im in enumerate(views):
         if np.asarray(im).shape[:2] != (h, w):
             raise InputError(f"view {i} is {np.asarray(im).shape[:2]}, expected {(h, w)}")
-        c = detect_board(im, board)
-        if c is None:
-            not_found.append(i)
-        else:
-            found[i] = c.astype(np.float32)
-    if len(found) < 3:
-        raise InputError(f"the board was found in {len(found)} of {len(views)} views; calibration needs >= 3")
-
-    def run(idx):
-        _, K, d, rv, tv = cv2.calibrateCamera([obj] * len(idx), [found[i] for i in idx], (w, h), None, None,
-                                              flags=flags)
-        errs = [_view_rms(obj, found[i], rv[k], tv[k], K, d) for k, i in enumerate(idx)]
-        return K, d, errs
-
-    idx = sorted(found)
-    K, d, errs = run(idx)
-    med = float(np.median(errs))
-    limit = max(reject_factor * med, reject_min_px)
-    rejected = [i for i, e in zip(idx, errs) if e > limit]
-    if rejected and len(idx) - len(rejected) >= 3:
-        idx = [i for i in idx if i not in rejected]
-        K, d, errs = run(idx)
-    else:
-        rejected = []
-    per_view = [float("nan")] * len(views)
-    for i, e in zip(idx, errs):
-        per_view[i] = e
-    # per-view errors of rejected views under the final model, for the report
-    for i in rejected:
-        ok, rv, tv = cv2.solvePnP(obj, found[i], K, d)
-        per_view[i] = _view_rms(obj, found[i], rv, tv, K, d) if ok else float("nan")
-    all_res = np.concatenate([[e] * len(obj) for e in errs])
-    rms = float(np.sqrt(np.mean(all_res ** 2)))
-    cam = Camera(K, np.asarray(d).reshape(-1), w, h, None)
-    return cam, CalibrationReport(rms, tuple(per_view), tuple(idx), tuple(rejected), tuple(not_found))
+        detections.append((detect_points(im, board), (w, h)))
+    cam, res = calibrate_views(detections, reject_factor=reject_factor, reject_min_px=reject_min_px, flags=flags)
+    v = res.views
+    return cam, CalibrationReport(
+        res.rms_px, tuple(r.rms_px for r in v), tuple(i for i, r in enumerate(v) if r.used),
+        tuple(i for i, r in enumerate(v) if not r.used and r.n_points),
+        tuple(i for i, r in enumerate(v) if not r.n_points))
 
 
 def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.ndarray:
@@ -625,6 +666,19 @@ def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.nda
 
     solvePnP with IPPE (exact for planar targets, no initial guess needed),
     then Levenberg-Marquardt refinement of the reprojection error.
+
+    Parameters
+    ----------
+    camera : Camera
+        Intrinsics.
+    image : ndarray
+        An image of the target.
+    target : BoardTarget
+
+    Returns
+    -------
+    ndarray (4, 4)
+        base2camera.
 
     Returns
     -------
@@ -658,7 +712,22 @@ def extrinsics_from_target(camera: Camera, image, target: BoardTarget) -> np.nda
 # ----------------------------------------------------------- defaults
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """``base2camera`` of a camera at ``eye`` looking at ``target`` (OpenCV axes, y down)."""
+    """``base2camera`` of a camera at ``eye`` looking at ``target`` (OpenCV axes, y down).
+
+    Parameters
+    ----------
+    eye : array_like (3,)
+        Camera centre in {B} (m).
+    target : array_like (3,)
+        Point looked at (m).
+    up : array_like (3,)
+        The direction that appears up in the image.
+
+    Returns
+    -------
+    ndarray (4, 4)
+        base2camera.
+    """
     eye, target, up = (np.asarray(v, dtype=np.float64) for v in (eye, target, up))
     z = target - eye
     z /= np.linalg.norm(z)
@@ -685,6 +754,22 @@ def default_camera(robot_length: float = 0.22, *, azimuth_deg: float = 0.0, dist
 
     Parameters
     ----------
+    azimuth_deg : float
+        Camera turned about the base z axis (deg).
+    distance : float
+        From the robot's middle (m).
+    focal_px : float
+    width, height : int
+        (px).
+    dist_coeffs : array_like (5,)
+        OpenCV distortion coefficients.
+
+    Returns
+    -------
+    Camera
+
+    Parameters
+    ----------
     robot_length : float or Robot
         Length of the robot (m); a Robot-like object with ``.length`` is accepted.
     """
@@ -705,6 +790,19 @@ def default_target(robot_length: float = 0.22, plane_y: float = -0.041, *, tilt_
     its worst: the rotation about the board's in-plane axes trades against
     depth and focal length (measured on the virtual rig: 0.75 degree and 8 mm
     of camera-pose error face-on with a 70 x 40 mm board).
+
+    Parameters
+    ----------
+    robot_length : float
+        (m).
+    plane_y : float
+        The markers' plane y in {B} (m).
+    tilt_deg : float
+        Wedge tilt (deg).
+
+    Returns
+    -------
+    BoardTarget
     """
     board = Chessboard(cols=9, rows=6, square=0.012)
     a = math.radians(tilt_deg)
