@@ -26,6 +26,7 @@ import contextlib
 import logging
 import math
 import os
+import signal
 import sys
 import time
 from dataclasses import dataclass, field
@@ -583,10 +584,10 @@ def _calibrate(rig, out, opts, report, say, viz):
 
 
 def _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, traj, viz, rerun_args) -> dict:
-    """The test runs, one per mode; in worker processes when the rig declares ``parallel``.
+    """The test runs, one per mode; in worker processes (control/executor.py) when the rig declares ``parallel``.
 
-    Workers go through :func:`tdcr.control.workers.run_in_workers`: a signal to the session reaches
-    every worker, and all are gone within about a second.
+    A signal to the session raises :class:`tdcr.control.workers.Interrupted` in the main process (the
+    CLI installs :func:`tdcr.control.workers.signals_raise`); the executor then closes its workers.
     """
     jobs = []
     for mode in opts.modes:
@@ -603,8 +604,14 @@ def _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, traj, viz
     # inline, the runs log into the session's own viz
     named = [Job(job[0], (job,), {} if workers > 1 else {"viz": viz}) for job in jobs]
     with Executor("local" if workers > 1 else "serial", workers if workers > 1 else None, progress=False) as ex:
-        # capture=False: the runs' progress and warnings reach the terminal as they happen
-        done = {o.name: o for o in ex.map(_run_mode, named, capture=False)}
+        try:
+            # capture=False: the runs' progress and warnings reach the terminal as they happen
+            done = {o.name: o for o in ex.map(_run_mode, named, capture=False)}
+        except KeyboardInterrupt as e:
+            from tdcr.control.workers import stop_process_tree
+            # SIGINT/SIGTERM: every worker gets it now, before the executor's own (slower) close
+            stop_process_tree(getattr(e, "signum", signal.SIGINT))
+            raise
     for mode in opts.modes:
         o = done[mode]
         if not o.ok:

@@ -26,7 +26,7 @@ import time
 import traceback
 from multiprocessing.connection import wait
 
-__all__ = ["Interrupted", "signals_raise", "run_in_workers", "stop_children", "exit_code"]
+__all__ = ["Interrupted", "signals_raise", "run_in_workers", "stop_children", "stop_process_tree", "exit_code"]
 
 
 class Interrupted(KeyboardInterrupt):
@@ -133,6 +133,76 @@ def stop_children(procs, signum: int = signal.SIGTERM, grace_s: float = 0.5) -> 
             p.kill()
             p.join(0.5)
             killed += 1
+    return killed
+
+
+def _descendants(root: int) -> list[int]:
+    """Every live process below ``root`` (Linux /proc; empty elsewhere), children first."""
+    from pathlib import Path
+    parent = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                f = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except (OSError, IndexError):
+                continue
+            if f[0] != "Z":
+                parent[int(d.name)] = int(f[1])
+    out, todo = [], [root]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
+
+
+def stop_process_tree(signum: int = signal.SIGTERM, grace_s: float = 0.5, *, spare_tracker: bool = True) -> int:
+    """Forward ``signum`` to every process below this one (an executor's workers and their nannies), kill the rest.
+
+    For executors whose processes this module did not start (a Dask ``LocalCluster``): call it where an
+    :class:`Interrupted` is caught, before closing the executor. multiprocessing's resource tracker is
+    spared (it ignores signals and exits by itself when this process does).
+
+    Parameters
+    ----------
+    signum : int
+    grace_s : float
+        Time to close their files (s).
+    spare_tracker : bool
+
+    Returns
+    -------
+    int
+        How many had to be killed.
+    """
+    from pathlib import Path
+    me = os.getpid()
+
+    def targets():
+        out = []
+        for pid in _descendants(me):
+            try:
+                cmd = Path(f"/proc/{pid}/cmdline").read_bytes()
+            except OSError:
+                continue
+            if spare_tracker and b"resource_tracker" in cmd:
+                continue
+            out.append(pid)
+        return out
+    for pid in targets():
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signum)
+    deadline = time.monotonic() + grace_s
+    while time.monotonic() < deadline and targets():
+        time.sleep(0.02)
+    killed = 0
+    for pid in targets():
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.kill(pid, signal.SIGKILL)
+            killed += 1
+    for c in mp.active_children():      # reap what multiprocessing started
+        c.join(0.1)
     return killed
 
 

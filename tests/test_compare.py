@@ -39,7 +39,8 @@ def write_run(folder, mode, *, vision_scale=1.0, lost_frames=(), truncate=False,
     """
     folder.mkdir(parents=True)
     (folder / "recording.json").write_text(json.dumps(
-        {"format_version": 1, "mode": mode, "complete": complete, "samples_t_s": SAMPLES_T.tolist(), "samples_tip_m": SAMPLES_TIP.tolist()}), encoding="utf-8")
+        {"format_version": 1, "mode": mode, "complete": complete,
+         "samples_t_s": SAMPLES_T.tolist(), "samples_tip_m": SAMPLES_TIP.tolist()}), encoding="utf-8")
     t = np.arange(int(N_SAMPLES * HOLD * FPS)) / FPS
     k = np.minimum((t / HOLD).astype(int), N_SAMPLES - 1)
     vision = SAMPLES_TIP[k] + vision_scale * VISION_ERR[k, None] * DIRECTION
