@@ -17,8 +17,10 @@ Three kinds, simplest first:
 - :class:`ResolvedRate`: ``dq = J^+ (Kp e + Ki int e) dt`` with damped least
   squares, J from the model or estimated online by Broyden's update.
 
-The closed-loop ones guard against lost tracking (hold the last command, then
-raise :class:`~tdcr.control.exceptions.RigFault` after ``lost_timeout_s``), tendon
+The closed-loop ones guard against lost tracking (nothing measured is acted on:
+TaskSpacePI carries on on its model with the last correction, ResolvedRate holds
+the last command; both raise :class:`~tdcr.control.exceptions.RigFault` after
+``lost_timeout_s``), tendon
 slack (a minimum pretension on each segment's least-pulled tendon, applied by
 the model's inverse or by shifting each segment's common mode) and actuator
 limits (commands clamped to [q_min, q_max]; clamping counted).
@@ -228,6 +230,7 @@ class _Feedback(_Controller):
         self._lost_since = None
         self._last_target = None
         self._seen = False
+        self._blind_action = "holding the last command"      # what the controller does while lost (events)
 
     def reset(self):
         super().reset()
@@ -251,7 +254,7 @@ class _Feedback(_Controller):
         if self._lost_since is None:
             self._lost_since = t_s
             self.stats.lost_episodes += 1
-            self.stats.events.append((t_s, "tracking lost; holding the last command"))
+            self.stats.events.append((t_s, f"tracking lost; {self._blind_action}"))
         elif t_s - self._lost_since > self.lost_timeout_s:
             raise RigFault(f"tracking lost for {t_s - self._lost_since:.2f} s (> {self.lost_timeout_s:.2f} s) "
                            f"at t = {t_s:.2f} s; stopped with the actuators held")
@@ -285,6 +288,11 @@ class TaskSpacePI(_Feedback):
     taken only once the actuators have arrived (anti-windup), bounded, and
     reset when the target moves. Without encoder readings the observer falls
     back to ``b <- b + kp (p_measured - p*)``, the plain task-space integral.
+    While tracking is lost b is kept and the command follows the target on the
+    model, ``q = inverse(p* - b)``: the open loop with the last correction, as
+    good as the calibrated open loop is, where holding the last command would
+    stop a slew half way (the virtual cameras' random occlusions last up to 12
+    frames); after ``lost_timeout_s`` the run faults.
 
     Parameters
     ----------
@@ -312,6 +320,7 @@ class TaskSpacePI(_Feedback):
         if not 0 < kp <= 1:
             raise InputError(f"kp is a per-frame observer gain in (0, 1], got {kp}")
         self.bias = np.zeros(3)
+        self._blind_action = "carrying on on the model with the last correction"
         self.arrived_m = float(arrived_m)
         self.new_target_m = 1e-4
         self._q_goal = None
@@ -328,16 +337,16 @@ class TaskSpacePI(_Feedback):
             self._q_goal = self._inverse(target, None)
             self.q = self._clamped(self._q_goal)
             return self.q
-        # no measurement is lost tracking too (not only a flagged one): hold, then time out
-        have = self._tracking(t_s, tracking_ok and measured is not None)
-        if not have:
-            return self.q                          # lost: hold the last command
-        else:
+        # no measurement is lost tracking too (not only a flagged one): the observer keeps its last estimate
+        # and the model carries on alone (a blind frame is open loop on the corrected model); time out later.
+        # Holding the last command instead stopped the actuators mid-slew: a 1 s occlusion just after a new
+        # target left the tip 19 mm short at the end of its hold (CC plant, 10 fps), where the open loop was on it
+        if self._last_target is not None and np.max(np.abs(target - self._last_target)) > self.new_target_m:
+            # the integral holds the residual of one set-point; a new one starts from zero
+            self.integral[:] = 0
+        self._last_target = target
+        if self._tracking(t_s, tracking_ok and measured is not None):
             measured = np.asarray(measured, dtype=float)
-            if self._last_target is not None and np.max(np.abs(target - self._last_target)) > self.new_target_m:
-                # the integral holds the residual of one set-point; a new one starts from zero
-                self.integral[:] = 0
-            self._last_target = target
             if q_measured is not None:
                 r = measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float)))
             else:

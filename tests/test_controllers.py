@@ -133,7 +133,7 @@ def test_lost_tracking_holds_resumes_and_faults_after_the_timeout(cls):
     t = 60 * DT
     # 1 s lost, with a wild measurement that must not be acted on
     for _k in range(15):
-        q = ctrl.step(t, target + 0.01, PLANT.tip(q_act) + 0.02, False, q_measured=q_act)
+        q = ctrl.step(t, target, PLANT.tip(q_act) + 0.02, False, q_measured=q_act)
         np.testing.assert_array_equal(q, held)
         t += DT
     assert ctrl.stats.lost_episodes == 1 and ctrl.stats.lost_steps == 15
@@ -216,6 +216,23 @@ def test_open_loop_and_pi_count_saturation_at_the_stroke(cls):
     _, _, cmds, _ = _drive(ctrl, MODEL.tip(Q_LARGE), 5)   # each step a 60-iteration inverse that cannot reach it
     assert np.all(np.isclose(cmds[-1], lim.q_max, rtol=0, atol=1e-15))     # pinned at the stroke ...
     assert ctrl.stats.saturated_steps > 0                                    # ... and counted
+
+
+def test_pi_follows_a_new_target_on_its_model_while_blind():
+    # a target that changes while tracking is lost is followed on the model with the last correction
+    # (the open loop, corrected), not held: holding stopped a slew half way through a 1 s occlusion
+    ctrl = TaskSpacePI(MODEL, LIMITS, dt=DT)
+    _, _, _, q_act = _drive(ctrl, MODEL.tip(Q_SMALL), 60)
+    bias = ctrl.bias.copy()
+    target2 = MODEL.tip(Q_SMALL * 1.5)
+    for k in range(30):
+        q = ctrl.step((60 + k) * DT, target2, PLANT.tip(q_act) + 0.02, False, q_measured=q_act)
+        q_act = q
+    np.testing.assert_array_equal(ctrl.bias, bias)                       # nothing measured was used
+    np.testing.assert_allclose(MODEL.tip(q), target2 - bias, atol=1e-9)   # arrived on the corrected model
+    # where the observer's estimate still holds (a small move) the plant is on target too: 0.19 mm, uncorrected 6.5
+    assert np.linalg.norm(PLANT.tip(q) - target2) < 0.1 * np.linalg.norm(PLANT.tip(MODEL.inverse(target2)) - target2)
+    assert ctrl.stats.lost_episodes == 1 and "carrying on" in ctrl.stats.events[-1][1]
 
 
 @pytest.mark.parametrize("cls", [TaskSpacePI, ResolvedRate])

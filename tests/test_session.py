@@ -69,8 +69,11 @@ def test_lost_tracking_holds_resumes_and_is_flagged(lossy_session):
     assert not np.any(run.tracking_ok[blind])                 # flagged, not silently guessed
     rec = read_recording(out / "closed_loop")
     q = np.stack([rec.column("actuators", f"q_cmd_{i}") for i in range(3)], 1)
-    held = (rec.column("actuators", "t_s") >= 20.2) & (rec.column("actuators", "t_s") < 21.9)
-    assert np.ptp(q[held], axis=0).max() < 1e-12              # held the last command while blind
+    t_q = rec.column("actuators", "t_s")
+    held = (t_q >= 20.2) & (t_q < 21.0)                       # blind, same target: nothing measured acted on
+    assert np.ptp(q[held], axis=0).max() < 1e-12
+    moved = (t_q >= 21.0) & (t_q < 21.9)                      # blind, the next sample: followed on the model
+    assert np.ptp(q[moved], axis=0).max() > 1e-3
     assert rec.complete and len(rec.column("frames", "t_s")) == len(rec.column("truth", "t_s"))
 
 
