@@ -238,7 +238,7 @@ class _Feedback(_Controller):
         self._lost_since = None
 
     def _tracking(self, t_s, tracking_ok):
-        """True to act on the measurement; hold while lost; raise after the timeout.
+        """True to act on the measurement; False while lost (the controller holds or carries on); raise after the timeout.
 
         Before the first measurement (the filter's start-up) nothing is lost yet.
         """

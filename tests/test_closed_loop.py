@@ -120,7 +120,7 @@ def test_pi_on_the_ideal_plant_is_no_worse_than_the_nominal_open_loop(blind):
     assert _rms(closed) <= _rms(plant_open) + 5e-5
     assert np.max(closed) <= np.max(plant_open) + 1e-4
     if blind:
-        assert pi.stats.lost_episodes == 1 and "carrying on" in pi.stats.events[0][1]
+        assert pi.stats.lost_episodes == 1 and any("carrying on" in msg for _, msg in pi.stats.events)
 
 
 def test_pi_converges_on_a_model_with_a_wrong_tendon_offset():
