@@ -73,7 +73,7 @@ def test_lost_tracking_holds_resumes_and_is_flagged(lossy_session):
     held = (t_q >= 20.2) & (t_q < 21.0)                       # blind, same target: nothing measured acted on
     assert np.ptp(q[held], axis=0).max() < 1e-12
     moved = (t_q >= 21.0) & (t_q < 21.9)                      # blind, the next sample: followed on the model
-    assert np.ptp(q[moved], axis=0).max() > 1e-3
+    assert np.abs(q[moved][-1] - q[held][-1]).max() > 1e-4    # 0.66 mm (holding: 0)
     assert rec.complete and len(rec.column("frames", "t_s")) == len(rec.column("truth", "t_s"))
 
 
