@@ -130,7 +130,18 @@ def _parse_free(entry: str):
 
 
 def param_names(model: CalibratedModel, group: str) -> list[str]:
-    """Human names of a group's elements (e.g. ``zero[t3]``, ``base.rx``)."""
+    """Human names of a group's elements (e.g. ``zero[t3]``, ``base.rx``).
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    group : str
+        A parameter group (``zero``, ``base``, ...).
+
+    Returns
+    -------
+    list of str
+    """
     n = model.group(group).size
     if group == "base":
         return ["base.rx", "base.ry", "base.rz", "base.tx", "base.ty", "base.tz"]
@@ -207,6 +218,18 @@ def split(n: int, fraction: float, seed: int = 0):
     """Random held-out split: ``(train_index, test_index)``, test = ``round(fraction n)`` samples.
 
     Both sorted, so that each keeps the recording order.
+
+    Parameters
+    ----------
+    n : int
+        Samples.
+    fraction : float
+        Held-out fraction, in (0, 1).
+    seed : int
+
+    Returns
+    -------
+    train, test : ndarray of int
     """
     if not 0 < fraction < 1:
         raise InputError(f"holdout fraction must be in (0, 1), got {fraction}")
@@ -217,6 +240,21 @@ def split(n: int, fraction: float, seed: int = 0):
 
 def evaluate(model: CalibratedModel, q, tip, direction=None) -> dict:
     """Tip error statistics of ``model`` on (q, tip), in m.
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    q : array_like (n, n_tendons)
+        Displacements (m).
+    tip : array_like (n, 3)
+        Measured tips (m, sensor frame).
+    direction : array_like (n, n_tendons), optional
+        Direction each tendon last moved (backlash).
+
+    Returns
+    -------
+    dict
+        n, rmse, median, p95, max, aligned_rmse, mean_offset (m).
 
     Returns
     -------
@@ -269,6 +307,8 @@ class FitResult:
         Wall time of the fit.
     test : dict or None
         Held-out statistics, filled by the caller (:meth:`with_test`).
+    test_before : dict or None
+        The same statistics of the starting (nominal) model.
     """
 
     model: CalibratedModel
@@ -294,20 +334,57 @@ class FitResult:
         tb = None if start is None else evaluate(start, q, tip, direction)
         return replace(self, test=evaluate(self.model, q, tip, direction), test_before=tb)
 
+    def identified(self, max_corr: float = 0.99) -> list[str]:
+        """Per free parameter: "yes" if the data identify it, else "no: " and why.
+
+        Not identified: in a rank-deficient direction of the Jacobian, at a bound
+        (the data push it past its physical range), correlated beyond
+        ``max_corr`` with another parameter (only their combination is
+        determined), or with a standard error above a quarter of its range
+        (the warnings' criterion).
+
+        Parameters
+        ----------
+        max_corr : float
+
+        Returns
+        -------
+        list of str, one per entry of :attr:`names`
+        """
+        out = []
+        P = len(self.names)
+        for k, name in enumerate(self.names):
+            tagged = [w for w in self.warnings if name in w]
+            c = np.abs(self.corr[k]).copy()
+            c[k] = 0.0
+            j = int(np.argmax(c)) if P > 1 else 0
+            if any("rank deficient" in w for w in tagged):
+                out.append("no: rank deficient")
+            elif any("at its bound" in w for w in tagged):
+                out.append("no: at its bound")
+            elif P > 1 and c[j] > max_corr:
+                out.append(f"no: correlation {self.corr[k, j]:+.3f} with {self.names[j]}")
+            elif any("poorly determined" in w for w in tagged):
+                out.append("no: standard error > range / 4")
+            else:
+                out.append("yes")
+        return out
+
     def table(self) -> str:
-        """Human-readable report (mm and degrees)."""
+        """Human-readable report (mm and degrees), with which parameters the data identify."""
         lines = [f"model: {self.model.kind}" + (" + slack" if self.model.kind == "inextensible" and
                                                   self.model.slack else ""),
                  f"fit: {self.after['n']} samples, {len(self.names)} parameters, {self.nfev} evaluations, "
                  f"{self.seconds * 1e3:.0f} ms; loss {self.spec.loss} (f_scale {self.spec.f_scale * 1e3:g} mm)",
-                 "", f"{'parameter':<18}{'value':>12}{'std err':>12}  unit"]
-        for name, v, s in zip(self.names, self.values, self.se):
+                 "", f"{'parameter':<18}{'value':>12}{'std err':>12}  unit  identified by the data"]
+        for name, v, s, ident in zip(self.names, self.values, self.se, self.identified()):
             if name.startswith(("rotation", "angle", "base.r")):
-                lines.append(f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg")
+                row = f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg "
             elif name.startswith(("gain", "stiffness", "stiffening", "compression")):
-                lines.append(f"{name:<18}{v:>12.4f}{s:>12.4f}  -")
+                row = f"{name:<18}{v:>12.4f}{s:>12.4f}  -   "
             else:
-                lines.append(f"{name:<18}{v * 1e3:>12.3f}{s * 1e3:>12.3f}  mm")
+                row = f"{name:<18}{v * 1e3:>12.3f}{s * 1e3:>12.3f}  mm  "
+            lines.append(row + "  " + ident)
         lines.append("")
         lines.append(f"Jacobian rank {self.rank} of {len(self.names)}, condition {self.cond:.3g}")
         P = len(self.names)
@@ -332,6 +409,7 @@ class FitResult:
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
+        """FIT.json's content: model, spec, parameters with standard errors, correlations, errors (SI)."""
         hist, edges = np.histogram(self.residuals, bins=10)
         return {"format": "tdcr.fit_result", "version": 1, "model": self.model.to_dict(),
                 "spec": {"kind": self.spec.kind, "free": list(self.spec.free), "loss": self.spec.loss,
@@ -340,12 +418,13 @@ class FitResult:
                 "parameters": [{"name": n, "value": float(v), "se": float(s)}
                                for n, v, s in zip(self.names, self.values, self.se)],
                 "correlation": self.corr.tolist(), "condition": self.cond, "rank": self.rank,
-                "warnings": list(self.warnings), "fit": self.after, "fit_start": self.before,
+                "warnings": list(self.warnings), "identified": self.identified(), "fit": self.after, "fit_start": self.before,
                 "test": self.test, "test_start": self.test_before,
                 "residual_histogram_m": {"counts": hist.tolist(), "edges": edges.tolist()},
                 "nfev": self.nfev, "seconds": self.seconds}
 
     def to_json(self, **kw) -> str:
+        """:meth:`to_dict` as JSON text (``json.dumps`` keywords in ``kw``)."""
         return json.dumps(self.to_dict(), **kw)
 
 
@@ -452,7 +531,20 @@ class _Problem:
 
 
 def initial_base(model, q, tip, direction=None):
-    """base2sensor (6,) from a Kabsch alignment of the model's base-frame tips to the measured ones (N, 3)."""
+    """base2sensor (6,) from a Kabsch alignment of the model's base-frame tips to the measured ones (N, 3).
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    q : array_like (n, n_tendons)
+    tip : array_like (n, 3)
+    direction : array_like, optional
+
+    Returns
+    -------
+    ndarray (6,)
+        Rotation vector (rad) and translation (m).
+    """
     p = model.replace(base=np.zeros(6)).tip(q, direction)
     R, t = kabsch(p, tip)
     return np.concatenate([Rotation.from_matrix(R).as_rotvec(), t])
