@@ -406,15 +406,24 @@ class CalibratedModel:
     # --------------------------------------------------------------- inverse
 
     def inverse(self, target, q0=None, *, q_min=None, q_max=None, pretension=5e-4, iterations=60,
-                damping=1e-3, tol=1e-9):
-        """Tendon displacements that put the tip marker at ``target`` (damped least squares).
+                damping=1e-3, tol=1e-9, stall=1e-3, return_info=False):
+        """Tendon displacements that put the tip marker at ``target``, or at the nearest point it can reach.
 
-        Newton steps ``dq = J^T (J J^T + lambda^2 I)^-1 e`` on the model,
-        clipped to the bounds. In the inextensible model the common mode of
-        each segment's tendons does not move the robot: the steps use only the
-        differential modes and each segment's common mode is then set so that
-        its least-stretched tendon keeps ``pretension`` of stretch (m), i.e.
-        stays taut.
+        Bounded work whatever the target: the iteration stops at ``tol``, and
+        also when an iteration improves the worst tip error by less than a
+        fraction ``stall`` of it (a target off the reachable set: the solution
+        is then the nearest reachable point, where the error stops shrinking).
+
+        Inextensible model without axial compression (:meth:`_inverse_bend`):
+        the tip depends on the bends w alone, so the target is solved for in
+        bend space by Gauss-Newton on the kinematics (no equilibrium solve in
+        the loop), and q follows in closed form from the equilibrium
+        ``kappa w = G^T k tau`` with each segment's least-stretched tendon at
+        ``pretension``. Where that q leaves the bounds, and for the other
+        models: damped least squares in q, ``dq = J^T (J J^T + lambda^2 I)^-1 e``,
+        clipped to the bounds; in the inextensible model the steps use only
+        the differential modes and each segment's common mode is then set so
+        that its least-stretched tendon keeps ``pretension`` of stretch (m).
 
         Parameters
         ----------
@@ -427,10 +436,21 @@ class CalibratedModel:
         pretension : float
             Minimum stretch (m) on the least-pulled tendon of each segment
             (inextensible model only).
+        iterations : int
+            At most this many iterations.
+        damping : float
+            Damping lambda of the least-squares steps, relative to the robot's length.
+        tol : float
+            Tip error (m, per axis) at which a target counts as reached.
+        stall : float
+            Relative improvement of the tip error below which an iteration has stalled.
+        return_info : bool
+            Also return the iterations used (the largest over the batch).
 
         Returns
         -------
         q : ndarray, shape (..., n)
+        iterations : int, only with ``return_info``
         """
         target = np.asarray(target, dtype=float)
         if target.shape[-1:] != (3,):
@@ -441,11 +461,23 @@ class CalibratedModel:
         hi = np.broadcast_to(stroke if q_max is None else np.asarray(q_max, float), (n,))
         q = np.zeros(target.shape[:-1] + (n,)) if q0 is None else np.array(
             np.broadcast_to(q0, target.shape[:-1] + (n,)), dtype=float)
+        compress = self.kind == "inextensible" and bool(np.any(self.compression))
+        if self.kind == "inextensible" and not compress:
+            qb, used, inside = self._inverse_bend(target, q, pretension, lo, hi, iterations, tol, stall)
+            if np.all(inside):
+                return (qb, used) if return_info else qb
+            # where the bend-space solution needs more than the stroke: the bounded q iteration from there
+            q = np.where(inside[..., None], qb, np.clip(qb, lo, hi))
+        else:
+            used = 0
+        q, used_q = self._inverse_q(target, q, pretension, lo, hi, iterations, damping, tol, stall, compress)
+        return (q, used + used_q) if return_info else q
+
+    def _inverse_q(self, target, q, pretension, lo, hi, iterations, damping, tol, stall, compress):
+        """Damped least squares in q within the bounds (see :meth:`inverse`); (q, iterations used)."""
+        n = self.n_tendons
         seg_of = self.robot.tendon_segment
         m = len(self.robot.segments)
-        # With axial compression the common mode moves the tip too (it sets the tension that
-        # shortens the backbone): then every mode is used and the pretension is a floor.
-        compress = self.kind == "inextensible" and bool(np.any(self.compression))
         if self.kind == "inextensible" and not compress:
             # orthonormal basis of the differential modes (orthogonal to each segment's common mode)
             C = np.stack([(seg_of == j) / math.sqrt(np.sum(seg_of == j)) for j in range(m)], axis=1)
@@ -453,19 +485,95 @@ class CalibratedModel:
         else:
             B = np.eye(n)
         lam2 = (damping * self.robot.length) ** 2
-        for _ in range(iterations):
+        worst = np.inf
+        used = 0
+        for used in range(1, iterations + 1):  # noqa: B007 (the count is returned)
             if self.kind == "inextensible":
                 q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
             e = target - self.tip(q)
-            if np.max(np.abs(e), initial=0.0) < tol:
-                break
+            err = np.max(np.abs(e), initial=0.0)
+            if err < tol or err > worst * (1 - stall):
+                break                     # reached, or no longer improving: the nearest reachable point
+            worst = err
             JB = self.jacobian(q) @ B                                # (..., 3, n')
             JJt = JB @ np.swapaxes(JB, -1, -2) + lam2 * np.eye(3)
             dz = np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, e[..., None])[..., 0])
             q = np.clip(q + dz @ B.T, lo, hi)
         if self.kind == "inextensible":
             q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
-        return q
+        return q, used
+
+    def _tip_from_bend(self, w):
+        """Inextensible model without compression: tip marker (..., 3) in the sensor frame from bends (..., m, 2)."""
+        x = np.concatenate([np.broadcast_to(self.length, w.shape[:-1])[..., None], w], axis=-1)
+        T = K._transform_from_coords(x[..., 0, :]) if x.shape[-2] == 1 else \
+            K._compose(K._transform_from_coords(x))[..., -1, :, :]
+        return self._to_sensor(T[..., :3, :3] @ self.marker + T[..., :3, 3])
+
+    def _inverse_bend(self, target, q0, pretension, lo, hi, iterations, tol, stall):
+        """Bend-space inverse of the inextensible model: (q, iterations used, inside the bounds)."""
+        G, k, kappa = self._statics()
+        m = len(self.robot.segments)
+        batch = target.shape[:-1]
+        # start: the bilateral (linear) equilibrium of q0, exact while every tendon is taut
+        A = G.T * k
+        w = np.linalg.solve(np.diag(kappa) + A @ G, (self.effective(q0).reshape(-1, self.n_tendons) @ A.T).T).T
+        w = w.reshape(batch + (2 * m,))
+        h = 1e-6
+        E = np.eye(2 * m) * h
+        lam2 = (1e-6) ** 2
+        worst = np.inf
+        used = 0
+        for used in range(1, iterations + 1):  # noqa: B007 (the count is returned)
+            # one batched kinematics call: the point and its 2m forward differences
+            ww = np.concatenate([w[..., None, :], w[..., None, :] + E], axis=-2)
+            p = self._tip_from_bend(ww.reshape(ww.shape[:-1] + (m, 2)))
+            e = target - p[..., 0, :]
+            err = np.max(np.abs(e), initial=0.0)
+            if err < tol or err > worst * (1 - stall):
+                break
+            worst = err
+            J = np.swapaxes(p[..., 1:, :] - p[..., :1, :], -1, -2) / h       # (..., 3, 2m)
+            # Gauss-Newton (Levenberg-damped): a target off the surface converges to its nearest point
+            JtJ = np.swapaxes(J, -1, -2) @ J + lam2 * np.eye(2 * m)
+            dw = np.linalg.solve(JtJ, np.einsum("...ji,...j->...i", J, e)[..., None])[..., 0]
+            # at most 0.3 rad of bend a step: a far target cannot throw the iterate past a half turn
+            big = np.max(np.abs(dw), axis=-1, keepdims=True)
+            w = w + dw * np.minimum(1.0, 0.3 / np.maximum(big, 1e-300))
+        q = self._q_from_bend(w.reshape(batch + (m, 2)), pretension)
+        inside = np.all((q >= lo - 1e-12) & (q <= hi + 1e-12), axis=-1)
+        return q, used, inside
+
+    def _q_from_bend(self, w, pretension):
+        """Displacements (..., n) whose equilibrium is the bend w (..., m, 2), each segment's least-stretched
+        tendon at ``pretension``: solves kappa w + stiffening = G^T (k tau) for the tensions, then
+        u = G w + r with r = tau^-1 (the ramp inverted)."""
+        G, k, kappa = self._statics()
+        seg_of = self.robot.tendon_segment
+        m = len(self.robot.segments)
+        wf = w.reshape(-1, 2 * m)
+        f = wf * kappa + _stiffening_grad(wf, kappa, np.repeat(self.stiffening, 2))       # (N, 2m)
+        P = G.T * k                                                                      # (2m, n)
+        beta = self.slack_width if self.slack else None
+        tau_min = _ramp(np.array([float(pretension)]), beta)[0][0]
+        # the minimum-norm tensions, then each segment's common mode (in tension) lifted to the pretension
+        # and the equilibrium restored by a minimum-norm correction (exact when the common modes are
+        # null modes of P, as for evenly spaced tendons; a few rounds otherwise)
+        Pp = np.linalg.pinv(P)
+        tau = f @ Pp.T
+        for _ in range(4):
+            for j in range(m):
+                own = seg_of == j
+                tau[:, own] += (tau_min - tau[:, own].min(axis=1))[:, None]
+            tau = tau - (tau @ P.T - f) @ Pp.T
+        if beta is None:
+            r = tau
+        else:
+            tau = np.maximum(tau, 1e-18)
+            r = np.where(tau >= beta, tau, 2 * np.sqrt(beta * tau) - beta)
+        u = wf @ G.T + r
+        q = u / self.gain + self.zero
+        return q.reshape(w.shape[:-2] + (self.n_tendons,))
 
     def _set_pretension(self, q, pretension, lo, hi, floor_only=False):
         """Shift each segment's common mode so its least-stretched tendon has ``pretension`` of stretch

@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from tdcr.control.exceptions import InputError
 
-__all__ = ["SampleErrors", "settled_errors", "summarise"]
+__all__ = ["SampleErrors", "settled_errors", "summarise", "reach_distances", "rmse_floor"]
 
 
 @dataclass(frozen=True)
@@ -118,3 +118,51 @@ def summarise(errors: SampleErrors, prefix: str) -> dict:
 
 def errors_to_dict(errors: SampleErrors) -> dict:
     return {k: np.asarray(v).tolist() for k, v in asdict(errors).items()}
+
+
+def reach_distances(model, targets, limits, *, iterations: int = 200) -> np.ndarray:
+    """Distance (m) of each target to the model's reachable set within the actuator limits.
+
+    The model's inverse goes to the nearest reachable point when a target is
+    off its reachable set (:meth:`tdcr.calib.model.CalibratedModel.inverse`);
+    its remaining tip error is the distance. Targets are solved in order, each
+    warm-started from the last (a trajectory's neighbours are close).
+
+    Parameters
+    ----------
+    model : CalibratedModel
+    targets : array_like, shape (k, 3)
+        Desired tips in the model's sensor frame (m).
+    limits : tdcr.control.controllers.Limits
+        Displacement bounds and pretension, as the controllers use them.
+    iterations : int
+        Iteration cap per target (the inverse stops earlier when it stalls).
+
+    Returns
+    -------
+    ndarray, shape (k,)
+    """
+    targets = np.asarray(targets, dtype=float).reshape(-1, 3)
+    out = np.empty(len(targets))
+    q = None
+    for i, p in enumerate(targets):
+        q = model.inverse(p, q, q_min=limits.q_min, q_max=limits.q_max, pretension=limits.pretension,
+                          iterations=iterations, tol=1e-10, stall=1e-6)
+        out[i] = float(np.linalg.norm(model.tip(q) - p))
+    return out
+
+
+def rmse_floor(distances) -> float:
+    """The RMSE no controller of this model can beat: sqrt(mean(d^2)) of the reach distances (m).
+
+    Parameters
+    ----------
+    distances : array_like, shape (k,)
+        :func:`reach_distances` of a trajectory's samples.
+
+    Returns
+    -------
+    float
+    """
+    d = np.asarray(distances, dtype=float)
+    return float(np.sqrt(np.mean(d ** 2))) if d.size else 0.0
