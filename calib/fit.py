@@ -354,8 +354,9 @@ class FitResult:
 class _Problem:
     """Residuals and their vectorised forward-difference Jacobian."""
 
-    def __init__(self, packer, q, tip, direction, spec, nominal, body=None):
+    def __init__(self, packer, q, tip, direction, spec, nominal, body=None, rays=None):
         self.p, self.q, self.tip, self.dir, self.spec = packer, q, tip, direction, spec
+        self.rays = rays
         # body markers (N, K, 3), NaN where not seen: their residuals use the full model
         self.body = None if body is None else np.asarray(body, float)
         self.seen = None if body is None else np.isfinite(self.body)
@@ -388,8 +389,14 @@ class _Problem:
     def residual(self, x):
         self.nfev += 1
         model = self.p.model_of(x)
-        e = (self._post(model, self._tip2base(model, update=True)) - self.tip).ravel()
+        e = self._perp(self._post(model, self._tip2base(model, update=True)) - self.tip).ravel()
         return np.concatenate([e, self._body(model), self.prior_w[self.has_prior] * (x - self.x0_prior)[self.has_prior]])
+
+    def _perp(self, e):
+        """Tip errors (N, 3); with rays, only their components across the rays (what one camera sees)."""
+        if self.rays is None:
+            return e
+        return e - np.einsum("ni,ni->n", e, self.rays)[:, None] * self.rays
 
     def _body(self, model):
         if self.body is None:
@@ -443,7 +450,7 @@ class _Problem:
                 T = self._T_from_w(mk, w0 - np.einsum("nab,nb->na", Hinv, dg))
             else:
                 T = self._tip2base(mk, update=False)
-            J[: f0.size, k_] = (self._post(mk, T).ravel() - f0) / h
+            J[: f0.size, k_] = self._perp((self._post(mk, T).ravel() - f0).reshape(-1, 3) / h).ravel()
             if b0.size:
                 J[f0.size: f0.size + b0.size, k_] = (self._body(mk) - b0) / h
         for r_, k_ in enumerate(self.has_prior):
@@ -459,7 +466,7 @@ def initial_base(model, q, tip, direction=None):
 
 
 def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, init: CalibratedModel | None = None,
-        direction=None, markers=None) -> FitResult:
+        direction=None, markers=None, rays=None) -> FitResult:
     """Fit the free parameters of ``spec`` to measured tips.
 
     Parameters
@@ -480,6 +487,12 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         body, in ``robot.markers`` order, NaN where a marker was not seen
         (leave the tip marker's column NaN: ``tip`` carries it). They constrain
         the per-segment parameters the tip alone leaves correlated.
+    rays : array_like, shape (N, 3), optional
+        One camera: the direction of each sample's ray (camera centre through
+        ``tip``). The tip is then known only to lie on its ray, and the residual
+        is the model tip's distance to it: the error's component across the ray
+        (reprojection error times depth). One camera sees no scale along its
+        rays, so fix the base translation or the length (``spec.free``).
 
     Returns
     -------
@@ -505,10 +518,17 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         raise InputError(f"markers must have shape (N, {len(nominal.robot.markers)}, 3) for the robot's markers, "
                          f"got {body.shape}")
 
+    if rays is not None:
+        rays = np.asarray(rays, float)
+        if rays.shape != tip.shape:
+            raise InputError(f"rays must have the shape of tip {tip.shape}, got {rays.shape}")
+        rays = rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
     def solve(model0, qs, tips, dirs, max_nfev, tol=1e-8, sub=None):
         pk = _Packer(model0, spec)
         pr = _Problem(pk, qs, tips, dirs, spec, nominal,
-                      None if body is None else (body if sub is None else body[sub]))
+                      None if body is None else (body if sub is None else body[sub]),
+                      None if rays is None else (rays if sub is None else rays[sub]))
         x0 = np.clip(pk.x_of(model0), pk.lo + 1e-12, pk.hi - 1e-12)
         # Large problems: the dense SVD trf does each iteration on a (3N, P) Jacobian dominates
         # the time; LSMR solves the same trust-region subproblem iteratively.
@@ -609,8 +629,9 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
     sv_tip = np.linalg.svd(tip - tip.mean(0), compute_uv=False)
     if sv_tip[-1] < 1e-3 * sv_tip[0]:
         warnings.append("the tips lie in a plane: out-of-plane parameters are not identified by these data")
-    e = pr._post(model, model.tip2base(q, direction)) - tip
+    e = pr._perp(pr._post(model, model.tip2base(q, direction)) - tip)
+    before = pr._perp(pr._post(start, start.tip2base(q, direction)) - tip)
     return FitResult(model=model, names=names, values=values, se=se, corr=corr, cond=cond, rank=rank,
-                     warnings=warnings, before=evaluate(start, q, tip, direction), after=_stats(e),
+                     warnings=warnings, before=_stats(before), after=_stats(e),
                      residuals=np.linalg.norm(e, axis=1), spec=spec, nfev=int(res.nfev),
                      seconds=seconds)

@@ -410,9 +410,11 @@ class CalibratedModel:
         """Tendon displacements that put the tip marker at ``target``, or at the nearest point it can reach.
 
         Bounded work whatever the target: the iteration stops at ``tol``, and
-        also when an iteration improves the worst tip error by less than a
-        fraction ``stall`` of it (a target off the reachable set: the solution
-        is then the nearest reachable point, where the error stops shrinking).
+        also when two iterations in a row improve the worst tip error by less
+        than a fraction ``stall`` of its best so far (a target off the
+        reachable set: the solution is then the nearest reachable point, where
+        the error stops shrinking; one bad step far from the start, which the
+        undamped first steps of a batch can take, does not stop it).
 
         Inextensible model without axial compression (:meth:`_inverse_bend`):
         the tip depends on the bends w alone, so the target is solved for in
@@ -485,16 +487,16 @@ class CalibratedModel:
         else:
             B = np.eye(n)
         lam2 = (damping * self.robot.length) ** 2
-        worst = np.inf
+        worst, idle, patience = np.inf, 0, 2
         used = 0
         for used in range(1, iterations + 1):  # noqa: B007 (the count is returned)
             if self.kind == "inextensible":
                 q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
             e = target - self.tip(q)
             err = np.max(np.abs(e), initial=0.0)
-            if err < tol or err > worst * (1 - stall):
+            worst, idle = (err, 0) if err < worst * (1 - stall) else (worst, idle + 1)
+            if err < tol or idle >= patience:
                 break                     # reached, or no longer improving: the nearest reachable point
-            worst = err
             JB = self.jacobian(q) @ B                                # (..., 3, n')
             JJt = JB @ np.swapaxes(JB, -1, -2) + lam2 * np.eye(3)
             dz = np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, e[..., None])[..., 0])
@@ -522,7 +524,7 @@ class CalibratedModel:
         h = 1e-6
         E = np.eye(2 * m) * h
         lam2 = (1e-6) ** 2
-        worst = np.inf
+        worst, idle, patience = np.inf, 0, 2
         used = 0
         for used in range(1, iterations + 1):  # noqa: B007 (the count is returned)
             # one batched kinematics call: the point and its 2m forward differences
@@ -530,9 +532,9 @@ class CalibratedModel:
             p = self._tip_from_bend(ww.reshape(ww.shape[:-1] + (m, 2)))
             e = target - p[..., 0, :]
             err = np.max(np.abs(e), initial=0.0)
-            if err < tol or err > worst * (1 - stall):
+            worst, idle = (err, 0) if err < worst * (1 - stall) else (worst, idle + 1)
+            if err < tol or idle >= patience:
                 break
-            worst = err
             J = np.swapaxes(p[..., 1:, :] - p[..., :1, :], -1, -2) / h       # (..., 3, 2m)
             # Gauss-Newton (Levenberg-damped): a target off the surface converges to its nearest point
             JtJ = np.swapaxes(J, -1, -2) @ J + lam2 * np.eye(2 * m)

@@ -118,8 +118,12 @@ def _session(p: argparse.ArgumentParser):
                    help="closed-loop controller (default pi)")
     p.add_argument("--gain", action="append", default=[], metavar="NAME=VALUE",
                    help="a setting of the controller, e.g. kp=0.5 (repeatable; names: docs/extending.md)")
-    p.add_argument("--kind", default="extensible", choices=("extensible", "inextensible"),
-                   help="backbone model to fit and control with")
+    p.add_argument("--kind", default="auto", choices=("auto", "extensible", "inextensible"),
+                   help="backbone model to fit and control with (default auto: both fitted, the better on "
+                        "held-out samples used)")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when calibration is worse than nominal on held-out data or the closed loop is "
+                        "worse than the open loop")
     p.add_argument("--modes", nargs="+", default=None, metavar="MODE",
                    help="subset of open_loop_nominal open_loop_calibrated closed_loop")
     p.add_argument("--quick", type=int, nargs="?", const=4, default=0, metavar="N",
@@ -148,6 +152,11 @@ def _session(p: argparse.ArgumentParser):
         print(table(compare([args.out])))
         print(f"session folder: {args.out} (report.md, report.json, trajectories.png, errors.png"
               + (", session.rrd" if opts.rerun else "") + f"); {report['wall_s']:.0f} s")
+        for w in report.get("warnings", []):
+            print(f"WARNING: {w}", file=sys.stderr)
+        if opts.strict and report.get("warnings"):
+            print(f"tdcr session --strict: {len(report['warnings'])} warning(s): exit 1", file=sys.stderr)
+            return 1
         return 0
     return run
 
@@ -181,7 +190,8 @@ def session_options_from_args(args: argparse.Namespace):
         if not eq or not name.strip():
             raise _ControlInputError(f"--gain {g!r}: expected NAME=VALUE")
     return SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
-                          controller=args.controller, gains=tuple(gains), kind=args.kind, quick=args.quick,
+                          controller=args.controller, gains=tuple(gains), kind=args.kind, strict=args.strict,
+                          quick=args.quick,
                           codec=args.codec, modes=tuple(args.modes) if args.modes else MODES,
                           video=not args.no_video, rerun=not args.no_rerun, faults=faults, rig=args.rig,
                           plant=args.plant, config=args.config, dry_run=args.dry_run)

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from tdcr.control.exceptions import FileFormatError, InputError
-from tdcr.control.metrics import settled_errors, summarise
+from tdcr.control.metrics import rmse_floor, settled_errors, summarise
 from tdcr.control.session import MODES as MODE_ORDER
 
 __all__ = ["RunData", "load_run", "find_runs", "compare", "table", "plot_runs", "report_markdown"]
@@ -43,6 +43,10 @@ class RunData:
         if self.tip_true is not None:
             out.update(summarise(settled_errors(self.samples_t[:n], self.samples_tip[:n], self.t_s, self.tip_true,
                                                 None, t_end=t_end), "true"))
+        reach = self.meta.get("reach_distances_m")
+        if reach is not None and len(reach) == len(self.samples_t):
+            # the session's calibrated model could come no closer to these targets (tdcr.control.metrics)
+            out["rmse_floor_m"] = rmse_floor(np.asarray(reach[:n], dtype=float))
         return out
 
 
@@ -143,8 +147,8 @@ def compare(paths) -> list[dict]:
 
 def table(rows) -> str:
     """The comparison table in mm, as the terminal shows it."""
-    head = ["run", "RMSE vision", "RMSE true", "mean true", "max true", "max vision", "settle med", "settle max",
-            "samples"]
+    head = ["run", "RMSE vision", "RMSE true", "floor", "mean true", "max true", "max vision", "settle med",
+            "settle max", "samples"]
     lines = []
 
     def mm(v):
@@ -153,7 +157,8 @@ def table(rows) -> str:
     def s(v):
         return "-" if v is None else f"{v:.2f}"
     for r in rows:
-        lines.append([r["run"], mm(r.get("rmse_vision_m")), mm(r.get("rmse_true_m")), mm(r.get("mean_true_m")),
+        lines.append([r["run"], mm(r.get("rmse_vision_m")), mm(r.get("rmse_true_m")), mm(r.get("rmse_floor_m")),
+                      mm(r.get("mean_true_m")),
                       mm(r.get("max_true_m")), mm(r.get("max_vision_m")),
                       s(r.get("settling_median_true_s", r.get("settling_median_vision_s"))),
                       s(r.get("settling_max_true_s", r.get("settling_max_vision_s"))),
@@ -164,7 +169,8 @@ def table(rows) -> str:
     for l in lines:
         out.append("  ".join(c.rjust(x) if i else c.ljust(x) for i, (c, x) in enumerate(zip(l, w))))
     out.append("(mm; settling in s to within 1 mm, true where known; RMSE over the trajectory's samples, "
-               "each taken at the end of its hold)")
+               "each taken at the end of its hold; floor: the RMSE the session's calibrated model could not beat, "
+               "its targets' distances to its reachable set within the actuator limits)")
     return "\n".join(out)
 
 
@@ -234,13 +240,18 @@ def plot_runs(runs: dict, out) -> list[Path]:
 def report_markdown(report: dict) -> str:
     """report.md of a session: the table, the calibration and fit figures, events."""
     mm = lambda v: "-" if v is None else f"{v * 1e3:.2f}"  # noqa: E731
-    lines = [f"# tdcr session: {report.get('robot')}, {report.get('rig')} rig, seed {report.get('seed')}", "",
-             "| mode | RMSE vision (mm) | RMSE true (mm) | max true (mm) | settling median (s) | fault |",
-             "|---|---|---|---|---|---|"]
+    lines = [f"# tdcr session: {report.get('robot')}, {report.get('rig')} rig, seed {report.get('seed')}", ""]
+    if report.get("warnings"):
+        lines += ["## Warnings", ""] + [f"- **WARNING**: {w}" for w in report["warnings"]] + [""]
+    lines += ["| mode | RMSE vision (mm) | RMSE true (mm) | floor (mm) | max true (mm) | settling median (s) | fault |",
+              "|---|---|---|---|---|---|---|"]
     for mode, s in report.get("modes", {}).items():
         lines.append(f"| {mode} | {mm(s.get('rmse_vision_m'))} | {mm(s.get('rmse_true_m'))} | "
-                     f"{mm(s.get('max_true_m'))} | {s.get('settling_median_true_s') or '-'} | {s.get('fault') or ''} |")
-    lines += ["", "RMSE over the trajectory's samples, each at the end of its hold (the seed paper's Eq. 8).", "",
+                     f"{mm(s.get('rmse_floor_m'))} | {mm(s.get('max_true_m'))} | "
+                     f"{s.get('settling_median_true_s') or '-'} | {s.get('fault') or ''} |")
+    lines += ["", "RMSE over the trajectory's samples, each at the end of its hold (the seed paper's Eq. 8). "
+              "Floor: the RMSE the calibrated model cannot beat, from its targets' distances to its reachable "
+              "set within the actuator limits.", "",
               "![trajectories](trajectories.png)", "", "![errors](errors.png)", "", "## Cameras", ""]
     for c in report.get("camera_calibration", {}).get("cameras", []):
         lines.append(f"- camera {c.get('camera')}: reprojection {c.get('reprojection_rms_px')} px, focal error "
@@ -249,8 +260,24 @@ def report_markdown(report: dict) -> str:
     f = report.get("fit", {})
     if f:
         lines += ["", "## Fit", "",
+                  f"Backbone: {f.get('kind', '-')} (chosen by {f.get('chosen_by', '-')}). "
                   f"Held-out RMSE {mm(f['held_out']['rmse'])} mm on {f.get('n_test')} excitation samples "
-                  f"(nominal model: {mm(f['held_out_nominal']['rmse'])} mm); fitted in {f['seconds']:.2f} s.", ""]
+                  f"(nominal model: {mm(f['held_out_nominal']['rmse'])} mm); fitted in {f['seconds']:.2f} s.", "",
+                  "| kind | held-out RMSE (mm) | nominal held-out RMSE (mm) | cross-validated RMSE (mm) |",
+                  "|---|---|---|---|"]
+        for k, sc in f.get("kinds", {}).items():
+            lines.append(f"| {k} | {mm(sc['held_out']['rmse'])} | {mm(sc['held_out_nominal']['rmse'])} | "
+                         f"{mm(sc.get('cv_rmse'))} |")
+        lines.append("")
+        ex, rc = report.get("excitation", {}), report.get("reachability", {})
+        if ex:
+            lines.append(f"Excitation: {ex.get('samples')} settled samples, {ex.get('back_offs', 0)} back-off(s) "
+                         f"(common mode at {100 * ex.get('common_mode_scale', 1):.0f} %).")
+        if rc:
+            lines.append(f"Reachability ({rc.get('model')} model): {rc.get('out_of_reach')} of {rc.get('samples')} "
+                         f"targets out of reach, up to {mm(rc.get('max_distance_m'))} mm; RMSE floor "
+                         f"{mm(rc.get('rmse_floor_m'))} mm.")
+        lines.append("")
         for p in f.get("parameters", []) if isinstance(f.get("parameters"), list) else []:
             lines.append(f"- {p.get('name')}: {p.get('value')} +- {p.get('se')}")
     lines += ["", "## Events", ""] + [f"- {t} s: {m}" for t, m in report.get("events", [])]

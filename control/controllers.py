@@ -38,7 +38,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from tdcr.control.exceptions import InputError, RigFault
 
-__all__ = ["Controller", "Limits", "ControllerStats", "OpenLoop", "TaskSpacePI", "ResolvedRate", "Broyden",
+__all__ = ["Controller", "Limits", "ControllerStats", "OpenLoop", "ExcitationPlayback", "TaskSpacePI", "ResolvedRate", "Broyden",
            "make_controller", "register_controller", "controller_gains", "CONTROLLERS"]
 
 #: Closed-loop controllers by name: name -> class (filled by :func:`register_controller`).
@@ -88,6 +88,10 @@ class Controller(Protocol):
 
     def reset(self) -> None:
         """Forget the state of the last run."""
+
+    def back_off(self, t_s, tendon) -> bool:
+        """Asked by the run loop when actuator ``tendon`` stalls: True if the controller eased its
+        commands and the run may go on, False to stop the run (the default)."""
 
 
 @dataclass(frozen=True)
@@ -175,6 +179,89 @@ class _Controller:
     def reset(self):
         """Forget the last command (the next step starts from the homed zero)."""
         self.q = None
+
+    def back_off(self, t_s, tendon) -> bool:
+        """A stalled actuator stops the run (a test run must not be altered behind the user's back).
+
+        Parameters
+        ----------
+        t_s : float
+        tendon : int
+
+        Returns
+        -------
+        bool
+            False.
+        """
+        return False
+
+
+class ExcitationPlayback(_Controller):
+    """Plays an excitation's displacements (``traj.q``), and eases them when an actuator stalls.
+
+    Each sample's command is its bend plus ``scale`` times its common mode
+    (``traj.common``). On a stall (:meth:`back_off`) the common-mode scale is
+    halved; once it is below 1/8 the bend is scaled down too, by ``bend_scale``
+    halving. The robot is of unknown physics (an inextensible rod turns a
+    common-mode pull into tension only), so the excitation gives way instead
+    of stopping: the fit needs its samples, not the last millimetre of pull.
+    After ``max_back_offs`` the run stops as any other.
+
+    Parameters
+    ----------
+    traj : Trajectory
+        :func:`tdcr.control.trajectories.excitation_trajectory`.
+    robot : Robot
+        Which segment each tendon belongs to.
+    limits : Limits
+    dt : float
+    max_back_offs : int
+    """
+
+    kind = "excitation"
+
+    def __init__(self, traj, robot, limits: Limits, dt: float = 1 / 30, *, max_back_offs: int = 6):
+        super().__init__(None, limits, dt)
+        self.traj = traj
+        common = np.zeros((len(traj.t_s), len(robot.segments))) if traj.common is None else traj.common
+        self._common = np.asarray(common, dtype=float)[:, robot.tendon_segment]      # per tendon
+        self._bend = traj.q - self._common
+        self.scale, self.bend_scale = 1.0, 1.0
+        self.max_back_offs = int(max_back_offs)
+        self.back_offs = 0
+
+    def step(self, t_s, target=None, measured=None, tracking_ok=True, q_measured=None):
+        """The sample held at ``t_s``: bend and common mode, each at its current scale (clamped, slewed)."""
+        self.stats.steps += 1
+        k = self.traj.index(t_s)
+        q = self.bend_scale * self._bend[k] + self.scale * self._common[k]
+        self.q = self._clamped(q)
+        return self.q
+
+    def back_off(self, t_s, tendon) -> bool:
+        """Halve the common mode (then the bend); False once ``max_back_offs`` are used.
+
+        Parameters
+        ----------
+        t_s : float
+        tendon : int
+            The stalled actuator.
+
+        Returns
+        -------
+        bool
+        """
+        if self.back_offs >= self.max_back_offs:
+            return False
+        self.back_offs += 1
+        if self.scale > 1 / 8:
+            self.scale *= 0.5
+            what = f"common mode to {100 * self.scale:.0f} %"
+        else:
+            self.bend_scale *= 0.5
+            what = f"bends to {100 * self.bend_scale:.0f} % (common mode at {100 * self.scale:.0f} %)"
+        self.stats.events.append((t_s, f"actuator {tendon} stalled: excitation backed off, {what}"))
+        return True
 
 
 @register_controller("open_loop")

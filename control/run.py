@@ -116,7 +116,8 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     extra_meta : dict, optional
         More recording.json fields.
     stall_detector : bool
-        Stop the run on a stalled actuator.
+        Watch for a stalled actuator: the controller may back off
+        (``controller.back_off``, an excitation does), else the run stops.
     position : int, optional
         Row of the progress bar.
     codec : str
@@ -197,7 +198,10 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
                 viz.log_run_frame(name, i, s, frames, r, target, controller, per_camera=dets)
             if stall is not None:
                 bad = stall.update(s.q_cmd, s.q_enc)
-                if bad is not None:
+                if bad is not None and controller.back_off(s.t_s, bad):
+                    # the controller eased its commands (an excitation): watch the actuators afresh
+                    stall = StallDetector(robot.n_tendons, rig.fps)
+                elif bad is not None:
                     raise RigFault(f"actuator {bad} stalled at t = {s.t_s:.2f} s: commanded "
                                    f"{s.q_cmd[bad] * 1e3:.2f} mm, encoder {s.q_enc[bad] * 1e3:.2f} mm and not moving "
                                    f"for {stall.window / rig.fps:.2f} s; run stopped, actuators held")

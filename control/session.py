@@ -30,20 +30,23 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tdcr.calib.fit import FitSpec, evaluate, fit, split
+import numpy as np
+from tdcr.calib.fit import FitSpec, evaluate, fit
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
-from tdcr.control.controllers import Limits, OpenLoop, make_controller
+from tdcr.control.controllers import ExcitationPlayback, Limits, OpenLoop, make_controller
 from tdcr.control.exceptions import InputError
 from tdcr.control.eyes import make_eyes
+from tdcr.control.metrics import reach_distances, rmse_floor
 from tdcr.control.recording import jsonable, write_json_atomic, write_text_atomic
 from tdcr.control.rigs import Faults, RigOptions, open_rig
 from tdcr.control.run import RunResult, run_trajectory, settled_pairs
 from tdcr.control.trajectories import excitation_trajectory, load_test_trajectory, quick_trajectory, with_lead_in
+from tdcr.tracking.camera import camera_center
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SessionOptions", "Faults", "run_session", "dry_run", "MODES", "fit_session_model"]
+__all__ = ["SessionOptions", "Faults", "run_session", "dry_run", "MODES", "fit_session_model", "fit_rays"]
 
 #: The test runs of a session, in report order.
 MODES = ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
@@ -79,7 +82,11 @@ class SessionOptions:
     dry_run : bool
         Hardware: open nothing that moves.
     kind : str
-        Backbone model fitted and used: ``extensible`` or ``inextensible``.
+        Backbone model fitted and used: ``auto`` (default: both fitted, the one
+        with the lower held-out error chosen), ``extensible`` or ``inextensible``.
+    strict : bool
+        Exit non-zero (``tdcr session --strict``) when the session warns that
+        calibration or feedback made things worse (``report["warnings"]``).
     excitation_samples : int
         Configurations held during the excitation run.
     hold_s : float
@@ -117,7 +124,8 @@ class SessionOptions:
     plant: str = "spring"
     config: str | None = None
     dry_run: bool = False
-    kind: str = "extensible"
+    kind: str = "auto"
+    strict: bool = False
     excitation_samples: int = 36
     hold_s: float = 1.2
     quick: int = 0
@@ -144,8 +152,8 @@ class SessionOptions:
             raise InputError(f"--codec must be one of {sorted(CODECS)}, got {self.codec!r}")
         if int(self.quick) != self.quick or self.quick < 0:
             raise InputError(f"--quick takes a whole number of samples to step by, got {self.quick!r}")
-        if self.kind not in ("extensible", "inextensible"):
-            raise InputError(f"--kind must be extensible or inextensible, got {self.kind!r}")
+        if self.kind not in ("auto", "extensible", "inextensible"):
+            raise InputError(f"--kind must be auto, extensible or inextensible, got {self.kind!r}")
         from tdcr.control.controllers import CONTROLLERS, controller_gains
         if self.controller not in CONTROLLERS or self.controller == "open_loop":
             raise InputError(f"--controller must be one of {sorted(set(CONTROLLERS) - {'open_loop'})}, "
@@ -165,8 +173,79 @@ class SessionOptions:
 
 
 
-def fit_session_model(robot: Robot, q, tip, kind: str, *, seed: int = 0):
+def _fit_spec(kind: str, center=None) -> FitSpec:
+    # Free: effective length, tendon offset, pattern rotation, per-tendon zero offsets and the base pose
+    # (the vision frame is the calibrated base target, which is not exactly the robot's base: tilt).
+    # A weak prior keeps weakly identified parameters near nominal. One camera sees no scale along its
+    # rays (a robot twice as long and far looks the same), so there the base's position stays where the
+    # camera's calibration put it and only its rotation is free.
+    # The inextensible model's bend lags the tendons by its backbone-to-tendon stiffness ratio (0.03 on the
+    # rod plant against the nominal 0.01: 8 mm at the seed's bend), so that is free too.
+    base = "base" if center is None else "base[0,1,2]"
+    free = ("length", "offset", "rotation", "zero", base) + (("stiffness",) if kind == "inextensible" else ())
+    # (and no multi-start: each start would realign the whole base pose, translation too, to the points)
+    return FitSpec(kind=kind, free=free, loss="soft_l1", f_scale=5e-3, prior={"zero": 5e-3, "rotation": 0.2},
+                   sigma_tip=2e-4, **({} if center is None else {"starts": 1}))
+
+
+def fit_rays(q, tip, robot: Robot, spec: FitSpec, center=None, *, init=None):
+    """The fit of :func:`tdcr.calib.fit.fit`, or with one camera its fit to rays.
+
+    One camera measures a direction, not a point: the tip lies somewhere on the
+    ray from the camera centre through its pixel (here through the tracked
+    tip, which the single-camera eyes put on that ray, at the depth of the
+    plane they assume: wrong wherever the robot leaves it, as the excitation
+    does). The fit then minimises the model tips' distances to their rays
+    (``fit(..., rays=)``: reprojection error times depth).
+
+    Parameters
+    ----------
+    q, tip : ndarray, (n, n_tendons), (n, 3)
+    robot : Robot
+    spec : FitSpec
+    center : array_like (3,), optional
+        Camera centre in the base frame (m); None: ``tip`` are points (two or more cameras).
+    init : CalibratedModel, optional
+
+    Returns
+    -------
+    tdcr.calib.fit.FitResult
+    """
+    if center is None:
+        return fit(q, tip, robot, spec, init=init)
+    # started from the nominal model: without ``init`` the fit would set the base pose from the points
+    model = CalibratedModel.nominal(robot, kind=spec.kind) if init is None else init
+    return fit(q, tip, robot, spec, init=model, rays=tip - np.asarray(center, dtype=float))
+
+
+def _errors(model, q, tip, center=None):
+    """Per-sample model errors (m): distances to the tips, or with one camera to the rays through them."""
+    e = model.tip(q) - tip
+    if center is not None:
+        d = tip - np.asarray(center, dtype=float)
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        e = e - np.einsum("ij,ij->i", e, d)[:, None] * d
+    return np.linalg.norm(e, axis=1)
+
+
+def _scores(model, q, tip, center=None) -> dict:
+    """:func:`tdcr.calib.fit.evaluate`, or with one camera the statistics of the ray distances."""
+    if center is None:
+        return evaluate(model, q, tip)
+    e = _errors(model, q, tip, center)
+    return {"n": int(len(e)), "rmse": float(np.sqrt(np.mean(e ** 2))), "median": float(np.median(e)),
+            "max": float(np.max(e)), "metric": "distance to the camera ray"}
+
+
+def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0, center=None):
     """Fit on 2/3 of the excitation samples, score on the held-out third, then refit on all.
+
+    With ``kind="auto"`` both backbone kinds are fitted and scored on the
+    same held-out samples (3-fold cross-validation: every sample is held out
+    once); the one with the lower cross-validated RMSE is refitted on all
+    samples and returned. A spring backbone shortens under a
+    common-mode pull and an inextensible rod does not: the held-out samples
+    say which the robot is, the user need not.
 
     Parameters
     ----------
@@ -174,28 +253,47 @@ def fit_session_model(robot: Robot, q, tip, kind: str, *, seed: int = 0):
     q, tip : ndarray, (n, n_tendons), (n, 3)
         Settled encoder displacements and tracked tips (m).
     kind : str
-        ``extensible`` or ``inextensible``.
+        ``auto``, ``extensible`` or ``inextensible``.
     seed : int
         Seed of the split.
+    center : array_like (3,), optional
+        One camera: its centre in the base frame (m). Each tip is then only a
+        ray (centre through the tracked tip): the fit minimises the model tips'
+        distances to their rays (:func:`fit_rays`), and errors are those distances.
 
     Returns
     -------
     result : tdcr.calib.fit.FitResult
+        The chosen kind's fit on all samples.
     scores : dict
-
-    Free: effective length, tendon offset, pattern rotation, per-tendon zero
-    offsets and the base pose (the vision frame is the calibrated base
-    target, which is not exactly the robot's base: tilt). A weak prior keeps
-    weakly identified parameters near nominal.
+        ``held_out``, ``held_out_nominal`` (the chosen kind, first fold), ``cv_rmse``, ``kind`` (chosen),
+        ``chosen_by``, ``kinds`` {kind: {held_out, held_out_nominal, cv_rmse}} for every kind fitted,
+        ``n_train``, ``n_test``.
     """
-    spec = FitSpec(kind=kind, free=("length", "offset", "rotation", "zero", "base"), loss="soft_l1",
-                   f_scale=5e-3, prior={"zero": 5e-3, "rotation": 0.2}, sigma_tip=2e-4)
-    train, test = split(len(q), 1 / 3, seed)
-    res = fit(q[train], tip[train], robot, spec)
-    held = evaluate(res.model, q[test], tip[test])
-    nominal = evaluate(CalibratedModel.nominal(robot, kind=kind), q[test], tip[test])
-    full = fit(q, tip, robot, spec, init=res.model)
-    return full, {"held_out": held, "held_out_nominal": nominal, "n_train": int(len(train)), "n_test": int(len(test))}
+    kinds = ("extensible", "inextensible") if kind == "auto" else (kind,)
+    n = len(q)
+    # three folds: every sample is held out once (a single third of 18 quick samples let one slack pose,
+    # the homed q = 0, decide the choice); the first fold's test third is the reported held-out split
+    folds = np.array_split(np.random.default_rng(seed).permutation(n), 3)
+    per_kind, fits = {}, {}
+    for k in kinds:
+        errs = []
+        for f, test in enumerate(folds):
+            train = np.setdiff1d(np.arange(n), test)
+            res = fit_rays(q[train], tip[train], robot, _fit_spec(k, center), center)
+            errs.append(_errors(res.model, q[test], tip[test], center))
+            if f == 0:
+                fits[k] = res
+                per_kind[k] = {"held_out": _scores(res.model, q[test], tip[test], center),
+                               "held_out_nominal": _scores(CalibratedModel.nominal(robot, kind=k), q[test],
+                                                           tip[test], center)}
+        e = np.concatenate(errs)
+        per_kind[k]["cv_rmse"] = float(np.sqrt(np.mean(e ** 2)))
+    best = min(kinds, key=lambda k: per_kind[k]["cv_rmse"])
+    full = fit_rays(q, tip, robot, _fit_spec(best, center), center, init=fits[best].model)
+    return full, {**per_kind[best], "kind": best,
+                  "chosen_by": "3-fold cross-validated RMSE" if kind == "auto" else "--kind",
+                  "kinds": per_kind, "n_train": int(n - len(folds[0])), "n_test": int(len(folds[0]))}
 
 
 def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, rig=None, rerun_args=None) -> dict:
@@ -223,6 +321,8 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
                          f"{robot.name!r}, got {stall[0]}")
     # a bad trajectory file fails now, before any rig starts or anything is written
     test_traj = load_test_trajectory(opts.trajectory, robot)
+    if opts.n_cameras == 1:
+        _check_one_camera(test_traj, robot)
     if rig is None:
         rig = open_rig(opts.rig, robot, opts.rig_options())
     unsupported = [k for k in opts.faults.kinds() if k not in rig.faults]
@@ -252,41 +352,68 @@ def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, r
         print(msg, file=sys.stderr)
 
     cameras = _calibrate(rig, out, opts, report, say, viz)
+    if len(cameras) == 1:
+        _check_one_camera(test_traj, robot)
     limits = Limits.from_robot(robot)
-    nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick))
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
     exc = with_lead_in(excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)),
                                              opts.hold_s), opts.lead_in_s)
 
-    # 2. excitation (open loop on nominal displacements)
-    exc_run = run_trajectory("excitation", rig.fresh(), make_eyes(cameras, robot),
-                             OpenLoop(nominal, limits, 1 / opts.fps), exc, out / "excitation", cameras=cameras,
-                             video=opts.video, viz=viz, progress=opts.progress, codec=opts.codec)
+    # 2. excitation: bends and a small common mode played as displacements, eased on a stalled actuator
+    exc_ctrl = ExcitationPlayback(exc, robot, limits, 1 / opts.fps)
+    exc_run = run_trajectory("excitation", rig.fresh(), make_eyes(cameras, robot), exc_ctrl, exc,
+                             out / "excitation", cameras=cameras, video=opts.video, viz=viz, progress=opts.progress,
+                             codec=opts.codec)
+    for t_ev, msg in exc_run.events:
+        say(f"excitation t={t_ev:.2f} s: {msg}")
     q_fit, tip_fit = settled_pairs(exc_run)
-    say(f"excitation: {len(q_fit)} settled samples")
+    report["excitation"] = {"samples": int(len(q_fit)), "back_offs": exc_ctrl.back_offs,
+                            "common_mode_scale": exc_ctrl.scale, "bend_scale": exc_ctrl.bend_scale}
+    say(f"excitation: {len(q_fit)} settled samples" + (f", backed off {exc_ctrl.back_offs} time(s)"
+                                                        if exc_ctrl.back_offs else ""))
 
-    # 3. fit
+    # 3. fit (both backbone kinds unless --kind says which)
     t0 = time.perf_counter()
-    result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed)
+    # one camera sees rays: the fit takes them as such (the plane its eyes assume is wrong off the test's plane)
+    center = camera_center(cameras[0]) if len(cameras) == 1 else None
+    result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed, center=center)
     model = result.model
+    nominal = CalibratedModel.nominal(robot, kind=model.kind)
     write_text_atomic(out / "fit.json", result.to_json())
     report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
                      "parameters": jsonable(result.to_dict().get("parameters", {}))}
-    say(f"fit in {report['fit']['seconds']:.2f} s: held-out RMSE "
-        f"{fit_eval['held_out']['rmse'] * 1e3:.2f} mm (nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
+    for k, sc in fit_eval["kinds"].items():
+        say(f"fit {k}: held-out RMSE {sc['held_out']['rmse'] * 1e3:.2f} mm "
+            f"(nominal {sc['held_out_nominal']['rmse'] * 1e3:.2f} mm), cross-validated {sc['cv_rmse'] * 1e3:.2f} mm")
+    say(f"fit in {report['fit']['seconds']:.2f} s: {model.kind} backbone (chosen by {fit_eval['chosen_by']}), "
+        f"held-out RMSE {fit_eval['held_out']['rmse'] * 1e3:.2f} mm "
+        f"(nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
+
+    # reachability: how close the calibrated model can come to each target within the actuator limits
+    reach = reach_distances(model, test_traj.tip, limits)
+    report["reachability"] = {"model": model.kind, "rmse_floor_m": rmse_floor(reach),
+                              "max_distance_m": float(reach.max()), "out_of_reach": int(np.sum(reach > 1e-4)),
+                              "samples": int(len(reach)), "distances_m": reach.tolist()}
+    say(f"reachability: {int(np.sum(reach > 1e-4))} of {len(reach)} targets out of the calibrated model's reach "
+        f"(> 0.1 mm), up to {reach.max() * 1e3:.2f} mm: RMSE floor {rmse_floor(reach) * 1e3:.2f} mm")
 
     # 4. test runs: independent given the fit, so on a rig that can make independent copies they run in parallel
-    runs = _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, test_traj, viz, rerun_args)
+    runs = _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, test_traj, viz, rerun_args,
+                      {"reach_distances_m": reach.tolist()})
     for mode, run in runs.items():
+        n_done = test_traj.index(run.t_s[-1]) + 1 if len(run.t_s) else 0
+        run.summary["rmse_floor_m"] = rmse_floor(reach[:n_done])
         report["modes"][mode] = jsonable(run.summary)
         for t_ev, msg in run.events:
             say(f"{mode} t={t_ev:.2f} s: {msg}")
         s = run.summary
         say(f"{mode}: RMSE vision {_mm(s.get('rmse_vision_m'))} mm"
             + (f", true {_mm(s.get('rmse_true_m'))} mm" if "rmse_true_m" in s else "")
+            + f" (reachability floor {_mm(s['rmse_floor_m'])} mm)"
             + (f" [{s['fault']}]" if s.get("fault") else ""))
+    report["warnings"] = _warnings(report, say)
 
     # 5. report
     _write_report(out, report, runs, opts, viz, t_start)
@@ -317,7 +444,6 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
     InputError
         What is not ready (e.g. a camera without its calibration file or base2camera).
     """
-    nominal = CalibratedModel.nominal(robot, kind=opts.kind)
     limits = Limits.from_robot(robot)
     exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
     traj = quick_trajectory(test_traj, int(opts.quick)) if opts.quick else test_traj
@@ -336,7 +462,7 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
     plan.append(f"excitation: {len(exc.t_s)} configurations, {exc.duration + opts.lead_in_s:.0f} s")
     for mode in opts.modes:
         plan.append(f"{mode}: trajectory {traj.name!r}, {len(traj.t_s)} samples, {traj.duration + opts.lead_in_s:.0f} s")
-    q0 = OpenLoop(nominal, limits, 1 / opts.fps)._inverse(exc.tip[1], None)
+    q0 = limits.clamp(exc.q[1])
     plan.append("first excitation command after home: q = [" + ", ".join(f"{v * 1e3:.2f}" for v in q0) + "] mm")
     with rig:
         rig.start()
@@ -367,7 +493,7 @@ def _calibrate(rig, out, opts, report, say, viz):
     return cameras
 
 
-def _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, traj, viz, rerun_args) -> dict:
+def _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, traj, viz, rerun_args, meta=None) -> dict:
     """The test runs, one per mode; in worker processes when the rig declares ``parallel``."""
     jobs = []
     for mode in opts.modes:
@@ -375,7 +501,7 @@ def _test_runs(rig, out, robot, opts, cameras, nominal, model, limits, traj, viz
         if mode == "closed_loop":
             r.inject(opts.faults)
         jobs.append((mode, r, out, robot, opts, cameras, nominal, model, limits, traj, viz is not None,
-                     viz.recording_id if viz is not None else None, rerun_args))
+                     viz.recording_id if viz is not None else None, rerun_args, meta))
     workers = min(len(jobs), os.cpu_count() or 1, opts.workers) if rig.parallel else 1
     if workers > 1:
         import multiprocessing as mp
@@ -408,7 +534,7 @@ def _write_report(out, report, runs, opts, viz, t_start):
 
 def _run_mode(job, viz=None) -> RunResult:
     """One test run (a worker process's job, or inline)."""
-    mode, rig, out, robot, opts, cameras, nominal, model, limits, traj, log_rrd, recording_id, rerun_args = job
+    mode, rig, out, robot, opts, cameras, nominal, model, limits, traj, log_rrd, recording_id, rerun_args, meta = job
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
     if mode == "open_loop_nominal":
         ctrl = OpenLoop(nominal, limits, 1 / opts.fps)
@@ -426,13 +552,52 @@ def _run_mode(job, viz=None) -> RunResult:
     try:
         run = run_trajectory(mode, rig, make_eyes(cameras, robot), ctrl, traj, out / mode, cameras=cameras,
                              video=opts.video, viz=viz, progress=opts.progress, position=list(MODES).index(mode),
-                             codec=opts.codec)
+                             codec=opts.codec, extra_meta=meta)
         if own_viz is not None:
             own_viz.log_summary({mode: run})
         return run
     finally:
         if own_viz is not None:
             own_viz.close()
+
+
+def _check_one_camera(traj, robot: Robot, tol_m: float = 1e-3) -> None:
+    """One camera measures the tip on a plane (y = the tip marker's offset in {B}): refuse a trajectory off it."""
+    tm = robot.tip_marker
+    y0 = float(tm.offset[1]) if tm is not None else 0.0
+    off = float(np.max(np.abs(traj.tip[:, 1] - y0)))
+    if off > tol_m:
+        raise InputError(f"--cameras 1: one camera measures the tip only in the plane y = {y0 * 1e3:.1f} mm of the "
+                         f"base frame, and trajectory {traj.name!r} leaves it by up to {off * 1e3:.1f} mm; use "
+                         f"--cameras 2 (or a planar trajectory)")
+
+
+def _warnings(report: dict, say) -> list:
+    """What made things worse, said loudly: calibration worse than nominal on held-out data, closed loop
+    worse than open loop, a run's RMSE dominated by the reachability floor (a note, not a failure)."""
+    warn = []
+    f = report.get("fit", {})
+    if f and f["held_out"]["rmse"] > f["held_out_nominal"]["rmse"]:
+        warn.append(f"the calibrated {f['kind']} model is worse than the nominal one on held-out samples "
+                    f"({f['held_out']['rmse'] * 1e3:.2f} mm against {f['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
+    modes = report.get("modes", {})
+    key = "rmse_true_m" if all("rmse_true_m" in m for m in modes.values()) else "rmse_vision_m"
+    ol, cl = modes.get("open_loop_calibrated", {}), modes.get("closed_loop", {})
+    if ol and cl:
+        if cl.get("fault") and not ol.get("fault"):
+            warn.append(f"the closed loop stopped on a fault ({cl['fault']}) where the open loop did not")
+        elif cl.get(key) is not None and ol.get(key) is not None and cl[key] > ol[key]:
+            warn.append(f"the closed loop is worse than the calibrated open loop ({key[5:-2]} RMSE "
+                        f"{cl[key] * 1e3:.2f} mm against {ol[key] * 1e3:.2f} mm)")
+    for msg in warn:
+        say(f"WARNING: {msg}")
+    for mode, m in modes.items():
+        rmse, floor = m.get(key), m.get("rmse_floor_m")
+        if rmse and floor and floor >= 0.5 * rmse:
+            say(f"note: {mode}: the reachability floor {floor * 1e3:.2f} mm is {100 * floor / rmse:.0f} % of its "
+                f"RMSE {rmse * 1e3:.2f} mm: targets off the calibrated model's reachable set, not the control, "
+                f"limit it")
+    return warn
 
 
 def _mm(v):

@@ -39,6 +39,9 @@ class Trajectory:
         robot's tip marker (docs/conventions.md), or the backbone's end if it has none.
     q : ndarray, (K, n_tendons)
         Nominal tendon displacements (m, positive = pulled).
+    common : ndarray, (K, n_segments), optional
+        The common-mode part of ``q`` per segment (m), where the trajectory
+        has one to back off (the excitation).
     """
 
     name: str
@@ -48,6 +51,7 @@ class Trajectory:
     ell: np.ndarray
     tip: np.ndarray
     q: np.ndarray
+    common: np.ndarray | None = None
 
     @property
     def duration(self) -> float:
@@ -226,27 +230,60 @@ def trajectory(name: str, robot: Robot) -> Trajectory:
     return TRAJECTORIES[name](robot)
 
 
-def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float) -> Trajectory:
-    """Configurations that excite every parameter: bends in all directions and lengths.
+def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common_max: float = 0.02) -> Trajectory:
+    """Configurations that excite every parameter and cannot hurt a robot of unknown physics.
 
-    A spiral in (theta, phi) from straight to the seed's bend (so consecutive
-    configurations are close: the actuators are slow), with the arc length
-    shortened by 0 to 5 % (the common mode the extensible model needs). Only
-    shortened: a spring backbone works in compression, and lengthening past
-    its free length slackens the tendons (on one virtual robot with 4.5 % long
-    tendon paths a +-4 % swing did, and its fit's held-out error went from
-    0.2 mm to 4.4 mm).
+    A spiral in (theta, phi) from straight to the seed's bend (consecutive
+    configurations are close: the actuators are slow), commanded as pure
+    bends (each segment's displacements sum to zero: the nominal CC bend at
+    constant length) plus a common-mode pull ``c >= 0`` per segment that
+    starts at 0, grows over the first third of the run in small steps and
+    then swings between 0 and ``common_max`` of the segment's length.
+
+    Why: on a spring backbone the common mode shortens the robot (what the
+    extensible model needs to see), on an inextensible rod it only raises
+    every tension (a 10 mm pull reaches the actuators' 150 N stall on the rod
+    plant), so it is kept small (2 % of 0.22 m is 4.4 mm, about 65 N there)
+    and never negative (lengthening past the free length slackened one
+    robot's tendons and spoiled its fit, 0.2 -> 4.4 mm held out). Where a
+    robot is stiffer still, the run loop backs the common mode off on a
+    stalled actuator (:class:`tdcr.control.controllers.ExcitationPlayback`).
+
+    Parameters
+    ----------
+    robot : Robot
+    n_samples : int
+        Configurations (>= 8).
+    hold_s : float
+        Hold of each (s).
+    common_max : float
+        Largest common-mode pull, as a fraction of each segment's length.
+
+    Returns
+    -------
+    Trajectory
+        With ``common`` (n_samples, m): the common-mode part of ``q`` per segment (m).
     """
     if n_samples < 8:
         raise InputError(f"the excitation needs >= 8 samples, got {n_samples}")
+    if not 0 <= common_max < 0.1:
+        raise InputError(f"common_max is a fraction of the length in [0, 0.1), got {common_max}")
     m = len(robot.segments)
     u = np.linspace(0, 1, n_samples)
-    theta_max = np.array([s.length / 0.14 for s in robot.segments])
+    L = np.array([s.length for s in robot.segments])
+    theta_max = L / 0.14
     theta = np.sqrt(u)[:, None] * theta_max * 1.05
     phi = np.repeat((2 * np.pi * 2.5 * u - np.pi)[:, None], m, 1)
-    ell = np.array([s.length for s in robot.segments]) * (1 - 0.025 * (1 - np.cos(2 * np.pi * 3.3 * u)))[:, None]
-    kappa = theta / ell
-    return from_arcs("excitation", robot, np.arange(n_samples) * hold_s, kappa, phi, ell)
+    ell = np.tile(L, (n_samples, 1))
+    bend = from_arcs("excitation", robot, np.arange(n_samples) * hold_s, theta / ell, phi, ell)
+    # envelope: 0 -> 1 over the first third in steps of a sixth, times a swing between 0 and 1
+    envelope = np.minimum(np.ceil(np.minimum(3 * u, 1) * 6) / 6, 1.0)
+    swing = 0.5 * (1 - np.cos(2 * np.pi * 3.3 * u))
+    common = (envelope * swing)[:, None] * common_max * L                    # (K, m), m of displacement
+    q = bend.q + common[:, robot.tendon_segment]
+    # the desired tips of the extensible model (the common mode shortens it): only recorded, never servoed
+    tip = from_arcs("excitation", robot, bend.t_s, theta / (ell - common), phi, ell - common).tip
+    return replace(bend, q=q, tip=tip, common=common)
 
 
 def quick_trajectory(traj: Trajectory, every: int = 4) -> Trajectory:
@@ -254,7 +291,8 @@ def quick_trajectory(traj: Trajectory, every: int = 4) -> Trajectory:
     idx = np.arange(0, len(traj.t_s), every)
     hold = float(np.median(np.diff(traj.t_s)))
     return replace(traj, name=traj.name + "_quick", t_s=np.arange(len(idx)) * hold, kappa=traj.kappa[idx],
-                   phi=traj.phi[idx], ell=traj.ell[idx], tip=traj.tip[idx], q=traj.q[idx])
+                   phi=traj.phi[idx], ell=traj.ell[idx], tip=traj.tip[idx], q=traj.q[idx],
+                   common=None if traj.common is None else traj.common[idx])
 
 
 def with_lead_in(traj: Trajectory, lead_in_s: float) -> Trajectory:

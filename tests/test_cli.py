@@ -31,6 +31,8 @@ def test_no_flags_give_the_default_session():
     (["--controller", "broyden"], {"controller": "broyden"}),
     (["--controller", "resolved_rate"], {"controller": "resolved_rate"}),
     (["--kind", "inextensible"], {"kind": "inextensible"}),
+    (["--kind", "extensible"], {"kind": "extensible"}),
+    (["--strict"], {"strict": True}),
     (["--modes", "closed_loop", "open_loop_nominal"], {"modes": ("closed_loop", "open_loop_nominal")}),
     (["--quick"], {"quick": 4}),
     (["--quick", "8"], {"quick": 8}),

@@ -125,7 +125,8 @@ def test_compare_rows_and_table_of_two_sessions(tmp_path):
     line = next(l for l in text if l.startswith("b/closed_loop"))
     cells = line.split()
     assert cells[1] == f"{2 * RMSE_VISION * 1e3:.2f}" and cells[2] == "0.50"   # vision, true (mm)
-    assert cells[4] == "0.50" and cells[5] == f"{2 * 5:.2f}"                    # max true, max vision
+    assert cells[3] == "-"                      # these runs recorded no reachability floor
+    assert cells[5] == "0.50" and cells[6] == f"{2 * 5:.2f}"                    # max true, max vision
     assert cells[-1] == str(N_SAMPLES)
 
 
