@@ -177,13 +177,17 @@ def _fit_spec(kind: str, center=None) -> FitSpec:
     # Free: effective length, tendon offset, pattern rotation, per-tendon zero offsets and the base pose
     # (the vision frame is the calibrated base target, which is not exactly the robot's base: tilt).
     # A weak prior keeps weakly identified parameters near nominal. One camera sees no scale along its
-    # rays (a robot twice as long and far looks the same), so there the base's position stays where the
-    # camera's calibration put it and only its rotation is free.
+    # rays (a robot twice as long and twice as far looks the same), so there the base's position along the
+    # camera's line of sight (the base axis closest to it) stays where the camera's calibration put it.
     # The inextensible model's bend lags the tendons by its backbone-to-tendon stiffness ratio (0.03 on the
     # rod plant against the nominal 0.01: 8 mm at the seed's bend), so that is free too.
-    base = "base" if center is None else "base[0,1,2]"
+    if center is None:
+        base = "base"
+    else:
+        sight = int(np.argmax(np.abs(np.asarray(center, dtype=float))))
+        base = "base[" + ",".join(str(i) for i in range(6) if i != 3 + sight) + "]"
     free = ("length", "offset", "rotation", "zero", base) + (("stiffness",) if kind == "inextensible" else ())
-    # (and no multi-start: each start would realign the whole base pose, translation too, to the points)
+    # (and no multi-start with one camera: each start would realign the whole base pose to the points)
     return FitSpec(kind=kind, free=free, loss="soft_l1", f_scale=5e-3, prior={"zero": 5e-3, "rotation": 0.2},
                    sigma_tip=2e-4, **({} if center is None else {"starts": 1}))
 

@@ -33,6 +33,8 @@ def test_modes_improve_in_order_and_vision_agrees_with_truth(lossy_session):
     nominal, calibrated, closed = (m[k]["rmse_true_m"] for k in ("open_loop_nominal", "open_loop_calibrated",
                                                                  "closed_loop"))
     assert nominal >= 5e-3                     # something to calibrate (the seed's range)
+    # the spring backbone shortens under its excitation's common mode: the data choose the extensible model
+    assert report["fit"]["kind"] == "extensible" and set(report["fit"]["kinds"]) == {"extensible", "inextensible"}
     assert calibrated < nominal / 3            # the fit bought most of it
     assert closed < calibrated
     # away from the 2 s blackout (and the hold after it, spent converging) the loop is on target
