@@ -27,6 +27,18 @@ __all__ = ["ReplayResult", "replay_video", "replay_recording", "replay_source"]
 
 @dataclass(frozen=True)
 class ReplayResult:
+    """What a replay wrote and how its frames went.
+
+    Attributes
+    ----------
+    track_csv : Path
+    rrd : Path or None
+    n_frames, n_accepted, n_coasting, n_lost : int
+        Frames tracked, with a measurement used, predicted only, lost.
+    seconds : float
+        Wall time.
+    """
+
     track_csv: Path
     rrd: Path | None
     n_frames: int
@@ -56,11 +68,11 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     max_frames : int or None
         Stop after this many frames.
     progress : bool or None
-        Show a progress bar; default: when stderr is a terminal.
+        Progress: a bar on a terminal, plain lines every 10 % otherwise (None, the default); True: a bar; False: none.
     sigma_px, plane_std : float
         See :class:`FrameTracker`.
     """
-    from tqdm import tqdm
+    from tdcr.control.console import progress_bar
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -82,7 +94,6 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     if rrd:
         from tdcr.control.viz import ReplayViz
         viz = ReplayViz(out / "replay.rrd", ft.names, image_every=image_every)
-    show = sys.stderr.isatty() if progress is None else progress
     total = min(len(r) for r in readers) or None
     if max_frames is not None and total:
         total = min(total, max_frames)
@@ -98,7 +109,7 @@ def replay_video(video, camera: Camera, robot: Robot, out_dir, *, frames_csv=Non
     path = out / "track.csv"
     writer = TrackWriter(out / "track.csv.part", ft.names, len(cameras), ft.tip_name)
     t0 = time.perf_counter()
-    bar = tqdm(total=total, disable=not show, unit="frame", desc="replay")
+    bar = progress_bar(total, "replay", show=progress, unit="frame")
     try:
         for items in zip(*readers):
             i, t_s, frame = items[0]
@@ -147,6 +158,19 @@ def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
     ``cameras`` (one camera table per video: tracked together, triangulated)
     or ``camera`` with the folder's ``video.*``. Writes into ``REC/replay/``
     unless ``out_dir`` says otherwise.
+
+    Parameters
+    ----------
+    folder : path
+        The recording folder.
+    out_dir : path, optional
+        Default ``folder/replay``.
+    **kw
+        Passed to :func:`replay_video`.
+
+    Returns
+    -------
+    ReplayResult
     """
     folder = Path(folder)
     meta_path = folder / "recording.json"
@@ -178,7 +202,25 @@ def replay_recording(folder, out_dir=None, **kw) -> ReplayResult:
 
 
 def replay_source(source, *, camera=None, robot=None, out=None, **kw) -> ReplayResult:
-    """The CLI's entry: a recording folder, or a plain video with camera and robot files."""
+    """The CLI's entry: a recording folder, or a plain video with camera and robot files.
+
+    Parameters
+    ----------
+    source : path
+        A recording folder or a video file.
+    camera : path, optional
+        Camera file (a plain video).
+    robot : path or str, optional
+        Robot file or built-in name (a plain video).
+    out : path, optional
+        Output folder.
+    **kw
+        Passed to :func:`replay_video`.
+
+    Returns
+    -------
+    ReplayResult
+    """
     src = Path(source)
     if src.is_dir():
         if not (src / "recording.json").is_file():

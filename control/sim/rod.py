@@ -42,7 +42,8 @@ before the seed-drawn zero offsets), and the tension is
 t_i = K_c max(0, path_i - L_i): zero when slack, and large but finite when the
 actuator pulls past the rod's geometric path (a stiff cable of axial
 stiffness K_c: the problem stays well-posed where a rigid cable would be an
-unsolvable constraint). The friction element is the spring plant's Coulomb
+unsolvable constraint; the kink at slack is rounded over the first 10 um of
+stretch so that Newton's method does not cycle there). The friction element is the spring plant's Coulomb
 element (pre-sliding stiffness in series with a slider, a play operator
 updated after each step).
 
@@ -53,8 +54,12 @@ J_j the hinge's angular velocity per unit beta (the SO(3) left Jacobian in the
 parent link's frame). The Hessian is the forward difference of that gradient,
 all 2N + 1 evaluations in one batch (the chain is vectorised over a leading
 axis); Newton steps with an Armijo line search, and a warm start extrapolated
-from the last two steps, as the spring plant. Measured figures (seed trajectory,
-15 fps): benchmarks/bench_plants.py.
+from the last two steps, as the spring plant. Seed trajectory through the rig at
+15 fps (benchmarks/bench_plants.py, CPU time, both plants interleaved): 0.61 ms a
+step on average (spring plant 0.55 ms), 1.5 ms (1.1 ms) on frames where the
+actuators move, 3.9 Newton iterations there, mostly without a new Hessian; a cold
+solve from the straight rod 3.3 ms, 6.7 iterations; the rig runs 26x real time
+(the spring plant's 33x) on a shared 2-core machine.
 
 Default physical numbers (for the seed robot, 0.22 m, 7 sections, 0.08 m disks,
 d = 32 mm)
@@ -64,14 +69,17 @@ d = 32 mm)
   0.115 N m^2, 31.7 g/m. The seed's bend (kappa = 1/0.14) needs E I kappa / d =
   26 N of differential tension and strains the rod by kappa D / 2 = 0.9 %, inside
   nitinol's superelastic range. (A PVC rod, E ~ 3 GPa, of 5.3 mm would have the same
-  E I but would yield at about 2 % strain.)
+  E I but be strained 1.9 % there, near PVC's yield.)
 - Disks: 21 g each (0.08 m PVC, 3 mm thick, density 1400 kg/m^3); the base disk is clamped.
 - Tendons: K_c = 1.5e4 N/m (the spring plant's 0.5 mm braided line with its mount),
   pretension 2 N: a common-mode pull of 10 mm reaches the actuators' 150 N stall.
-- The rod buckles between two disks (sway mode, both disks parallel) only at a
-  total tendon compression of 8 E I / h^2 = 930 N with two hinges per section
-  (the continuous rod: pi^2 E I / h^2 = 1150 N): above the 3 x 150 N the
-  actuators can apply, so the stalled rod stays straight.
+- Tendon compression softens the rod: the straight rod's lowest stiffness (the
+  smallest eigenvalue of the Hessian, 7.3 N m/rad unloaded) falls linearly with
+  the common-mode tension and reaches zero, where the rod would buckle in a wavy
+  mode, at a total tension of 930 N (measured; 8 E I / h^2 for h = 31 mm): twice
+  the 3 x 150 N the actuators can apply, so a stalled rod stays straight. (Above
+  it a perfectly symmetric straight rod is an unstable equilibrium that Newton's
+  method may still return; gravity and the drawn tilt break the symmetry.)
 - Joint friction off by default (a rod has no joints; the disk holes' friction
   is optional: ``friction_on``, ``friction_moment`` per hinge).
 - Seed-drawn geometry (:func:`draw_rod_params`): the spring plant's ranges and draw
@@ -461,6 +469,22 @@ class RodPlant:
     max_iter : int
         Newton iterations per step before the step is reported unconverged.
 
+    Attributes
+    ----------
+    state : RodState
+        The last equilibrium (the straight rod at q = 0 after construction).
+    n_sections, n_hinges : int
+        Spacer sections and hinges (links_per_section per section).
+    s_disks : ndarray, (n_sections + 1,)
+        Arc length of each disk on the true rod (m), the base disk first.
+    s_hinges : ndarray, (n_hinges,)
+        Arc length of each hinge (m).
+    section_lengths : ndarray, (n_sections,)
+    rest_lengths : ndarray, (n_tendons,)
+        Free cable length at q = 0 before zero offsets (m).
+    n_unconverged : int
+        Steps that ended unconverged (a report states it).
+
     Examples
     --------
     >>> plant = rod_plant(builtin_robot(), 15.0, seed=0)
@@ -494,6 +518,7 @@ class RodPlant:
         self.n_hessians = 0                   # Hessian evaluations so far (a benchmark figure)
         self._y = np.zeros((self.n_hinges, 2))
         self._y_prev = self._y
+        self._links_of = None                 # the shape _links_cache belongs to
         self.z = np.zeros((self.n_hinges, 2))  # friction sliders (play operator state)
         self.state: RodState | None = None
         self.n_unconverged = 0
@@ -510,7 +535,7 @@ class RodPlant:
         self.s_disks = np.concatenate([[0.0], np.cumsum(h)])              # disk k at arc length s_disks[k]
         frac = (np.arange(m) + 0.5) / m
         self.s_hinges = (self.s_disks[:-1, None] + h[:, None] * frac[None, :]).ravel()
-        self.n_hinges = N = len(self.s_hinges)
+        self.n_hinges = len(self.s_hinges)
         # each hinge stands for a piece h / m of rod: beam theory's k = E I / (h / m)
         self._k = p.bending_stiffness / np.repeat(h / m, m)
         self._s_ref = np.concatenate([[0.0], self.s_hinges])              # body b starts at s_ref[b]
@@ -521,7 +546,6 @@ class RodPlant:
         self._chord_mask = (np.arange(nd)[None, :] < self._last_disk[:, None]).astype(float)   # (nt, nd)
         self.rest_lengths = self.s_disks[self._last_disk] - p.pretension / p.tendon_stiffness
         self._zero = np.array(p.zero_offsets, float)
-        assert N == nd * m
 
     def _body_of(self, s):
         """Body (0: the clamped base piece, b >= 1: after hinge b - 1) holding arc length s, and s - its start."""
@@ -719,8 +743,8 @@ class RodPlant:
     # -- public -------------------------------------------------------------------
     @property
     def beta(self) -> np.ndarray:
-        """Current hinge bending vectors (rad), (n_hinges, 2)."""
-        return self._y
+        """Current hinge bending vectors (rad), (n_hinges, 2); a copy."""
+        return self._y.copy()
 
     def free_lengths(self, q) -> np.ndarray:
         """Free cable lengths L_i = rest_i - q_i - zero_offset_i (m) for true displacements q (m).
@@ -835,6 +859,14 @@ class RodPlant:
         L = self.state.free_lengths if L is None else np.asarray(L, float)
         return float(self._evaluate(y[None], L, False)[0][0])
 
+    def _links(self, beta=None):
+        """Link rotations (1, N+1, 3, 3) and origins (1, N+1, 3) of ``beta``, or of the current shape (cached)."""
+        if beta is not None:
+            return self._chain(np.asarray(beta, float).reshape(1, self.n_hinges, 2))[:2]
+        if self._links_of is not self._y:            # the rig asks for frames and markers of each step
+            self._links_cache, self._links_of = self._chain(self._y[None])[:2], self._y
+        return self._links_cache
+
     def frames_at(self, s, beta=None) -> np.ndarray:
         """Rod frames at arc lengths ``s`` (m) in the base frame, z along the rod, (len(s), 4, 4).
 
@@ -849,9 +881,8 @@ class RodPlant:
         -------
         ndarray, (k, 4, 4)
         """
-        y = self._y if beta is None else np.asarray(beta, float).reshape(self.n_hinges, 2)
         s = np.atleast_1d(np.asarray(s, float))
-        Rw, O, *_ = self._chain(y[None])
+        Rw, O = self._links(beta)
         b, dz = self._body_of(s)
         T = np.zeros((len(s), 4, 4))
         T[:, :3, :3] = Rw[0, b]
@@ -868,7 +899,7 @@ class RodPlant:
         -------
         ndarray, (n_hinges + 2, 3)
         """
-        _, O, *_ = self._chain(self._y[None])
+        _, O = self._links()
         tip = self.frames_at([self.params.length])[0, :3, 3]
         return np.concatenate([O[0], tip[None]], 0)
 
