@@ -301,7 +301,14 @@ class OpenLoop(_Controller):
 
 
 class _Feedback(_Controller):
-    """Shared lost-tracking and integral bookkeeping of the closed-loop controllers."""
+    """Shared lost-tracking and integral bookkeeping of the closed-loop controllers.
+
+    ``sight``: None, or one camera's centre (m, base frame). One camera
+    measures only across its line of sight (its eyes put the tip where the
+    ray meets a plane, whatever the true depth), so the feedback then drops
+    the component of the error along the ray: depth is left to the model,
+    as in the open loop, instead of being driven by the plane's assumption.
+    """
 
     def __init__(self, model, limits, *, kp, ki, integral_limit, lost_timeout_s, dt):
         super().__init__(model, limits, dt)
@@ -312,6 +319,7 @@ class _Feedback(_Controller):
         self.integral_limit = float(integral_limit)
         self.lost_timeout_s = float(lost_timeout_s)
         self.integral = np.zeros(3)
+        self.sight = None
         self._lost_since = None
         self._last_target = None
         self._seen = False
@@ -343,6 +351,14 @@ class _Feedback(_Controller):
             raise RigFault(f"tracking lost for {t_s - self._lost_since:.2f} s (> {self.lost_timeout_s:.2f} s) "
                            f"at t = {t_s:.2f} s; stopped with the actuators held")
         return False
+
+    def _across(self, v, measured):
+        """``v`` without its component along the line of sight to ``measured`` (with ``sight`` set)."""
+        if self.sight is None:
+            return v
+        d = measured - np.asarray(self.sight, dtype=float)
+        d = d / np.linalg.norm(d)
+        return v - (v @ d) * d
 
     def _integrate(self, e, saturated):
         """int e dt, frozen while the command saturates (anti-windup) and bounded."""
@@ -426,14 +442,15 @@ class TaskSpacePI(_Feedback):
                 self.integral[:] = 0
             self._last_target = target
             if q_measured is not None:
-                r = measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float)))
+                r = self._across(measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float))),
+                                 measured)
             else:
-                r = self.bias + (measured - target)
+                r = self.bias + self._across(measured - target, measured)
             self.bias += self.kp * (r - self.bias)
             arrived = (q_measured is not None and self._q_goal is not None
                        and np.max(np.abs(np.asarray(q_measured) - self._q_goal)) < self.arrived_m)
             if arrived:
-                self._integrate(target - measured, saturated=False)
+                self._integrate(self._across(target - measured, measured), saturated=False)
             else:
                 self.stats.windup_frozen_steps += 1
         goal = self._inverse(target - self.bias + self.ki * self.integral, self.q)
@@ -509,7 +526,7 @@ class ResolvedRate(_Feedback):
                 self._last = (self.q.copy(), measured)
         if self._last is None:
             self._last = (self.q.copy(), measured)
-        e = target - measured
+        e = self._across(target - measured, measured)
         v = self.kp * e + self.ki * self.integral
         JJt = self.J @ self.J.T + self.damping**2 * np.eye(3)
         dq = self.J.T @ np.linalg.solve(JJt, v) * self.dt

@@ -577,6 +577,8 @@ def _run_mode(job, viz=None) -> RunResult:
         ctrl = OpenLoop(model, limits, 1 / opts.fps)
     else:
         ctrl = make_controller(opts.controller, model, limits, dt=1 / opts.fps, **dict(opts.gains))
+        if len(cameras) == 1:
+            ctrl.sight = camera_center(cameras[0])     # feed back only what one camera sees
     own_viz = None
     if viz is None and log_rrd:
         from tdcr.control.viz import SessionViz
