@@ -454,6 +454,49 @@ class CalibratedModel:
         q : ndarray, shape (..., n)
         iterations : int, only with ``return_info``
         """
+        target, lo, hi, q = self._inverse_start(target, q0, q_min, q_max)
+        compress = self.kind == "inextensible" and bool(np.any(self.compression))
+        used = 0
+        if self.kind == "inextensible" and not compress:
+            qb, used, inside = self._inverse_bend(target, q, pretension, lo, hi, iterations, tol, stall)
+            if np.all(inside):
+                return (qb, used) if return_info else qb
+            # where the bend-space solution needs more than the stroke: the bounded q iteration from there
+            q = np.where(inside[..., None], qb, np.clip(qb, lo, hi))
+        q, used_q = self._inverse_q(self.tip, self.jacobian, target, q, pretension, lo, hi, iterations, damping,
+                                    tol, stall, compress)
+        return (q, used + used_q) if return_info else q
+
+    def solve_inverse(self, tip, jacobian, target, q0=None, *, q_min=None, q_max=None, pretension=5e-4,
+                      iterations=60, damping=1e-3, tol=1e-9, stall=None):
+        """:meth:`inverse` for another forward model of this robot (e.g. physics plus a learned residual).
+
+        The damped least-squares steps of :meth:`inverse` use ``tip`` and
+        ``jacobian``; the tendon modes, bounds and pretension are this model's
+        (a property of the tendons, not of the tip map). By default every
+        iteration runs until ``tol`` (a learned map need not improve
+        monotonically); ``stall`` as in :meth:`inverse` bounds the work.
+
+        Parameters
+        ----------
+        tip : callable
+            ``tip(q) -> (..., 3)``.
+        jacobian : callable
+            ``jacobian(q) -> (..., 3, n)``.
+        target, q0, q_min, q_max, pretension, iterations, damping, tol, stall
+            As :meth:`inverse`.
+
+        Returns
+        -------
+        q : ndarray, shape (..., n)
+        """
+        target, lo, hi, q = self._inverse_start(target, q0, q_min, q_max)
+        compress = self.kind == "inextensible" and bool(np.any(self.compression))
+        return self._inverse_q(tip, jacobian, target, q, pretension, lo, hi, iterations, damping, tol, stall,
+                               compress)[0]
+
+    def _inverse_start(self, target, q0, q_min, q_max):
+        """Checked target, bounds (lo, hi) and start q of an inverse."""
         target = np.asarray(target, dtype=float)
         if target.shape[-1:] != (3,):
             raise InputError(f"target must have shape (..., 3), got {target.shape}")
@@ -463,20 +506,11 @@ class CalibratedModel:
         hi = np.broadcast_to(stroke if q_max is None else np.asarray(q_max, float), (n,))
         q = np.zeros(target.shape[:-1] + (n,)) if q0 is None else np.array(
             np.broadcast_to(q0, target.shape[:-1] + (n,)), dtype=float)
-        compress = self.kind == "inextensible" and bool(np.any(self.compression))
-        if self.kind == "inextensible" and not compress:
-            qb, used, inside = self._inverse_bend(target, q, pretension, lo, hi, iterations, tol, stall)
-            if np.all(inside):
-                return (qb, used) if return_info else qb
-            # where the bend-space solution needs more than the stroke: the bounded q iteration from there
-            q = np.where(inside[..., None], qb, np.clip(qb, lo, hi))
-        else:
-            used = 0
-        q, used_q = self._inverse_q(target, q, pretension, lo, hi, iterations, damping, tol, stall, compress)
-        return (q, used + used_q) if return_info else q
+        return target, lo, hi, q
 
-    def _inverse_q(self, target, q, pretension, lo, hi, iterations, damping, tol, stall, compress):
-        """Damped least squares in q within the bounds (see :meth:`inverse`); (q, iterations used)."""
+    def _inverse_q(self, tip, jacobian, target, q, pretension, lo, hi, iterations, damping, tol, stall, compress):
+        """Damped least squares in q on the forward map ``tip`` within the bounds (see :meth:`inverse`);
+        (q, iterations used)."""
         n = self.n_tendons
         seg_of = self.robot.tendon_segment
         m = len(self.robot.segments)
@@ -492,12 +526,13 @@ class CalibratedModel:
         for used in range(1, iterations + 1):  # noqa: B007 (the count is returned)
             if self.kind == "inextensible":
                 q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
-            e = target - self.tip(q)
+            e = target - tip(q)
             err = np.max(np.abs(e), initial=0.0)
-            worst, idle = (err, 0) if err < worst * (1 - stall) else (worst, idle + 1)
+            if stall is not None:
+                worst, idle = (err, 0) if err < worst * (1 - stall) else (worst, idle + 1)
             if err < tol or idle >= patience:
                 break                     # reached, or no longer improving: the nearest reachable point
-            JB = self.jacobian(q) @ B                                # (..., 3, n')
+            JB = jacobian(q) @ B                                # (..., 3, n')
             JJt = JB @ np.swapaxes(JB, -1, -2) + lam2 * np.eye(3)
             dz = np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, e[..., None])[..., 0])
             q = np.clip(q + dz @ B.T, lo, hi)
