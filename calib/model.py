@@ -116,6 +116,12 @@ class CalibratedModel:
     kind : {"inextensible", "extensible"}
     length, offset, rotation, stiffness : ndarray, shape (m,)
     zero, gain, hysteresis : ndarray, shape (n,)
+    angle : ndarray, shape (n,)
+        Per-tendon angle corrections (rad) on top of the pattern rotation.
+    stiffening, compression : ndarray, shape (m,)
+        Bend-dependent stiffening and axial compression per segment (the module docstring's groups).
+    _cache : dict
+        Internal: derived arrays, not part of the model's value.
     base2sensor : ndarray, shape (6,)
         Rotation vector (rad) and translation (m) mapping base-frame points to
         the sensor frame; zeros = the sensor frame is the base frame.
@@ -639,6 +645,7 @@ class CalibratedModel:
                 "units": "SI: m, rad; base = rotation vector (rad) + translation (m) of base2sensor"}
 
     def to_json(self, **kw) -> str:
+        """The model as JSON text (``json.dumps`` keywords in ``kw``); :meth:`from_json` reads it back."""
         return json.dumps(self.to_dict(), **kw)
 
     @classmethod
