@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from tdcr.control.exceptions import FileFormatError, InputError
-from tdcr.control.metrics import settled_errors, summarise
+from tdcr.control.metrics import rmse_floor, settled_errors, summarise
 from tdcr.control.session import MODES as MODE_ORDER
 
 __all__ = ["RunData", "load_run", "find_runs", "compare", "table", "plot_runs", "report_markdown"]
@@ -67,6 +67,10 @@ class RunData:
         if self.tip_true is not None:
             out.update(summarise(settled_errors(self.samples_t[:n], self.samples_tip[:n], self.t_s, self.tip_true,
                                                 None, t_end=t_end), "true"))
+        reach = self.meta.get("reach_distances_m")
+        if reach is not None and len(reach) == len(self.samples_t):
+            # the session's calibrated model could come no closer to these targets (tdcr.control.metrics)
+            out["rmse_floor_m"] = rmse_floor(np.asarray(reach[:n], dtype=float))
         return out
 
 
@@ -212,8 +216,8 @@ def table(rows) -> str:
     -------
     str
     """
-    head = ["run", "RMSE vision", "RMSE true", "mean true", "max true", "max vision", "settle med", "settle max",
-            "samples"]
+    head = ["run", "RMSE vision", "RMSE true", "floor", "mean true", "max true", "max vision", "settle med",
+            "settle max", "samples"]
     lines = []
 
     def mm(v):
@@ -224,7 +228,8 @@ def table(rows) -> str:
     for r in rows:
         # a run that did not finish (killed, interrupted, stopped by a fault) is marked: its figures cover a part
         mark = "" if r.get("complete", True) else " (incomplete)"
-        lines.append([r["run"] + mark, mm(r.get("rmse_vision_m")), mm(r.get("rmse_true_m")), mm(r.get("mean_true_m")),
+        lines.append([r["run"] + mark, mm(r.get("rmse_vision_m")), mm(r.get("rmse_true_m")), mm(r.get("rmse_floor_m")),
+                      mm(r.get("mean_true_m")),
                       mm(r.get("max_true_m")), mm(r.get("max_vision_m")),
                       s(r.get("settling_median_true_s", r.get("settling_median_vision_s"))),
                       s(r.get("settling_max_true_s", r.get("settling_max_vision_s"))),
@@ -235,7 +240,8 @@ def table(rows) -> str:
     for l in lines:
         out.append("  ".join(c.rjust(x) if i else c.ljust(x) for i, (c, x) in enumerate(zip(l, w))))
     out.append("(mm; settling in s to within 1 mm, true where known; RMSE over the trajectory's samples, "
-               "each taken at the end of its hold)")
+               "each taken at the end of its hold; floor: the RMSE the session's calibrated model could not beat, "
+               "its targets' distances to its reachable set within the actuator limits)")
     n_inc = sum(1 for r in rows if not r.get("complete", True))
     if n_inc:
         out.append(f"{n_inc} run(s) marked (incomplete): recording.json says complete: false (stopped early; "
@@ -353,13 +359,17 @@ def report_markdown(report: dict) -> str:
     if not report.get("complete", True):
         lines += [f"**Incomplete**: stopped by {report.get('stopped_by')}; finished: "
                   f"{', '.join(report.get('finished', [])) or 'nothing'}.", ""]
-    lines += ["| mode | RMSE vision (mm) | RMSE true (mm) | max true (mm) | settling median (s) | fault |",
-              "|---|---|---|---|---|---|"]
+    if report.get("warnings"):
+        lines += ["## Warnings", ""] + [f"- **WARNING**: {w}" for w in report["warnings"]] + [""]
+    lines += ["| mode | RMSE vision (mm) | RMSE true (mm) | floor (mm) | max true (mm) | settling median (s) | fault |",
+              "|---|---|---|---|---|---|---|"]
     for mode, s in report.get("modes", {}).items():
         lines.append(f"| {mode} | {mm(s.get('rmse_vision_m'))} | {mm(s.get('rmse_true_m'))} | "
-                     f"{mm(s.get('max_true_m'))} | {num(s.get('settling_median_true_s'), '.2f')} | "
-                     f"{s.get('fault') or ''} |")
-    lines += ["", "RMSE over the trajectory's samples, each at the end of its hold (the seed paper's Eq. 8).", "",
+                     f"{mm(s.get('rmse_floor_m'))} | {mm(s.get('max_true_m'))} | "
+                     f"{num(s.get('settling_median_true_s'), '.2f')} | {s.get('fault') or ''} |")
+    lines += ["", "RMSE over the trajectory's samples, each at the end of its hold (the seed paper's Eq. 8). "
+              "Floor: the RMSE the calibrated model cannot beat, from its targets' distances to its reachable "
+              "set within the actuator limits.", "",
               "![trajectories](trajectories.png)", "", "![errors](errors.png)", "", "## Cameras", ""]
     for c in report.get("camera_calibration", {}).get("cameras", []):
         if "reprojection_rms_px" not in c:
@@ -374,8 +384,24 @@ def report_markdown(report: dict) -> str:
     f = report.get("fit", {})
     if f:
         lines += ["", "## Fit", "",
+                  f"Backbone: {f.get('kind', '-')} (chosen by {f.get('chosen_by', '-')}). "
                   f"Held-out RMSE {mm(f['held_out']['rmse'])} mm on {f.get('n_test')} excitation samples "
-                  f"(nominal model: {mm(f['held_out_nominal']['rmse'])} mm); fitted in {f['seconds']:.2f} s.", ""]
+                  f"(nominal model: {mm(f['held_out_nominal']['rmse'])} mm); fitted in {f['seconds']:.2f} s.", "",
+                  "| kind | held-out RMSE (mm) | nominal held-out RMSE (mm) | cross-validated RMSE (mm) |",
+                  "|---|---|---|---|"]
+        for k, sc in f.get("kinds", {}).items():
+            lines.append(f"| {k} | {mm(sc['held_out']['rmse'])} | {mm(sc['held_out_nominal']['rmse'])} | "
+                         f"{mm(sc.get('cv_rmse'))} |")
+        lines.append("")
+        ex, rc = report.get("excitation", {}), report.get("reachability", {})
+        if ex:
+            lines.append(f"Excitation: {ex.get('samples')} settled samples, {ex.get('back_offs', 0)} back-off(s) "
+                         f"(common mode at {100 * ex.get('common_mode_scale', 1):.0f} %).")
+        if rc:
+            lines.append(f"Reachability ({rc.get('model')} model): {rc.get('out_of_reach')} of {rc.get('samples')} "
+                         f"targets out of reach, up to {mm(rc.get('max_distance_m'))} mm; RMSE floor "
+                         f"{mm(rc.get('rmse_floor_m'))} mm.")
+        lines.append("")
         for p in f.get("parameters", []) if isinstance(f.get("parameters"), list) else []:
             lines.append(_param_line(p))
     lines += ["", "## Events", ""] + [f"- {num(t, '.2f')} s: {m}" for t, m in report.get("events", [])]

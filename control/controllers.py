@@ -17,8 +17,10 @@ Three kinds, simplest first:
 - :class:`ResolvedRate`: ``dq = J^+ (Kp e + Ki int e) dt`` with damped least
   squares, J from the model or estimated online by Broyden's update.
 
-The closed-loop ones guard against lost tracking (hold the last command, then
-raise :class:`~tdcr.control.exceptions.RigFault` after ``lost_timeout_s``), tendon
+The closed-loop ones guard against lost tracking (nothing measured is acted on:
+TaskSpacePI carries on on its model with the last correction, ResolvedRate holds
+the last command; both raise :class:`~tdcr.control.exceptions.RigFault` after
+``lost_timeout_s``), tendon
 slack (a minimum pretension on each segment's least-pulled tendon, applied by
 the model's inverse or by shifting each segment's common mode) and actuator
 limits (commands clamped to [q_min, q_max]; clamping counted).
@@ -38,7 +40,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from tdcr.control.exceptions import InputError, RigFault
 
-__all__ = ["Controller", "Limits", "ControllerStats", "OpenLoop", "TaskSpacePI", "ResolvedRate", "Broyden",
+__all__ = ["Controller", "Limits", "ControllerStats", "OpenLoop", "ExcitationPlayback", "TaskSpacePI", "ResolvedRate", "Broyden",
            "make_controller", "register_controller", "controller_gains", "CONTROLLERS"]
 
 #: Closed-loop controllers by name: name -> class (filled by :func:`register_controller`).
@@ -88,6 +90,10 @@ class Controller(Protocol):
 
     def reset(self) -> None:
         """Forget the state of the last run."""
+
+    def back_off(self, t_s, tendon) -> bool:
+        """Asked by the run loop when actuator ``tendon`` stalls: True if the controller eased its
+        commands and the run may go on, False to stop the run (the default)."""
 
 
 @dataclass(frozen=True)
@@ -208,6 +214,89 @@ class _Controller:
         self.q = None
         self._t_prev = None
 
+    def back_off(self, t_s, tendon) -> bool:
+        """A stalled actuator stops the run (a test run must not be altered behind the user's back).
+
+        Parameters
+        ----------
+        t_s : float
+        tendon : int
+
+        Returns
+        -------
+        bool
+            False.
+        """
+        return False
+
+
+class ExcitationPlayback(_Controller):
+    """Plays an excitation's displacements (``traj.q``), and eases them when an actuator stalls.
+
+    Each sample's command is its bend plus ``scale`` times its common mode
+    (``traj.common``). On a stall (:meth:`back_off`) the common-mode scale is
+    halved; once it is below 1/8 the bend is scaled down too, by ``bend_scale``
+    halving. The robot is of unknown physics (an inextensible rod turns a
+    common-mode pull into tension only), so the excitation gives way instead
+    of stopping: the fit needs its samples, not the last millimetre of pull.
+    After ``max_back_offs`` the run stops as any other.
+
+    Parameters
+    ----------
+    traj : Trajectory
+        :func:`tdcr.control.trajectories.excitation_trajectory`.
+    robot : Robot
+        Which segment each tendon belongs to.
+    limits : Limits
+    dt : float
+    max_back_offs : int
+    """
+
+    kind = "excitation"
+
+    def __init__(self, traj, robot, limits: Limits, dt: float = 1 / 30, *, max_back_offs: int = 6):
+        super().__init__(None, limits, dt)
+        self.traj = traj
+        common = np.zeros((len(traj.t_s), len(robot.segments))) if traj.common is None else traj.common
+        self._common = np.asarray(common, dtype=float)[:, robot.tendon_segment]      # per tendon
+        self._bend = traj.q - self._common
+        self.scale, self.bend_scale = 1.0, 1.0
+        self.max_back_offs = int(max_back_offs)
+        self.back_offs = 0
+
+    def step(self, t_s, target=None, measured=None, tracking_ok=True, q_measured=None):
+        """The sample held at ``t_s``: bend and common mode, each at its current scale (clamped, slewed)."""
+        self.stats.steps += 1
+        k = self.traj.index(t_s)
+        q = self.bend_scale * self._bend[k] + self.scale * self._common[k]
+        self.q = self._clamped(q)
+        return self.q
+
+    def back_off(self, t_s, tendon) -> bool:
+        """Halve the common mode (then the bend); False once ``max_back_offs`` are used.
+
+        Parameters
+        ----------
+        t_s : float
+        tendon : int
+            The stalled actuator.
+
+        Returns
+        -------
+        bool
+        """
+        if self.back_offs >= self.max_back_offs:
+            return False
+        self.back_offs += 1
+        if self.scale > 1 / 8:
+            self.scale *= 0.5
+            what = f"common mode to {100 * self.scale:.0f} %"
+        else:
+            self.bend_scale *= 0.5
+            what = f"bends to {100 * self.bend_scale:.0f} % (common mode at {100 * self.scale:.0f} %)"
+        self.stats.events.append((t_s, f"actuator {tendon} stalled: excitation backed off, {what}"))
+        return True
+
 
 @register_controller("open_loop")
 class OpenLoop(_Controller):
@@ -225,7 +314,14 @@ class OpenLoop(_Controller):
 
 
 class _Feedback(_Controller):
-    """Shared lost-tracking and integral bookkeeping of the closed-loop controllers."""
+    """Shared lost-tracking and integral bookkeeping of the closed-loop controllers.
+
+    ``sight``: None, or one camera's centre (m, base frame). One camera
+    measures only across its line of sight (its eyes put the tip where the
+    ray meets a plane, whatever the true depth), so the feedback then drops
+    the component of the error along the ray: depth is left to the model,
+    as in the open loop, instead of being driven by the plane's assumption.
+    """
 
     def __init__(self, model, limits, *, kp, ki, integral_limit, lost_timeout_s, dt):
         super().__init__(model, limits, dt)
@@ -236,9 +332,11 @@ class _Feedback(_Controller):
         self.integral_limit = float(integral_limit)
         self.lost_timeout_s = float(lost_timeout_s)
         self.integral = np.zeros(3)
+        self.sight = None
         self._lost_since = None
         self._last_target = None
         self._seen = False
+        self._blind_action = "holding the last command"      # what the controller does while lost (events)
 
     def reset(self):
         super().reset()
@@ -246,7 +344,7 @@ class _Feedback(_Controller):
         self._lost_since = None
 
     def _tracking(self, t_s, tracking_ok):
-        """True to act on the measurement; hold while lost; raise after the timeout.
+        """True to act on the measurement; False while lost (the controller holds or carries on); raise after the timeout.
 
         Before the first measurement (the filter's start-up) nothing is lost yet.
         """
@@ -262,11 +360,19 @@ class _Feedback(_Controller):
         if self._lost_since is None:
             self._lost_since = t_s
             self.stats.lost_episodes += 1
-            self.stats.events.append((t_s, "tracking lost; holding the last command"))
+            self.stats.events.append((t_s, f"tracking lost; {self._blind_action}"))
         elif t_s - self._lost_since > self.lost_timeout_s:
             raise RigFault(f"tracking lost for {t_s - self._lost_since:.2f} s (> {self.lost_timeout_s:.2f} s) "
                            f"at t = {t_s:.2f} s; stopped with the actuators held")
         return False
+
+    def _across(self, v, measured):
+        """``v`` without its component along the line of sight to ``measured`` (with ``sight`` set)."""
+        if self.sight is None:
+            return v
+        d = measured - np.asarray(self.sight, dtype=float)
+        d = d / np.linalg.norm(d)
+        return v - (v @ d) * d
 
     def _integrate(self, e, saturated):
         """int e dt, frozen while the command saturates (anti-windup) and bounded."""
@@ -296,6 +402,11 @@ class TaskSpacePI(_Feedback):
     taken only once the actuators have arrived (anti-windup), bounded, and
     reset when the target moves. Without encoder readings the observer falls
     back to ``b <- b + kp (p_measured - p*)``, the plain task-space integral.
+    While tracking is lost b is kept and the command follows the target on the
+    model, ``q = inverse(p* - b)``: the open loop with the last correction, as
+    good as the calibrated open loop is, where holding the last command would
+    stop a slew half way (the virtual cameras' random occlusions last up to 12
+    frames); after ``lost_timeout_s`` the run faults.
 
     Parameters
     ----------
@@ -323,6 +434,7 @@ class TaskSpacePI(_Feedback):
         if not 0 < kp <= 1:
             raise InputError(f"kp is a per-frame observer gain in (0, 1], got {kp}")
         self.bias = np.zeros(3)
+        self._blind_action = "carrying on on the model with the last correction"
         self.arrived_m = float(arrived_m)
         self.new_target_m = 1e-4
         self._q_goal = None
@@ -340,25 +452,26 @@ class TaskSpacePI(_Feedback):
             self._q_goal = self._inverse(target, None)
             self.q = self._clamped(self._q_goal)
             return self.q
-        # no measurement is lost tracking too (not only a flagged one): hold, then time out
-        have = self._tracking(t_s, tracking_ok and measured is not None)
-        if not have:
-            return self.q                          # lost: hold the last command
-        else:
+        # no measurement is lost tracking too (not only a flagged one): the observer keeps its last estimate
+        # and the model carries on alone (a blind frame is open loop on the corrected model); time out later.
+        # Holding the last command instead stopped the actuators mid-slew: a 1 s occlusion just after a new
+        # target left the tip 19 mm short at the end of its hold (CC plant, 10 fps), where the open loop was on it
+        if self._last_target is not None and np.max(np.abs(target - self._last_target)) > self.new_target_m:
+            # the integral holds the residual of one set-point; a new one starts from zero
+            self.integral[:] = 0
+        self._last_target = target
+        if self._tracking(t_s, tracking_ok and measured is not None):
             measured = np.asarray(measured, dtype=float)
-            if self._last_target is not None and np.max(np.abs(target - self._last_target)) > self.new_target_m:
-                # the integral holds the residual of one set-point; a new one starts from zero
-                self.integral[:] = 0
-            self._last_target = target
             if q_measured is not None:
-                r = measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float)))
+                r = self._across(measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float))),
+                                 measured)
             else:
-                r = self.bias + (measured - target)
+                r = self.bias + self._across(measured - target, measured)
             self.bias += self.kp * (r - self.bias)
             arrived = (q_measured is not None and self._q_goal is not None
                        and np.max(np.abs(np.asarray(q_measured) - self._q_goal)) < self.arrived_m)
             if arrived:
-                self._integrate(target - measured, saturated=False)
+                self._integrate(self._across(target - measured, measured), saturated=False)
             else:
                 self.stats.windup_frozen_steps += 1
         goal = self._inverse(target - self.bias + self.ki * self.integral, self.q)
@@ -435,7 +548,7 @@ class ResolvedRate(_Feedback):
                 self._last = (self.q.copy(), measured)
         if self._last is None:
             self._last = (self.q.copy(), measured)
-        e = target - measured
+        e = self._across(target - measured, measured)
         v = self.kp * e + self.ki * self.integral
         JJt = self.J @ self.J.T + self.damping**2 * np.eye(3)
         dq = self.J.T @ np.linalg.solve(JJt, v) * self.dt

@@ -33,6 +33,8 @@ def test_modes_improve_in_order_and_vision_agrees_with_truth(lossy_session):
     nominal, calibrated, closed = (m[k]["rmse_true_m"] for k in ("open_loop_nominal", "open_loop_calibrated",
                                                                  "closed_loop"))
     assert nominal >= 5e-3                     # something to calibrate (the seed's range)
+    # the spring backbone shortens under its excitation's common mode: the data choose the extensible model
+    assert report["fit"]["kind"] == "extensible" and set(report["fit"]["kinds"]) == {"extensible", "inextensible"}
     assert calibrated < nominal / 3            # the fit bought most of it
     assert closed < calibrated
     # away from the 2 s blackout (and the hold after it, spent converging) the loop is on target
@@ -69,8 +71,11 @@ def test_lost_tracking_holds_resumes_and_is_flagged(lossy_session):
     assert not np.any(run.tracking_ok[blind])                 # flagged, not silently guessed
     rec = read_recording(out / "closed_loop")
     q = np.stack([rec.column("actuators", f"q_cmd_{i}") for i in range(3)], 1)
-    held = (rec.column("actuators", "t_s") >= 20.2) & (rec.column("actuators", "t_s") < 21.9)
-    assert np.ptp(q[held], axis=0).max() < 1e-12              # held the last command while blind
+    t_q = rec.column("actuators", "t_s")
+    held = (t_q >= 20.2) & (t_q < 21.0)                       # blind, same target: nothing measured acted on
+    assert np.ptp(q[held], axis=0).max() < 1e-12
+    moved = (t_q >= 21.0) & (t_q < 21.9)                      # blind, the next sample: followed on the model
+    assert np.abs(q[moved][-1] - q[held][-1]).max() > 1e-4    # 0.66 mm (holding: 0)
     assert rec.complete and len(rec.column("frames", "t_s")) == len(rec.column("truth", "t_s"))
 
 

@@ -157,4 +157,5 @@ def test_report_md_and_the_event_log_round_numbers_and_state_units(session):
         assert not re.search(r"\d\.\d{4,}", text), text        # no 1.4666666666666666
     assert re.search(r"reprojection \d+\.\d{3} px, focal error [+-]\d+\.\d{3} %", md)
     assert re.search(r"- length\[s0\]: \d+\.\d{3} \+- \d+\.\d{3} mm", md)
-    assert any(re.fullmatch(r"open_loop_nominal: RMSE vision \d+\.\d{2} mm, true \d+\.\d{2} mm", e) for e in events)
+    assert any(re.fullmatch(r"open_loop_nominal: RMSE vision \d+\.\d{2} mm, true \d+\.\d{2} mm"
+                            r"( \(reachability floor \d+\.\d{2} mm\))?", e) for e in events)
