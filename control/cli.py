@@ -190,7 +190,8 @@ def _camera(p: argparse.ArgumentParser):
 @command("session", "run a calibration session: cameras, excitation, fit, open- and closed-loop test runs, report")
 def _session(p: argparse.ArgumentParser):
     p.add_argument("--config", metavar="SESSION.toml", help="read every option below from a TOML file (keys: the "
-                   "options' names with _, e.g. fps = 30, no_video = true); flags given here override it")
+                   "options' names with _, e.g. fps = 30, no_video = true); flags given here override it. A hardware "
+                   "rig file (one with [[actuators]]) here is the same as --rig hardware --rig-config RIG.toml")
     p.add_argument("--out", metavar="DIR", default="tdcr_session",
                    help="session folder (default: tdcr_session); a non-empty one is refused unless --resume or --force")
     g = p.add_mutually_exclusive_group()

@@ -118,6 +118,10 @@ def load_session_toml(path, actions: dict) -> dict:
         raise InputError(f"--config {path}: not a UTF-8 text file (byte {e.start})") from None
     except tomllib.TOMLDecodeError as e:
         raise InputError(f"--config {path}: not valid TOML: {e}") from None
+    if "actuators" in data and "rig_config" in actions:
+        # a hardware rig file given as --config (tdcr session --rig hardware --config RIG.toml): the rig's
+        # configuration, not the session's; SESSION.toml names one with rig_config = "RIG.toml"
+        return {"rig_config": str(path), **({"rig": "hardware"} if "rig" in actions else {})}
     out = {}
     for key, v in data.items():
         dest = key.replace("-", "_")
