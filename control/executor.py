@@ -235,8 +235,9 @@ class Executor:
                 # no dashboard: it needs a free port and bokeh, and nobody looks at it in a batch
                 # one BLAS thread per worker (see cli.py: replay's decoder thread needs the other core)
                 with dask.config.set(WORKER_CONFIG):
+                    # the dashboard on any free port: two sessions at once must not collide on 8787
                     self.cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
-                                                dashboard_address=None, silence_logs=40,
+                                                dashboard_address=":0", silence_logs=40,
                                                 env={"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"})
                 self.client = Client(self.cluster)
             else:
