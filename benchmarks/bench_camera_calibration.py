@@ -43,25 +43,23 @@ def _sector(gray, board):
     return BoardPoints(board.object_points(), np.asarray(c, np.float64).reshape(-1, 2), board.cols * board.rows)
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=4)
-    args = ap.parse_args()
+def measure(seeds: int) -> dict:
+    """Focal and principal-point errors per (board, detector) over ``seeds`` seeds of 14 rendered views."""
     robot = load_robot("mosqueda2018")
     cam = default_camera(robot, dist_coeffs=DIST)
     K = cam.camera_matrix.copy()
     K[0, 2] += 7.3
     K[1, 2] -= 4.1
     cam = Camera(K, cam.dist_coeffs, cam.width, cam.height, cam.base2camera)
-    rows = [("chessboard:9x6:0.025", "findChessboardCorners + cornerSubPix", _plain),
-            ("chessboard:9x6:0.025", "findChessboardCornersSB, accuracy flag", _sector),
-            ("chessboard:9x6:0.025", "tdcr (SB + cornerSubPix)", detect_points),
-            ("charuco:10x7:0.025:0.018", "tdcr (CharucoDetector + cornerSubPix, markers out)", detect_points)]
+    cases = [("chessboard:9x6:0.025", "findChessboardCorners + cornerSubPix", _plain),
+             ("chessboard:9x6:0.025", "findChessboardCornersSB, accuracy flag", _sector),
+             ("chessboard:9x6:0.025", "tdcr (SB + cornerSubPix)", detect_points),
+             ("charuco:10x7:0.025:0.018", "tdcr (CharucoDetector + cornerSubPix, markers out)", detect_points)]
     results = {}
-    for spec, name, detect in rows:
+    for spec, name, detect in cases:
         board = parse_board(spec)
         f_errs, pp_errs = [], []
-        for seed in range(args.seeds):
+        for seed in range(seeds):
             r = SceneRenderer(cam, robot, seed=seed)
             poses = board_poses_covering(cam, board, 14, np.random.default_rng(seed))
             grays = [cv2.cvtColor(r.render_board_view(board, T, passes=4, blur_px=0.8), cv2.COLOR_BGR2GRAY)
@@ -70,6 +68,29 @@ def main():
             f_errs.append(np.abs(est.camera_matrix[[0, 1], [0, 1]] / K[[0, 1], [0, 1]] - 1).max())
             pp_errs.append(np.abs(est.camera_matrix[:2, 2] - K[:2, 2]).max())
         results[(spec, name)] = (np.array(f_errs), np.array(pp_errs))
+    return results
+
+
+def rows(quick: bool) -> list[dict]:
+    """benchmarks/run.py's rows: the tdcr detectors' worst errors against the plain OpenCV baseline."""
+    results = measure(1 if quick else 4)
+    base_f, base_pp = next(iter(results.values()))
+    out = []
+    for (spec, name), (f, pp) in results.items():
+        board = spec.split(":")[0]
+        out.append({"figure": f"camera calibration, 14 views, {board}, {name}: worst focal / principal point error",
+                    "value": f"{f.max():.4%} / {pp.max():.3f} px",
+                    "baseline": f"plain OpenCV {base_f.max():.4%} / {base_pp.max():.3f} px; targets 0.05 % / 0.5 px",
+                    "ratio": float(f.max() / base_f.max()) if base_f.max() > 0 else None})
+    return out
+
+
+def main():
+    """Print the table (see the module docstring)."""
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=4)
+    args = ap.parse_args()
+    results = measure(args.seeds)
     base_f, base_pp = next(iter(results.values()))
     print(f"{args.seeds} seeds x 14 views; focal error (worst of fx, fy) and principal point error (worst of cx, cy)")
     print(f"{'board':<26} {'detector':<52} {'focal mean':>10} {'worst':>8} {'pp mean':>8} {'worst':>7}"
