@@ -2,7 +2,7 @@
 
 Each cell of the grid is one :func:`~tdcr.control.session.run_session` into its
 own folder ``OUT/seed<S>_<controller>_<trajectory>_<plant>/`` (with the
-session's messages in ``session.log``), run as one job on the
+session's messages in ``<cell>.log`` beside it), run as one job on the
 :mod:`~tdcr.control.executor`. When all cells are done, ``OUT/`` gets the
 comparison of every run (``compare.json``, ``trajectories.png``,
 ``errors.png``), the table ``tdcr compare`` prints.
@@ -181,7 +181,7 @@ def load_sweep(path) -> Sweep:
 
 
 def run_cell(folder: str, robot: str, opts) -> dict:
-    """One session of a sweep (a job): its messages go to ``folder/session.log``.
+    """One session of a sweep (a job): its messages go to ``folder.log`` beside the folder.
 
     Parameters
     ----------
@@ -199,8 +199,11 @@ def run_cell(folder: str, robot: str, opts) -> dict:
     from tdcr.calib.robot import load_robot
     from tdcr.control.session import run_session
     out = Path(folder)
-    out.mkdir(parents=True, exist_ok=False)
-    with (out / "session.log").open("w", encoding="utf-8") as log, contextlib.redirect_stderr(log):
+    if out.exists():
+        raise FileExistsError(f"{out}: the sweep cell's folder exists; a sweep never writes into one")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # the log sits beside the cell's folder: a session refuses a non-empty --out, its own log included
+    with (out.parent / f"{out.name}.log").open("w", encoding="utf-8") as log, contextlib.redirect_stderr(log):
         report = run_session(out, load_robot(robot), opts)
     return {m: {k: s.get(k) for k in ("rmse_vision_m", "rmse_true_m")} for m, s in report["modes"].items()}
 

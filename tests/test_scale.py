@@ -232,7 +232,7 @@ def test_a_sweep_cell_is_a_session_of_its_options_and_the_comparison_reads_its_r
     assert (report["seed"], o["controller"], o["trajectory"], o["plant"], o["quick"]) == (2, "resolved_rate", "p2p",
                                                                                             "spring", 16)
     assert list(report["modes"]) == ["open_loop_nominal"] and not (cell / "closed_loop").exists()
-    assert "excitation:" in (cell / "session.log").read_text()   # the session's messages, kept per cell
+    assert "excitation:" in cell.with_name(cell.name + ".log").read_text()   # the session's messages, per cell
     rows = json.loads((out / "compare.json").read_text())
     assert [r["run"] for r in rows] == ["open_loop_nominal"]
     assert rows[0]["rmse_true_m"] == pytest.approx(report["modes"]["open_loop_nominal"]["rmse_true_m"], rel=1e-9)
