@@ -640,7 +640,8 @@ def test_compare_out_is_an_input_or_a_session(recording, tmp_path, capsys):
     ("fps = \"fast\"\n", ["session.toml", "fps", "number"]),
     ("no_video = 1\n", ["session.toml", "no_video", "true or false"]),
     ("lose_tracking = [1.0]\n", ["session.toml", "lose_tracking", "2 values"]),
-    ("[[actuators]]\nchannel = 0\n", ["session.toml", "actuators", "--rig-config"]),
+    # a rig file as --config is the rig's configuration (tdcr session --rig hardware --config RIG.toml)
+    ("[[actuators]]\nchannel = 0\n", ["session.toml", "actuators[0]", "channel"]),
     ("fps = \n", ["session.toml", "TOML"]),
     ("fps = 1e6\n", ["--fps"]),
 ])
