@@ -248,5 +248,10 @@ def test_killed_h264_writer_leaves_a_readable_prefix(tmp_path):
     ref = [g for _, _, g in VideoReader(ref_path)]
     # the encoder holds its lookahead (rc-lookahead 10 at veryfast, measured 13-15 frames), the rest is on disk
     assert n - 20 <= len(got) <= n
-    for g, f in zip(got, ref):
-        np.testing.assert_array_equal(g, f)
+    # the same frames in the same order; not bit for bit: x264's frame threads make its rate control depend on
+    # timing, and one run in CI differed from the reference in 16 of 46,080 values of one frame, by up to 6
+    for k, (g, f) in enumerate(zip(got, ref)):
+        d = np.abs(g.astype(int) - f.astype(int))
+        assert d.max() <= 16 and np.mean(d > 0) < 0.01, (k, d.max(), np.mean(d > 0))
+        others = [np.abs(g.astype(int) - ref[j].astype(int)).mean() for j in (k - 1, k + 1) if 0 <= j < len(ref)]
+        assert all(d.mean() < o for o in others)          # closest to its own frame, not a neighbour
