@@ -477,6 +477,56 @@ def nominal_params(robot: Robot, **overrides) -> PlantParams:
     return PlantParams(**kw)
 
 
+def perturbed_geometry(robot: Robot, nominal, rng: np.random.Generator, ranges: dict | None,
+                       defaults: dict) -> dict:
+    """The seeded geometry errors every virtual plant draws, in one fixed order, as parameter fields.
+
+    Tendon offsets, lengths, tendon zero offsets, pattern rotation and base
+    tilt, each uniform in +- its half-range; the same seed perturbs every plant
+    alike (the spring and the rod).
+
+    Parameters
+    ----------
+    robot : Robot
+    nominal : PlantParams or RodParams
+        Its ``tendon_offsets`` and ``tendon_angles`` are perturbed.
+    rng : numpy.random.Generator
+    ranges : dict or None
+        Half-ranges overriding ``defaults``.
+    defaults : dict
+        Default half-ranges (keys ``tendon_offset_rel``, ``length_rel``, ``zero_offset_m``,
+        ``pattern_rotation_rad``, ``base_tilt_rad``).
+
+    Returns
+    -------
+    dict
+        ``segment_lengths``, ``tendon_offsets``, ``tendon_angles``, ``zero_offsets``,
+        ``pattern_rotation``, ``base_tilt``.
+    """
+    r = dict(defaults)
+    if ranges:
+        unknown = set(ranges) - set(defaults)
+        if unknown:
+            raise InputError(f"unknown perturbation range(s) {sorted(unknown)}; known: {sorted(defaults)}")
+        r.update(ranges)
+    segs = robot.segments
+    m, nt = len(segs), robot.n_tendons
+    d_rel = rng.uniform(-1, 1, m) * r["tendon_offset_rel"]
+    len_rel = rng.uniform(-1, 1, m) * r["length_rel"]
+    zero = rng.uniform(-1, 1, nt) * r["zero_offset_m"]
+    rot = rng.uniform(-1, 1, m) * r["pattern_rotation_rad"]
+    tilt = rng.uniform(-1, 1, 2) * r["base_tilt_rad"]
+    seg_of = robot.tendon_segment
+    return {
+        "segment_lengths": tuple(float(s.length * (1 + e)) for s, e in zip(segs, len_rel)),
+        "tendon_offsets": tuple(float(d * (1 + d_rel[j])) for d, j in zip(nominal.tendon_offsets, seg_of)),
+        "tendon_angles": tuple(float(a + rot[j]) for a, j in zip(nominal.tendon_angles, seg_of)),
+        "zero_offsets": tuple(float(v) for v in zero),
+        "pattern_rotation": tuple(float(v) for v in rot),
+        "base_tilt": tuple(float(v) for v in tilt),
+    }
+
+
 def draw_true_params(robot: Robot, rng: np.random.Generator, ranges: dict | None = None, **overrides) -> PlantParams:
     """Seeded true parameters: the nominal robot perturbed by uniform draws.
 
@@ -496,29 +546,8 @@ def draw_true_params(robot: Robot, rng: np.random.Generator, ranges: dict | None
     -------
     PlantParams
     """
-    r = dict(DEFAULT_RANGES)
-    if ranges:
-        unknown = set(ranges) - set(DEFAULT_RANGES)
-        if unknown:
-            raise InputError(f"unknown perturbation range(s) {sorted(unknown)}; known: {sorted(DEFAULT_RANGES)}")
-        r.update(ranges)
-    segs = robot.segments
-    m, nt = len(segs), robot.n_tendons
-    d_rel = rng.uniform(-1, 1, m) * r["tendon_offset_rel"]
-    len_rel = rng.uniform(-1, 1, m) * r["length_rel"]
-    zero = rng.uniform(-1, 1, nt) * r["zero_offset_m"]
-    rot = rng.uniform(-1, 1, m) * r["pattern_rotation_rad"]
-    tilt = rng.uniform(-1, 1, 2) * r["base_tilt_rad"]
-    seg_of = robot.tendon_segment
     nominal = nominal_params(robot)
-    kw = dict(
-        segment_lengths=tuple(float(s.length * (1 + e)) for s, e in zip(segs, len_rel)),
-        tendon_offsets=tuple(float(d * (1 + d_rel[j])) for d, j in zip(nominal.tendon_offsets, seg_of)),
-        tendon_angles=tuple(float(a + rot[j]) for a, j in zip(nominal.tendon_angles, seg_of)),
-        zero_offsets=tuple(float(v) for v in zero),
-        pattern_rotation=tuple(float(v) for v in rot),
-        base_tilt=tuple(float(v) for v in tilt),
-    )
+    kw = perturbed_geometry(robot, nominal, rng, ranges, DEFAULT_RANGES)
     kw.update(overrides)
     # ``nominal`` already holds the spring's free length and axial stiffness, so the true robot
     # keeps the nominal spring: only its tendons' rest path lengths (the effective length) move,

@@ -96,6 +96,7 @@ from dataclasses import asdict, dataclass, fields, replace
 import numpy as np
 from tdcr.calib.robot import Robot
 from tdcr.control.exceptions import InputError
+from tdcr.control.sim.plant import perturbed_geometry
 
 __all__ = [
     "ROD_RANGES",
@@ -317,29 +318,8 @@ def draw_rod_params(robot: Robot, rng: np.random.Generator, ranges: dict | None 
     -------
     RodParams
     """
-    r = dict(ROD_RANGES)
-    if ranges:
-        unknown = set(ranges) - set(ROD_RANGES)
-        if unknown:
-            raise InputError(f"unknown perturbation range(s) {sorted(unknown)}; known: {sorted(ROD_RANGES)}")
-        r.update(ranges)
-    segs = robot.segments
-    m, nt = len(segs), robot.n_tendons
-    d_rel = rng.uniform(-1, 1, m) * r["tendon_offset_rel"]
-    len_rel = rng.uniform(-1, 1, m) * r["length_rel"]
-    zero = rng.uniform(-1, 1, nt) * r["zero_offset_m"]
-    rot = rng.uniform(-1, 1, m) * r["pattern_rotation_rad"]
-    tilt = rng.uniform(-1, 1, 2) * r["base_tilt_rad"]
-    seg_of = robot.tendon_segment
     nominal = nominal_rod_params(robot)
-    kw = {
-        "segment_lengths": tuple(float(s.length * (1 + e)) for s, e in zip(segs, len_rel)),
-        "tendon_offsets": tuple(float(d * (1 + d_rel[j])) for d, j in zip(nominal.tendon_offsets, seg_of)),
-        "tendon_angles": tuple(float(a + rot[j]) for a, j in zip(nominal.tendon_angles, seg_of)),
-        "zero_offsets": tuple(float(v) for v in zero),
-        "pattern_rotation": tuple(float(v) for v in rot),
-        "base_tilt": tuple(float(v) for v in tilt),
-    }
+    kw = perturbed_geometry(robot, nominal, rng, ranges, ROD_RANGES)
     kw.update(overrides)
     return replace(nominal, **kw)
 
