@@ -435,7 +435,14 @@ class HybridModel:
             p[..., self.robot.markers.index(tipm), :] += self.residual.predict(q, direction)
         return p
 
-    def inverse(self, target, q0=None, **kw):
+    backlash = property(lambda self: self.physics.backlash, doc="The physics' backlash half-widths (m), (n,).")
+
+    @property
+    def uses_direction(self) -> bool:
+        """The tip depends on the direction of each tendon's last move (physics hysteresis or residual input)."""
+        return self.physics.uses_direction or (self.residual is not None and self.residual.use_direction)
+
+    def inverse(self, target, q0=None, *, direction=None, **kw):
         """Tendon displacements that put the hybrid's tip at ``target``.
 
         Starts from the physics inverse of the target less the residual there
@@ -448,6 +455,9 @@ class HybridModel:
         ----------
         target : array_like, shape (..., 3)
         q0 : array_like, shape (..., n), optional
+        direction : array_like, shape (n,), optional
+            Direction each tendon will have moved in (the physics' hysteresis and
+            the residual's direction input); None: the middle of the backlash.
         **kw
             As :meth:`CalibratedModel.inverse` (q_min, q_max, pretension, iterations, damping, tol).
 
@@ -456,11 +466,14 @@ class HybridModel:
         q : ndarray, shape (..., n)
         """
         target = np.asarray(target, dtype=float)
-        q = self.physics.inverse(target, q0, **kw)
+        # the physics at this direction has no hysteresis left: its inverse, modes and pretension are exact
+        phys = self.physics if direction is None else self.physics.at_direction(direction)
+        q = phys.inverse(target, q0, **kw)
         if self.residual is None:
             return q
-        q = self.physics.inverse(target - self.residual.predict(q), q, **kw)
-        return self.physics.solve_inverse(self.tip, self.jacobian, target, q, **kw)
+        d = None if direction is None else np.broadcast_to(np.asarray(direction, float), np.shape(q))
+        q = phys.inverse(target - self.residual.predict(q, d), q, **kw)
+        return phys.solve_inverse(lambda x: self.tip(x, d), lambda x: self.jacobian(x, d), target, q, **kw)
 
     def to_dict(self) -> dict:
         """Plain-JSON form (SI)."""

@@ -208,6 +208,41 @@ class CalibratedModel:
     def n_tendons(self) -> int:
         return self.robot.n_tendons
 
+    @property
+    def uses_direction(self) -> bool:
+        """The tip depends on the direction of each tendon's last move (a nonzero hysteresis)."""
+        return bool(np.any(self.hysteresis))
+
+    @property
+    def backlash(self) -> np.ndarray:
+        """Half-width of each tendon's backlash in displacement (m): ``hysteresis / gain``, (n,)."""
+        return self.hysteresis / self.gain
+
+    def at_direction(self, direction) -> CalibratedModel:
+        """This model with one fixed direction of the last moves folded into the tendon zeros.
+
+        ``u = gain (q - zero) - hysteresis direction = gain (q - zero')`` with
+        ``zero' = zero + hysteresis direction / gain``: the copy, without
+        hysteresis, gives the same tip for every q as this model at
+        ``direction`` (what :meth:`inverse` solves with, and a controller
+        that knows which way each tendon will move).
+
+        Parameters
+        ----------
+        direction : array_like, shape (n,)
+            -1, 0 or +1 per tendon (0: the middle of the backlash).
+
+        Returns
+        -------
+        CalibratedModel
+        """
+        d = np.asarray(direction, dtype=float)
+        if d.shape != (self.n_tendons,):
+            raise InputError(f"direction must have shape ({self.n_tendons},), got {d.shape}")
+        if not self.uses_direction:
+            return self
+        return self.replace(zero=self.zero + self.hysteresis * d / self.gain, hysteresis=np.zeros(self.n_tendons))
+
     # --------------------------------------------------------------- geometry
 
     def _robot_eff(self) -> Robot:
@@ -411,7 +446,7 @@ class CalibratedModel:
 
     # --------------------------------------------------------------- inverse
 
-    def inverse(self, target, q0=None, *, q_min=None, q_max=None, pretension=5e-4, iterations=60,
+    def inverse(self, target, q0=None, *, direction=None, q_min=None, q_max=None, pretension=5e-4, iterations=60,
                 damping=1e-3, tol=1e-9, stall=1e-3, return_info=False):
         """Tendon displacements that put the tip marker at ``target``, or at the nearest point it can reach.
 
@@ -439,6 +474,9 @@ class CalibratedModel:
             Tip marker positions in the sensor frame (m).
         q0 : array_like, shape (..., n), optional
             Start (default: zeros, the straight robot).
+        direction : array_like, shape (n,), optional
+            Direction each tendon will have moved in (hysteresis: :meth:`at_direction`);
+            None: the middle of the backlash.
         q_min, q_max : float or array_like (n,), optional
             Displacement bounds (m); default +- the actuator stroke.
         pretension : float
@@ -460,6 +498,10 @@ class CalibratedModel:
         q : ndarray, shape (..., n)
         iterations : int, only with ``return_info``
         """
+        if direction is not None and self.uses_direction:
+            return self.at_direction(direction).inverse(target, q0, q_min=q_min, q_max=q_max, pretension=pretension,
+                                                        iterations=iterations, damping=damping, tol=tol, stall=stall,
+                                                        return_info=return_info)
         target, lo, hi, q = self._inverse_start(target, q0, q_min, q_max)
         compress = self.kind == "inextensible" and bool(np.any(self.compression))
         used = 0

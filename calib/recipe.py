@@ -40,7 +40,8 @@ from .model import CalibratedModel
 from .robot import Robot
 
 __all__ = ["EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS", "CalibrationResult", "calibrate", "default_spec",
-           "physical_bounds", "excitation_spec", "fit_excitation", "learning_curve", "evaluate_hybrid"]
+           "physical_bounds", "excitation_spec", "fit_excitation", "learning_curve", "evaluate_hybrid",
+           "fit_rays", "ray_errors", "fit_session_model"]
 
 # Model extensions a user can switch on or off, each a parameter group of the model.
 EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "angle")
@@ -344,25 +345,189 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
 
 # ------------------------------------------------------------------ sessions
 
-def excitation_spec(kind: str = "inextensible") -> FitSpec:
-    """The physics fit of a session's excitation (a few hundred settled poses seen by a camera).
+def excitation_spec(kind: str = "inextensible", center=None, *, hysteresis: bool = False) -> FitSpec:
+    """The physics fit of a session's excitation (a few hundred settled poses seen by cameras).
 
     Free: effective length, tendon offset, pattern rotation, per-tendon zero
     offsets and the base pose (the vision frame is the calibrated base target,
     which is not exactly the robot's base: tilt); a weak prior keeps weakly
-    identified parameters near nominal. The same spec as the session's own
-    physics fit, so the two are comparable.
+    identified parameters near nominal. The inextensible model's bend lags the
+    tendons by its backbone-to-tendon stiffness ratio (0.03 on the rod plant
+    against the nominal 0.01: 8 mm at the seed's bend), so that is free too.
+    One camera sees no scale along its rays (a robot twice as long and twice
+    as far looks the same), so there the base's position along the camera's
+    line of sight (the base axis closest to it) stays where the camera's
+    calibration put it, and there is a single start (each start would realign
+    the whole base pose to the points).
 
     Parameters
     ----------
     kind : {"inextensible", "extensible"}
+    center : array_like (3,), optional
+        One camera: its centre in the base frame (m).
+    hysteresis : bool
+        Free a per-tendon backlash (the samples then need the direction of each
+        tendon's last move): the actuators' play between encoder and tendon.
 
     Returns
     -------
     FitSpec
     """
-    return FitSpec(kind=kind, free=("length", "offset", "rotation", "zero", "base"), loss="soft_l1",
-                   f_scale=5e-3, prior={"zero": 5e-3, "rotation": 0.2}, sigma_tip=2e-4)
+    if center is None:
+        base = "base"
+    else:
+        sight = int(np.argmax(np.abs(np.asarray(center, dtype=float))))
+        base = "base[" + ",".join(str(i) for i in range(6) if i != 3 + sight) + "]"
+    free = ("length", "offset", "rotation", "zero", base) + (("stiffness",) if kind == "inextensible" else ())
+    prior = {"zero": 5e-3, "rotation": 0.2}
+    if hysteresis:
+        free += ("hysteresis",)
+        prior["hysteresis"] = PRIORS["hysteresis"]
+    return FitSpec(kind=kind, free=free, loss="soft_l1", f_scale=5e-3, prior=prior, sigma_tip=2e-4,
+                   **({} if center is None else {"starts": 1}))
+
+
+def fit_rays(q, tip, robot: Robot, spec: FitSpec, center=None, *, init=None, direction=None) -> FitResult:
+    """The fit of :func:`tdcr.calib.fit.fit`, or with one camera its fit to rays.
+
+    One camera measures a direction, not a point: the tip lies somewhere on the
+    ray from the camera centre through its pixel (here through the tracked
+    tip, which the single-camera eyes put on that ray, at the depth of the
+    plane they assume: wrong wherever the robot leaves it, as the excitation
+    does). The fit then minimises the model tips' distances to their rays
+    (``fit(..., rays=)``: reprojection error times depth).
+
+    Parameters
+    ----------
+    q, tip : ndarray, (n, n_tendons), (n, 3)
+    robot : Robot
+    spec : FitSpec
+    center : array_like (3,), optional
+        Camera centre in the base frame (m); None: ``tip`` are points (two or more cameras).
+    init : CalibratedModel, optional
+    direction : ndarray, (n, n_tendons), optional
+        Direction of each tendon's last move (with ``hysteresis`` free).
+
+    Returns
+    -------
+    FitResult
+    """
+    if center is None:
+        return fit(q, tip, robot, spec, init=init, direction=direction)
+    # started from the nominal model: without ``init`` the fit would set the base pose from the points
+    model = CalibratedModel.nominal(robot, kind=spec.kind) if init is None else init
+    return fit(q, tip, robot, spec, init=model, rays=tip - np.asarray(center, dtype=float), direction=direction)
+
+
+def ray_errors(model, q, tip, center=None, direction=None):
+    """Per-sample model errors (m): distances to the tips, or with one camera to the rays through them.
+
+    Parameters
+    ----------
+    model : CalibratedModel or HybridModel
+    q, tip : ndarray, (n, n_tendons), (n, 3)
+    center : array_like (3,), optional
+    direction : ndarray, (n, n_tendons), optional
+
+    Returns
+    -------
+    ndarray, (n,)
+    """
+    e = model.tip(q, direction) - tip
+    if center is not None:
+        d = tip - np.asarray(center, dtype=float)
+        d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        e = e - np.einsum("ij,ij->i", e, d)[:, None] * d
+    return np.linalg.norm(e, axis=1)
+
+
+def _scores(model, q, tip, center=None, direction=None) -> dict:
+    """:func:`tdcr.calib.fit.evaluate`, or with one camera the statistics of the ray distances."""
+    if center is None:
+        return evaluate(model, q, tip, direction)
+    e = ray_errors(model, q, tip, center, direction)
+    return {"n": int(len(e)), "rmse": float(np.sqrt(np.mean(e ** 2))), "median": float(np.median(e)),
+            "max": float(np.max(e)), "metric": "distance to the camera ray"}
+
+
+def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0, center=None, direction=None,
+                      residual: bool = True):
+    """A session's calibrated model: physics (the backbone kind chosen by cross-validation), then its residual.
+
+    With ``kind="auto"`` both backbone kinds are fitted and scored on the
+    same held-out samples (3-fold cross-validation: every sample is held out
+    once); the one with the lower cross-validated RMSE is refitted on all
+    samples. A spring backbone shortens under a common-mode pull and an
+    inextensible rod does not: the held-out samples say which the robot is,
+    the user need not. With ``direction`` the physics has a per-tendon
+    backlash. Then, with ``residual`` and points (not rays), the residual of
+    that physics is learned (:func:`tdcr.calib.hybrid.fit_residual`: used
+    only where it pays in cross-validation, the physics exactly beyond the data).
+
+    Parameters
+    ----------
+    robot : Robot
+    q, tip : ndarray, (n, n_tendons), (n, 3)
+        Settled encoder displacements and tracked tips (m), in recording order.
+    kind : str
+        ``auto``, ``extensible`` or ``inextensible``.
+    seed : int
+        Seed of the split and of the residual's folds.
+    center : array_like (3,), optional
+        One camera: its centre in the base frame (m). Each tip is then only a
+        ray (centre through the tracked tip): the fit minimises the model tips'
+        distances to their rays (:func:`fit_rays`), errors are those distances,
+        and no residual is learned (its target would be a point).
+    direction : ndarray, (n, n_tendons), optional
+        Direction of each tendon's last move before each sample.
+    residual : bool
+        Learn the residual.
+
+    Returns
+    -------
+    result : CalibrationResult
+        The chosen kind's physics fit on all samples and the hybrid (``result.model``).
+    scores : dict
+        ``held_out``, ``held_out_nominal`` (the chosen kind, first fold), ``cv_rmse``, ``kind`` (chosen),
+        ``chosen_by``, ``kinds`` {kind: {held_out, held_out_nominal, cv_rmse}} for every kind fitted,
+        ``n_train``, ``n_test``, ``residual`` (its cross-validation report, or None).
+    """
+    t0 = time.perf_counter()
+    q, tip = np.asarray(q, float), np.asarray(tip, float)
+    d = None if direction is None else np.asarray(direction, float)
+    at = (lambda idx: None) if d is None else (lambda idx: d[idx])
+    kinds = ("extensible", "inextensible") if kind == "auto" else (kind,)
+    n = len(q)
+    # three folds: every sample is held out once (a single third of 18 quick samples let one slack pose,
+    # the homed q = 0, decide the choice); the first fold's test third is the reported held-out split
+    folds = np.array_split(np.random.default_rng(seed).permutation(n), 3)
+    per_kind, fits = {}, {}
+    for k in kinds:
+        spec = excitation_spec(k, center, hysteresis=d is not None)
+        errs = []
+        for f, test in enumerate(folds):
+            train = np.setdiff1d(np.arange(n), test)
+            res = fit_rays(q[train], tip[train], robot, spec, center, direction=at(train))
+            errs.append(ray_errors(res.model, q[test], tip[test], center, at(test)))
+            if f == 0:
+                fits[k] = res
+                per_kind[k] = {"held_out": _scores(res.model, q[test], tip[test], center, at(test)),
+                               "held_out_nominal": _scores(CalibratedModel.nominal(robot, kind=k), q[test],
+                                                           tip[test], center)}
+        e = np.concatenate(errs)
+        per_kind[k]["cv_rmse"] = float(np.sqrt(np.mean(e ** 2)))
+    best = min(kinds, key=lambda k: per_kind[k]["cv_rmse"])
+    full = fit_rays(q, tip, robot, excitation_spec(best, center, hysteresis=d is not None), center,
+                    init=fits[best].model, direction=d)
+    res, report = None, None
+    if residual and center is None:
+        res, report = fit_residual(q, tip - full.model.tip(q, d), d, seed=seed)
+    result = CalibrationResult(model=HybridModel(full.model, res), physics=full, residual=report, n_physics=n,
+                               seconds=time.perf_counter() - t0)
+    return result, {**per_kind[best], "kind": best,
+                    "chosen_by": "3-fold cross-validated RMSE" if kind == "auto" else "--kind",
+                    "kinds": per_kind, "n_train": int(n - len(folds[0])), "n_test": int(len(folds[0])),
+                    "residual": report}
 
 
 def fit_excitation(q, tip, robot: Robot, *, kind: str = "inextensible", spec: FitSpec | None = None,

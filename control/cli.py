@@ -220,6 +220,13 @@ def _session(p: argparse.ArgumentParser):
     p.add_argument("--kind", default="auto", choices=("auto", "extensible", "inextensible"),
                    help="backbone model to fit and control with (default auto: both fitted, the better on "
                         "held-out samples used)")
+    p.add_argument("--task-rounds", type=int, default=4, metavar="N",
+                   help="at most N rounds of excitation along the test trajectory's displacements after the "
+                        "spiral, while each round improves the held-out error by --task-gain (default 4; 0: none)")
+    p.add_argument("--task-samples", type=int, default=40, metavar="N",
+                   help="samples per task-excitation round (default 40; half with --quick)")
+    p.add_argument("--task-gain", type=float, default=0.1, metavar="FRACTION",
+                   help="relative held-out improvement a task round must bring for the next to run (default 0.1)")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when calibration is worse than nominal on held-out data or the closed loop is "
                         "worse than the open loop")
@@ -332,7 +339,8 @@ def session_options_from_args(args: argparse.Namespace):
             raise _ControlInputError(f"--gain {g!r}: expected NAME=VALUE")
     return SessionOptions(seed=args.seed, fps=args.fps, n_cameras=args.cameras, trajectory=args.trajectory,
                           controller=args.controller, gains=tuple(gains), kind=args.kind, strict=args.strict,
-                          quick=args.quick,
+                          quick=args.quick, task_rounds=args.task_rounds, task_samples=args.task_samples,
+                          task_gain=args.task_gain,
                           **({"codec": args.codec} if args.codec is not None else {}),  # else the options' default
                           modes=tuple(args.modes) if args.modes else MODES,
                           video=not args.no_video, rerun=not args.no_rerun, faults=faults, rig=args.rig,

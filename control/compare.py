@@ -169,7 +169,7 @@ def find_runs(paths) -> list[Path]:
         elif p.is_dir():
             found = [p / m for m in MODE_ORDER if (p / m / "track.csv").exists()]
             found += sorted(q.parent for q in p.glob("*/track.csv")
-                            if q.parent.name not in MODE_ORDER and q.parent.name != "excitation"
+                            if q.parent.name not in MODE_ORDER and not _is_excitation(q.parent.name)
                             and (q.parent / "recording.json").exists())
             if not found:
                 raise InputError(f"{p}: no recording with track.csv in it (expected a session or recording folder)")
@@ -397,6 +397,7 @@ def report_markdown(report: dict) -> str:
         if ex:
             lines.append(f"Excitation: {ex.get('samples')} settled samples, {ex.get('back_offs', 0)} back-off(s) "
                          f"(common mode at {100 * ex.get('common_mode_scale', 1):.0f} %).")
+        lines += _task_lines(report.get("task_excitation"), f.get("residual"))
         if rc:
             lines.append(f"Reachability ({rc.get('model')} model): {rc.get('out_of_reach')} of {rc.get('samples')} "
                          f"targets out of reach, up to {mm(rc.get('max_distance_m'))} mm; RMSE floor "
@@ -407,3 +408,29 @@ def report_markdown(report: dict) -> str:
     lines += ["", "## Events", ""] + [f"- {num(t, '.2f')} s: {m}" for t, m in report.get("events", [])]
     lines += ["", f"Session wall time {report.get('wall_s', 0):.1f} s."]
     return "\n".join(lines) + "\n"
+
+
+def _is_excitation(name: str) -> bool:
+    """A session's excitation recordings (the spiral and the task rounds): fit data, not test runs."""
+    return name == "excitation" or name.startswith("excitation_task_")
+
+
+def _task_lines(task, residual) -> list:
+    """report.md lines: the task excitation's learning curve and the residual's cross-validation."""
+    lines = []
+    if task and task.get("curve"):
+        lines += ["", f"Task excitation: {len(task['curve'])} round(s) along the test trajectory's displacements, "
+                  f"{task.get('samples')} samples; stopped: {task.get('stopped')}. Each round's error is that of "
+                  "the model fitted on everything before it, on the round's new samples (held out by construction):",
+                  "", "| round | samples learned from | held-out RMSE of the new round (mm) |", "|---|---|---|"]
+        lines += [f"| {c['round']} | {c['samples_learned']} | {1e3 * c['held_out_rmse_m']:.3f} |" for c in task["curve"]]
+        lines.append("")
+    elif task:
+        lines.append(f"Task excitation: {task.get('stopped')}.")
+    if residual:
+        cv = residual.get("cv_rmse_m", {})
+        used = "used" if residual.get("chosen") else "not used (it did not beat the physics)"
+        lines.append(f"Residual: {used}; cross-validated RMSE {1e3 * cv.get('random', float('nan')):.3f} mm "
+                     f"(random folds), {1e3 * cv.get('blocked', float('nan')):.3f} mm (blocks), physics alone "
+                     f"{1e3 * residual.get('physics_cv_rmse_m', float('nan')):.3f} mm.")
+    return lines

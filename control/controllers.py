@@ -176,13 +176,44 @@ class _Controller:
         self._saturated = False
         self._t_prev = None         # time of the last step, and the time since it (the slew budget)
         self._dt_now = self.dt
+        # hysteresis: which way each tendon last moved, and where the goal was when it last changed way
+        self.hysteretic = model is not None and model.uses_direction
+        self.heading_tol_m = 2e-5   # a goal must move this far to count as a move (about an encoder count)
+        self.direction = None
+        self._anchor = None
+
+    def _heading(self, q_goal):
+        """Direction of each tendon's move toward ``q_goal`` (-1, 0, +1; kept while the goal stays put).
+
+        A Schmitt trigger on the goal: a tendon changes way only once its goal
+        has moved from where it last changed by its backlash half-width (a
+        smaller reversal does not cross the play) or at least
+        ``heading_tol_m``, so a measurement's noise at a hold does not flip
+        the side of the backlash the model assumes.
+        """
+        q_goal = np.asarray(q_goal, dtype=float)
+        if self.direction is None:
+            self.direction, self._anchor = np.zeros_like(q_goal), np.zeros_like(q_goal)   # homed, no move yet
+        moved = np.abs(q_goal - self._anchor) > np.maximum(self.heading_tol_m, self.model.backlash)
+        self.direction = np.where(moved, np.sign(q_goal - self._anchor), self.direction)
+        self._anchor = np.where(moved, q_goal, self._anchor)
+        return self.direction
 
     def _inverse(self, target, q0):
-        """The model's inverse within the limits; a solution pinned at a limit short of the target is saturation."""
-        q = self.model.inverse(target, q0, q_min=self.limits.q_min, q_max=self.limits.q_max,
-                               pretension=self.limits.pretension)
+        """The model's inverse within the limits; a solution pinned at a limit short of the target is saturation.
+
+        A model with hysteresis (:attr:`hysteretic`) is inverted at the
+        direction each tendon is heading in: the goal without it says which
+        way, the second solve where to stop on that side of the backlash.
+        """
+        kw = dict(q_min=self.limits.q_min, q_max=self.limits.q_max, pretension=self.limits.pretension)
+        q = self.model.inverse(target, q0, **kw)
+        d = None
+        if self.hysteretic:
+            d = self._heading(q)
+            q = self.model.inverse(target, q, direction=d, **kw)
         at_limit = (q <= self.limits.q_min + 1e-9) | (q >= self.limits.q_max - 1e-9)
-        saturated = bool(np.any(at_limit)) and np.linalg.norm(self.model.tip(q) - target) > self.reach_tol_m
+        saturated = bool(np.any(at_limit)) and np.linalg.norm(self.model.tip(q, d) - target) > self.reach_tol_m
         if saturated:
             self.stats.saturated_steps += 1
             if not self._saturated:
@@ -213,6 +244,7 @@ class _Controller:
         """Forget the last command (the next step starts from the homed zero)."""
         self.q = None
         self._t_prev = None
+        self.direction = self._anchor = None
 
     def back_off(self, t_s, tendon) -> bool:
         """A stalled actuator stops the run (a test run must not be altered behind the user's back).
@@ -463,7 +495,9 @@ class TaskSpacePI(_Feedback):
         if self._tracking(t_s, tracking_ok and measured is not None):
             measured = np.asarray(measured, dtype=float)
             if q_measured is not None:
-                r = self._across(measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float))),
+                # at the direction the tendons last moved: the backlash side they sit on
+                r = self._across(measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float),
+                                                                      self.direction if self.hysteretic else None)),
                                  measured)
             else:
                 r = self.bias + self._across(measured - target, measured)

@@ -22,7 +22,7 @@ from tdcr.control.outputs import LOCK_NAME, MANIFEST_NAME, Manifest, backup_asid
 __all__ = ["step_keys", "reusable_steps", "set_aside_the_rest", "load_cameras", "step_files"]
 
 _RESULT_FIELDS = ("seed", "fps", "n_cameras", "rig", "plant", "config", "kind", "excitation_samples", "hold_s",
-                  "quick", "codec", "video", "lead_in_s")
+                  "quick", "codec", "video", "lead_in_s", "task_rounds", "task_samples", "task_gain", "task_spread_m")
 
 
 def step_keys(robot, opts, test_traj, rig_kind: str) -> dict:
@@ -48,8 +48,10 @@ def step_keys(robot, opts, test_traj, rig_kind: str) -> dict:
         common["config_sha256"] = file_sha256(opts.config)
     keys = {"cameras": content_hash({"step": "cameras", **common})}
     keys["excitation"] = content_hash({"step": "excitation", "after": keys["cameras"]})
-    keys["fit"] = content_hash({"step": "fit", "after": keys["excitation"]})
     traj = {"t_s": np.asarray(test_traj.t_s), "tip": np.asarray(test_traj.tip), "name": test_traj.name}
+    # the task excitation plays the test trajectory's displacements: another trajectory, another excitation
+    keys["task"] = content_hash({"step": "task", "after": keys["excitation"], "trajectory": traj})
+    keys["fit"] = content_hash({"step": "fit", "after": keys["task"]})
     for mode in opts.modes:
         ctrl = {"controller": opts.controller, "gains": opts.gains} if mode == "closed_loop" else {}
         faults = opts.faults.__dict__ if mode == "closed_loop" else {}
@@ -58,7 +60,7 @@ def step_keys(robot, opts, test_traj, rig_kind: str) -> dict:
     return keys
 
 
-_AFTER = {"excitation": "cameras", "fit": "excitation"}
+_AFTER = {"excitation": "cameras", "task": "excitation", "fit": "task"}
 
 
 def reusable_steps(manifest: Manifest, keys: dict) -> dict:

@@ -286,8 +286,14 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
                      buf_qe[:done], traj, summary, events, fault)
 
 
-def settled_means(samples_t, t_s, q_enc, tip, ok, window_s=0.3):
+def settled_means(samples_t, t_s, q_enc, tip, ok, window_s=0.3, *, return_direction=False, move_tol=2e-5):
     """(q_enc, tip) means over the last ``window_s`` of each hold where the tip was tracked.
+
+    With ``return_direction`` also the direction each tendon last moved in
+    before the end of the hold (what a model with hysteresis needs): the sign
+    of its final encoder reading less the last reading more than ``move_tol``
+    away from it (so an encoder that dithers by a count at a hold does not
+    set it), 0 for a tendon that never moved.
 
     Parameters
     ----------
@@ -304,29 +310,48 @@ def settled_means(samples_t, t_s, q_enc, tip, ok, window_s=0.3):
         Frames whose tip estimate was updated by a measurement.
     window_s : float
         Averaging window at the end of each hold (s); at least 2.5 frames.
+    return_direction : bool
+        Also return the directions of the last moves.
+    move_tol : float
+        Smallest encoder change that counts as a move (m).
 
     Returns
     -------
     q : ndarray, (m, n_tendons)
     tip : ndarray, (m, 3)
         One row per hold with at least 2 tracked frames in its window.
+    direction : ndarray, (m, n_tendons), only with ``return_direction``
+        -1, 0 or +1.
     """
     samples_t = np.asarray(samples_t, float)
     hold = float(np.median(np.diff(samples_t))) if len(samples_t) > 1 else 1.0
     ends = np.append(samples_t[1:], samples_t[-1] + hold)
     if len(t_s) > 1:
         window_s = max(window_s, 2.5 * float(np.median(np.diff(t_s))))  # >= 2 frames at low frame rates
-    qs, tips = [], []
+    qs, tips, dirs = [], [], []
+    q_enc = np.asarray(q_enc, dtype=float)
     for t1 in ends:
         sel = (t_s >= t1 - window_s) & (t_s < t1) & ok
         if np.sum(sel) >= 2:
             qs.append(q_enc[sel].mean(axis=0))
             tips.append(tip[sel].mean(axis=0))
+            if return_direction:
+                dirs.append(_last_move(q_enc[: np.flatnonzero(sel)[-1] + 1], move_tol))
     n = np.shape(q_enc)[1] if np.ndim(q_enc) == 2 else 0
-    return np.array(qs).reshape(-1, n), np.array(tips).reshape(-1, 3)
+    out = np.array(qs).reshape(-1, n), np.array(tips).reshape(-1, 3)
+    return (*out, np.array(dirs).reshape(-1, n)) if return_direction else out
 
 
-def settled_pairs(run: RunResult, window_s=0.3):
+def _last_move(q, tol):
+    """Sign of q[-1] - (the last row more than ``tol`` from it), per column; 0 where none is (q: (k, n))."""
+    away = np.abs(q - q[-1]) > tol
+    d = np.zeros(q.shape[1])
+    for j in np.flatnonzero(away.any(axis=0)):
+        d[j] = np.sign(q[-1, j] - q[np.flatnonzero(away[:, j])[-1], j])
+    return d
+
+
+def settled_pairs(run: RunResult, window_s=0.3, *, return_direction=False):
     """(q_enc, tip_vision) means over the last ``window_s`` of each hold of a run (:func:`settled_means`).
 
     Parameters
@@ -334,12 +359,16 @@ def settled_pairs(run: RunResult, window_s=0.3):
     run : RunResult
     window_s : float
         (s).
+    return_direction : bool
+        Also the direction of each tendon's last move before each hold's end.
 
     Returns
     -------
     q, tip : ndarray
+    direction : ndarray, only with ``return_direction``
     """
-    return settled_means(run.traj.t_s, run.t_s, run.q_enc, run.tip_vision, run.tracking_ok, window_s)
+    return settled_means(run.traj.t_s, run.t_s, run.q_enc, run.tip_vision, run.tracking_ok, window_s,
+                         return_direction=return_direction)
 
 
 def recorded_pairs(folder, window_s=0.3):

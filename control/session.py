@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from tdcr.calib.fit import FitSpec, evaluate, fit
 from tdcr.calib.model import CalibratedModel
+from tdcr.calib.recipe import fit_rays, fit_session_model, ray_errors
 from tdcr.calib.robot import Robot
 from tdcr.control.controllers import ExcitationPlayback, Limits, OpenLoop, make_controller
 from tdcr.control.exceptions import InputError, RigFault
@@ -43,7 +43,7 @@ from tdcr.control.metrics import reach_distances, rmse_floor
 from tdcr.control.recording import jsonable, write_json_atomic, write_text_atomic
 from tdcr.control.rigs import Faults, RigOptions, open_rig
 from tdcr.control.run import RunResult, run_trajectory, settled_pairs
-from tdcr.control.trajectories import excitation_trajectory, load_test_trajectory, quick_trajectory, with_lead_in
+from tdcr.control.trajectories import excitation_trajectory, load_test_trajectory, quick_trajectory, settling_holds, task_excitation, with_lead_in
 from tdcr.tracking.camera import camera_center
 
 log = logging.getLogger(__name__)
@@ -98,7 +98,19 @@ class SessionOptions:
     excitation_samples : int
         Configurations held during the excitation run.
     hold_s : float
-        Hold per excitation configuration (s).
+        Shortest hold per excitation configuration (s); longer where the
+        actuators need the time to get there and settle.
+    task_rounds : int
+        At most this many rounds of excitation along the test trajectory's own
+        displacements after the spiral (0: none): the model is fitted where it
+        will be used. Rounds go on while each new round's error, predicted
+        before it is learned, is at least ``task_gain`` smaller than the last.
+    task_samples : int
+        Samples per task round (at most the trajectory's; half in ``quick``).
+    task_gain : float
+        Relative improvement of the held-out error a round must bring for the next to run.
+    task_spread_m : float
+        Random perturbation of a task round's displacements (m, standard deviation).
     quick : int
         0 for the full session; N > 0 for a shortened one (every N-th sample of
         the trajectory, half the excitation, fewer board views): CI, demos.
@@ -137,6 +149,10 @@ class SessionOptions:
     strict: bool = False
     excitation_samples: int = 36
     hold_s: float = 1.2
+    task_rounds: int = 4
+    task_samples: int = 40
+    task_gain: float = 0.1
+    task_spread_m: float = 5e-4
     quick: int = 0
     modes: tuple = MODES
     codec: str = "H264"
@@ -165,6 +181,14 @@ class SessionOptions:
             raise InputError(f"--codec must be one of {sorted(CODECS)}, got {self.codec!r}")
         if int(self.quick) != self.quick or self.quick < 0:
             raise InputError(f"--quick takes a whole number of samples to step by, got {self.quick!r}")
+        if isinstance(self.task_rounds, bool) or int(self.task_rounds) != self.task_rounds or self.task_rounds < 0:
+            raise InputError(f"--task-rounds must be a whole number >= 0, got {self.task_rounds!r}")
+        if int(self.task_samples) != self.task_samples or self.task_samples < 4:
+            raise InputError(f"--task-samples must be a whole number >= 4, got {self.task_samples!r}")
+        if not (math.isfinite(self.task_gain) and 0 <= self.task_gain < 1):
+            raise InputError(f"--task-gain is a relative improvement in [0, 1), got {self.task_gain}")
+        if not (math.isfinite(self.task_spread_m) and 0 <= self.task_spread_m <= 0.01):
+            raise InputError(f"task_spread_m must be in [0, 0.01] m, got {self.task_spread_m}")
         if self.kind not in ("auto", "extensible", "inextensible"):
             raise InputError(f"--kind must be auto, extensible or inextensible, got {self.kind!r}")
         from tdcr.control.controllers import CONTROLLERS, controller_gains
@@ -184,133 +208,6 @@ class SessionOptions:
         return RigOptions(fps=self.fps, seed=self.seed, n_cameras=self.n_cameras, plant=self.plant,
                           config=None if self.config is None else Path(self.config), dry_run=self.dry_run)
 
-
-
-def _fit_spec(kind: str, center=None) -> FitSpec:
-    # Free: effective length, tendon offset, pattern rotation, per-tendon zero offsets and the base pose
-    # (the vision frame is the calibrated base target, which is not exactly the robot's base: tilt).
-    # A weak prior keeps weakly identified parameters near nominal. One camera sees no scale along its
-    # rays (a robot twice as long and twice as far looks the same), so there the base's position along the
-    # camera's line of sight (the base axis closest to it) stays where the camera's calibration put it.
-    # The inextensible model's bend lags the tendons by its backbone-to-tendon stiffness ratio (0.03 on the
-    # rod plant against the nominal 0.01: 8 mm at the seed's bend), so that is free too.
-    if center is None:
-        base = "base"
-    else:
-        sight = int(np.argmax(np.abs(np.asarray(center, dtype=float))))
-        base = "base[" + ",".join(str(i) for i in range(6) if i != 3 + sight) + "]"
-    free = ("length", "offset", "rotation", "zero", base) + (("stiffness",) if kind == "inextensible" else ())
-    # (and no multi-start with one camera: each start would realign the whole base pose to the points)
-    return FitSpec(kind=kind, free=free, loss="soft_l1", f_scale=5e-3, prior={"zero": 5e-3, "rotation": 0.2},
-                   sigma_tip=2e-4, **({} if center is None else {"starts": 1}))
-
-
-def fit_rays(q, tip, robot: Robot, spec: FitSpec, center=None, *, init=None):
-    """The fit of :func:`tdcr.calib.fit.fit`, or with one camera its fit to rays.
-
-    One camera measures a direction, not a point: the tip lies somewhere on the
-    ray from the camera centre through its pixel (here through the tracked
-    tip, which the single-camera eyes put on that ray, at the depth of the
-    plane they assume: wrong wherever the robot leaves it, as the excitation
-    does). The fit then minimises the model tips' distances to their rays
-    (``fit(..., rays=)``: reprojection error times depth).
-
-    Parameters
-    ----------
-    q, tip : ndarray, (n, n_tendons), (n, 3)
-    robot : Robot
-    spec : FitSpec
-    center : array_like (3,), optional
-        Camera centre in the base frame (m); None: ``tip`` are points (two or more cameras).
-    init : CalibratedModel, optional
-
-    Returns
-    -------
-    tdcr.calib.fit.FitResult
-    """
-    if center is None:
-        return fit(q, tip, robot, spec, init=init)
-    # started from the nominal model: without ``init`` the fit would set the base pose from the points
-    model = CalibratedModel.nominal(robot, kind=spec.kind) if init is None else init
-    return fit(q, tip, robot, spec, init=model, rays=tip - np.asarray(center, dtype=float))
-
-
-def _errors(model, q, tip, center=None):
-    """Per-sample model errors (m): distances to the tips, or with one camera to the rays through them."""
-    e = model.tip(q) - tip
-    if center is not None:
-        d = tip - np.asarray(center, dtype=float)
-        d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        e = e - np.einsum("ij,ij->i", e, d)[:, None] * d
-    return np.linalg.norm(e, axis=1)
-
-
-def _scores(model, q, tip, center=None) -> dict:
-    """:func:`tdcr.calib.fit.evaluate`, or with one camera the statistics of the ray distances."""
-    if center is None:
-        return evaluate(model, q, tip)
-    e = _errors(model, q, tip, center)
-    return {"n": int(len(e)), "rmse": float(np.sqrt(np.mean(e ** 2))), "median": float(np.median(e)),
-            "max": float(np.max(e)), "metric": "distance to the camera ray"}
-
-
-def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0, center=None):
-    """Fit on 2/3 of the excitation samples, score on the held-out third, then refit on all.
-
-    With ``kind="auto"`` both backbone kinds are fitted and scored on the
-    same held-out samples (3-fold cross-validation: every sample is held out
-    once); the one with the lower cross-validated RMSE is refitted on all
-    samples and returned. A spring backbone shortens under a
-    common-mode pull and an inextensible rod does not: the held-out samples
-    say which the robot is, the user need not.
-
-    Parameters
-    ----------
-    robot : Robot
-    q, tip : ndarray, (n, n_tendons), (n, 3)
-        Settled encoder displacements and tracked tips (m).
-    kind : str
-        ``auto``, ``extensible`` or ``inextensible``.
-    seed : int
-        Seed of the split.
-    center : array_like (3,), optional
-        One camera: its centre in the base frame (m). Each tip is then only a
-        ray (centre through the tracked tip): the fit minimises the model tips'
-        distances to their rays (:func:`fit_rays`), and errors are those distances.
-
-    Returns
-    -------
-    result : tdcr.calib.fit.FitResult
-        The chosen kind's fit on all samples.
-    scores : dict
-        ``held_out``, ``held_out_nominal`` (the chosen kind, first fold), ``cv_rmse``, ``kind`` (chosen),
-        ``chosen_by``, ``kinds`` {kind: {held_out, held_out_nominal, cv_rmse}} for every kind fitted,
-        ``n_train``, ``n_test``.
-    """
-    kinds = ("extensible", "inextensible") if kind == "auto" else (kind,)
-    n = len(q)
-    # three folds: every sample is held out once (a single third of 18 quick samples let one slack pose,
-    # the homed q = 0, decide the choice); the first fold's test third is the reported held-out split
-    folds = np.array_split(np.random.default_rng(seed).permutation(n), 3)
-    per_kind, fits = {}, {}
-    for k in kinds:
-        errs = []
-        for f, test in enumerate(folds):
-            train = np.setdiff1d(np.arange(n), test)
-            res = fit_rays(q[train], tip[train], robot, _fit_spec(k, center), center)
-            errs.append(_errors(res.model, q[test], tip[test], center))
-            if f == 0:
-                fits[k] = res
-                per_kind[k] = {"held_out": _scores(res.model, q[test], tip[test], center),
-                               "held_out_nominal": _scores(CalibratedModel.nominal(robot, kind=k), q[test],
-                                                           tip[test], center)}
-        e = np.concatenate(errs)
-        per_kind[k]["cv_rmse"] = float(np.sqrt(np.mean(e ** 2)))
-    best = min(kinds, key=lambda k: per_kind[k]["cv_rmse"])
-    full = fit_rays(q, tip, robot, _fit_spec(best, center), center, init=fits[best].model)
-    return full, {**per_kind[best], "kind": best,
-                  "chosen_by": "3-fold cross-validated RMSE" if kind == "auto" else "--kind",
-                  "kinds": per_kind, "n_train": int(n - len(folds[0])), "n_test": int(len(folds[0]))}
 
 
 def run_session(out, robot: Robot, opts: SessionOptions = SessionOptions(), *, rig=None, rerun_args=None,
@@ -451,7 +348,9 @@ def _runs_on_disk(out, opts) -> dict:
     """Each run folder's state as its recording.json says (a partial session's report lists them)."""
     import json
     runs = {}
-    for name in ("excitation", *opts.modes):
+    tasks = sorted((p.name for p in out.glob("excitation_task_*") if p.is_dir()), key=lambda n: int(n.rsplit("_", 1)[1])
+                   if n.rsplit("_", 1)[1].isdigit() else 0)
+    for name in ("excitation", *tasks, *opts.modes):
         p = out / name / "recording.json"
         if p.is_file():
             try:
@@ -476,10 +375,10 @@ def _steps(out, robot, opts, rig, test_traj, rerun_args, manifest, keys, reused,
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick), speed=robot.actuators.speed)
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
-    exc = with_lead_in(excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)),
-                                             opts.hold_s), opts.lead_in_s)
-    q_fit, tip_fit = _excitation_step(step, rig, robot, opts, cameras, limits, exc, viz)
-    model = _fit_step(step, robot, opts, cameras, q_fit, tip_fit)
+    exc = with_lead_in(spiral_excitation(robot, opts), opts.lead_in_s)
+    data = _excitation_step(step, rig, robot, opts, cameras, limits, exc, viz)
+    data = _task_step(step, rig, robot, opts, cameras, limits, test_traj, data, viz)
+    model = _fit_step(step, robot, opts, cameras, data)
     nominal = CalibratedModel.nominal(robot, kind=model.kind)
     reach = _reachability(step, model, test_traj, limits)
     runs = _test_steps(step, rig, robot, opts, cameras, nominal, model, limits, test_traj, viz, rerun_args, reach)
@@ -523,12 +422,29 @@ def _cameras_step(step, rig, opts, viz):
     return cameras
 
 
+def spiral_excitation(robot: Robot, opts: SessionOptions):
+    """The session's first excitation: the spiral of bends and common mode, each sample held until settled.
+
+    Parameters
+    ----------
+    robot : Robot
+    opts : SessionOptions
+
+    Returns
+    -------
+    Trajectory
+    """
+    exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
+    return settling_holds(exc, robot.actuators.speed, min_hold_s=opts.hold_s)
+
+
 def _excitation_step(step, rig, robot, opts, cameras, limits, exc, viz):
     """2. excitation: bends and a small common mode played as displacements, eased on a stalled actuator."""
     fault = None
     if "excitation" in step.reused:
         data = step.reused["excitation"]
         q_fit, tip_fit = (np.asarray(data[k], float) for k in ("q", "tip"))
+        d_fit = np.asarray(data["direction"], float) if "direction" in data else None
         step.report["excitation"] = data.get("report", {})
         step.say(f"excitation: reused, {len(q_fit)} settled samples")
         step.done("excitation")
@@ -539,23 +455,88 @@ def _excitation_step(step, rig, robot, opts, cameras, limits, exc, viz):
                                  progress=opts.progress, codec=opts.codec)
         for t_ev, msg in exc_run.events:
             step.say(f"excitation t={t_ev:.2f} s: {msg}")
-        q_fit, tip_fit = settled_pairs(exc_run)
+        q_fit, tip_fit, d_fit = settled_pairs(exc_run, return_direction=True)
         fault = exc_run.fault
         step.report["excitation"] = {"samples": int(len(q_fit)), "back_offs": exc_ctrl.back_offs,
                                      "common_mode_scale": exc_ctrl.scale, "bend_scale": exc_ctrl.bend_scale}
         step.say(f"excitation: {len(q_fit)} settled samples" + (f", backed off {exc_ctrl.back_offs} time(s)"
                                                                  if exc_ctrl.back_offs else ""))
         step.done("excitation", _files(step.out / "excitation"),
-                  {"q": q_fit, "tip": tip_fit, "report": step.report["excitation"]})
+                  {"q": q_fit, "tip": tip_fit, "direction": d_fit, "report": step.report["excitation"]})
     if len(q_fit) < MIN_FIT_SAMPLES:
         # a fit on fewer holds than parameters is meaningless: stop here, with what the excitation recorded
         raise RigFault(f"the excitation gave {len(q_fit)} settled samples, the fit needs at least {MIN_FIT_SAMPLES}"
                        + (f" ({fault})" if fault else " (tracking lost on most holds?)")
                        + f"; its recording is in {step.out / 'excitation'}")
-    return q_fit, tip_fit
+    return {"q": q_fit, "tip": tip_fit, "direction": d_fit}
 
 
-def _fit_step(step, robot, opts, cameras, q_fit, tip_fit):
+def _task_step(step, rig, robot, opts, cameras, limits, test_traj, data, viz):
+    """2b. excitation along the task: rounds of the test trajectory's own displacements, while they pay.
+
+    Each round's samples are first predicted by the model fitted on
+    everything before them (held out by construction: the round was not
+    recorded yet), then added. The curve of those errors against the samples
+    learned from is the excitation's learning curve; the rounds stop when a
+    round improves on the last by less than ``opts.task_gain``.
+    """
+    if "task" in step.reused:
+        saved = step.reused["task"]
+        step.report["task_excitation"] = saved["report"]
+        step.say(f"task excitation: reused, {saved['report']['samples']} settled samples")
+        step.done("task")
+        return {k: None if saved[k] is None else np.asarray(saved[k], float) for k in ("q", "tip", "direction")}
+    rounds, curve, report = int(opts.task_rounds), [], {"rounds": [], "samples": 0}
+    if rounds == 0 or data["direction"] is None:
+        report["stopped"] = "off (--task-rounds 0)" if rounds == 0 else "reused excitation without directions"
+        step.report["task_excitation"] = report
+        step.done("task", [], {"report": report, **data})
+        return data
+    center = camera_center(cameras[0]) if len(cameras) == 1 else None
+    samples = max(4, opts.task_samples // (2 if opts.quick else 1))
+    targets = np.asarray(test_traj.tip, dtype=float)
+    for r in range(1, rounds + 1):
+        result, _ = fit_session_model(robot, data["q"], data["tip"], opts.kind, seed=opts.seed, center=center,
+                                      direction=data["direction"])
+        q_task = result.model.inverse(targets, q_min=limits.q_min, q_max=limits.q_max, pretension=limits.pretension)
+        name = f"excitation_task_{r}"
+        traj = with_lead_in(settling_holds(
+            task_excitation(name, robot, q_task, samples=samples, round_index=r, spread_m=opts.task_spread_m,
+                            limits=limits, seed=opts.seed), robot.actuators.speed, min_hold_s=opts.hold_s),
+            opts.lead_in_s)
+        run = run_trajectory(name, rig.fresh(), make_eyes(cameras, robot), ExcitationPlayback(traj, robot, limits,
+                             1 / opts.fps), traj, step.out / name, cameras=cameras, video=opts.video, viz=viz,
+                             progress=opts.progress, codec=opts.codec)
+        for t_ev, msg in run.events:
+            step.say(f"{name} t={t_ev:.2f} s: {msg}")
+        q, tip, d = settled_pairs(run, return_direction=True)
+        if run.fault or len(q) < 2:
+            report["stopped"] = f"round {r}: {run.fault or 'too few settled samples'}"
+            step.say(f"task excitation stopped: {report['stopped']}")
+            break
+        err = float(np.sqrt(np.mean(ray_errors(result.model, q, tip, center, d) ** 2)))
+        curve.append({"samples_learned": int(len(data["q"])), "held_out_rmse_m": err, "round": r,
+                      "round_samples": int(len(q))})
+        data = {k: np.concatenate([data[k], v]) for k, v in (("q", q), ("tip", tip), ("direction", d))}
+        step.say(f"{name}: {len(q)} settled samples; the model of the {curve[-1]['samples_learned']} before them "
+                 f"predicted them to {err * 1e3:.3f} mm RMS")
+        report["rounds"].append(name)
+        if r > 1 and err > (1 - opts.task_gain) * curve[-2]["held_out_rmse_m"]:
+            gain = 1 - err / curve[-2]["held_out_rmse_m"]
+            report["stopped"] = (f"round {r} changed the held-out error by {-100 * gain:+.0f} % "
+                                 f"(a round must improve it by {100 * opts.task_gain:.0f} % to go on)")
+            break
+    else:
+        report["stopped"] = f"--task-rounds {rounds} reached"
+    report.update(samples=int(sum(c["round_samples"] for c in curve)), curve=curve)
+    step.report["task_excitation"] = report
+    step.say(f"task excitation: {len(curve)} round(s), {report['samples']} samples; stopped: {report['stopped']}")
+    files = [f for name in report["rounds"] for f in _files(step.out / name)]
+    step.done("task", files, {"report": report, **data})
+    return data
+
+
+def _fit_step(step, robot, opts, cameras, data):
     """3. fit (both backbone kinds unless --kind says which): the calibrated model, or the one a finished fit wrote."""
     if "fit" in step.reused:
         from tdcr.control.fit_cmd import load_params
@@ -567,7 +548,8 @@ def _fit_step(step, robot, opts, cameras, q_fit, tip_fit):
     t0 = time.perf_counter()
     # one camera sees rays: the fit takes them as such (the plane its eyes assume is wrong off the test's plane)
     center = camera_center(cameras[0]) if len(cameras) == 1 else None
-    result, fit_eval = fit_session_model(robot, q_fit, tip_fit, opts.kind, seed=opts.seed, center=center)
+    result, fit_eval = fit_session_model(robot, data["q"], data["tip"], opts.kind, seed=opts.seed, center=center,
+                                         direction=data["direction"])
     model = result.model
     write_text_atomic(step.out / "fit.json", result.to_json())
     step.report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
@@ -578,7 +560,18 @@ def _fit_step(step, robot, opts, cameras, q_fit, tip_fit):
                  f"(nominal {sc['held_out_nominal']['rmse'] * 1e3:.2f} mm), cross-validated {sc['cv_rmse'] * 1e3:.2f} mm")
     step.say(f"fit in {step.report['fit']['seconds']:.2f} s: {model.kind} backbone (chosen by {fit_eval['chosen_by']}), "
              f"held-out RMSE {fit_eval['held_out']['rmse'] * 1e3:.2f} mm "
-             f"(nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm)")
+             f"(nominal {fit_eval['held_out_nominal']['rmse'] * 1e3:.2f} mm) on {len(data['q'])} samples")
+    res = fit_eval.get("residual")
+    if res is None:
+        step.say("residual: not learned (one camera: the samples are rays, not points)" if center is not None
+                 else "residual: off")
+    elif res["chosen"] is None:
+        step.say(f"residual: not used, it did not beat the physics in cross-validation "
+                 f"({res['cv_rmse_m']['blocked'] * 1e3:.3f} against {res['physics_cv_rmse_m'] * 1e3:.3f} mm)")
+    else:
+        step.say(f"residual: used; cross-validated RMSE {res['cv_rmse_m']['random'] * 1e3:.3f} mm (random folds), "
+                 f"{res['cv_rmse_m']['blocked'] * 1e3:.3f} mm (blocks) against {res['physics_cv_rmse_m'] * 1e3:.3f} mm "
+                 f"for the physics alone")
     return model
 
 
@@ -671,7 +664,7 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
         What is not ready (e.g. a camera without its calibration file or base2camera).
     """
     limits = session_limits(rig, robot)
-    exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
+    exc = spiral_excitation(robot, opts)
     traj = quick_trajectory(test_traj, int(opts.quick), speed=robot.actuators.speed) if opts.quick else test_traj
     plan = [f"dry run: {rig.kind} rig, robot {robot.name!r}, {robot.n_tendons} tendons, {rig.fps:g} fps"]
     cams = rig.cameras
@@ -686,6 +679,10 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
         else:
             plan.append(f"camera {k}: {c.width}x{c.height} px, f = {c.focal_px:.1f} px, located")
     plan.append(f"excitation: {len(exc.t_s)} configurations, {exc.duration + opts.lead_in_s:.0f} s")
+    if opts.task_rounds:
+        plan.append(f"task excitation: up to {opts.task_rounds} round(s) of "
+                    f"{max(4, opts.task_samples // (2 if opts.quick else 1))} samples along the test trajectory's "
+                    f"displacements, while a round improves the held-out error by {100 * opts.task_gain:.0f} %")
     for mode in opts.modes:
         plan.append(f"{mode}: trajectory {traj.name!r}, {len(traj.t_s)} samples, {traj.duration + opts.lead_in_s:.0f} s")
     q0 = limits.clamp(exc.q[1])

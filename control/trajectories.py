@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 from tdcr.calib import kinematics
+from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
 
 from .exceptions import FileFormatError, InputError
@@ -342,6 +343,90 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common
     # the desired tips of the extensible model (the common mode shortens it): only recorded, never servoed
     tip = from_arcs("excitation", robot, bend.t_s, theta / (ell - common), phi, ell - common).tip
     return replace(bend, q=q, tip=tip, common=common)
+
+
+def settling_holds(traj: Trajectory, speed: float, *, min_hold_s: float, settle_s: float = 0.8) -> Trajectory:
+    """Each sample held long enough for the slowest tendon to travel to it and settle.
+
+    A fit sample is the mean over the end of its hold; if the actuators are
+    still travelling there, the encoders and the filtered tip are of a robot
+    in motion (the seed's 1.2 s excitation hold left tendons 0.8 mm short of
+    20 mm steps at 5.7 mm/s). The hold of sample k becomes
+    ``max(min_hold_s, max|q_k - q_(k-1)| / speed + settle_s)``.
+
+    Parameters
+    ----------
+    traj : Trajectory
+    speed : float
+        Actuator speed (m/s).
+    min_hold_s : float
+        Shortest hold (s).
+    settle_s : float
+        Time left after the travel (s).
+
+    Returns
+    -------
+    Trajectory
+    """
+    if not (speed > 0 and min_hold_s > 0 and settle_s >= 0):
+        raise InputError(f"speed and min_hold_s must be > 0 and settle_s >= 0, got {speed}, {min_hold_s}, {settle_s}")
+    q = np.asarray(traj.q, dtype=float)
+    travel = np.abs(np.diff(np.vstack([np.zeros((1, q.shape[1])), q]), axis=0)).max(axis=1)
+    hold = np.maximum(min_hold_s, travel / speed + settle_s)
+    return replace(traj, t_s=np.concatenate([[0.0], np.cumsum(hold[:-1])]))
+
+
+def task_excitation(name: str, robot: Robot, q_task, *, samples: int, round_index: int, spread_m: float,
+                    limits, seed: int = 0) -> Trajectory:
+    """One round of excitation along a task: its tendon displacements, perturbed, both ways in turn.
+
+    The spiral excitation covers the nominal bends, not the displacements a
+    task needs (the seed's test on the default rig pulls 42 mm where the spiral
+    reached 20): a model fitted on it extrapolates there. A round visits
+    ``samples`` of the task's own displacements ``q_task`` (the calibrated
+    model's inverse of its targets), every ``stride``-th one from a different
+    start each round, forward in odd rounds and backward in even ones (so each
+    tendon's backlash is seen from both sides), each moved by a random
+    ``spread_m`` (standard deviation, m) so that the rounds sample around the
+    path rather than repeat it.
+
+    Parameters
+    ----------
+    name : str
+    robot : Robot
+    q_task : array_like, (K, n)
+        The task's displacements in order (m).
+    samples : int
+        Samples in the round (at most K).
+    round_index : int
+        1, 2, ...: which subsample and which way.
+    spread_m : float
+        Perturbation (m).
+    limits : tdcr.control.controllers.Limits
+        The commands stay inside them.
+    seed : int
+
+    Returns
+    -------
+    Trajectory
+        One-second holds (:func:`settling_holds` sets the real ones); ``tip`` is
+        the nominal model's (only recorded).
+    """
+    q_task = np.asarray(q_task, dtype=float)
+    K = len(q_task)
+    if samples < 2 or round_index < 1:
+        raise InputError(f"a task round needs >= 2 samples and round_index >= 1, got {samples}, {round_index}")
+    stride = max(1, K // samples)
+    idx = np.arange((round_index - 1) % stride, K, stride)[:samples]
+    if round_index % 2 == 0:
+        idx = idx[::-1]
+    rng = np.random.default_rng([seed, round_index])
+    q = limits.clamp(q_task[idx] + rng.normal(0.0, spread_m, (len(idx), q_task.shape[1])))
+    t = np.arange(len(idx), dtype=float)
+    model = CalibratedModel.nominal(robot, kind="extensible")
+    m = len(robot.segments)
+    nan = np.full((len(idx), m), np.nan)
+    return Trajectory(name, t, nan, nan, nan.copy(), model.tip(q), q)
 
 
 def quick_trajectory(traj: Trajectory, every: int = 4, *, speed: float | None = None,

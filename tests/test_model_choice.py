@@ -57,7 +57,7 @@ def test_one_camera_fit_to_rays_recovers_what_a_plane_intersection_spoils(robot)
     y0 = float(robot.tip_marker.offset[1])
     d = tip - c
     seen = c + d * ((y0 - c[1]) / d[:, 1])[:, None]          # ray-plane points, what the eyes report
-    plane = fit_session_model(robot, q, seen, "extensible")[0].model
+    plane = fit_session_model(robot, q, seen, "extensible", residual=False)[0].model
     rays = fit_session_model(robot, q, seen, "extensible", center=c)
     err_plane = np.sqrt(np.mean(np.sum((plane.tip(q) - tip) ** 2, axis=1)))
     err_rays = np.sqrt(np.mean(np.sum((rays[0].model.tip(q) - tip) ** 2, axis=1)))
@@ -68,7 +68,7 @@ def test_one_camera_fit_to_rays_recovers_what_a_plane_intersection_spoils(robot)
 
 def test_fit_rays_without_a_centre_is_the_plain_fit(robot):
     from tdcr.calib.fit import fit
-    from tdcr.control.session import _fit_spec
+    from tdcr.calib.recipe import excitation_spec as _fit_spec
     q, tip = _data(robot, _truth(robot, "extensible"), n=16)
     a = fit_rays(q, tip, robot, _fit_spec("extensible")).model
     b = fit(q, tip, robot, _fit_spec("extensible")).model
