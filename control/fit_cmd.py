@@ -112,7 +112,8 @@ def load_fit_data(spec):
     ----------
     spec : str or path
         ``armlab:PATH``, ``opencr:PATH``, ``csv:PATH``, a data file, or a folder
-        (a recording, or a session: every tracked run in it, its settled holds).
+        (a recording, or a session: every tracked run in it, its settled holds
+        with the direction of each tendon's last move).
 
     Returns
     -------
@@ -122,8 +123,8 @@ def load_fit_data(spec):
     p = Path(str(spec))
     if p.is_dir():
         from tdcr.control.run import recorded_pairs
-        q, tip, labels = recorded_pairs(p)
-        return TipData(q, tip, labels=tuple(labels), source=str(p))
+        q, tip, labels, direction = recorded_pairs(p, return_direction=True)
+        return TipData(q, tip, direction=direction, labels=tuple(labels), source=str(p))
     return load_any(spec)
 
 

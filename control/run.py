@@ -371,7 +371,7 @@ def settled_pairs(run: RunResult, window_s=0.3, *, return_direction=False):
                          return_direction=return_direction)
 
 
-def recorded_pairs(folder, window_s=0.3):
+def recorded_pairs(folder, window_s=0.3, *, return_direction=False):
     """Settled (q_enc, tip) pairs of a recording folder, or of every tracked recording in a session folder.
 
     The encoder samples come through :class:`tdcr.control.rigs.recorded.RecordedRig`,
@@ -385,6 +385,8 @@ def recorded_pairs(folder, window_s=0.3):
         holding such recordings (excitation and test runs).
     window_s : float
         Averaging window at the end of each hold (s).
+    return_direction : bool
+        Also the direction of each tendon's last move before each hold's end (:func:`settled_means`).
 
     Returns
     -------
@@ -392,6 +394,7 @@ def recorded_pairs(folder, window_s=0.3):
     tip : ndarray, (m, 3)
     labels : list of str
         The recording each pair came from.
+    direction : ndarray, (m, n_tendons), only with ``return_direction``
 
     Raises
     ------
@@ -409,7 +412,7 @@ def recorded_pairs(folder, window_s=0.3):
     if not runs:
         raise FileFormatError(folder, "recording.json", "not a recording or session folder with a tracked run "
                               "(recording.json and track.csv)")
-    qs, tips, labels = [], [], []
+    qs, tips, dirs, labels = [], [], [], []
     for run in runs:
         rig = RecordedRig(run)
         samples = rig.recording.meta.get("samples_t_s")
@@ -425,8 +428,11 @@ def recorded_pairs(folder, window_s=0.3):
         n = min(len(rig), len(t_track))
         rig.start()
         q_enc = np.array([rig.read().q_enc for _ in range(n)]).reshape(n, rig.robot.n_tendons)
-        q, p = settled_means(samples, t_track[:n], q_enc, tip[:n], ok[:n] & np.all(np.isfinite(tip[:n]), 1), window_s)
+        q, p, d = settled_means(samples, t_track[:n], q_enc, tip[:n], ok[:n] & np.all(np.isfinite(tip[:n]), 1),
+                                window_s, return_direction=True)
         qs.append(q)
         tips.append(p)
+        dirs.append(d)
         labels += [run.name] * len(q)
-    return np.concatenate(qs), np.concatenate(tips), labels
+    out = np.concatenate(qs), np.concatenate(tips), labels
+    return (*out, np.concatenate(dirs)) if return_direction else out

@@ -101,7 +101,7 @@ class SessionOptions:
         Shortest hold per excitation configuration (s); longer where the
         actuators need the time to get there and settle.
     task_rounds : int
-        At most this many rounds of excitation along the test trajectory's own
+        At most this many rounds (2 with ``quick``) of excitation along the test trajectory's own
         displacements after the spiral (0: none): the model is fitted where it
         will be used. Rounds go on while each new round's error, predicted
         before it is learned, is at least ``task_gain`` smaller than the last.
@@ -113,7 +113,7 @@ class SessionOptions:
         Random perturbation of a task round's displacements (m, standard deviation).
     quick : int
         0 for the full session; N > 0 for a shortened one (every N-th sample of
-        the trajectory, half the excitation, fewer board views): CI, demos.
+        the trajectory, half the excitation, at most 2 task rounds, fewer board views): CI, demos.
     modes : tuple of str
     video : bool
         Record videos (one per camera).
@@ -471,6 +471,11 @@ def _excitation_step(step, rig, robot, opts, cameras, limits, exc, viz):
     return {"q": q_fit, "tip": tip_fit, "direction": d_fit}
 
 
+def _task_rounds(opts) -> int:
+    """Task-excitation rounds at most: ``opts.task_rounds``, at most 2 in a quick session."""
+    return min(int(opts.task_rounds), 2) if opts.quick else int(opts.task_rounds)
+
+
 def _task_step(step, rig, robot, opts, cameras, limits, test_traj, data, viz):
     """2b. excitation along the task: rounds of the test trajectory's own displacements, while they pay.
 
@@ -486,7 +491,7 @@ def _task_step(step, rig, robot, opts, cameras, limits, test_traj, data, viz):
         step.say(f"task excitation: reused, {saved['report']['samples']} settled samples")
         step.done("task")
         return {k: None if saved[k] is None else np.asarray(saved[k], float) for k in ("q", "tip", "direction")}
-    rounds, curve, report = int(opts.task_rounds), [], {"rounds": [], "samples": 0}
+    rounds, curve, report = _task_rounds(opts), [], {"rounds": [], "samples": 0}
     if rounds == 0 or data["direction"] is None:
         report["stopped"] = "off (--task-rounds 0)" if rounds == 0 else "reused excitation without directions"
         step.report["task_excitation"] = report
@@ -527,7 +532,8 @@ def _task_step(step, rig, robot, opts, cameras, limits, test_traj, data, viz):
                                  f"(a round must improve it by {100 * opts.task_gain:.0f} % to go on)")
             break
     else:
-        report["stopped"] = f"--task-rounds {rounds} reached"
+        report["stopped"] = (f"{rounds} round(s), the most " + ("a quick session runs" if rounds < opts.task_rounds
+                                                                 else "--task-rounds allows"))
     report.update(samples=int(sum(c["round_samples"] for c in curve)), curve=curve)
     step.report["task_excitation"] = report
     step.say(f"task excitation: {len(curve)} round(s), {report['samples']} samples; stopped: {report['stopped']}")
@@ -679,8 +685,8 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
         else:
             plan.append(f"camera {k}: {c.width}x{c.height} px, f = {c.focal_px:.1f} px, located")
     plan.append(f"excitation: {len(exc.t_s)} configurations, {exc.duration + opts.lead_in_s:.0f} s")
-    if opts.task_rounds:
-        plan.append(f"task excitation: up to {opts.task_rounds} round(s) of "
+    if _task_rounds(opts):
+        plan.append(f"task excitation: up to {_task_rounds(opts)} round(s) of "
                     f"{max(4, opts.task_samples // (2 if opts.quick else 1))} samples along the test trajectory's "
                     f"displacements, while a round improves the held-out error by {100 * opts.task_gain:.0f} %")
     for mode in opts.modes:

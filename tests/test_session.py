@@ -36,7 +36,18 @@ def test_modes_improve_in_order_and_vision_agrees_with_truth(lossy_session):
     # the spring backbone shortens under its excitation's common mode: the data choose the extensible model
     assert report["fit"]["kind"] == "extensible" and set(report["fit"]["kinds"]) == {"extensible", "inextensible"}
     assert calibrated < nominal / 3            # the fit bought most of it
+    assert calibrated <= 0.6e-3                # issue 14: backlash, the task rounds and the residual (1.2 mm before)
     assert closed < calibrated
+    # the task rounds: each predicted before it was learned, on more samples than the last; the first paid
+    curve = report["task_excitation"]["curve"]
+    learned = [c["samples_learned"] for c in curve]
+    assert len(curve) >= 2 and learned == sorted(learned) and len(set(learned)) == len(learned)
+    assert curve[1]["held_out_rmse_m"] < curve[0]["held_out_rmse_m"]
+    assert report["fit"]["n_train"] + report["fit"]["n_test"] == report["excitation"]["samples"] + sum(
+        c["round_samples"] for c in curve)
+    fit = json.loads((out / "fit.json").read_text())
+    assert fit["model"]["format"] == "tdcr.hybrid_model"
+    assert any(p["name"].startswith("hysteresis[") for p in fit["parameters"])
     # away from the 2 s blackout (and the hold after it, spent converging) the loop is on target
     run = load_run(out / "closed_loop")
     from tdcr.control.metrics import settled_errors
