@@ -850,9 +850,9 @@ def _warnings(report: dict, say) -> list:
     if ol and cl:
         if cl.get("fault") and not ol.get("fault"):
             warn.append(f"the closed loop stopped on a fault ({cl['fault']}) where the open loop did not")
-        elif cl.get(key) is not None and ol.get(key) is not None and cl[key] > ol[key]:
+        elif cl.get(key) is not None and ol.get(key) is not None and cl[key] > ol[key] + _same_m(ol[key]):
             warn.append(f"the closed loop is worse than the calibrated open loop ({key[5:-2]} RMSE "
-                        f"{cl[key] * 1e3:.2f} mm against {ol[key] * 1e3:.2f} mm)")
+                        f"{cl[key] * 1e3:.3f} mm against {ol[key] * 1e3:.3f} mm)")
     for msg in warn:
         say(f"WARNING: {msg}")
     for mode, m in modes.items():
@@ -862,6 +862,16 @@ def _warnings(report: dict, say) -> list:
                 f"RMSE {rmse * 1e3:.2f} mm: targets off the calibrated model's reachable set, not the control, "
                 f"limit it")
     return warn
+
+
+def _same_m(rmse: float) -> float:
+    """Two runs' RMSE closer than this are the same (m): 2 % or 10 um, whichever is larger.
+
+    Both loops at a reachability floor land on the same nearest points (the rod
+    plant, --quick 8: 4.3295 against 4.3292 mm); a difference that small is the noise of the
+    samples, not feedback that made things worse.
+    """
+    return max(0.02 * rmse, 1e-5)
 
 
 def _mm(v):

@@ -88,6 +88,10 @@ def test_warnings_say_what_got_worse_and_nothing_else():
     assert len(w) == 1 and "worse than the nominal" in w[0]
     w = _warnings(_report(1e-3, 5e-3, 2e-3, 3e-3), said.append)
     assert len(w) == 1 and "closed loop is worse" in w[0]
+    # both at the same floor, within the samples' noise (the rod plant at --quick 8: 4.3295 against 4.3292 mm): the same
+    assert _warnings(_report(1e-3, 5e-3, 4.330e-3, 4.332e-3), said.append) == []
+    w = _warnings(_report(1e-3, 5e-3, 4.330e-3, 4.45e-3), said.append)
+    assert len(w) == 1 and "closed loop is worse" in w[0] and "4.450" in w[0]
     w = _warnings(_report(1e-3, 5e-3, 2e-3, None, fault="actuator 1 stalled"), said.append)
     assert len(w) == 1 and "fault" in w[0]
     assert all(m.startswith("WARNING") for m in said)
