@@ -438,6 +438,20 @@ def spiral_excitation(robot: Robot, opts: SessionOptions):
     return settling_holds(exc, robot.actuators.speed, min_hold_s=opts.hold_s)
 
 
+def _fit_eyes(cameras, robot: Robot):
+    """The tracker of the excitation runs: with one camera, foreshortened tip discs still update the filter.
+
+    The live single-camera gate takes a tip detection below quality 0.8 for a
+    partly covered marker and coasts. The spiral tilts the tip disc away from
+    a lone camera (quality 0.71 at its larger bends: a disc seen 30 degrees
+    off its axis is an ellipse with roundness cos 30), so half its settled
+    holds went untracked at --quick 8 (9 of 18). A foreshortened disc's
+    centroid is still on the ray the fit uses, and the averaging over a hold
+    dilutes a brief occlusion; the test runs keep the live gate.
+    """
+    return make_eyes(cameras, robot, **({"min_update_quality": 0.5} if len(cameras) == 1 else {}))
+
+
 def _excitation_step(step, rig, robot, opts, cameras, limits, exc, viz):
     """2. excitation: bends and a small common mode played as displacements, eased on a stalled actuator."""
     fault = None
@@ -450,7 +464,7 @@ def _excitation_step(step, rig, robot, opts, cameras, limits, exc, viz):
         step.done("excitation")
     else:
         exc_ctrl = ExcitationPlayback(exc, robot, limits, 1 / opts.fps)
-        exc_run = run_trajectory("excitation", rig.fresh(), make_eyes(cameras, robot), exc_ctrl, exc,
+        exc_run = run_trajectory("excitation", rig.fresh(), _fit_eyes(cameras, robot), exc_ctrl, exc,
                                  step.out / "excitation", cameras=cameras, video=opts.video, viz=viz,
                                  progress=opts.progress, codec=opts.codec)
         for t_ev, msg in exc_run.events:
@@ -509,7 +523,7 @@ def _task_step(step, rig, robot, opts, cameras, limits, test_traj, data, viz):
             task_excitation(name, robot, q_task, samples=samples, round_index=r, spread_m=opts.task_spread_m,
                             limits=limits, seed=opts.seed), robot.actuators.speed, min_hold_s=opts.hold_s),
             opts.lead_in_s)
-        run = run_trajectory(name, rig.fresh(), make_eyes(cameras, robot), ExcitationPlayback(traj, robot, limits,
+        run = run_trajectory(name, rig.fresh(), _fit_eyes(cameras, robot), ExcitationPlayback(traj, robot, limits,
                              1 / opts.fps), traj, step.out / name, cameras=cameras, video=opts.video, viz=viz,
                              progress=opts.progress, codec=opts.codec)
         for t_ev, msg in run.events:
