@@ -87,7 +87,7 @@ def test_resume_reuses_the_finished_steps_and_runs_only_the_rest(session, tmp_pa
                  "--out", str(s)]) == 0
     rep = json.loads((s / "report.json").read_text())
     assert rep["complete"] is True
-    assert rep["reused"] == ["cameras", "excitation", "fit", "open_loop_nominal"]
+    assert rep["reused"] == ["cameras", "excitation", "fit", "open_loop_nominal", "task"]
     assert (s / "fit.json").read_bytes() == fit_before
     assert (s / "open_loop_nominal" / "track.csv").read_bytes() == track_before
     assert (s / "open_loop_calibrated" / "track.csv").is_file()
