@@ -289,11 +289,12 @@ def trajectory(name: str, robot: Robot) -> Trajectory:
     return TRAJECTORIES[name](robot)
 
 
-def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common_max: float = 0.02) -> Trajectory:
+def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common_max: float = 0.02,
+                          bend_fraction: float = 0.5) -> Trajectory:
     """Configurations that excite every parameter and cannot hurt a robot of unknown physics.
 
-    A spiral in (theta, phi) from straight to the seed's bend (consecutive
-    configurations are close: the actuators are slow), commanded as pure
+    A spiral in (theta, phi) from straight to ``bend_fraction`` of the seed's
+    bend (consecutive configurations are close: the actuators are slow), commanded as pure
     bends (each segment's displacements sum to zero: the nominal CC bend at
     constant length) plus a common-mode pull ``c >= 0`` per segment that
     starts at 0, grows over the first third of the run in small steps and
@@ -308,6 +309,14 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common
     robot is stiffer still, the run loop backs the common mode off on a
     stalled actuator (:class:`tdcr.control.controllers.ExcitationPlayback`).
 
+    Half the seed's bend by default: the spiral bends every way, also toward
+    and away from the cameras, and past about 50 degrees the tip marker faces
+    away from them (the full bend, once its holds were long enough to reach
+    it, lost 7 of 18 ArUco holds and 9 of 18 single-camera ones). The
+    session's task rounds then cover what its trajectory needs; before they
+    existed the 1.2 s holds cut the spiral to about 0.4 of its design anyway
+    (the actuators slewed at their speed and never got there).
+
     Parameters
     ----------
     robot : Robot
@@ -317,6 +326,8 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common
         Hold of each (s).
     common_max : float
         Largest common-mode pull, as a fraction of each segment's length.
+    bend_fraction : float
+        Largest bend, as a fraction of 1.05 times the seed's (kappa = 1 / 0.14 1/m).
 
     Returns
     -------
@@ -327,11 +338,13 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common
         raise InputError(f"the excitation needs >= 8 samples, got {n_samples}")
     if not 0 <= common_max < 0.1:
         raise InputError(f"common_max is a fraction of the length in [0, 0.1), got {common_max}")
+    if not 0 < bend_fraction <= 1:
+        raise InputError(f"bend_fraction must be in (0, 1], got {bend_fraction}")
     m = len(robot.segments)
     u = np.linspace(0, 1, n_samples)
     L = np.array([s.length for s in robot.segments])
     theta_max = L / 0.14
-    theta = np.sqrt(u)[:, None] * theta_max * 1.05
+    theta = np.sqrt(u)[:, None] * theta_max * 1.05 * bend_fraction
     phi = np.repeat((2 * np.pi * 2.5 * u - np.pi)[:, None], m, 1)
     ell = np.tile(L, (n_samples, 1))
     bend = from_arcs("excitation", robot, np.arange(n_samples) * hold_s, theta / ell, phi, ell)
