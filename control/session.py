@@ -700,8 +700,9 @@ def dry_run(rig, robot: Robot, opts: SessionOptions, test_traj) -> dict:
             plan.append(f"camera {k}: {c.width}x{c.height} px, f = {c.focal_px:.1f} px, located")
     plan.append(f"excitation: {len(exc.t_s)} configurations, {exc.duration + opts.lead_in_s:.0f} s")
     if _task_rounds(opts):
-        plan.append(f"task excitation: up to {_task_rounds(opts)} round(s) of "
-                    f"{max(4, opts.task_samples // (2 if opts.quick else 1))} samples along the test trajectory's "
+        per_round = min(max(4, opts.task_samples // (2 if opts.quick else 1)), len(traj.t_s))
+        plan.append(f"task excitation: up to {_task_rounds(opts)} round(s) of {per_round} samples along the test "
+                    f"trajectory's "
                     f"displacements, while a round improves the held-out error by {100 * opts.task_gain:.0f} %")
     for mode in opts.modes:
         plan.append(f"{mode}: trajectory {traj.name!r}, {len(traj.t_s)} samples, {traj.duration + opts.lead_in_s:.0f} s")
