@@ -39,13 +39,18 @@ from scipy.spatial.transform import Rotation
 
 from . import kinematics as K
 from .exceptions import InputError
-from .model import GROUPS, CalibratedModel, _ramp, _stiffening_grad, _stiffening_hess
+from .model import GROUPS, CalibratedModel
 from .robot import Robot
 
 __all__ = ["FitSpec", "FitResult", "fit", "evaluate", "split", "kabsch", "initial_base", "param_names", "n_free_parameters"]
 
 # Groups that only act after the kinematics (reuse tip2base in the Jacobian).
 _POST = ("base", "marker")
+# Groups whose nominal value is their lower bound, started this fraction of their range inside it.
+_LIFTED = ("friction",)
+# Scale-like groups, fitted as their logarithm (positive, and a relative step means the same at any size).
+_LOG = ("stiffness", "slack_width")
+_START_INSIDE = 0.02
 
 
 @dataclass(frozen=True)
@@ -120,7 +125,8 @@ class FitSpec:
         b = {"length": (0.3 * nominal_L, 3.0 * nominal_L), "offset": (0.2 * nominal_d, 5.0 * nominal_d),
              "rotation": (-math.pi, math.pi), "angle": (-0.5, 0.5), "zero": (-stroke, stroke), "gain": (0.2, 5.0),
              "base": (-np.inf, np.inf), "marker": (-0.1, 0.1), "hysteresis": (-0.005, 0.005),
-             "stiffness": (1e-4, 1e2), "stiffening": (0.0, 100.0), "compression": (0.0, 10.0)}
+             "stiffness": (1e-4, 1e2), "stiffening": (0.0, 100.0), "compression": (0.0, 10.0),
+             "friction": (0.0, 1.0), "slack_width": (5e-5, 5e-3)}
         b.update(self.bounds)
         return b
 
@@ -167,7 +173,9 @@ def param_names(model: CalibratedModel, group: str) -> list[str]:
         return ["base.rx", "base.ry", "base.rz", "base.tx", "base.ty", "base.tz"]
     if group == "marker":
         return ["marker.x", "marker.y", "marker.z"]
-    if group in ("length", "offset", "rotation", "stiffness", "stiffening", "compression"):
+    if group == "slack_width":
+        return ["slack_width"]
+    if group in ("length", "offset", "rotation", "stiffness", "stiffening", "compression", "friction"):
         return [f"{group}[s{j}]" for j in range(n)]
     return [f"{group}[t{i}]" for i in range(n)]
 
@@ -192,14 +200,14 @@ class _Packer:
         for g, i in self.entries:
             size = model.group(g).size
             bl, bh = (np.broadcast_to(np.asarray(v, float), (size,))[i] for v in bounds[g])
-            if g == "stiffness":
+            if g in _LOG:
                 bl, bh = math.log(bl), math.log(bh)
             lo.append(bl)
             hi.append(bh)
         self.lo, self.hi = np.array(lo), np.array(hi)
 
     def x_of(self, model):
-        return np.array([math.log(model.group(g)[i]) if g == "stiffness" else model.group(g)[i]
+        return np.array([math.log(model.group(g)[i]) if g in _LOG else model.group(g)[i]
                          for g, i in self.entries])
 
     def model_of(self, x, base=None):
@@ -207,7 +215,7 @@ class _Packer:
         vals = {}
         for (g, i), v in zip(self.entries, x):
             arr = vals.setdefault(g, np.array(base.group(g), dtype=float))
-            arr[i] = math.exp(v) if g == "stiffness" else v
+            arr[i] = math.exp(v) if g in _LOG else v
         return base.replace(**vals) if vals else base
 
     def names(self):
@@ -402,7 +410,7 @@ class FitResult:
         for name, v, s, ident in zip(self.names, self.values, self.se, self.identified()):
             if name.startswith(("rotation", "angle", "base.r")):
                 row = f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg "
-            elif name.startswith(("gain", "stiffness", "stiffening", "compression")):
+            elif name.startswith(("gain", "stiffness", "stiffening", "compression", "friction")):
                 row = f"{name:<18}{v:>12.4f}{s:>12.4f}  -   "
             else:
                 row = f"{name:<18}{v * 1e3:>12.3f}{s * 1e3:>12.3f}  mm  "
@@ -466,7 +474,7 @@ class _Problem:
         for k, (g, i) in enumerate(packer.entries):
             if g in spec.prior:
                 sig = float(np.broadcast_to(np.asarray(spec.prior[g], float), nominal.group(g).shape)[i])
-                if g == "stiffness":
+                if g in _LOG:
                     sig = sig / nominal.group(g)[i]       # sigma of the log
                 self.prior_w[k] = spec.sigma_tip / sig
         self.has_prior = np.flatnonzero(self.prior_w)
@@ -504,12 +512,11 @@ class _Problem:
             return np.zeros(0)
         return (model.markers(self.q, self.dir) - np.where(self.seen, self.body, 0.0))[self.seen]
 
-    def _grad(self, model, w):
-        """Gradient of the equilibrium energy at bends w (N, 2m) for ``model``'s parameters."""
-        G, k, kappa = model._statics()
-        r = model.effective(self.q, self.dir) - w @ G.T
-        tau = _ramp(r, model.slack_width)[0]
-        return w * kappa - (tau * k) @ G + _stiffening_grad(w, kappa, np.repeat(model.stiffening, 2))
+    def _force(self, model, w, jac=False):
+        """Equilibrium force balance at bends w (N, 2m) for ``model``'s parameters (the energy's
+        gradient without friction), and its Jacobian in w with ``jac``."""
+        s = None if self.dir is None else np.sign(self.dir)
+        return model.force(w, model.effective(self.q, self.dir), s, jac=jac)
 
     def _T_from_w(self, model, w):
         x = model.coords_from_bend(w.reshape(len(w), -1, 2), model.effective(self.q, self.dir))
@@ -527,14 +534,9 @@ class _Problem:
         if statics:
             # Implicit function theorem: the equilibrium moves by dw = -H^-1 d(grad E); one
             # factorisation serves every parameter instead of a Newton solve each.
-            G, k, kappa = model._statics()
             w0 = self.w_cache.reshape(len(self.q), -1)
-            r = model.effective(self.q, self.dir) - w0 @ G.T
-            dtau = _ramp(r, model.slack_width)[1]
-            H = (np.einsum("ai,ni,ib->nab", G.T * k, dtau, G) + np.diag(kappa)
-                 + _stiffening_hess(w0, kappa, np.repeat(model.stiffening, 2)))
+            g0, H = self._force(model, w0, jac=True)
             Hinv = np.linalg.inv(H)
-            g0 = self._grad(model, w0)
         for k_, (g, _) in enumerate(self.p.entries):
             ref = 0.1 if g in ("length", "offset", "marker", "zero", "hysteresis") else 1.0
             h = 1e-7 * max(ref, abs(x[k_]))
@@ -547,7 +549,7 @@ class _Problem:
             if g in _POST:
                 T = T0
             elif statics:
-                dg = self._grad(mk, w0) - g0
+                dg = self._force(mk, w0) - g0
                 T = self._T_from_w(mk, w0 - np.einsum("nab,nb->na", Hinv, dg))
             else:
                 T = self._tip2base(mk, update=False)
@@ -648,6 +650,11 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
                       None if body is None else (body if sub is None else body[sub]),
                       None if rays is None else (rays if sub is None else rays[sub]))
         x0 = np.clip(pk.x_of(model0), pk.lo + 1e-12, pk.hi - 1e-12)
+        # trust-region-reflective scales a step by the distance to the bound: a parameter that starts
+        # on its bound (friction's nominal 0) takes 1e-10 steps and the fit stops there by ftol
+        for k_, (g, _) in enumerate(pk.entries):
+            if g in _LIFTED and np.isfinite(pk.hi[k_] - pk.lo[k_]):
+                x0[k_] = max(x0[k_], pk.lo[k_] + _START_INSIDE * (pk.hi[k_] - pk.lo[k_]))
         # Large problems: the dense SVD trf does each iteration on a (3N, P) Jacobian dominates
         # the time; LSMR solves the same trust-region subproblem iteratively.
         big = 3 * len(qs) >= 15000
@@ -715,7 +722,7 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
     names = pk.names()
     values = pk.x_of(model)
     for k, (g, _) in enumerate(pk.entries):
-        if g == "stiffness":
+        if g in _LOG:
             values[k] = math.exp(values[k])
             se[k] = values[k] * se[k]
     warnings = []
@@ -733,13 +740,13 @@ def fit(q, tip, robot: Robot | CalibratedModel, spec: FitSpec = FitSpec(), *, in
         lo, hi = pk.lo[k], pk.hi[k]
         x = pk.x_of(model)[k]
         if np.isfinite(lo) and np.isfinite(hi) and (x - lo < 1e-6 * (hi - lo) or hi - x < 1e-6 * (hi - lo)):
-            blo, bhi = (math.exp(lo), math.exp(hi)) if g == "stiffness" else (lo, hi)
+            blo, bhi = (math.exp(lo), math.exp(hi)) if g in _LOG else (lo, hi)
             warnings.append(f"{names[k]} is at its bound: the fit wants it beyond [{blo:.4g}, {bhi:.4g}]")
     # Poorly determined: a standard error larger than a quarter of the parameter's
     # plausible range (its bounds, or its own size for scale-like groups).
     for k, (g, _i) in enumerate(pk.entries):
         lo, hi = pk.lo[k], pk.hi[k]
-        span = (hi - lo) if np.isfinite(hi - lo) and g != "stiffness" else abs(values[k]) * 4
+        span = (hi - lo) if np.isfinite(hi - lo) and g not in _LOG else abs(values[k]) * 4
         if span > 0 and se[k] > span / 4 and not any(names[k] in w for w in warnings):
             warnings.append(f"{names[k]} is poorly determined by these data (standard error {se[k]:.3g} "
                             f"against a range of {span:.3g})")

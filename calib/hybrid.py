@@ -55,7 +55,7 @@ from .exceptions import InputError
 from .model import CalibratedModel
 
 __all__ = ["LocalResidual", "HybridModel", "fit_residual", "model_from_dict", "model_from_json",
-           "COVERAGE_2SIGMA"]
+           "COVERAGE_2SIGMA", "pattern_of", "pattern_blocks"]
 
 _FORMAT = "tdcr.hybrid_model"
 _RES_FORMAT = "tdcr.local_residual"
@@ -544,6 +544,54 @@ def model_from_json(text: str, cls=None):
 
 # ------------------------------------------------------------------ the fit
 
+def pattern_of(label: str) -> str:
+    """The excitation pattern of a sample label: the label less a trailing ``_hold``
+    (opencr's mark of a settled sample within its pattern).
+
+    Parameters
+    ----------
+    label : str
+
+    Returns
+    -------
+    str
+    """
+    return label[:-5] if label.endswith("_hold") else label
+
+
+def pattern_blocks(n: int, n_blocks: int, patterns=None) -> list:
+    """Contiguous blocks of the recording for cross-validation, cut only between patterns.
+
+    Without patterns: ``n_blocks`` equal runs of rows. With them: the runs of
+    equal pattern (in recording order) are kept whole, and consecutive runs are
+    joined into ``n_blocks`` blocks of about ``n / n_blocks`` samples each
+    (fewer when there are fewer runs).
+
+    Parameters
+    ----------
+    n : int
+        Samples.
+    n_blocks : int
+    patterns : sequence of str, optional
+        Per-sample pattern, length n.
+
+    Returns
+    -------
+    list of ndarray of int
+        Sample indices of each block, in recording order; together every sample once.
+    """
+    if patterns is None:
+        return np.array_split(np.arange(n), n_blocks)
+    pat = np.asarray([str(p) for p in patterns])
+    if pat.shape != (n,):
+        raise InputError(f"patterns must have one entry per sample ({n}), got {pat.shape[0]}")
+    starts = np.flatnonzero(np.r_[True, pat[1:] != pat[:-1]])            # first sample of each run
+    # a run goes to the block its first sample falls in (equal shares of the samples)
+    block_of_run = np.minimum((starts * n_blocks) // n, n_blocks - 1)
+    edges = np.r_[starts[np.r_[True, np.diff(block_of_run) > 0]], n]
+    return [np.arange(a, b) for a, b in zip(edges[:-1], edges[1:])]
+
+
 def _cv_neighbours(z, schemes, kmax):
     """Per fold scheme: (held-out index, neighbour distances, neighbour indices into all samples)."""
     out = {}
@@ -599,7 +647,7 @@ def _variance_scale(parts, r, k, radius, fade, v_cv, v_phys):
 
 
 def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.0, 4.0, 8.0, 16.0, 32.0),
-                 fades=(0.5, 1.0), n_folds=5, n_blocks=10, min_gain=0.02, seed=0):
+                 fades=(0.5, 1.0), n_folds=5, n_blocks=10, min_gain=0.02, seed=0, patterns=None):
     """Fit a :class:`LocalResidual` to physics residuals, every choice by cross-validation.
 
     Two fold schemes, both scored: random folds (interpolation between samples) and
@@ -625,6 +673,11 @@ def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.
         Random folds.
     n_blocks : int
         Contiguous blocks of the recording (each left out in turn).
+    patterns : sequence of str, optional
+        Per-sample excitation pattern (e.g. :func:`pattern_of` of opencr's
+        ``pattern_label``): the blocks then hold whole patterns, so that a
+        left-out block is unseen patterns (what a test on new patterns asks),
+        not a cut through one (see :func:`pattern_blocks`).
     min_gain : float
         Relative RMSE improvement over the physics the residual must show in
         the contiguous-block cross-validation to be used. A smaller gain is
@@ -655,7 +708,7 @@ def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.
     kmax = max(1, min(max(ks), N - N // n_folds - 2))
     ks = sorted({min(k, kmax) for k in ks if k >= 1})
     schemes = {"random": np.array_split(np.random.default_rng(seed).permutation(N), n_folds),
-               "blocked": np.array_split(np.arange(N), max(2, min(n_blocks, N // 2)))}
+               "blocked": pattern_blocks(N, max(2, min(n_blocks, N // 2)), patterns)}
     report = {"n": N, "physics_cv_rmse_m": math.sqrt(base_mse)}
     spaces = [False]
     if direction is not None and np.ptp(np.asarray(direction, float), axis=0).max() > 0:

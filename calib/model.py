@@ -32,6 +32,13 @@ group          shape     meaning
 ``compression`` (m,)     inextensible model: axial compliance, segment j
                          shortens by c_j sum k_i tau_i over the tendons
                          through it (tension in stretch units; 0 = rigid)
+``slack_width`` (1,)     inextensible model with slack: width beta (m) of the
+                         tendons' toe, the smooth ramp from slack to taut
+                         (tension (r + beta)^2 / 4 beta for |r| < beta): a
+                         tendon's low-tension compliance
+``friction``   (m,)      inextensible model: capstan friction coefficient
+                         mu_j of the tendons sliding through segment j's
+                         disks (0 = frictionless; needs ``direction``)
 =============  ========  ==================================================
 
 Effective displacement of tendon i, with ``direction`` the sign of its last move:
@@ -60,6 +67,28 @@ Two backbone models (``kind``):
     segment's tendons only stretches them and does not bend the robot (while
     they are taut), and a distal tendon's tension bends the proximal segments
     when their own tendons are slack: the coupling of proximal segments.
+
+Friction (``friction``, inextensible model, with s_i the direction of tendon
+i's last move): a tendon pulled from the base loses tension to the disks it
+slides over in proportion to the angle it has turned through (capstan,
+T = T_0 exp(-mu theta)); one being released gains it. Tendon i acts in
+segment j with the factor
+
+    f_ij = exp(-s_i Theta_j),   Theta_j = sum_{l<j} mu_l theta_l + mu_j theta_j / 2,
+
+theta_l = |w_l| (smoothed at 0) the bend angle of segment l (half of segment
+j's own: its mean along it). The equilibrium is then the root of the
+non-conservative force balance
+
+    F(w) = kappa w (+ stiffening) - sum_i k_i tau(r_i) f_i(w) G_i = 0,
+
+solved by Newton from the frictionless equilibrium (:meth:`CalibratedModel.force`).
+A distal segment bends less while its tendons are pulled through bent
+proximal segments than while they are released: a hysteresis that grows with
+the bend, where ``hysteresis`` is a fixed backlash. Without a direction
+(s = 0, what a controller's ``tip(q)`` gets) the model is the frictionless
+one, the middle of the friction band, as the hysteresis term without a
+direction is the middle of the backlash.
 """
 
 from __future__ import annotations
@@ -78,7 +107,7 @@ from .robot import Robot, Segment, robot_from_dict, robot_to_dict
 __all__ = ["CalibratedModel", "GROUPS", "KINDS"]
 
 GROUPS = ("length", "offset", "rotation", "angle", "zero", "gain", "base", "marker", "hysteresis",
-          "stiffness", "stiffening", "compression")
+          "stiffness", "stiffening", "compression", "friction", "slack_width")
 KINDS = ("inextensible", "extensible")
 _FORMAT = "tdcr.calibrated_model"
 
@@ -120,6 +149,8 @@ class CalibratedModel:
         Per-tendon angle corrections (rad) on top of the pattern rotation.
     stiffening, compression : ndarray, shape (m,)
         Bend-dependent stiffening and axial compression per segment (the module docstring's groups).
+    friction : ndarray, shape (m,)
+        Capstan friction coefficient of the tendons in each segment (the module docstring).
     _cache : dict
         Internal: derived arrays, not part of the model's value.
     base2sensor : ndarray, shape (6,)
@@ -148,6 +179,7 @@ class CalibratedModel:
     stiffness: np.ndarray = None
     stiffening: np.ndarray = None
     compression: np.ndarray = None
+    friction: np.ndarray = None
     slack: bool = True
     slack_width: float = 2e-4
     _cache: dict = field(default_factory=dict, repr=False, compare=False)
@@ -163,9 +195,10 @@ class CalibratedModel:
             "rotation": np.zeros(m), "angle": np.zeros(n), "zero": np.zeros(n), "gain": np.ones(n), "base2sensor": np.zeros(6),
             "marker": tipm.offset if tipm is not None and abs(tipm.s - r.length) < 1e-9 else np.zeros(3),
             "hysteresis": np.zeros(n), "stiffness": np.full(m, 0.01), "stiffening": np.zeros(m),
-            "compression": np.zeros(m),
+            "compression": np.zeros(m), "friction": np.zeros(m),
         }
-        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "stiffening": m, "compression": m, "angle": n, "zero": n, "gain": n,
+        shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "stiffening": m, "compression": m,
+                  "friction": m, "angle": n, "zero": n, "gain": n,
                   "hysteresis": n, "base2sensor": 6, "marker": 3}
         for name, size in shapes.items():
             v = getattr(self, name)
@@ -180,10 +213,16 @@ class CalibratedModel:
             raise InputError(f"segment lengths and tendon offsets must be > 0, got {self.length}, {self.offset}")
         if np.any(self.compression < 0):
             raise InputError(f"compression must be >= 0, got {self.compression}")
+        if np.any(self.friction < 0):
+            raise InputError(f"friction must be >= 0, got {self.friction}")
         if np.any(self.stiffening < 0):
             raise InputError(f"stiffening must be >= 0, got {self.stiffening}")
         if np.any(self.stiffness <= 0):
             raise InputError(f"stiffness must be > 0, got {self.stiffness}")
+        sw = np.asarray(self.slack_width, dtype=float).reshape(-1)
+        if sw.shape != (1,):
+            raise InputError(f"slack_width must be one number (m), got shape {sw.shape}")
+        object.__setattr__(self, "slack_width", float(sw[0]))
         if not self.slack_width > 0:
             raise InputError(f"slack_width must be > 0 m, got {self.slack_width}")
 
@@ -202,6 +241,8 @@ class CalibratedModel:
 
     def group(self, name: str) -> np.ndarray:
         """Values of a parameter group by its :data:`GROUPS` name."""
+        if name == "slack_width":
+            return np.array([self.slack_width])
         return self.base2sensor if name == "base" else getattr(self, name)
 
     @property
@@ -311,9 +352,94 @@ class CalibratedModel:
                 E[idx] = En
                 done = np.max(np.abs(t[:, None] * step), axis=1) < 1e-11
                 active[idx[done]] = False
+        if direction is not None and np.any(self.friction):
+            sf = np.sign(np.broadcast_to(np.asarray(direction, float), u.shape)).reshape(uf.shape)
+            w = self._bend_friction(w, uf, sf)
         w = w.reshape(batch + (len(self.robot.segments), 2))
         if return_stretch:
             return w, u - np.einsum("ia,...a->...i", G, w.reshape(batch + (-1,)))
+        return w
+
+    def force(self, w, u, s, jac=True):
+        """Force balance F(w) (N, 2m) of the module docstring and dF/dw (N, 2m, 2m), friction included.
+
+        Without friction F is the gradient of the energy E(w) and dF/dw its Hessian.
+
+        Parameters
+        ----------
+        w : ndarray, shape (N, 2m)
+            Bends (rad).
+        u : ndarray, shape (N, n)
+            Effective displacements (m).
+        s : ndarray, shape (N, n) or None
+            Signs of the tendons' last moves (None or 0: no friction).
+        jac : bool
+            Also return dF/dw.
+
+        Returns
+        -------
+        F : ndarray, shape (N, 2m)
+        dF : ndarray, shape (N, 2m, 2m), only with ``jac``
+        """
+        G, k, kappa = self._statics()
+        beta = self.slack_width if self.slack else None
+        c3 = np.repeat(self.stiffening, 2)
+        tau, dtau, _ = _ramp(u - w @ G.T, beta)
+        fr = s is not None and np.any(self.friction) and np.any(s)
+        if fr:
+            f, dTheta = _friction_factors(w, s, self.friction)          # (N, n, 2m), (N, 2m, 2m)
+            Gf = G * f
+        else:
+            Gf = np.broadcast_to(G, (len(w),) + G.shape)
+        F = w * kappa + _stiffening_grad(w, kappa, c3) - np.einsum("ni,nic->nc", tau * k, Gf)
+        if not jac:
+            return F
+        dF = np.einsum("ni,nic,id->ncd", dtau * k, Gf, G) + np.diag(kappa) + _stiffening_hess(w, kappa, c3)
+        if fr:
+            # d f_ic / d w_d = -s_i f_ic dTheta_cd
+            dF = dF + np.einsum("ni,nic,ncd->ncd", tau * k * s, Gf, dTheta)
+        return F, dF
+
+    def _bend_friction(self, w, u, s):
+        """Equilibrium with friction (N, 2m): Newton on F(w) = 0 from the frictionless w, |F| backtracking;
+        the rare sample where that stalls (a nearly singular dF/dw at a kink of the slack ramp) is solved
+        on its own by MINPACK's hybrid method from the frictionless w."""
+        w0 = w
+        w = w.copy()
+        F, dF = self.force(w, u, s)
+        nrm = np.einsum("nc,nc->n", F, F)
+        active = np.ones(len(w), bool)
+        for _ in range(40):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
+                break
+            step = np.linalg.solve(dF[idx], F[idx][..., None])[..., 0]
+            t = np.ones(idx.size)
+            # backtracking on |F|^2: the Newton step descends it, but past a kink of the slack ramp only
+            # a short one (rarely below 1e-3 of the step)
+            for _ in range(30):
+                wn = w[idx] - t[:, None] * step
+                Fn = self.force(wn, u[idx], s[idx], jac=False)
+                nn = np.einsum("nc,nc->n", Fn, Fn)
+                bad = nn > nrm[idx]
+                if not np.any(bad):
+                    break
+                t = np.where(bad, 0.5 * t, t)
+            ok = ~bad
+            w[idx[ok]] = wn[ok]
+            Fa, dFa = self.force(w[idx], u[idx], s[idx])
+            F[idx], dF[idx] = Fa, dFa
+            nrm[idx] = np.einsum("nc,nc->n", Fa, Fa)
+            done = (np.max(np.abs(t[:, None] * step), axis=1) < 1e-11) | bad
+            active[idx[done]] = False
+        tol = 1e-9 * float(np.max(self._statics()[2]))        # force units: kappa times 1e-9 rad
+        from scipy.optimize import root
+        for i in np.flatnonzero(np.max(np.abs(F), axis=1) > tol):
+            sol = root(lambda x, i=i: self.force(x[None], u[i:i + 1], s[i:i + 1], jac=False)[0], w0[i],
+                       jac=lambda x, i=i: self.force(x[None], u[i:i + 1], s[i:i + 1])[1][0], method="hybr",
+                       options={"xtol": 1e-13})
+            if np.max(np.abs(sol.fun)) < np.max(np.abs(F[i])):
+                w[i] = sol.x
         return w
 
     def coords(self, q, direction=None):
@@ -640,7 +766,7 @@ class CalibratedModel:
         """Plain-JSON form (SI); ``from_dict(to_dict(m)) == m`` in every value."""
         return {"format": _FORMAT, "version": 1, "kind": self.kind,
                 "robot": robot_to_dict(self.robot),
-                "params": {g: self.group(g).tolist() for g in GROUPS},
+                "params": {g: self.group(g).tolist() for g in GROUPS if g != "slack_width"},
                 "slack": self.slack, "slack_width_m": self.slack_width,
                 "units": "SI: m, rad; base = rotation vector (rad) + translation (m) of base2sensor"}
 
@@ -656,7 +782,7 @@ class CalibratedModel:
         unknown = set(p) - set(GROUPS)
         if unknown:
             raise InputError(f"unknown parameter group(s) {sorted(unknown)}; known: {GROUPS}")
-        vals = {("base2sensor" if g == "base" else g): p[g] for g in GROUPS if g in p}
+        vals = {("base2sensor" if g == "base" else g): p[g] for g in GROUPS if g in p and g != "slack_width"}
         return cls(robot=robot_from_dict(d["robot"]), kind=d["kind"], slack=bool(d.get("slack", True)),
                    slack_width=float(d.get("slack_width_m", 2e-4)), **vals)
 
@@ -679,6 +805,26 @@ class CalibratedModel:
             raise InputError(f"model JSON: field {e.args[0]!r} missing") from None
         except (TypeError, AttributeError) as e:
             raise InputError(f"model JSON: a field has the wrong type: {e}") from None
+
+
+# bend angle below which theta = |w| is rounded off (its derivative is undefined at the straight segment)
+_THETA_EPS = 1e-3
+
+
+def _friction_factors(w, s, mu):
+    """Capstan factors f (N, n, 2m) = exp(-s_i Theta_j(c)) per tendon and bend coordinate, and
+    dTheta (N, 2m, 2m) = d Theta_j(c) / d w_d (the module docstring's friction)."""
+    N, P = w.shape
+    m = P // 2
+    wj = w.reshape(N, m, 2)
+    rt = np.sqrt((wj * wj).sum(-1) + _THETA_EPS ** 2)
+    theta = rt - _THETA_EPS                                          # (N, m)
+    C = np.tril(np.ones((m, m)), -1) + 0.5 * np.eye(m)              # Theta_j = sum_l C_jl mu_l theta_l
+    Theta = (theta * mu) @ C.T                                       # (N, m)
+    f = np.exp(-s[:, :, None] * np.repeat(Theta, 2, axis=1)[:, None, :])
+    dth = (wj / rt[..., None]).reshape(N, P)                         # d theta_l / d w_d, d in segment l
+    dTheta = np.repeat(np.repeat(C * mu, 2, axis=0), 2, axis=1)[None] * dth[:, None, :]
+    return f, dTheta
 
 
 def energy_rows(w, u, G, k, kappa, beta, c3=None):

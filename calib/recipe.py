@@ -35,7 +35,7 @@ import numpy as np
 
 from .exceptions import InputError
 from .fit import FitResult, FitSpec, evaluate, fit, split
-from .hybrid import HybridModel, fit_residual
+from .hybrid import HybridModel, fit_residual, pattern_of
 from .model import CalibratedModel
 from .robot import Robot
 
@@ -43,7 +43,8 @@ __all__ = ["EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS", "CalibrationResult", "c
            "physical_bounds", "excitation_spec", "fit_excitation", "learning_curve", "evaluate_hybrid"]
 
 # Model extensions a user can switch on or off, each a parameter group of the model.
-EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "angle")
+EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "friction",
+              "slack_width", "angle")
 # The default set: what bought held-out accuracy on the real datasets (docs/calibration.md).
 # Per-tendon angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in.
 DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression")
@@ -114,7 +115,7 @@ def default_spec(robot: Robot, *, kind: str = "inextensible", extensions=DEFAULT
     if bad:
         raise InputError(f"extensions: unknown {bad}; choose from {','.join(EXTENSIONS)}")
     if kind == "extensible" or not slack:
-        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression")]   # inextensible only
+        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression", "friction", "slack_width")]   # inextensible only
     m = len(robot.segments)
     if "gain" in ext and physical:
         # the common gain of a segment's tendons is the same motion as 1/d: free d and relative gains
@@ -286,7 +287,7 @@ def evaluate_hybrid(model, q, tip, direction=None) -> dict:
 
 
 def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = None, residual: bool = True,
-              physics_samples: int = 0, seed: int = 0, **spec_options) -> CalibrationResult:
+              physics_samples: int = 0, seed: int = 0, labels=None, **spec_options) -> CalibrationResult:
     """Calibrate a robot model on tip data: the default recipe of `tdcr fit`.
 
     Parameters
@@ -314,6 +315,11 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
         its half -> half split (benchmarks/bench_hybrid.py).
     seed : int
         Seed of the subsample and of the residual's cross-validation folds.
+    labels : sequence of str, optional
+        Per-sample labels naming the excitation pattern (opencr's
+        ``pattern_label``, :attr:`TipData.labels`): the residual's block
+        cross-validation then leaves out whole patterns
+        (:func:`tdcr.calib.hybrid.pattern_blocks`).
     **spec_options
         Keyword arguments of :func:`default_spec` (kind, extensions, base_known, ...).
 
@@ -337,7 +343,10 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
     res, report = (None, None)
     if residual:
         r = tip - phys.model.tip(q, d)
-        res, report = fit_residual(q, r, d, seed=seed)
+        if labels is not None and len(labels) != len(q):
+            raise InputError(f"labels: {len(labels)} entries for {len(q)} samples")
+        patterns = None if labels is None else [pattern_of(str(v)) for v in labels]
+        res, report = fit_residual(q, r, d, seed=seed, patterns=patterns)
     return CalibrationResult(model=HybridModel(phys.model, res), physics=phys, residual=report,
                              n_physics=len(sub), seconds=time.perf_counter() - t0)
 

@@ -170,7 +170,7 @@ def run_fit(args) -> int:
         print(f"fitting {spec.kind} model of {robot.name} on {len(train)} samples "
               f"({len(test)} held out), free: {', '.join(spec.free)}; residual: {args.residual}", flush=True)
     res = calibrate(train.q, train.tip, robot, direction=train.direction, spec=spec,
-                    residual=args.residual != "none", physics_samples=args.physics_samples)
+                    residual=args.residual != "none", physics_samples=args.physics_samples, labels=train.labels)
     start = res_start(res.physics, CalibratedModel.nominal(robot, spec.kind), train)
     res = res.with_test(test.q, test.tip, test.direction, start=start)
     out = res.to_dict()

@@ -229,3 +229,42 @@ def test_without_directions_the_correction_averages_both_sides_of_the_backlash()
     h = 1e-8
     fd = (res.predict(qt[:20] + [h, 0, 0]) - res.predict(qt[:20] - [h, 0, 0])) / (2 * h)
     np.testing.assert_allclose(res.predict(qt[:20], grad=True)[1][..., 0], fd, atol=1e-4)
+
+
+def test_pattern_blocks_keep_every_pattern_whole():
+    from tdcr.calib.hybrid import pattern_blocks, pattern_of
+    rng = np.random.default_rng(13)
+    sizes = rng.integers(3, 40, 37)
+    labels = [f"p{i}" + ("_hold" if j == s - 1 else "") for i, s in enumerate(sizes) for j in range(s)]
+    pats = [pattern_of(v) for v in labels]
+    n = len(pats)
+    blocks = pattern_blocks(n, 10, pats)
+    assert len(blocks) == 10
+    np.testing.assert_array_equal(np.concatenate(blocks), np.arange(n))      # every sample once, in order
+    owner = {}
+    for b, idx in enumerate(blocks):
+        for i in idx:
+            assert owner.setdefault(pats[i], b) == b                        # a pattern (its _hold too) in one block
+    assert max(len(b) for b in blocks) < n / 10 + sizes.max()
+    no = pattern_blocks(n, 10)
+    assert [len(b) for b in no] == [len(b) for b in np.array_split(np.arange(n), 10)]
+
+
+def test_blocks_of_whole_patterns_reject_a_residual_that_only_knows_its_own_pattern():
+    """Each pattern carries its own offset, unpredictable from the others: cut through a pattern, the
+    blocks see its other half and accept the residual; leaving whole patterns out rejects it."""
+    rng = np.random.default_rng(14)
+    n_pat, per = 10, 200
+    centre = rng.uniform(0, 0.006, (n_pat, 3))
+    # each pattern a short stroke back and forth, as long as a block of rows
+    stroke = np.abs(np.linspace(-1, 1, per))[:, None]
+    q = np.concatenate([c + stroke * rng.normal(0, 4e-4, 3) for c in centre])
+    offset = np.repeat(rng.normal(0, 1e-3, (n_pat, 3)), per, axis=0)
+    r = offset + rng.normal(0, 5e-5, offset.shape)
+    labels = np.repeat([f"pattern{i}" for i in range(n_pat)], per)
+    # 8 blocks of 250 rows: each cuts patterns in two and sees the rest of them
+    res_rows, rep_rows = fit_residual(q, r, n_blocks=8)
+    res_pat, rep_pat = fit_residual(q, r, n_blocks=8, patterns=labels)
+    assert res_rows is not None, rep_rows
+    assert res_pat is None and rep_pat["cv_rmse_m"]["blocked"] >= rep_pat["physics_cv_rmse_m"], rep_pat
+    assert rep_rows["cv_rmse_m"]["blocked"] < 0.9 * rep_rows["physics_cv_rmse_m"], rep_rows

@@ -196,3 +196,108 @@ def test_bad_shapes_are_rejected_with_the_shape():
         model.tip(np.zeros(4))
     with pytest.raises(ValueError, match="zero must have shape"):
         model.replace(zero=np.zeros(2))
+
+
+# ------------------------------------------------------------------ friction
+
+def test_friction_force_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(21)
+    robot = builtin_robot("opencr_ftdcr_v4")
+    model = perturbed(robot, rng, "inextensible").replace(friction=rng.uniform(0.05, 0.4, 3))
+    q = sample_q(robot, rng, 30, lo=-2.0, hi=2.0)
+    s = rng.choice([-1.0, 0.0, 1.0], q.shape)
+    w = rng.normal(0, 0.5, (30, 6))
+    u = model.effective(q)
+    F, dF = model.force(w, u, s)
+    h = 1e-7
+    fd = np.stack([(model.force(w + h * e, u, s, jac=False) - model.force(w - h * e, u, s, jac=False)) / (2 * h)
+                   for e in np.eye(6)], -1)
+    np.testing.assert_allclose(dF, fd, atol=1e-6 * np.abs(fd).max())
+    # without friction the force is the energy's gradient
+    plain = model.replace(friction=np.zeros(3))
+    G, k, kappa = plain._statics()
+    c3 = np.repeat(plain.stiffening, 2)
+    gE = np.stack([(energy_rows(w + h * e, u, G, k, kappa, plain.slack_width, c3)
+                    - energy_rows(w - h * e, u, G, k, kappa, plain.slack_width, c3)) / (2 * h) for e in np.eye(6)], -1)
+    np.testing.assert_allclose(plain.force(w, u, s, jac=False), gE, atol=1e-6 * np.abs(gE).max())
+
+
+@pytest.mark.parametrize("direction", [1.0, -1.0])
+def test_friction_on_one_segment_is_the_capstan_balance(direction):
+    """One segment, one tendon taut: kappa theta = k (u - d theta) exp(-s mu theta / 2) d, solved independently."""
+    from scipy.optimize import brentq
+    robot = builtin_robot("mosqueda2018")
+    mu, stiff = 0.3, 0.2
+    model = CalibratedModel.nominal(robot, "inextensible", stiffness=[stiff], friction=[mu])
+    d = robot.segments[0].tendon_offset
+    G, k, kappa = model._statics()
+    for pull in (0.002, 0.005, 0.008):
+        q = np.full(3, -0.01)
+        q[0] = pull
+        dirs = np.zeros(3)
+        dirs[0] = direction
+        w = model.bend(q, dirs)[0]
+        theta = np.hypot(*w)
+        # bend plane: toward tendon 0
+        sig = robot.segments[0].tendon_angles[0]
+        np.testing.assert_allclose(w / theta, [np.cos(sig), np.sin(sig)], atol=1e-9)
+        expect = brentq(lambda t, p=pull: kappa[0] * t - k[0] * (p - d * t) * np.exp(-direction * mu * t / 2) * d,
+                        0, pull / d)
+        # theta in the model is rounded off below 1 mrad: sqrt(|w|^2 + eps^2) - eps
+        t_model = np.sqrt(theta ** 2 + 1e-6) - 1e-3
+        resid = kappa[0] * theta - k[0] * (pull - d * theta) * np.exp(-direction * mu * t_model / 2) * d
+        assert abs(resid) < 1e-12
+        assert theta == pytest.approx(expect, rel=2e-3)
+
+
+def test_friction_makes_a_pulled_robot_bend_less_than_a_released_one_and_vanishes_without_direction():
+    rng = np.random.default_rng(22)
+    robot = builtin_robot("opencr_ftdcr_v4")
+    plain = perturbed(robot, rng, "inextensible")
+    model = plain.replace(friction=[0.2, 0.2, 0.2])
+    q = np.zeros((1, 9))
+    q[0, [0, 3, 6]] = [0.003, 0.004, 0.005]       # all three segments bent the same way
+    up, down = np.ones((1, 9)), -np.ones((1, 9))
+    th = {s: np.linalg.norm(model.bend(q, d), axis=-1)[0] for s, d in (("up", up), ("down", down))}
+    th0 = np.linalg.norm(plain.bend(q, up), axis=-1)[0]
+    # the whole robot's bend: less while pulled, more while released (segment by segment the coupling
+    # redistributes it: a more bent proximal segment takes up the distal tendon's path)
+    assert th["up"].sum() < th0.sum() < th["down"].sum()
+    assert np.all(th["up"] < th0)
+    # the loss grows with the bend the tendon has turned through: the distal segment loses most
+    assert (th0 - th["up"])[2] / th0[2] > (th0 - th["up"])[0] / th0[0]
+    qq = sample_q(robot, rng, 50)
+    np.testing.assert_array_equal(model.tip(qq), plain.tip(qq))                       # no direction: frictionless
+    np.testing.assert_array_equal(plain.replace(friction=np.zeros(3)).tip(qq, up), plain.tip(qq, up))
+
+
+def test_the_fit_recovers_friction_from_tips():
+    from tdcr.calib.fit import FitSpec, fit
+    rng = np.random.default_rng(23)
+    robot = builtin_robot("opencr_ftdcr_v4")
+    truth = CalibratedModel.nominal(robot, "inextensible", stiffness=[0.1, 0.1, 0.1], friction=[0.3, 0.2, 0.1])
+    # a recording: a random walk of the tendons, each sample's direction its last moves
+    from tdcr.calib.tipdata import directions_from_sequence
+    d = np.concatenate([np.full(s.n_tendons, s.tendon_offset) for s in robot.segments])
+    q = np.clip(np.cumsum(rng.normal(0, 0.1, (300, 9)), axis=0), -1.0, 2.0) * d * 0.5
+    direction = directions_from_sequence(q)
+    tip = truth.tip(q, direction)
+    w = truth.bend(q, direction).reshape(300, -1)
+    assert np.abs(truth.force(w, truth.effective(q, direction), direction, jac=False)).max() < 1e-14
+    res = fit(q, tip, robot, FitSpec(free=("friction",), loss="linear", presample=0,
+                                     bounds={}), init=truth.replace(friction=np.zeros(3)), direction=direction)
+    np.testing.assert_allclose(res.model.friction, [0.3, 0.2, 0.1], atol=2e-3)
+
+
+def test_the_fit_recovers_the_tendons_toe_width():
+    """slack_width as a fitted group: tips of a model with a 1.5 mm toe, the fit started at 0.2 mm."""
+    from tdcr.calib.fit import FitSpec, fit
+    rng = np.random.default_rng(24)
+    robot = builtin_robot("opencr_ftdcr_v4")
+    truth = CalibratedModel.nominal(robot, "inextensible", stiffness=[0.1, 0.1, 0.1], slack_width=1.5e-3)
+    q = sample_q(robot, rng, 200, lo=-1.0, hi=2.0)
+    res = fit(q, truth.tip(q), robot, FitSpec(free=("slack_width", "stiffness"), loss="linear", presample=0))
+    assert res.model.slack_width == pytest.approx(1.5e-3, rel=1e-4)
+    assert res.values[res.names.index("slack_width")] == pytest.approx(1.5e-3, rel=1e-4)
+    back = CalibratedModel.from_json(res.model.to_json())
+    assert back.slack_width == res.model.slack_width
