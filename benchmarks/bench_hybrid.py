@@ -92,7 +92,9 @@ def run_split(name, robot, train, test, quick):
     row["knn"] = _rmse(knn(train, test), test.tip)
     row["tps"] = _rmse(tps(train, test), test.tip)
     t0 = time.perf_counter()
-    hyb = calibrate(train.q, train.tip, robot, direction=train.direction).with_test(test.q, test.tip, test.direction)
+    # labels (opencr's pattern_label, as `tdcr fit` passes them): the residual's blocks are whole patterns
+    hyb = calibrate(train.q, train.tip, robot, direction=train.direction, labels=train.labels).with_test(
+        test.q, test.tip, test.direction)
     row["hybrid_fit_s"] = time.perf_counter() - t0
     row["hybrid"] = hyb.test["rmse"]
     row["hybrid_physics"] = hyb.test_physics["rmse"]

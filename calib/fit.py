@@ -49,7 +49,7 @@ _POST = ("base", "marker")
 # Groups whose nominal value is their lower bound, started this fraction of their range inside it.
 _LIFTED = ("friction",)
 # Scale-like groups, fitted as their logarithm (positive, and a relative step means the same at any size).
-_LOG = ("stiffness", "slack_width")
+_LOG = ("stiffness", "slack_width", "tendon")
 _START_INSIDE = 0.02
 
 
@@ -126,7 +126,7 @@ class FitSpec:
              "rotation": (-math.pi, math.pi), "angle": (-0.5, 0.5), "zero": (-stroke, stroke), "gain": (0.2, 5.0),
              "base": (-np.inf, np.inf), "marker": (-0.1, 0.1), "hysteresis": (-0.005, 0.005),
              "stiffness": (1e-4, 1e2), "stiffening": (0.0, 100.0), "compression": (0.0, 10.0),
-             "friction": (0.0, 1.0), "slack_width": (5e-5, 5e-3)}
+             "tendon": (0.1, 10.0), "through": (0.3, 3.0), "friction": (0.0, 1.0), "slack_width": (5e-5, 5e-3)}
         b.update(self.bounds)
         return b
 
@@ -175,7 +175,8 @@ def param_names(model: CalibratedModel, group: str) -> list[str]:
         return ["marker.x", "marker.y", "marker.z"]
     if group == "slack_width":
         return ["slack_width"]
-    if group in ("length", "offset", "rotation", "stiffness", "stiffening", "compression", "friction"):
+    if group in ("length", "offset", "rotation", "stiffness", "stiffening", "compression", "tendon", "through",
+                 "friction"):
         return [f"{group}[s{j}]" for j in range(n)]
     return [f"{group}[t{i}]" for i in range(n)]
 
@@ -410,7 +411,8 @@ class FitResult:
         for name, v, s, ident in zip(self.names, self.values, self.se, self.identified()):
             if name.startswith(("rotation", "angle", "base.r")):
                 row = f"{name:<18}{math.degrees(v):>12.3f}{math.degrees(s):>12.3f}  deg "
-            elif name.startswith(("gain", "stiffness", "stiffening", "compression", "friction")):
+            elif name.startswith(("gain", "stiffness", "stiffening", "compression", "tendon", "through",
+                                   "friction")):
                 row = f"{name:<18}{v:>12.4f}{s:>12.4f}  -   "
             else:
                 row = f"{name:<18}{v * 1e3:>12.3f}{s * 1e3:>12.3f}  mm  "

@@ -36,6 +36,12 @@ group          shape     meaning
                          tendons' toe, the smooth ramp from slack to taut
                          (tension (r + beta)^2 / 4 beta for |r| < beta): a
                          tendon's low-tension compliance
+``tendon``     (m,)      inextensible model: stiffness of the tendons ending in
+                         segment j relative to the nominal 1 / rest length
+                         (servo and cable compliance; 1 nominal)
+``through``    (m,)      inextensible model: offset of the distal segments'
+                         tendons in segment j relative to their own
+                         segment's d (1 nominal; the last entry is unused)
 ``friction``   (m,)      inextensible model: capstan friction coefficient
                          mu_j of the tendons sliding through segment j's
                          disks (0 = frictionless; needs ``direction``)
@@ -107,7 +113,7 @@ from .robot import Robot, Segment, robot_from_dict, robot_to_dict
 __all__ = ["CalibratedModel", "GROUPS", "KINDS"]
 
 GROUPS = ("length", "offset", "rotation", "angle", "zero", "gain", "base", "marker", "hysteresis",
-          "stiffness", "stiffening", "compression", "friction", "slack_width")
+          "stiffness", "stiffening", "compression", "tendon", "through", "friction", "slack_width")
 KINDS = ("inextensible", "extensible")
 _FORMAT = "tdcr.calibrated_model"
 
@@ -149,6 +155,10 @@ class CalibratedModel:
         Per-tendon angle corrections (rad) on top of the pattern rotation.
     stiffening, compression : ndarray, shape (m,)
         Bend-dependent stiffening and axial compression per segment (the module docstring's groups).
+    tendon : ndarray, shape (m,)
+        Stiffness of the tendons ending in each segment, relative to nominal.
+    through : ndarray, shape (m,)
+        Offset of the tendons passing through segment j to distal segments, relative to their d.
     friction : ndarray, shape (m,)
         Capstan friction coefficient of the tendons in each segment (the module docstring).
     _cache : dict
@@ -179,6 +189,8 @@ class CalibratedModel:
     stiffness: np.ndarray = None
     stiffening: np.ndarray = None
     compression: np.ndarray = None
+    tendon: np.ndarray = None
+    through: np.ndarray = None
     friction: np.ndarray = None
     slack: bool = True
     slack_width: float = 2e-4
@@ -195,10 +207,10 @@ class CalibratedModel:
             "rotation": np.zeros(m), "angle": np.zeros(n), "zero": np.zeros(n), "gain": np.ones(n), "base2sensor": np.zeros(6),
             "marker": tipm.offset if tipm is not None and abs(tipm.s - r.length) < 1e-9 else np.zeros(3),
             "hysteresis": np.zeros(n), "stiffness": np.full(m, 0.01), "stiffening": np.zeros(m),
-            "compression": np.zeros(m), "friction": np.zeros(m),
+            "compression": np.zeros(m), "tendon": np.ones(m), "through": np.ones(m), "friction": np.zeros(m),
         }
         shapes = {"length": m, "offset": m, "rotation": m, "stiffness": m, "stiffening": m, "compression": m,
-                  "friction": m, "angle": n, "zero": n, "gain": n,
+                  "tendon": m, "through": m, "friction": m, "angle": n, "zero": n, "gain": n,
                   "hysteresis": n, "base2sensor": 6, "marker": 3}
         for name, size in shapes.items():
             v = getattr(self, name)
@@ -213,6 +225,10 @@ class CalibratedModel:
             raise InputError(f"segment lengths and tendon offsets must be > 0, got {self.length}, {self.offset}")
         if np.any(self.compression < 0):
             raise InputError(f"compression must be >= 0, got {self.compression}")
+        if np.any(self.tendon <= 0):
+            raise InputError(f"tendon must be > 0, got {self.tendon}")
+        if np.any(self.through <= 0):
+            raise InputError(f"through must be > 0, got {self.through}")
         if np.any(self.friction < 0):
             raise InputError(f"friction must be >= 0, got {self.friction}")
         if np.any(self.stiffening < 0):
@@ -275,11 +291,13 @@ class CalibratedModel:
             G = np.zeros((r.n_tendons, 2 * m))
             for j in range(m):
                 through = seg_of >= j
-                G[through, 2 * j] = d[through] * np.cos(sigma[through])
-                G[through, 2 * j + 1] = d[through] * np.sin(sigma[through])
+                # tendons to distal segments may pass segment j at another radius than their own
+                dj = d[through] * np.where(seg_of[through] > j, self.through[j], 1.0)
+                G[through, 2 * j] = dj * np.cos(sigma[through])
+                G[through, 2 * j + 1] = dj * np.sin(sigma[through])
             # same tendon material: stiffness ~ 1 / length, scaled to 1 for the shortest
             rest = np.cumsum(self.length)[seg_of]
-            k = rest.min() / rest
+            k = rest.min() / rest * self.tendon[seg_of]
             kappa = np.repeat(self.stiffness * self.offset ** 2, 2)
             self._cache["statics"] = (G, k, kappa)
         return self._cache["statics"]

@@ -43,11 +43,14 @@ __all__ = ["EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS", "CalibrationResult", "c
            "physical_bounds", "excitation_spec", "fit_excitation", "learning_curve", "evaluate_hybrid"]
 
 # Model extensions a user can switch on or off, each a parameter group of the model.
-EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "friction",
-              "slack_width", "angle")
+EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "tendon",
+              "through", "friction", "slack_width", "angle")
 # The default set: what bought held-out accuracy on the real datasets (docs/calibration.md).
-# Per-tendon angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in.
-DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression")
+# Per-tendon angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in; nor did,
+# in cross-validation over opencr's training pattern families, capstan friction (the fit puts it at 0),
+# the passing tendons' offsets or per-segment tendon stiffness. The tendons' toe (slack_width) did.
+DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression",
+                      "slack_width")
 # Priors toward nominal (SI) for the weakly identified groups: a tendon's zero
 # within a few mm, gains near 1, backlash below a mm, the marker near its drawing.
 PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3, "angle": 0.1}
@@ -115,7 +118,8 @@ def default_spec(robot: Robot, *, kind: str = "inextensible", extensions=DEFAULT
     if bad:
         raise InputError(f"extensions: unknown {bad}; choose from {','.join(EXTENSIONS)}")
     if kind == "extensible" or not slack:
-        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression", "friction", "slack_width")]   # inextensible only
+        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression", "tendon", "through",
+                                            "friction", "slack_width")]   # inextensible only
     m = len(robot.segments)
     if "gain" in ext and physical:
         # the common gain of a segment's tendons is the same motion as 1/d: free d and relative gains
@@ -134,6 +138,11 @@ def default_spec(robot: Robot, *, kind: str = "inextensible", extensions=DEFAULT
         # base yaw and the first segment's pattern rotation are the same motion: free only the others
         if m > 1:
             free.append("rotation[" + ",".join(str(j) for j in range(1, m)) + "]")
+    # the last segment has no distal tendons passing through it: its entry is not a parameter
+    # and the common scale of all tendons is the backbone stiffness': the first segment's tendons stay nominal
+    ext = [("through[" + ",".join(map(str, range(m - 1))) + "]" if e == "through" else
+            "tendon[" + ",".join(map(str, range(1, m))) + "]" if e == "tendon" else e) for e in ext
+           if not (e in ("through", "tendon") and m == 1)]
     free += ext
     groups = {e.split("[")[0] for e in ext}
     return FitSpec(kind=kind, free=tuple(free), prior={k: v for k, v in PRIORS.items() if k in groups},

@@ -301,3 +301,21 @@ def test_the_fit_recovers_the_tendons_toe_width():
     assert res.values[res.names.index("slack_width")] == pytest.approx(1.5e-3, rel=1e-4)
     back = CalibratedModel.from_json(res.model.to_json())
     assert back.slack_width == res.model.slack_width
+
+
+@pytest.mark.parametrize("rho", [1.0, 0.6, 1.4])
+def test_a_distal_tendon_bends_the_proximal_segment_with_its_passing_moment_arm(rho):
+    """One tendon of segment 2 pulled, every other slack: the same tension bends segment 1 with moment
+    arm rho d and segment 2 with d, so theta_1 / theta_2 = rho (equal bending stiffness), in its plane."""
+    robot = builtin_robot("opencr_ftdcr_v4")
+    model = CalibratedModel.nominal(robot, "inextensible", stiffness=[0.2, 0.2, 0.2], offset=[0.0045] * 3,
+                                    through=[rho, 1.0, 1.0])
+    for pull in (0.002, 0.006):
+        q = np.full(9, -0.01)
+        q[3] = pull
+        w = model.bend(q)
+        th = np.linalg.norm(w, axis=-1)
+        assert th[1] > 0.05 and th[2] < 1e-12
+        assert th[0] / th[1] == pytest.approx(rho, rel=1e-9)
+        sig = robot.segments[1].tendon_angles[0]
+        np.testing.assert_allclose(w[0] / th[0], [np.cos(sig), np.sin(sig)], atol=1e-9)
