@@ -12,7 +12,7 @@ Steps:
 
 1. The physics model (:func:`default_spec`): inextensible backbone with slack,
    per-tendon zero, relative gain, backlash, tip-marker offset, stiffness,
-   stiffening and axial compression, within physical ranges
+   stiffening, axial compression and the tendons' toe width, within physical ranges
    (:func:`physical_bounds`), on all samples (``physics_samples`` trades
    that for speed: a random subsample for the physics, every sample for the
    residual).
