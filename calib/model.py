@@ -421,7 +421,10 @@ class CalibratedModel:
     def _bend_friction(self, w, u, s):
         """Equilibrium with friction (N, 2m): Newton on F(w) = 0 from the frictionless w, |F| backtracking;
         the rare sample where that stalls (a nearly singular dF/dw at a kink of the slack ramp) is solved
-        on its own by MINPACK's hybrid method from the frictionless w."""
+        on its own by MINPACK's hybrid method from the frictionless w. The force balance is not a
+        gradient, and for directions no recording produces (drawn independently per tendon) it can
+        have no root: such a sample keeps the point of least |F| found (tests/test_model.py checks
+        that recorded sequences reach |F| < 1e-14)."""
         w0 = w
         w = w.copy()
         F, dF = self.force(w, u, s)
