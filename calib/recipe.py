@@ -12,7 +12,7 @@ Steps:
 
 1. The physics model (:func:`default_spec`): inextensible backbone with slack,
    per-tendon zero, relative gain, backlash, tip-marker offset, stiffness,
-   stiffening and axial compression, within physical ranges
+   stiffening, axial compression and the tendons' toe width, within physical ranges
    (:func:`physical_bounds`), on all samples (``physics_samples`` trades
    that for speed: a random subsample for the physics, every sample for the
    residual).
@@ -35,7 +35,7 @@ import numpy as np
 
 from .exceptions import InputError
 from .fit import FitResult, FitSpec, evaluate, fit, split
-from .hybrid import HybridModel, fit_residual
+from .hybrid import HybridModel, fit_residual, pattern_of
 from .model import CalibratedModel
 from .robot import Robot
 
@@ -44,10 +44,14 @@ __all__ = ["EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS", "CalibrationResult", "c
            "fit_rays", "ray_errors", "fit_session_model"]
 
 # Model extensions a user can switch on or off, each a parameter group of the model.
-EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "angle")
+EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "tendon",
+              "through", "friction", "slack_width", "angle")
 # The default set: what bought held-out accuracy on the real datasets (docs/calibration.md).
-# Per-tendon angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in.
-DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression")
+# Per-tendon angles did not (opencr val 5.95 mm with them, 5.81 mm without) and stay opt-in; nor did,
+# in cross-validation over opencr's training pattern families, capstan friction (the fit puts it at 0),
+# the passing tendons' offsets or per-segment tendon stiffness. The tendons' toe (slack_width) did.
+DEFAULT_EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression",
+                      "slack_width")
 # Priors toward nominal (SI) for the weakly identified groups: a tendon's zero
 # within a few mm, gains near 1, backlash below a mm, the marker near its drawing.
 PRIORS = {"zero": 2e-3, "gain": 0.2, "hysteresis": 1e-3, "marker": 5e-3, "angle": 0.1}
@@ -115,7 +119,8 @@ def default_spec(robot: Robot, *, kind: str = "inextensible", extensions=DEFAULT
     if bad:
         raise InputError(f"extensions: unknown {bad}; choose from {','.join(EXTENSIONS)}")
     if kind == "extensible" or not slack:
-        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression")]   # inextensible only
+        ext = [e for e in ext if e not in ("stiffness", "stiffening", "compression", "tendon", "through",
+                                            "friction", "slack_width")]   # inextensible only
     m = len(robot.segments)
     if "gain" in ext and physical:
         # the common gain of a segment's tendons is the same motion as 1/d: free d and relative gains
@@ -134,6 +139,11 @@ def default_spec(robot: Robot, *, kind: str = "inextensible", extensions=DEFAULT
         # base yaw and the first segment's pattern rotation are the same motion: free only the others
         if m > 1:
             free.append("rotation[" + ",".join(str(j) for j in range(1, m)) + "]")
+    # the last segment has no distal tendons passing through it: its entry is not a parameter
+    # and the common scale of all tendons is the backbone stiffness': the first segment's tendons stay nominal
+    ext = [("through[" + ",".join(map(str, range(m - 1))) + "]" if e == "through" else
+            "tendon[" + ",".join(map(str, range(1, m))) + "]" if e == "tendon" else e) for e in ext
+           if not (e in ("through", "tendon") and m == 1)]
     free += ext
     groups = {e.split("[")[0] for e in ext}
     return FitSpec(kind=kind, free=tuple(free), prior={k: v for k, v in PRIORS.items() if k in groups},
@@ -287,7 +297,7 @@ def evaluate_hybrid(model, q, tip, direction=None) -> dict:
 
 
 def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = None, residual: bool = True,
-              physics_samples: int = 0, seed: int = 0, **spec_options) -> CalibrationResult:
+              physics_samples: int = 0, seed: int = 0, labels=None, **spec_options) -> CalibrationResult:
     """Calibrate a robot model on tip data: the default recipe of `tdcr fit`.
 
     Parameters
@@ -315,6 +325,11 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
         its half -> half split (benchmarks/bench_hybrid.py).
     seed : int
         Seed of the subsample and of the residual's cross-validation folds.
+    labels : sequence of str, optional
+        Per-sample labels naming the excitation pattern (opencr's
+        ``pattern_label``, :attr:`TipData.labels`): the residual's block
+        cross-validation then leaves out whole patterns
+        (:func:`tdcr.calib.hybrid.pattern_blocks`).
     **spec_options
         Keyword arguments of :func:`default_spec` (kind, extensions, base_known, ...).
 
@@ -338,7 +353,10 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
     res, report = (None, None)
     if residual:
         r = tip - phys.model.tip(q, d)
-        res, report = fit_residual(q, r, d, seed=seed)
+        if labels is not None and len(labels) != len(q):
+            raise InputError(f"labels: {len(labels)} entries for {len(q)} samples")
+        patterns = None if labels is None else [pattern_of(str(v)) for v in labels]
+        res, report = fit_residual(q, r, d, seed=seed, patterns=patterns)
     return CalibrationResult(model=HybridModel(phys.model, res), physics=phys, residual=report,
                              n_physics=len(sub), seconds=time.perf_counter() - t0)
 
