@@ -21,7 +21,10 @@ of larger training sets), the physics of the default recipe alone
 scored with the direction of each tendon's last move (as `tdcr fit` scores) and
 on q alone ("q only": what a controller's ``model.tip(q)`` gets).
 Also: hybrid fit time on all 30,000 ARM-Lab samples (target <= 10 s), its
-evaluation time per sample (target <= 0.05 ms) and its 2-sigma coverage.
+evaluation time per sample (target <= 0.05 ms), and the 2-sigma coverage (the
+fraction of held-out per-axis errors within 2 predicted sigma, 95.4 % for a
+calibrated Gaussian) of the hybrid and of its physics alone (the same physics
+and prior, no residual: what `tdcr fit --residual none` gives).
 --quick uses 6,000 of the ARM-Lab samples and skips the unconstrained fit.
 """
 
@@ -37,7 +40,8 @@ from scipy.interpolate import RBFInterpolator
 from scipy.spatial import cKDTree
 from tdcr.calib import builtin_robot
 from tdcr.calib.fit import evaluate, split
-from tdcr.calib.recipe import calibrate, default_spec
+from tdcr.calib.hybrid import HybridModel
+from tdcr.calib.recipe import calibrate, default_spec, evaluate_hybrid
 from tdcr.calib.tipdata import load_armlab, load_opencr
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -100,6 +104,9 @@ def run_split(name, robot, train, test, quick):
     row["hybrid_q_only"] = _rmse(hyb.model.tip(test.q), test.tip)
     row["hybrid_aligned"] = hyb.test["aligned_rmse"]
     row["coverage"] = hyb.test.get("coverage_2sigma")
+    physics_only = HybridModel(hyb.model.physics, None, hyb.model.prior)
+    row["coverage_physics"] = evaluate_hybrid(physics_only, test.q, test.tip, test.direction).get("coverage_2sigma")
+    row["distance_median"] = hyb.test.get("distance_median")
     row["residual_used"] = hyb.model.residual is not None
     # physics alone = `tdcr fit --residual none`: the same fit as the hybrid's physics (same spec, all
     # samples, deterministic), so it is the hybrid's physics part; checked, not assumed
@@ -156,23 +163,29 @@ def measure(quick=False):
     return rows, extra
 
 
+def _pct(v):
+    return "-" if v is None else f"{100 * v:.1f} %"
+
+
 def markdown(rows, extra) -> str:
     """The table of docs/calibration.md."""
     old = any("physics_old" in r for r in rows)
     head = ["split", "train / test", "kNN (k=4)", "thin-plate spline", "physics"] + (
         ["physics, unconstrained (before)"] if old else []) + ["**hybrid (default)**", "hybrid, q only", "hybrid 2-sigma coverage",
-                                                               "residual used"]
+                                                               "physics 2-sigma coverage", "residual used"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         cells = [r["split"], f"{r['n_train']} / {r['n_test']}", f"{r['knn'] * 1e3:.3f}", f"{r['tps'] * 1e3:.3f}",
                  f"{r['physics'] * 1e3:.3f}"] + ([f"{r['physics_old'] * 1e3:.3f}"] if old else []) + [
-            f"**{r['hybrid'] * 1e3:.3f}**", f"{r['hybrid_q_only'] * 1e3:.3f}", "-" if r["coverage"] is None else f"{100 * r['coverage']:.1f} %",
-            "yes" if r["residual_used"] else "no (physics)"]
+            f"**{r['hybrid'] * 1e3:.3f}**", f"{r['hybrid_q_only'] * 1e3:.3f}", _pct(r["coverage"]),
+            _pct(r["coverage_physics"]), "yes" if r["residual_used"] else "no (physics)"]
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     for r in rows:
+        far = "" if r.get("distance_median") is None else (
+            f"; held-out samples a median {r['distance_median']:.1f} sample spacings from the training data")
         lines.append(f"- {r['split']}: hybrid fit {r['hybrid_fit_s']:.1f} s, evaluation {r['eval_ms']:.4f} ms per "
-                     f"sample (its physics alone {r['eval_physics_ms']:.4f} ms)")
+                     f"sample (its physics alone {r['eval_physics_ms']:.4f} ms){far}")
     if "fit_all_s" in extra:
         s, n = extra["fit_all_s"]
         lines.append(f"- hybrid fit on all {n} ARM-Lab samples: {s:.1f} s (default: physics on all samples); "
@@ -189,6 +202,9 @@ def rows(quick: bool = False) -> list[dict]:
                               f"{r['physics'] * 1e3:.2f} / {r['knn'] * 1e3:.2f} / {r['tps'] * 1e3:.2f} mm)",
                     "value": r["hybrid"] * 1e3, "unit": "mm", "baseline": r["physics"] * 1e3,
                     "ratio": r["hybrid"] / r["physics"]})
+        out.append({"figure": f"hybrid 2-sigma coverage, {r['split']} (physics alone {_pct(r['coverage_physics'])}; "
+                              "calibrated: 95.4 %)", "value": 100 * r["coverage"], "unit": "%", "baseline": 95.45,
+                    "ratio": r["coverage"] / 0.9545})
         out.append({"figure": f"hybrid evaluation per sample, {r['split']} (target <= 0.05 ms)",
                     "value": r["eval_ms"], "unit": "ms", "baseline": r["eval_physics_ms"],
                     "ratio": r["eval_ms"] / r["eval_physics_ms"]})

@@ -25,13 +25,23 @@ nearest-neighbour spacing of the training inputs.
 
 Predictive uncertainty (per axis), with v_loc the weighted scatter of the
 neighbours' residuals (one pseudo-sample of the cross-validated error variance
-v_cv added), n_eff = W^2 / sum w_i^2 and v_phys the physics model's own error
-variance on the fit data:
+v_cv added), n_eff = W^2 / sum w_i^2, and the physics prior
+v_prior(q) = v0(q) g(delta(q)) of :mod:`tdcr.calib.uncertainty` (the physics'
+cross-validated error level near the data, v0, times its growth g >= 1 with
+the distance delta from the training data, measured by refitting the physics
+without blocks of the workspace):
 
-    var(x) = c [ s v_loc (1 + 1 / n_eff) + (1 - s) v_phys ]
+    var(x) = c s v_loc (1 + 1 / n_eff) + v0 (g - s)
 
-c is calibrated on the cross-validation predictions so that 95.45 % of their
-errors lie within 2 sigma. Far from data var = c v_phys: the physics prior.
+Inside the data (g = 1) it blends the local scatter with the physics' level
+by the support; away from them the physics' extrapolation error v0 (g - 1) is
+added whatever the support (the residual's correction is extrapolated there
+too), and where s = 0 it is the physics prior exactly. c is calibrated on the
+random cross-validation predictions so that 95.45 % of their errors lie within
+2 sigma. Without a prior (FIT.json files before it) the variance is the older
+c [ s v_loc (1 + 1 / n_eff) + (1 - s) v_phys ], with v_phys the physics' error
+on the fit data: far from the data that understates the error (36 % of
+ARM-Lab's inner -> outer errors inside 2 sigma).
 
 Why local regression and not a global GP or thin-plate spline: on ARM-Lab the
 residual of the physics has sub-mm structure (backlash, scan order) that a
@@ -43,7 +53,6 @@ not fit in 10 s.
 
 from __future__ import annotations
 
-import base64
 import json
 import math
 from dataclasses import dataclass, field
@@ -53,6 +62,9 @@ from scipy.spatial import cKDTree
 
 from .exceptions import InputError
 from .model import CalibratedModel
+from .uncertainty import PhysicsPrior, growth
+from .uncertainty import pack_array as _pack
+from .uncertainty import unpack_array as _unpack
 
 __all__ = ["LocalResidual", "HybridModel", "fit_residual", "model_from_dict", "model_from_json",
            "COVERAGE_2SIGMA"]
@@ -176,7 +188,7 @@ class LocalResidual:
         d = np.broadcast_to(np.asarray(direction, float), np.asarray(q).shape).reshape(-1, self.n_tendons)
         return np.hstack([q, d])
 
-    def predict(self, q, direction=None, *, std=False, grad=False):
+    def predict(self, q, direction=None, *, std=False, grad=False, prior=None):
         """Residual mean (..., 3) (m); with ``std`` its standard deviation (..., 3), with ``grad``
         d mean / d q (..., 3, n).
 
@@ -191,6 +203,9 @@ class LocalResidual:
             the physics' hysteresis term does with no direction.
         std, grad : bool
             Also return the predictive standard deviation / the gradient.
+        prior : PhysicsPrior, optional
+            The physics prior of the variance (module docstring); None: the
+            older variance with the physics' fit error ``v_phys`` as prior.
 
         Returns
         -------
@@ -211,10 +226,15 @@ class LocalResidual:
         d, idx = d[:, : self.k], idx[:, : self.k]
         rn = self.r[idx]                                              # (B, k, 3)
         tau, dtau = _support(d[:, 0], self.radius, self.fade)
-        mean, var, s = _moments(w, rn, tau, self.v_cv, self.v_phys, std)
+        mean, loc, s = _moments(w, rn, tau, self.v_cv, std)
         out = [mean.reshape(batch + (3,))]
         if std:
-            out += [np.sqrt(self.var_scale * var).reshape(batch + (3,)), s.reshape(batch)]
+            if prior is None:
+                var = self.var_scale * (loc + (1 - s)[:, None] * self.v_phys)
+            else:
+                v0, g = prior.level_at(np.asarray(q, float).reshape(-1, self.n_tendons))
+                var = _blend(self.var_scale, loc, s, v0, g)
+            out += [np.sqrt(var).reshape(batch + (3,)), s.reshape(batch)]
         if grad:
             out.append(self._grad(Z, z, d, idx, ik, b, w, u, tau, dtau, rn).reshape(batch + (3, self.n_tendons)))
         return out[0] if len(out) == 1 else tuple(out)
@@ -263,25 +283,6 @@ class LocalResidual:
             raise InputError(f"residual JSON: a field has the wrong type or shape: {e}") from None
 
 
-def _pack(a):
-    """An (N, D) float array as JSON: little-endian float64 in base64 (exact; a tenth of a number list)."""
-    a = np.ascontiguousarray(a, dtype="<f8")
-    return {"dtype": "<f8", "shape": list(a.shape), "base64": base64.b64encode(a.tobytes()).decode("ascii")}
-
-
-def _unpack(d, name):
-    """Inverse of :func:`_pack`; a plain nested list is accepted too."""
-    if isinstance(d, list):
-        return np.asarray(d, dtype=float)
-    if not isinstance(d, dict) or d.get("dtype") != "<f8" or "base64" not in d or "shape" not in d:
-        raise InputError(f"residual JSON: {name} must be a base64 float64 array {{dtype, shape, base64}}")
-    try:
-        raw = base64.b64decode(d["base64"], validate=True)
-        return np.frombuffer(raw, dtype="<f8").reshape([int(v) for v in d["shape"]]).astype(float)
-    except (ValueError, TypeError) as e:
-        raise InputError(f"residual JSON: {name}: {e}") from None
-
-
 def _knn(Z, zq, k, cache=None):
     """k nearest rows of Z (N, D) for each query (B, D): (distances, indices), nearest first.
 
@@ -327,9 +328,9 @@ def _support(d1, radius, fade):
     return 1 - v * v * (3 - 2 * v), -6 * v * (1 - v) / (fade * radius)
 
 
-def _moments(w, rn, s, v_cv, v_phys, want_var=True):
-    """Mean (B, 3), uncalibrated variance (B, 3) (c = 1) and support (B,) from weights, neighbour
-    residuals and the support s (B,)."""
+def _moments(w, rn, s, v_cv, want_var=True):
+    """Mean (B, 3), the local part of the variance s v_loc (1 + 1 / n_eff) (B, 3) (uncalibrated, c = 1)
+    and the support (B,) from weights, neighbour residuals and the support s (B,)."""
     W = w.sum(1)
     wr = np.einsum("bk,bki->bi", w, rn)
     mean = wr * (s / np.maximum(W, 1e-300))[:, None]
@@ -339,8 +340,13 @@ def _moments(w, rn, s, v_cv, v_phys, want_var=True):
     # one pseudo-sample of the cross-validated error keeps a lone neighbour from claiming zero variance
     v_loc = (np.einsum("bk,bki->bi", w, dev ** 2) + v_cv) / (W + 1.0)[:, None]
     inv_neff = np.divide((w * w).sum(1), W * W, out=np.zeros_like(W), where=W > 0)
-    var = s[:, None] * v_loc * (1 + inv_neff)[:, None] + (1 - s)[:, None] * v_phys
-    return mean, var, s
+    return mean, s[:, None] * v_loc * (1 + inv_neff)[:, None], s
+
+
+def _blend(c, loc, s, v0, g):
+    """var = c loc + v0 (g - s): the calibrated local part, the physics' level where the support
+    fades and its growth off the data (module docstring); (B, 3) from loc, v0 (B, 3), s, g (B,)."""
+    return c * loc + v0 * (g - s)[:, None]
 
 
 class HybridModel:
@@ -351,15 +357,23 @@ class HybridModel:
     physics : CalibratedModel
     residual : LocalResidual or None
         None: the hybrid is the physics model (the fit found no residual worth learning).
+    prior : PhysicsPrior or None
+        The physics' error variance growing off the data (:mod:`tdcr.calib.uncertainty`), the
+        variance where the residual has no support; None (older FIT.json files): a
+        physics-only model has no sigma (NaN) and the residual's falls back to the fit error.
     """
 
-    def __init__(self, physics: CalibratedModel, residual: LocalResidual | None = None):
+    def __init__(self, physics: CalibratedModel, residual: LocalResidual | None = None,
+                 prior: PhysicsPrior | None = None):
         if not isinstance(physics, CalibratedModel):
             raise InputError(f"physics must be a CalibratedModel, got {type(physics).__name__}")
         if residual is not None and residual.n_tendons != physics.n_tendons:
             raise InputError(f"residual has {residual.n_tendons} tendons, the physics model {physics.n_tendons}")
+        if prior is not None and prior.n_tendons != physics.n_tendons:
+            raise InputError(f"prior has {prior.n_tendons} tendons, the physics model {physics.n_tendons}")
         self.physics = physics
         self.residual = residual
+        self.prior = prior
 
     robot = property(lambda self: self.physics.robot, doc="The nominal robot.")
     kind = property(lambda self: self.physics.kind, doc="Backbone model of the physics part.")
@@ -392,14 +406,16 @@ class HybridModel:
         Returns
         -------
         tip, sigma : ndarray, shape (..., 3)
+            sigma is NaN for a physics-only model without a prior (older FIT.json files).
         support : ndarray, shape (...)
             0 where no data support the residual (pure physics), towards 1 where dense.
         """
         p = self.physics.tip(q, direction)
         if self.residual is None:
             shape = np.shape(p)
-            return p, np.full(shape, np.nan), np.zeros(shape[:-1])
-        r, s, sup = self.residual.predict(q, direction, std=True)
+            sigma = np.full(shape, np.nan) if self.prior is None else np.sqrt(self.prior.variance(q))
+            return p, sigma, np.zeros(shape[:-1])
+        r, s, sup = self.residual.predict(q, direction, std=True, prior=self.prior)
         return p + r, s, sup
 
     def jacobian(self, q, direction=None):
@@ -478,7 +494,8 @@ class HybridModel:
     def to_dict(self) -> dict:
         """Plain-JSON form (SI)."""
         return {"format": _FORMAT, "version": 1, "kind": self.kind, "physics": self.physics.to_dict(),
-                "residual": None if self.residual is None else self.residual.to_dict()}
+                "residual": None if self.residual is None else self.residual.to_dict(),
+                "prior": None if self.prior is None else self.prior.to_dict()}
 
     def to_json(self, **kw) -> str:
         """:meth:`to_dict` as JSON text.
@@ -501,8 +518,9 @@ class HybridModel:
             raise InputError(f"not a {_FORMAT} JSON document")
         if "physics" not in d:
             raise InputError("hybrid model JSON: field 'physics' missing")
-        res = d.get("residual")
-        return cls(CalibratedModel.from_dict(d["physics"]), None if res is None else LocalResidual.from_dict(res))
+        res, prior = d.get("residual"), d.get("prior")
+        return cls(CalibratedModel.from_dict(d["physics"]), None if res is None else LocalResidual.from_dict(res),
+                   None if prior is None else PhysicsPrior.from_dict(prior))
 
     @classmethod
     def from_json(cls, text: str) -> HybridModel:
@@ -572,17 +590,20 @@ def _cv_neighbours(z, schemes, kmax):
     return out
 
 
-def _cv_errors(parts, r, k, radius, fade, v_cv=None, v_phys=None):
-    """Held-out errors (N, 3) of one candidate (and the uncalibrated variance with v_cv, v_phys)."""
+def _cv_errors(parts, r, k, radius, fade, v_cv=None):
+    """Held-out errors (N, 3) of one candidate; with v_cv also the local part of the variance (N, 3)
+    (uncalibrated) and the support (N,)."""
     err = np.zeros_like(r)
-    var = None if v_cv is None else np.zeros_like(r)
+    loc = None if v_cv is None else np.zeros_like(r)
+    sup = None if v_cv is None else np.zeros(len(r))
     for f, d, i in parts:
         w, _, _ = _weights(d, k, radius)
-        mean, v, _ = _moments(w, r[i[:, :k]], _support(d[:, 0], radius, fade)[0], v_cv, v_phys, v_cv is not None)
+        s = _support(d[:, 0], radius, fade)[0]
+        mean, v, _ = _moments(w, r[i[:, :k]], s, v_cv, v_cv is not None)
         err[f] = mean - r[f]
-        if var is not None:
-            var[f] = v
-    return err, var
+        if loc is not None:
+            loc[f], sup[f] = v, s
+    return err, loc, sup
 
 
 def _mse(parts, r, k, radius, fade):
@@ -600,19 +621,51 @@ def _space(q, direction, schemes, kmax):
     return x, center, scale, spacing, _cv_neighbours(z, schemes, kmax)
 
 
-def _variance_scale(parts, r, k, radius, fade, v_cv, v_phys):
+def _prior_cv(prior, q, parts):
+    """The prior's level v0 (N, 3) and growth g (N,) at each held-out sample, from the samples kept in its fold."""
+    v0, g = np.zeros((len(q), 3)), np.ones(len(q))
+    z = (q - prior.center) / prior.scale
+    for f, _, _ in parts:
+        keep = np.ones(len(q), bool)
+        keep[f] = False
+        tr = np.flatnonzero(keep)
+        dist, nn = cKDTree(z[tr]).query(z[f], 1)
+        v0[f] = prior.level * prior.v_local[tr[nn]]
+        g[f] = growth(dist / prior.spacing, prior.start, prior.length)
+    return v0, g
+
+
+def _coverage(e, c, loc, s, v0, g):
+    return float(np.mean(np.abs(e) <= 2 * np.sqrt(_blend(c, loc, s, v0, g))))
+
+
+def _variance_scale(parts, r, k, radius, fade, v_cv, v_phys, q=None, prior=None):
     """Variance factor c that puts 95.45 % of the randomly held-out errors within 2 sigma, and the
-    resulting 2-sigma coverage per fold scheme."""
-    zs = {}
-    for s, p in parts.items():
-        e, var = _cv_errors(p, r, k, radius, fade, v_cv, v_phys)
-        zs[s] = np.abs(e) / np.sqrt(np.maximum(var, 1e-30))
-    c = max(float((np.quantile(zs["random"], COVERAGE_2SIGMA) / 2.0) ** 2), 1e-6)
-    return c, {s: float(np.mean(z <= 2 * math.sqrt(c))) for s, z in zs.items()}
+    resulting 2-sigma coverage per fold scheme (with the prior's variance when given)."""
+    cv = {}
+    for name, p in parts.items():
+        e, loc, s = _cv_errors(p, r, k, radius, fade, v_cv)
+        if prior is None:       # the older variance c [loc + (1 - s) v_phys]: c in closed form
+            v0, g = np.broadcast_to(v_phys, r.shape), np.ones(len(r))
+        else:
+            v0, g = _prior_cv(prior, q, p)
+        cv[name] = (e, loc, s, v0, g)
+    e, loc, s, v0, g = cv["random"]
+    if prior is None:
+        z = np.abs(e) / np.sqrt(np.maximum(loc + (1 - s)[:, None] * v0, 1e-30))
+        c = max(float((np.quantile(z, COVERAGE_2SIGMA) / 2.0) ** 2), 1e-6)
+        return c, {n: _coverage(cv[n][0], c, cv[n][1], cv[n][2], c * cv[n][3], cv[n][4]) for n in cv}
+    # coverage grows with c: bisection on log c
+    lo, hi = math.log(1e-6), math.log(1e6)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _coverage(e, math.exp(mid), loc, s, v0, g) < COVERAGE_2SIGMA else (lo, mid)
+    c = math.exp(hi)
+    return c, {n: _coverage(*cv[n][:1], c, *cv[n][1:]) for n in cv}
 
 
 def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.0, 4.0, 8.0, 16.0, 32.0),
-                 fades=(0.5, 1.0), n_folds=5, n_blocks=10, min_gain=0.02, seed=0):
+                 fades=(0.5, 1.0), n_folds=5, n_blocks=10, min_gain=0.02, seed=0, prior=None):
     """Fit a :class:`LocalResidual` to physics residuals, every choice by cross-validation.
 
     Two fold schemes, both scored: random folds (interpolation between samples) and
@@ -646,6 +699,10 @@ def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.
         became a 0.5 % loss on the other half of the workspace.
     seed : int
         Seed of the random folds.
+    prior : PhysicsPrior, optional
+        The physics prior (:func:`tdcr.calib.uncertainty.fit_prior`) the
+        hybrid's variance will use: the variance factor c is calibrated with
+        it. None: calibrated for the older variance (physics' fit error as prior).
 
     Returns
     -------
@@ -692,7 +749,7 @@ def fit_residual(q, r, direction=None, *, ks=(2, 3, 4, 6, 8, 12), radii=(1.0, 2.
         return None, report
     v_phys = np.mean(r ** 2, 0)
     v_cv = np.mean(_cv_errors(parts["random"], r, k, radius, fade)[0] ** 2, 0)
-    var_scale, report["cv_coverage_2sigma"] = _variance_scale(parts, r, k, radius, fade, v_cv, v_phys)
+    var_scale, report["cv_coverage_2sigma"] = _variance_scale(parts, r, k, radius, fade, v_cv, v_phys, q, prior)
     report["var_scale"] = var_scale
     res = LocalResidual(x=x, r=r, n_tendons=n, use_direction=use_dir, k=k, radius=radius, fade=fade,
                         center=center, scale=scale, v_phys=v_phys, v_cv=v_cv, var_scale=var_scale)

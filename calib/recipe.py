@@ -16,9 +16,13 @@ Steps:
    (:func:`physical_bounds`), on all samples (``physics_samples`` trades
    that for speed: a random subsample for the physics, every sample for the
    residual).
-2. The residual tip_measured - tip_physics on every fit sample, learned by
+2. The physics' uncertainty: its error variance near the data and its growth
+   with the distance from them, by refitting the physics without blocks of
+   the workspace (:func:`tdcr.calib.uncertainty.fit_prior`, :func:`physics_refit`).
+3. The residual tip_measured - tip_physics on every fit sample, learned by
    :func:`tdcr.calib.hybrid.fit_residual` (settings by cross-validation;
-   physics alone when the residual does not pay in cross-validation).
+   physics alone when the residual does not pay in cross-validation), its
+   variance calibrated with that prior.
 
 For a session: :func:`fit_excitation` (fit on the excitation pairs with a
 held-out score) and :func:`learning_curve` (held-out error against the number
@@ -38,10 +42,11 @@ from .fit import FitResult, FitSpec, evaluate, fit, split
 from .hybrid import HybridModel, fit_residual
 from .model import CalibratedModel
 from .robot import Robot
+from .uncertainty import fit_prior
 
 __all__ = ["EXTENSIONS", "DEFAULT_EXTENSIONS", "PRIORS", "CalibrationResult", "calibrate", "default_spec",
            "physical_bounds", "excitation_spec", "fit_excitation", "learning_curve", "evaluate_hybrid",
-           "fit_rays", "ray_errors", "fit_session_model"]
+           "fit_rays", "ray_errors", "fit_session_model", "physics_refit"]
 
 # Model extensions a user can switch on or off, each a parameter group of the model.
 EXTENSIONS = ("zero", "gain", "hysteresis", "marker", "stiffness", "stiffening", "compression", "angle")
@@ -160,6 +165,9 @@ class CalibrationResult:
     test, test_physics, test_start : dict or None
         Held-out statistics of the hybrid, of its physics part and of the
         nominal start model (:meth:`with_test`), with the hybrid's 2-sigma coverage.
+    prior : dict or None
+        Blocked cross-validation report of the physics prior
+        (:func:`tdcr.calib.uncertainty.fit_prior`), None if not fitted.
     """
 
     model: HybridModel
@@ -170,6 +178,7 @@ class CalibrationResult:
     test: dict | None = None
     test_physics: dict | None = None
     test_start: dict | None = None
+    prior: dict | None = None
 
     def with_test(self, q, tip, direction=None, start: CalibratedModel | None = None) -> CalibrationResult:
         """A copy with held-out statistics of the hybrid, its physics and the nominal start.
@@ -218,6 +227,7 @@ class CalibrationResult:
             cov = r["cv_coverage_2sigma"]
             lines.append(f"  errors within the predicted 2 sigma (cross-validation): random {100 * cov['random']:.1f} %,"
                          f" blocks {100 * cov['blocked']:.1f} %")
+        lines += _prior_lines(self.prior)
         lines.append(f"calibration wall time {self.seconds:.1f} s")
         if self.test is not None:
             lines.append("")
@@ -229,7 +239,9 @@ class CalibrationResult:
                                  f"{s['max'] * 1e3:>8.3f}{s['aligned_rmse'] * 1e3:>9.3f}")
             if self.test.get("coverage_2sigma") is not None:
                 lines.append(f"held-out errors within the predicted 2 sigma: {100 * self.test['coverage_2sigma']:.1f} %"
-                             f" (95.4 % expected); residual support {self.test['support_mean']:.2f}")
+                             f" (95.4 % expected); residual support {self.test['support_mean']:.2f}"
+                             + ("" if self.test.get("distance_median") is None else
+                                f", median distance from the fit data {self.test['distance_median']:.1f} sample spacings"))
             if self.test["rmse"] > self.test_physics["rmse"]:
                 lines.append(f"WARNING: the hybrid is WORSE than its physics model on these data "
                              f"({self.test['rmse'] * 1e3:.3f} > {self.test_physics['rmse'] * 1e3:.3f} mm)")
@@ -243,7 +255,8 @@ class CalibrationResult:
         d["physics_model"] = d["model"]
         d["model"] = self.model.to_dict()
         d.update({"residual": self.residual, "n_physics": self.n_physics, "seconds_total": self.seconds,
-                  "test": self.test, "test_physics": self.test_physics, "test_start": self.test_start})
+                  "test": self.test, "test_physics": self.test_physics, "test_start": self.test_start,
+                  "prior": self.prior})
         return d
 
     def to_json(self, **kw) -> str:
@@ -274,20 +287,83 @@ def evaluate_hybrid(model, q, tip, direction=None) -> dict:
     Returns
     -------
     dict
-        ``evaluate``'s keys; with a residual also ``coverage_2sigma`` (fraction
-        of per-axis errors within 2 predicted sigma) and ``support_mean``.
+        ``evaluate``'s keys; when the model has a sigma (a residual or a physics
+        prior) also ``coverage_2sigma`` (fraction of per-axis errors within 2
+        predicted sigma) and ``support_mean``; with a prior ``distance_median``
+        (median distance of the samples from the fit data, in sample spacings).
     """
     q, tip = np.asarray(q, float), np.asarray(tip, float)
     s = evaluate(model, q, tip, direction)
-    if isinstance(model, HybridModel) and model.residual is not None:
+    if isinstance(model, HybridModel) and (model.residual is not None or model.prior is not None):
         p, sigma, support = model.predict(q, direction)
         s["coverage_2sigma"] = float(np.mean(np.abs(p - tip) <= 2 * sigma))
         s["support_mean"] = float(np.mean(support))
+        s["distance_median"] = None if model.prior is None else float(np.median(model.prior.distance(q)[0]))
     return s
 
 
+def _prior_lines(p):
+    """The table's lines on the physics prior (its report from fit_prior), none without one."""
+    if p is None:
+        return []
+    growth = ("no growth measured (sigma is the fit error: a lower bound far from the data)"
+              if p["length_spacings"] is None else
+              f"sigma grows by its own size every {p['length_spacings']:.1f} sample spacings beyond "
+              f"{p['start_spacings']:.1f} from the data")
+    out = [f"physics uncertainty: {growth}"]
+    if "fold_coverage_2sigma" in p:
+        done = [b for b in p["blocks"] if "rmse_m" in b]
+        out.append(f"  physics refitted without {len(done)} blocks of the workspace: held-out RMSE "
+                   + ", ".join(f"{b['rmse_m'] * 1e3:.2f}" for b in done) + " mm; errors within 2 sigma "
+                   f"{100 * p['fold_coverage_2sigma']:.1f} % (fit error alone: {100 * p['fold_coverage_2sigma_fit_error']:.1f} %), "
+                   f"95 % of them within {p['fold_distance_p95_spacings']:.0f} spacings of the data kept")
+    return out
+
+
+def physics_refit(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, direction=None,
+                  n_max: int = 2000, max_nfev: int = 10, seed: int = 0):
+    """``refit(index)`` for :func:`tdcr.calib.uncertainty.fit_prior`: the physics refitted on some samples.
+
+    Warm-started from the fit on all samples, on at most ``n_max`` of the
+    samples given and ``max_nfev`` evaluations: on ARM-Lab a refit on 2,000
+    samples without a third of the workspace reached a fit RMSE 0.3 % above
+    that of 200 evaluations, and the same held-out RMSE within 1.3 %, in half
+    the time (3.1 against 5.8 s; a development measurement).
+
+    Parameters
+    ----------
+    q : array_like, shape (N, n)
+    tip : array_like, shape (N, 3)
+    robot : Robot
+    spec : FitSpec
+        The physics fit (its evaluation budget and presampling are replaced).
+    init : CalibratedModel
+        The physics fitted on all samples.
+    direction : array_like, shape (N, n), optional
+    n_max, max_nfev : int
+    seed : int
+        Seed of the subsamples.
+
+    Returns
+    -------
+    callable
+        ``refit(index) -> CalibratedModel``.
+    """
+    q, tip = np.asarray(q, float), np.asarray(tip, float)
+    d = None if direction is None else np.asarray(direction, float)
+    rng = np.random.default_rng(seed)
+    fast = replace(spec, max_nfev=max_nfev, presample=0, starts=1)
+
+    def refit(index):
+        index = np.asarray(index)
+        sub = index if len(index) <= n_max else np.sort(rng.choice(index, n_max, replace=False))
+        return fit(q[sub], tip[sub], robot, fast, init=init, direction=None if d is None else d[sub]).model
+    return refit
+
+
 def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = None, residual: bool = True,
-              physics_samples: int = 0, seed: int = 0, **spec_options) -> CalibrationResult:
+              physics_samples: int = 0, seed: int = 0, uncertainty: bool = True,
+              **spec_options) -> CalibrationResult:
     """Calibrate a robot model on tip data: the default recipe of `tdcr fit`.
 
     Parameters
@@ -315,6 +391,10 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
         its half -> half split (benchmarks/bench_hybrid.py).
     seed : int
         Seed of the subsample and of the residual's cross-validation folds.
+    uncertainty : bool
+        Fit the physics prior (the predictive sigma off the data, five warm
+        refits of the physics without blocks of the workspace); False: no
+        prior (a physics-only model then has no sigma).
     **spec_options
         Keyword arguments of :func:`default_spec` (kind, extensions, base_known, ...).
 
@@ -335,12 +415,16 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
     if residual and physics_samples and len(q) > 2 * physics_samples:
         sub = np.sort(np.random.default_rng(seed).permutation(len(q))[:physics_samples])
     phys = fit(q[sub], tip[sub], robot, spec, direction=None if d is None else d[sub])
+    prior, prior_report = (None, None)
+    if uncertainty:
+        prior, prior_report = fit_prior(q, tip, phys.model, physics_refit(q, tip, robot, spec, phys.model,
+                                                                          direction=d, seed=seed), d)
     res, report = (None, None)
     if residual:
         r = tip - phys.model.tip(q, d)
-        res, report = fit_residual(q, r, d, seed=seed)
-    return CalibrationResult(model=HybridModel(phys.model, res), physics=phys, residual=report,
-                             n_physics=len(sub), seconds=time.perf_counter() - t0)
+        res, report = fit_residual(q, r, d, seed=seed, prior=prior)
+    return CalibrationResult(model=HybridModel(phys.model, res, prior), physics=phys, residual=report,
+                             n_physics=len(sub), seconds=time.perf_counter() - t0, prior=prior_report)
 
 
 # ------------------------------------------------------------------ sessions

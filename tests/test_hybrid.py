@@ -229,3 +229,106 @@ def test_without_directions_the_correction_averages_both_sides_of_the_backlash()
     h = 1e-8
     fd = (res.predict(qt[:20] + [h, 0, 0]) - res.predict(qt[:20] - [h, 0, 0])) / (2 * h)
     np.testing.assert_allclose(res.predict(qt[:20], grad=True)[1][..., 0], fd, atol=1e-4)
+
+
+# ------------------------------------------------------------------ uncertainty off the data
+
+def growing_drift(q):
+    """An unmodelled effect that grows with the bend (m): what makes a physics fit extrapolate worse and worse."""
+    return 4e-4 * ((q[:, :1] + q[:, 1:2]) / 0.004) ** 2 * np.array([1.0, 0.5, -0.5])
+
+
+@pytest.fixture(scope="module")
+def extrapolated():
+    """Calibrated (physics + prior + residual) on q0 <= 5 mm of a cube; the far slab q0 > 5 mm held out."""
+    robot = builtin_robot("armlab_tdcr")
+    rng = np.random.default_rng(0)
+    truth = CalibratedModel.nominal(robot, "extensible").replace(length=[0.095], base=[0.05, -0.1, 0.2, 0.0, 0.01, 0.15])
+    q = rng.uniform(0, 0.008, (3000, 3))
+    tip = truth.tip(q) + true_residual(q) + growing_drift(q) + rng.normal(0, 2e-4, q.shape)
+    far = q[:, 0] > 0.005
+    res = calibrate(q[~far], tip[~far], robot, kind="extensible", extensions=(), seed=0)
+    return res, q[far], tip[far]
+
+
+def test_two_sigma_covers_held_out_errors_far_from_the_training_data(extrapolated):
+    res, q, tip = extrapolated
+    model = res.model
+    assert model.residual is not None and model.prior is not None
+    physics_only = HybridModel(model.physics, None, model.prior)       # `tdcr fit --residual none`
+    without_prior = HybridModel(model.physics, model.residual)          # the variance before the prior
+    assert np.median(model.prior.distance(q)[0]) > 3 * model.prior.start   # the slab is well off the data
+    for m in (model, physics_only):
+        p, sigma, _ = m.predict(q)
+        e = p - tip
+        assert 0.90 <= np.mean(np.abs(e) <= 2 * sigma) <= 0.999, np.mean(np.abs(e) <= 2 * sigma)
+        # calibrated, not inflated until it covers: the predicted spread is the errors' own within a factor 2
+        ratio = np.sqrt(np.mean(sigma ** 2, 0) / np.mean(e ** 2, 0))
+        assert np.all((0.8 <= ratio) & (ratio <= 2.0)), ratio
+    p, sigma, _ = without_prior.predict(q)
+    assert np.mean(np.abs(p - tip) <= 2 * sigma) < 0.75       # the fit error alone understates the error far away
+    # the blocks the prior was measured on: its own errors there are covered too
+    assert 0.9 <= res.prior["fold_coverage_2sigma"] <= 0.99, res.prior
+
+
+def test_sigma_grows_monotonically_off_the_data_and_is_the_prior_exactly_far_away(extrapolated):
+    res, _, _ = extrapolated
+    model, prior = res.model, res.model.prior
+    z = (prior.q - prior.center) / prior.scale
+    t = np.linspace(0, 60 * prior.spacing, 300)[:, None]
+    for u in np.random.default_rng(1).normal(size=(6, 3)):
+        u /= np.linalg.norm(u)
+        # from the training input farthest along u, straight out: it stays the nearest one
+        i0 = np.argmax(z @ u)
+        q = prior.center + (z[i0] + t * u) * prior.scale
+        _, sigma, support = model.predict(q)
+        s_phys = HybridModel(model.physics, None, prior).predict(q)[1]
+        assert np.all(np.diff(s_phys, axis=0) >= 0)
+        beyond = t[:, 0] / prior.spacing >= prior.start       # within start, the local scatter rules
+        assert np.all(np.diff(sigma[beyond], axis=0) >= 0)
+        assert support[-1] == 0 and s_phys[-1, 0] > 2 * s_phys[0, 0]
+        # where the residual has no support the variance is the physics prior's, with its growth law, the
+        # distance measured here by brute force
+        delta = np.min(np.linalg.norm(((q[:, None] - prior.q[None]) / prior.scale), axis=-1), 1) / prior.spacing
+        expected = prior.level * prior.v_local[i0] * (1 + np.maximum(delta - prior.start, 0) / prior.length)[:, None] ** 2
+        np.testing.assert_allclose(sigma[support == 0] ** 2, expected[support == 0], rtol=1e-9)
+        np.testing.assert_allclose(s_phys ** 2, expected, rtol=1e-9)
+
+
+def test_json_round_trip_keeps_the_prior(extrapolated, tmp_path):
+    res, q, _ = extrapolated
+    for m in (res.model, HybridModel(res.model.physics, None, res.model.prior)):
+        back = model_from_json(m.to_json())
+        assert back.prior.length == m.prior.length and back.prior.start == m.prior.start
+        np.testing.assert_array_equal(back.predict(q)[1], m.predict(q)[1])
+        np.testing.assert_array_equal(back.prior.v_local, m.prior.v_local)
+    d = res.model.to_dict()
+    del d["prior"]["level"]
+    with pytest.raises(ValueError, match="physics prior JSON: field 'level' missing"):
+        model_from_dict(d)
+    # a FIT.json from before the prior: a physics-only model has no sigma, the hybrid the older variance
+    d = HybridModel(res.model.physics, None, res.model.prior).to_dict()
+    del d["prior"]
+    assert np.all(np.isnan(model_from_dict(d).predict(q)[1]))
+    # a measured growth of none at all (too few blocks) is stored as null and read back as inf
+    from tdcr.calib.uncertainty import PhysicsPrior
+    flat = PhysicsPrior.from_dict({**res.model.prior.to_dict(), "length_spacings": None})
+    assert flat.length == np.inf
+    np.testing.assert_allclose(flat.variance(q), flat.level * flat.v_local[flat.distance(q)[1]])
+    text = json.dumps(flat.to_dict(), allow_nan=False)            # plain JSON: no Infinity
+    assert PhysicsPrior.from_dict(json.loads(text)).length == np.inf
+
+
+def test_tdcr_fit_prints_the_held_out_coverage_of_a_physics_only_model(tmp_path, capsys):
+    _write_synthetic_csv(tmp_path / "d.csv")
+    assert main(["fit", str(tmp_path / "d.csv"), "--robot", "armlab_tdcr", "--kind", "extensible", "--extensions",
+                 "none", "--residual", "none", "--out", str(tmp_path / "p.json")]) == 0
+    out = capsys.readouterr().out
+    line = re.search(r"held-out errors within the predicted 2 sigma: ([0-9.]+) %", out)
+    assert line, out
+    fit = json.loads((tmp_path / "p.json").read_text())
+    assert fit["model"]["residual"] is None and fit["model"]["prior"] is not None
+    assert float(line.group(1)) == pytest.approx(100 * fit["test"]["coverage_2sigma"], abs=0.05)
+    # a random third lies among the fit data: the physics' own cross-validated error covers it
+    assert 0.85 <= fit["test"]["coverage_2sigma"] <= 0.99, fit["test"]
+    assert "physics uncertainty:" in out
