@@ -332,3 +332,39 @@ def test_tdcr_fit_prints_the_held_out_coverage_of_a_physics_only_model(tmp_path,
     # a random third lies among the fit data: the physics' own cross-validated error covers it
     assert 0.85 <= fit["test"]["coverage_2sigma"] <= 0.99, fit["test"]
     assert "physics uncertainty:" in out
+
+
+class _GrowingErrorModel:
+    """A stand-in physics whose error is known: sigma0 (1 + max(delta - 1, 0) / length) xi(q), delta the
+    distance (grid steps) from the samples it was 'fitted' on, xi a fixed standard normal field on the grid."""
+
+    def __init__(self, q_fit, h, sigma0, length, xi):
+        from scipy.spatial import cKDTree
+        self.tree, self.h, self.sigma0, self.length, self.xi = cKDTree(q_fit / h), h, sigma0, length, xi
+
+    def tip(self, q, direction=None):
+        delta = self.tree.query(q / self.h)[0]
+        i = np.rint(q / self.h).astype(int)
+        return self.sigma0 * (1 + np.maximum(delta - 1, 0) / self.length)[:, None] * self.xi[i[:, 0], i[:, 1]]
+
+
+def test_fit_prior_recovers_a_known_growth_of_the_extrapolation_error():
+    from tdcr.calib.uncertainty import fit_prior, growth
+    h, n, sigma0 = 1e-4, 60, 2e-4
+    g = np.arange(n) * h
+    q = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)     # a square raster: spacing = h
+    xi = np.random.default_rng(13).normal(size=(n, n, 3))
+    tip = np.zeros((len(q), 3))
+    for length in (5.0, 20.0):
+        prior, report = fit_prior(q, tip, _GrowingErrorModel(q, h, sigma0, length, xi),
+                                  lambda idx, length=length: _GrowingErrorModel(q[idx], h, sigma0, length, xi))
+        assert prior.spacing == pytest.approx(h / q.std(0)[0], rel=1e-9)
+        assert prior.length == pytest.approx(length, rel=0.15), (length, prior.length)
+        assert report["fold_coverage_2sigma"] == pytest.approx(COVERAGE_2SIGMA, abs=0.01)
+        # in the data the level is the local fit error, sigma0
+        assert np.sqrt(np.median(prior.v_local)) == pytest.approx(sigma0, rel=0.1)
+    # no growth in the blocks: none inferred beyond the sampling noise (under 10 % in variance as far as they reach)
+    prior, report = fit_prior(q, tip, _GrowingErrorModel(q, h, sigma0, np.inf, xi),
+                              lambda idx: _GrowingErrorModel(q[idx], h, sigma0, np.inf, xi))
+    far = report["fold_distance_p95_spacings"]
+    assert far > 10 and growth(far, prior.start, prior.length) < 1.1, (far, prior.length)
