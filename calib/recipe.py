@@ -331,14 +331,18 @@ def _prior_lines(p):
 
 
 def physics_refit(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, direction=None,
-                  n_max: int = 2000, max_nfev: int = 10, seed: int = 0):
+                  n_max: int = 1000, max_nfev: int = 6, seed: int = 0):
     """``refit(index)`` for :func:`tdcr.calib.uncertainty.fit_prior`: the physics refitted on some samples.
 
     Warm-started from the fit on all samples, on at most ``n_max`` of the
     samples given and ``max_nfev`` evaluations: on ARM-Lab a refit on 2,000
     samples without a third of the workspace reached a fit RMSE 0.3 % above
     that of 200 evaluations, and the same held-out RMSE within 1.3 %, in half
-    the time (3.1 against 5.8 s; a development measurement).
+    the time (3.1 against 5.8 s; a development measurement). On all 30,000
+    ARM-Lab samples, 1,000 samples and 6 evaluations gave the same growth
+    length (7.77 against 7.47 spacings) and fold coverage (95.5 against
+    95.1 %) as 2,000 and 10, for 1.7 against 2.7 s of CPU: what keeps the whole
+    calibration within its 10 s.
 
     Parameters
     ----------

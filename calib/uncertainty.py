@@ -279,6 +279,23 @@ def _local_level(z, r, k, tree=None):
     return np.mean(r[i] ** 2, 1)
 
 
+def _level_at(tree, zk, keep, nn, k, residual):
+    """``_local_level(zk, r, k, tree)[nn]`` without the residual and the neighbours of every kept input.
+
+    Only the kept inputs nearest to the held-out block need their level, and
+    only their k neighbours their residual: on ARM-Lab's 20,000 kept samples
+    per block, a few hundred model evaluations instead of all (the same
+    neighbours from the same tree, so the same numbers). ``residual(index)``
+    gives tip - model at the samples ``index`` of the whole set (``keep`` maps
+    rows of ``zk`` to it).
+    """
+    uniq, inv = np.unique(nn, return_inverse=True)
+    nb = np.asarray(tree.query(zk[uniq], k)[1]).reshape(len(uniq), k)
+    need, where = np.unique(nb, return_inverse=True)
+    r = residual(keep[need])
+    return np.mean(r[where.reshape(nb.shape)] ** 2, 1)[inv]
+
+
 def _spacing(z):
     """Median distance between distinct nearest inputs (repeated inputs, e.g. the same q reached from both
     directions, would make it zero)."""
@@ -386,13 +403,12 @@ def _fold_errors(q, tip, d, z, spacing, k, refit, holdout):
         except ValueError as e:               # InputError and the fit's own failures: skip the block, say so
             blocks.append({"block": name, "skipped": str(e)})
             continue
-        dk = None if d is None else d[keep]
-        rk = tip[keep] - m.tip(q[keep], dk)
         tk = cKDTree(z[keep])
         dist, nn = tk.query(z[ho], 1)
         e = m.tip(q[ho], None if d is None else d[ho]) - tip[ho]
         E.append(e)
-        V.append(_local_level(z[keep], rk, min(k, len(keep)), tk)[nn])
+        V.append(_level_at(tk, z[keep], keep, nn, min(k, len(keep)), lambda i: tip[i] - m.tip(
+            q[i], None if d is None else d[i])))
         D.append(dist / spacing)
         blocks.append({"block": name, "n_held_out": int(ho.sum()), "rmse_m": float(np.sqrt(np.mean(np.sum(e ** 2, 1)))),
                        "median_distance_spacings": float(np.median(dist / spacing))})
