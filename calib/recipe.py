@@ -36,6 +36,7 @@ import time
 from dataclasses import dataclass, replace
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from .exceptions import InputError
 from .fit import FitResult, FitSpec, evaluate, fit, split
@@ -433,18 +434,22 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
     sub = np.arange(len(q))
     if residual and physics_samples and len(q) > 2 * physics_samples:
         sub = np.sort(np.random.default_rng(seed).permutation(len(q))[:physics_samples])
-    phys = fit(q[sub], tip[sub], robot, spec, direction=None if d is None else d[sub])
-    prior, prior_report = (None, None)
-    if uncertainty:
-        prior, prior_report = fit_prior(q, tip, phys.model, physics_refit(q, tip, robot, spec, phys.model,
-                                                                          direction=d, seed=seed), d)
-    res, report = (None, None)
-    if residual:
-        r = tip - phys.model.tip(q, d)
-        if labels is not None and len(labels) != len(q):
-            raise InputError(f"labels: {len(labels)} entries for {len(q)} samples")
-        patterns = None if labels is None else [pattern_of(str(v)) for v in labels]
-        res, report = fit_residual(q, r, d, seed=seed, patterns=patterns, prior=prior)
+    if labels is not None and len(labels) != len(q):
+        raise InputError(f"labels: {len(labels)} entries for {len(q)} samples")
+    # one BLAS thread: the fit's products are of tall, thin Jacobians, where OpenBLAS's threads cost more
+    # than they give (all 30,000 ARM-Lab samples on an idle 2-core machine: 14.4 s wall and 25.0 s of CPU
+    # with its default threads, 9.5 s with one)
+    with threadpool_limits(limits=1, user_api="blas"):
+        phys = fit(q[sub], tip[sub], robot, spec, direction=None if d is None else d[sub])
+        prior, prior_report = (None, None)
+        if uncertainty:
+            prior, prior_report = fit_prior(q, tip, phys.model, physics_refit(q, tip, robot, spec, phys.model,
+                                                                              direction=d, seed=seed), d)
+        res, report = (None, None)
+        if residual:
+            r = tip - phys.model.tip(q, d)
+            patterns = None if labels is None else [pattern_of(str(v)) for v in labels]
+            res, report = fit_residual(q, r, d, seed=seed, patterns=patterns, prior=prior)
     return CalibrationResult(model=HybridModel(phys.model, res, prior), physics=phys, residual=report,
                              n_physics=len(sub), seconds=time.perf_counter() - t0, prior=prior_report)
 

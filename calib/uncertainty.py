@@ -407,7 +407,7 @@ def _fold_errors(q, tip, d, z, spacing, k, refit, holdout):
         dist, nn = tk.query(z[ho], 1)
         e = m.tip(q[ho], None if d is None else d[ho]) - tip[ho]
         E.append(e)
-        V.append(_level_at(tk, z[keep], keep, nn, min(k, len(keep)), lambda i: tip[i] - m.tip(
+        V.append(_level_at(tk, z[keep], keep, nn, min(k, len(keep)), lambda i, m=m: tip[i] - m.tip(
             q[i], None if d is None else d[i])))
         D.append(dist / spacing)
         blocks.append({"block": name, "n_held_out": int(ho.sum()), "rmse_m": float(np.sqrt(np.mean(np.sum(e ** 2, 1)))),
