@@ -51,9 +51,11 @@ def test_a_signalled_session_leaves_no_process_and_a_readable_partial_session(re
     assert s["processes"] >= 3                       # two workers and the resource tracker were running
     assert s["orphans_after_2s"] == 0, s["left"]
     assert s["exit_code"] == (143 if how == "SIGTERM" else 130)
-    assert s["report_complete"] is False and s["finished"] == ["cameras", "excitation", "fit"]
+    assert s["report_complete"] is False and s["finished"] == ["cameras", "excitation", "task", "fit"]
     assert s["runs"]["excitation"]["complete"] is True
-    assert any(r["complete"] is False for m, r in s["runs"].items() if m != "excitation")
+    # the excitation and its task rounds finished before the signal; a test run did not
+    assert all(r["complete"] for m, r in s["runs"].items() if m.startswith("excitation"))
+    assert any(r["complete"] is False for m, r in s["runs"].items() if not m.startswith("excitation"))
     assert s["readable"] is True and not s["lock_left"]
 
 
