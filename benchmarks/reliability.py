@@ -510,7 +510,9 @@ def long_run(minutes: float) -> dict:
 # ------------------------------------------------------------------ signals and a full disk (issue 13)
 
 #: A session small enough to reach its worker processes quickly: one camera at 5 fps, no video, no rerun.
-SESSION_ARGS = ["--quick", "8", "--fps", "5", "--cameras", "1", "--no-video", "--no-rerun"]
+# test runs of 22 samples (--quick 4): at --quick 8 both open loops could finish in the second the signal
+# waits, leaving no run to interrupt; no task rounds (the signals, not the calibration, are under test)
+SESSION_ARGS = ["--quick", "4", "--fps", "5", "--cameras", "1", "--no-video", "--no-rerun", "--task-rounds", "0"]
 
 
 def _procs() -> dict:

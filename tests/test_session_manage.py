@@ -15,7 +15,8 @@ from pathlib import Path
 import pytest
 from tdcr.control.cli import build_parser, main, resolved_session_args, session_options_from_args
 
-SMALL = ["--quick", "8", "--fps", "5", "--cameras", "1", "--no-video", "--no-rerun", "--seed", "3"]
+# no task rounds: these tests are about the folder, not the calibration (CI time)
+SMALL = ["--quick", "8", "--fps", "5", "--cameras", "1", "--no-video", "--no-rerun", "--task-rounds", "0", "--seed", "3"]
 
 
 def _figures(folder: Path) -> dict:
