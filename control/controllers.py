@@ -180,6 +180,7 @@ class _Controller:
         self.direction = None
         self._anchor = None
         self._keep_heading = False
+        self._held = None           # (target, solution) of the held target (OpenLoop)
 
     def _heading(self, q_goal):
         """Direction of each tendon's move toward ``q_goal`` (-1, 0, +1; kept while the goal stays put).
@@ -206,12 +207,17 @@ class _Controller:
         way, the second solve where to stop on that side of the backlash.
         """
         kw = dict(q_min=self.limits.q_min, q_max=self.limits.q_max, pretension=self.limits.pretension)
-        q = self.model.inverse(target, q0, **kw)
         d = None
-        if self.hysteretic:
-            # a controller that corrects within a set-point keeps the backlash side it chose for it (see TaskSpacePI)
-            d = self.direction if self._keep_heading and self.direction is not None else self._heading(q)
-            q = self.model.inverse(target, q, direction=d, **kw)
+        if self.hysteretic and self._keep_heading and self.direction is not None:
+            # a controller that corrects within a set-point keeps the backlash side it chose for it (see
+            # TaskSpacePI): one solve at that side, from the last goal
+            d = self.direction
+            q = self.model.inverse(target, q0, direction=d, **kw)
+        else:
+            q = self.model.inverse(target, q0, **kw)
+            if self.hysteretic:
+                d = self._heading(q)
+                q = self.model.inverse(target, q, direction=d, **kw)
         at_limit = (q <= self.limits.q_min + 1e-9) | (q >= self.limits.q_max - 1e-9)
         saturated = bool(np.any(at_limit)) and np.linalg.norm(self.model.tip(q, d) - target) > self.reach_tol_m
         if saturated:
@@ -337,12 +343,27 @@ class OpenLoop(_Controller):
     kind = "open_loop"
 
     def step(self, t_s, target, measured=None, tracking_ok=True, q_measured=None):
-        """q = model.inverse(target), clamped and slewed; the measurements are ignored."""
+        """q = model.inverse(target), clamped and slewed; the measurements are ignored.
+
+        A held target is solved once: its solution is kept until the target
+        changes (the inverse depends on the target alone, and on the heading,
+        which a repeated goal does not change).
+        """
         self.stats.steps += 1
         self._note_time(t_s)
         target = np.asarray(target, dtype=float)
-        self.q = self._clamped(self._inverse(target, self.q))
+        if self._held is not None and np.array_equal(target, self._held[0]):
+            q_goal = self._held[1]
+            self.stats.saturated_steps += self._saturated
+        else:
+            q_goal = self._inverse(target, self.q)
+            self._held = (target.copy(), q_goal)
+        self.q = self._clamped(q_goal)
         return self.q
+
+    def reset(self):
+        super().reset()
+        self._held = None
 
 
 class _Feedback(_Controller):
@@ -598,7 +619,9 @@ class TaskSpacePI(_Feedback):
                 self._integrate(self._across(target - measured, measured), saturated=False)
             else:
                 self.stats.windup_frozen_steps += 1
-        goal = self._inverse(target - self.bias + self.ki * self.integral, self.q)
+        # within a set-point the goal moves by the observer's small updates: the last one is the nearest start
+        q0 = self._q_goal if self._keep_heading and self._q_goal is not None else self.q
+        goal = self._inverse(target - self.bias + self.ki * self.integral, q0)
         self._q_goal = self.limits.clamp(goal)
         q = goal + self._through_deadband(self._q_goal, q_measured, seen)
         self.q = self._clamped(q)
