@@ -34,13 +34,15 @@ from tdcr.calib.robot import builtin_robot
 from tdcr.tracking.video import CODECS, VideoWriter
 
 _TODAY = "aq-mode=0:chroma-qp-offset=-12:bframes=0"
-_FAST = "me=dia:subme=1:weightp=0:rc-lookahead=5"
+_FAST = "me=dia:subme=0:weightp=0:rc-lookahead=5"
 
 #: x264 settings measured: name -> options over the codec's own (the first is the baseline: the setting before
 #: this benchmark, veryfast with its own searches; the second the codec's setting now)
 SETTINGS = {
     "veryfast": {"x264-params": _TODAY},
     "veryfast " + _FAST.replace(":", " "): {"x264-params": f"{_TODAY}:{_FAST}"},
+    "veryfast me=dia subme=1 weightp=0 rc-lookahead=5": {"x264-params": _TODAY + ":me=dia:subme=1:weightp=0:"
+                                                                           "rc-lookahead=5"},
     "veryfast me=dia subme=1": {"x264-params": _TODAY + ":me=dia:subme=1"},
     "veryfast rc-lookahead=5": {"x264-params": _TODAY + ":rc-lookahead=5"},
     "superfast, mb-tree": {"preset": "superfast", "x264-params": _TODAY + ":mbtree=1:rc-lookahead=10"},

@@ -62,11 +62,12 @@ _PYAV: dict[str, tuple[str, str, dict[str, str]]] = {
     # decode in display order and a cut file is an exact prefix. crf 26 rather than 22-24: the size has a
     # cliff where the chroma quantiser gets fine enough to code the sensor noise (crf 24: 12-18 kB a frame at
     # 2 DN noise, 98 kB at 3 DN; crf 26: 3.8 and 17 kB). veryfast: its mb-tree codes the static wall once.
-    # me=dia, subme=1, weightp=0, rc-lookahead=5: the cheaper searches of the faster presets with veryfast's
-    # mb-tree kept, for less encoding CPU at the same size and within the replayed tip's target
+    # me=dia, subme=0, weightp=0, rc-lookahead=5: the cheaper searches of the faster presets (sub-pixel
+    # motion search off: the wall is static, the markers move a few pixels a frame) with veryfast's mb-tree
+    # kept, for less encoding CPU at the same size and within the replayed tip's target
     # (benchmarks/bench_runloop.py, docs/vision.md).
     "H264": ("libx264", "yuv444p", {"crf": "26", "preset": "veryfast",
-                                    "x264-params": "aq-mode=0:chroma-qp-offset=-12:bframes=0:me=dia:subme=1:"
+                                    "x264-params": "aq-mode=0:chroma-qp-offset=-12:bframes=0:me=dia:subme=0:"
                                                    "weightp=0:rc-lookahead=5"}),
 }
 
