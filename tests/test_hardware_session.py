@@ -61,9 +61,10 @@ def test_the_dry_run_of_the_simulated_rig_checks_and_moves_nothing(tmp_path, cap
 @pytest.mark.slow
 def test_a_quick_hardware_session_closes_the_loop_in_simulation(tmp_path):
     out = tmp_path / "hil"
-    # no task rounds: they are the excitation's run loop again, and here each costs half a minute of real time
+    # no task rounds and one test run: each is the same run loop again, at a minute of real time; the
+    # excitation, the fit and the closed loop are the hardware rig's whole path
     rc = main(["session", "--rig", "hardware", "--rig-config", str(SIM), "--quick", "8", "--out", str(out),
-               "--no-rerun", "--no-video", "--task-rounds", "0"])
+               "--no-rerun", "--no-video", "--task-rounds", "0", "--modes", "closed_loop"])
     report = json.loads((out / "report.json").read_text())
     assert report["rig"] == "hardware" and "true_params" not in report
     closed = report["modes"]["closed_loop"]

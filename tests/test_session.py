@@ -112,7 +112,7 @@ def test_session_rrd_holds_every_entity(lossy_session):
 
 def test_stalled_actuator_stops_the_run_safely_within_a_second(tmp_path):
     opts = SessionOptions(seed=2, quick=True, modes=("closed_loop",), video=False, rerun=False, progress=False,
-                          faults=Faults(stall=(2, 9.1)))  # seized while moving toward a new sample
+                          task_rounds=0, faults=Faults(stall=(2, 9.1)))  # seized while moving toward a new sample
     report = run_session(tmp_path, ROBOT, opts)
     s = report["modes"]["closed_loop"]
     assert s["fault"] and "actuator 2 stalled" in s["fault"]
@@ -130,7 +130,7 @@ def test_target_beyond_the_stroke_is_clamped_and_reported(tmp_path):
     csv_path = tmp_path / "far.csv"
     csv_path.write_text("t_s,x_m,y_m,z_m\n0,0,-0.041,0.22\n4,0.21,-0.041,-0.02\n10,0,-0.041,0.22\n")
     opts = SessionOptions(seed=0, modes=("closed_loop",), video=False, rerun=False, progress=False,
-                          trajectory=str(csv_path), lead_in_s=0.0, excitation_samples=18)
+                          trajectory=str(csv_path), lead_in_s=0.0, excitation_samples=18, task_rounds=0)
     report = run_session(tmp_path / "s", ROBOT, opts)
     s = report["modes"]["closed_loop"]
     assert s["fault"] is None and s["saturated_steps"] > 0      # clamped at the stroke, counted

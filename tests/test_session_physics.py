@@ -65,7 +65,8 @@ def test_strict_fails_a_session_whose_closed_loop_is_worse(tmp_path, capsys):
     # the extensible model forced on the rod: its closed loop pulls the common mode it believes shortens
     # the robot and ends far worse than its open loop (issue 12: the closed loop faulted with a stall)
     rc = main(["session", "--out", str(tmp_path / "s"), "--plant", "rod", "--kind", "extensible", "--quick", "16",
-               "--modes", "open_loop_calibrated", "closed_loop", "--no-video", "--no-rerun", "--strict"])
+               "--modes", "open_loop_calibrated", "closed_loop", "--no-video", "--no-rerun", "--task-rounds", "0",
+               "--strict"])
     err = capsys.readouterr().err
     assert rc == 1
     assert "WARNING: the closed loop" in err and "--strict" in err

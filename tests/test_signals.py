@@ -104,7 +104,8 @@ def test_sweep(tmp_path):
 
 @pytest.mark.slow
 def test_session_during_its_parallel_test_runs(tmp_path):
-    argv = ["session", "--quick", "8", "--no-video", "--no-rerun", "--out", str(tmp_path / "s")]
+    # no task rounds: the signal is for the parallel test runs, the rounds before them only delay it
+    argv = ["session", "--quick", "8", "--no-video", "--no-rerun", "--task-rounds", "0", "--out", str(tmp_path / "s")]
     res = _interrupt(argv, SESSION_MARKER, signal.SIGINT, tmp_path, group=True)
     _check(*res, signal.SIGINT, "session", max_lines=6)
 
