@@ -12,7 +12,11 @@ Rows (the baseline column holds each figure's target; ratio = value / target):
   process and its workers);
 - the test runs' profile (``report.json``'s ``modes.<mode>.profile``, from
   :mod:`tdcr.control.profile`): CPU and wall ms per frame of each stage,
-  averaged over modes and seeds.
+  averaged over modes and seeds;
+- the previous release beside it: the same seed-0 session run by the code of
+  :data:`PREVIOUS` (unpacked from git into a temporary folder and run with
+  this environment's libraries, on the same machine in the same benchmark
+  run), its wall, CPU and robot time, and this version's ratio to each.
 
 Full: the default :class:`~tdcr.control.session.SessionOptions` for seeds 0..4
 (about 2 minutes a seed); quick: seeds 0..1 with ``quick=True`` and neither
@@ -24,8 +28,13 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
 import logging
+import os
 import resource
+import subprocess
+import sys
+import tarfile
 import tempfile
 import time
 from dataclasses import replace
@@ -34,6 +43,10 @@ from pathlib import Path
 import numpy as np
 from tdcr.calib.robot import builtin_robot
 from tdcr.control.session import MODES, SessionOptions, run_session
+
+#: The previous release's commit (0.2.0), the baseline of the wall, CPU and robot time rows.
+PREVIOUS = "37bf65b"
+REPO = Path(__file__).resolve().parents[1]
 
 # target per mode: (bound in m, "min" = value must be >= it, "max" = <= it)
 TARGETS = {"open_loop_nominal": (5e-3, "min"), "open_loop_calibrated": (2e-3, "max"), "closed_loop": (0.5e-3, "max")}
@@ -51,6 +64,74 @@ def _session(robot, opts: SessionOptions, out: Path) -> tuple[dict, float, float
     with contextlib.redirect_stderr(io.StringIO()):
         report = run_session(out, robot, opts)
     return report, time.perf_counter() - t0, _cpu_s() - c0
+
+
+def _previous_release(tmp: Path) -> Path | None:
+    """:data:`PREVIOUS`'s package unpacked under ``tmp`` as an importable ``tdcr``; None without git or the commit."""
+    try:
+        tar = subprocess.run(["git", "-C", str(REPO), "archive", PREVIOUS, "calib", "control", "tracking"],
+                             capture_output=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    root = tmp / "previous"
+    (root / "src").mkdir(parents=True)
+    with tarfile.open(fileobj=io.BytesIO(tar)) as t:
+        t.extractall(root / "src", filter="data")
+    (root / "tdcr").mkdir()
+    for d in ("calib", "control", "tracking"):
+        (root / "tdcr" / d).symlink_to(root / "src" / d)
+    return root
+
+
+def _cli_session(pythonpath: Path | None, args: list[str], out: Path) -> tuple[dict, float, float]:
+    """``tdcr session ARGS --out OUT`` in a subprocess (the code on ``pythonpath`` first); report, wall, CPU (s)."""
+    env = dict(os.environ)
+    if pythonpath is not None:
+        env["PYTHONPATH"] = str(pythonpath)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "tdcr.control.cli", "session", *args, "--out", str(out)], env=env,
+                   check=True, capture_output=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime + after.ru_stime - kids.ru_utime - kids.ru_stime
+    return json.loads((out / "report.json").read_text()), wall, cpu
+
+
+def previous_rows(quick: bool, tmp: Path) -> list[dict]:
+    """The seed-0 session by this version and by :data:`PREVIOUS`, one after the other: wall, CPU, robot time.
+
+    Parameters
+    ----------
+    quick : bool
+        ``--quick --no-video --no-rerun`` sessions instead of default ones.
+    tmp : Path
+        Scratch folder.
+
+    Returns
+    -------
+    list of dict
+    """
+    from tdcr.control.session.report import measured_robot_time
+    prev = _previous_release(tmp)
+    if prev is None:
+        print(f"(previous release {PREVIOUS} not in this clone's history: no baseline rows)", file=sys.stderr)
+        return []
+    args = ["--seed", "0", *(["--quick", "--no-video", "--no-rerun"] if quick else [])]
+    tag = f"seed 0, {'quick' if quick else 'default'} session; baseline {PREVIOUS}, the previous release"
+    figs = {}
+    for who, path in (("previous", prev), ("now", None)):
+        report, wall, cpu = _cli_session(path, args, tmp / who)
+        figs[who] = (wall, cpu, measured_robot_time(tmp / who, report["modes"]))
+    out = []
+    for i, (what, unit) in enumerate((("wall time", "s"), ("CPU time (with its workers)", "s"))):
+        out.append({"figure": f"session {what} ({tag})", "value": figs["now"][i], "unit": unit,
+                    "baseline": figs["previous"][i], "ratio": figs["now"][i] / figs["previous"][i]})
+    for part in ("excitation", "task_rounds", "test_runs", "total"):
+        now, before = figs["now"][2][part], figs["previous"][2][part]
+        out.append({"figure": f"session robot time: {part.replace('_', ' ')} ({tag})", "value": now, "unit": "s",
+                    "baseline": before, "ratio": now / before if before else None})
+    return out
 
 
 def profile_rows(profiles: list[dict], tag: str) -> list[dict]:
@@ -135,4 +216,6 @@ def rows(quick: bool = False) -> list[dict]:
                     "baseline": 180.0, "ratio": value / 180.0})
     out.append({"figure": f"session CPU time, mean ({tag}; this process and its workers)",
                 "value": float(np.mean(cpus)), "unit": "s", "baseline": None, "ratio": None})
+    with tempfile.TemporaryDirectory() as tmp:
+        out += previous_rows(quick, Path(tmp))
     return out + profile_rows(profiles, tag)

@@ -677,7 +677,10 @@ def report_markdown(report: dict) -> str:
         for p in f.get("parameters", []) if isinstance(f.get("parameters"), list) else []:
             lines.append(_param_line(p))
     lines += ["", "## Events", ""] + [f"- {num(t, '.2f')} s: {m}" for t, m in report.get("events", [])]
-    lines += ["", f"Session wall time {report.get('wall_s', 0):.1f} s."]
+    rt = report.get("robot_time_s")
+    robot = (f"; robot time {rt['total']:.0f} s (excitation {rt['excitation']:.0f} s, task rounds "
+             f"{rt['task_rounds']:.0f} s, test runs {rt['test_runs']:.0f} s)") if rt else ""
+    lines += ["", f"Session wall time {report.get('wall_s', 0):.1f} s{robot}."]
     return "\n".join(lines) + "\n"
 
 

@@ -263,7 +263,8 @@ def test_aruco_session_closes_the_loop(tmp_path):
     import json
 
     from tdcr.control.session import SessionOptions, run_session
-    opts = SessionOptions(seed=0, quick=4, modes=("closed_loop",), video=False, rerun=False, progress=False)
+    opts = SessionOptions(seed=0, quick=4, modes=("closed_loop",), video=False, rerun=False, progress=False,
+                          task_rounds=0)   # the task rounds' tracking is the excitation's again
     report = run_session(tmp_path, ARUCO, opts)
     saved = json.loads((tmp_path / "report.json").read_text())
     rmse = saved["modes"]["closed_loop"]["rmse_true_m"]

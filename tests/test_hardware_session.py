@@ -61,9 +61,20 @@ def test_the_dry_run_of_the_simulated_rig_checks_and_moves_nothing(tmp_path, cap
 @pytest.mark.slow
 def test_a_quick_hardware_session_closes_the_loop_in_simulation(tmp_path):
     out = tmp_path / "hil"
+    # the rig file with the watchdog's encoder and command timeouts at 2 s: the simulated boards are threads
+    # of this process and, on a loaded machine, may be starved past the hardware's 0.5 s (the watchdog itself
+    # is tested in tests/test_hardware.py); everything else as docs/hardware_rig.sim.toml says
+    text = SIM.read_text(encoding="utf-8")
+    for old, new in (("encoder_timeout_s = 0.5", "encoder_timeout_s = 2.0"),
+                     ("command_timeout_s = 1.0", "command_timeout_s = 2.0"),
+                     ('calibration_file = "hardware_sim/', f'calibration_file = "{SIM.parent.as_posix()}/hardware_sim/')):
+        assert old in text
+        text = text.replace(old, new)
+    rig_file = tmp_path / "rig.toml"
+    rig_file.write_text(text, encoding="utf-8")
     # no task rounds and one test run: each is the same run loop again, at a minute of real time; the
     # excitation, the fit and the closed loop are the hardware rig's whole path
-    rc = main(["session", "--rig", "hardware", "--rig-config", str(SIM), "--quick", "8", "--out", str(out),
+    rc = main(["session", "--rig", "hardware", "--rig-config", str(rig_file), "--quick", "8", "--out", str(out),
                "--no-rerun", "--no-video", "--task-rounds", "0", "--modes", "closed_loop"])
     report = json.loads((out / "report.json").read_text())
     assert report["rig"] == "hardware" and "true_params" not in report

@@ -23,7 +23,7 @@ ROBOT = builtin_robot()
 def lossy_session(tmp_path_factory):
     """A quick session whose closed-loop run loses the tip for 2 s mid-run."""
     out = tmp_path_factory.mktemp("session")
-    opts = SessionOptions(seed=1, quick=True, faults=Faults(lost_tracking=(20.0, 2.0)), progress=False)
+    opts = SessionOptions(seed=1, quick=8, faults=Faults(lost_tracking=(20.0, 2.0)), progress=False)
     return out, run_session(out, ROBOT, opts)
 
 
@@ -83,13 +83,17 @@ def test_lost_tracking_holds_resumes_and_is_flagged(lossy_session):
     rec = read_recording(out / "closed_loop")
     q = np.stack([rec.column("actuators", f"q_cmd_{i}") for i in range(3)], 1)
     t_q = rec.column("actuators", "t_s")
-    held = (t_q >= 20.2) & (t_q < 21.0)                       # blind, same target: no tip measurement acted on
+    t_tg = rec.column("targets", "t_s")
+    tg = np.stack([rec.column("targets", a) for a in "xyz"], 1)
+    switches = t_tg[1:][np.any(np.diff(tg, axis=0) != 0, axis=1)]
+    t_next = switches[(switches > 20.4) & (switches < 21.6)][0]   # the sample that starts inside the blackout
+    held = (t_q >= 20.2) & (t_q < t_next)                     # blind, same target: no tip measurement acted on
     # the observer and the goal hold; only the deadband lead may still settle its width on the encoders, one
     # way per tendon and within its bound (a side flip, the limit cycle this once caught, reverses the sign)
     dq = np.diff(q[held], axis=0)
     assert np.all((dq >= -1e-12).all(axis=0) | (dq <= 1e-12).all(axis=0))
     assert np.ptp(q[held], axis=0).max() <= 5e-4
-    moved = (t_q >= 21.0) & (t_q < 21.9)                      # blind, the next sample: followed on the model
+    moved = (t_q >= t_next) & (t_q < 21.9)                    # blind, the next sample: followed on the model
     assert np.abs(q[moved][-1] - q[held][-1]).max() > 1e-4    # 0.66 mm (holding: 0)
     assert rec.complete and len(rec.column("frames", "t_s")) == len(rec.column("truth", "t_s"))
 
@@ -108,6 +112,24 @@ def test_session_rrd_holds_every_entity(lossy_session):
     assert {"/log", "/world/cameras/cam0", "/world/cameras/cam1", "/cameras/cam0/image",
             "/cameras/cam1/detections"} <= entities
     assert not list(out.glob("*.rrd.part"))                   # the workers' parts were merged
+
+
+def test_the_robot_time_is_what_the_runs_recorded_and_what_the_plan_said(lossy_session):
+    from tdcr.control.session.plan import robot_time
+    from tdcr.control.trajectories import load_test_trajectory
+    out, report = lossy_session
+    rt = report["robot_time_s"]
+    rounds = [f"excitation_task_{c['round']}" for c in report["task_excitation"]["curve"]]
+    runs = {"excitation": ["excitation"], "task_rounds": rounds, "test_runs": list(report["modes"])}
+    for part, names in runs.items():       # each run's frames at the rig's rate, counted again from its table
+        frames = sum(len(read_recording(out / n).column("frames", "t_s")) for n in names)
+        assert rt[part] == pytest.approx(frames / 15.0)
+    assert rt["total"] == pytest.approx(sum(rt[p] for p in runs))
+    # the plan printed at the start knew the excitation and each test run to a frame
+    plan = robot_time(ROBOT, SessionOptions(seed=1, quick=8), load_test_trajectory("seed", ROBOT))
+    assert rt["excitation"] == pytest.approx(plan["excitation_s"], abs=1 / 15 + 1e-9)
+    assert rt["test_runs"] == pytest.approx(len(report["modes"]) * plan["test_run_s"], abs=3 / 15 + 1e-9)
+    assert "robot time" in (out / "report.md").read_text()
 
 
 def test_stalled_actuator_stops_the_run_safely_within_a_second(tmp_path):

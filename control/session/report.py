@@ -174,6 +174,43 @@ def _merge_rerun(ctx, runs: dict) -> None:
         os.replace(main_part, out / "session.rrd")
 
 
+def measured_robot_time(out, modes) -> dict:
+    """The robot time the session's runs took (s), from their recordings: frames / fps.
+
+    On hardware this is the cost (the robot moves for it); the plan printed at the start is its
+    estimate from the trajectories.
+
+    Parameters
+    ----------
+    out : Path
+        The session folder.
+    modes : iterable of str
+        The test runs.
+
+    Returns
+    -------
+    dict
+        ``excitation``, ``task_rounds``, ``test_runs`` and ``total`` (s); a run without a recording
+        counts 0.
+    """
+    from pathlib import Path
+
+    from tdcr.control.recording import read_meta
+
+    def run_s(name):
+        try:
+            meta = read_meta(Path(out) / name)
+        except (OSError, ValueError):
+            return 0.0
+        return float(meta.get("n_frames", 0)) / float(meta.get("fps") or 1.0)
+
+    rounds = sorted(p.name for p in Path(out).glob("excitation_task_*") if p.is_dir())
+    t = {"excitation": run_s("excitation"), "task_rounds": sum(run_s(r) for r in rounds),
+         "test_runs": sum(run_s(m) for m in modes)}
+    t["total"] = sum(t.values())
+    return t
+
+
 def write_report(ctx, runs: dict) -> None:
     """The plots, the merged rerun file, report.md and report.json (atomically), marking the session complete.
 
@@ -189,6 +226,7 @@ def write_report(ctx, runs: dict) -> None:
     if viz is not None:
         _merge_rerun(ctx, runs)
     report["wall_s"] = time.perf_counter() - ctx.t_start
+    report["robot_time_s"] = measured_robot_time(out, report.get("modes", {}))
     report["outputs"] = {"report_md": "report.md", "plots": ["trajectories.png", "errors.png"],
                          "rrd": "session.rrd" if ctx.opts.rerun else None, "fit": "fit.json"}
     report["complete"] = True
