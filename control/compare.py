@@ -634,6 +634,7 @@ def report_markdown(report: dict) -> str:
         lines.append(f"| {mode} | {mm(s.get('rmse_vision_m'))} | {mm(s.get('rmse_true_m'))} | "
                      f"{mm(s.get('rmse_floor_m'))} | {mm(s.get('max_true_m'))} | "
                      f"{num(s.get('settling_median_true_s'), '.2f')} | {s.get('fault') or ''} |")
+    lines += _lost_lines(report.get("modes", {}))
     lines += ["", "RMSE over the trajectory's samples, each at the end of its hold (the seed paper's Eq. 8). "
               "Floor: the RMSE the calibrated model cannot beat, from its targets' distances to its reachable "
               "set within the actuator limits.", "",
@@ -679,6 +680,20 @@ def report_markdown(report: dict) -> str:
     lines += ["", "## Events", ""] + [f"- {num(t, '.2f')} s: {m}" for t, m in report.get("events", [])]
     lines += ["", f"Session wall time {report.get('wall_s', 0):.1f} s."]
     return "\n".join(lines) + "\n"
+
+
+def _lost_lines(modes: dict) -> list:
+    """report.md's line on the frames without a tip measurement, per mode that had any (report.json's counts)."""
+    parts = []
+    for mode, s in modes.items():
+        lost = s.get("tracking_lost_frames") or 0
+        if not lost:
+            continue
+        ep, short = s.get("lost_episodes", 0), s.get("lost_short_gaps", 0)
+        what = ([f"{ep} episode(s) of lost tracking, each under Events"] if ep else []) + \
+            ([f"{short} shorter gap(s), ridden out"] if short else [])
+        parts.append(f"{mode} {lost} of {s.get('frames', '-')}" + (f" ({'; '.join(what)})" if what else ""))
+    return ["", "Frames without a tip measurement: " + ", ".join(parts) + "."] if parts else []
 
 
 def _is_excitation(name: str) -> bool:

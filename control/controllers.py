@@ -146,8 +146,13 @@ class ControllerStats:
     steps : int
     saturated_steps : int
         Steps whose command was clamped or whose target was out of reach.
-    lost_steps, lost_episodes : int
-        Steps without tracking, and runs of them.
+    lost_steps : int
+        Steps without tracking (after the first measurement).
+    lost_episodes : int
+        Runs of such steps that lasted ``blind_after_s`` (the closed loops' gate): each is
+        announced by one "tracking lost" event and ended by a "tracking back" event or the fault.
+    short_gaps : int
+        Runs shorter than the gate, ridden out without an event (counted here only).
     windup_frozen_steps : int
         Steps the integral was frozen (anti-windup).
     events : list of (t_s or None, str)
@@ -157,6 +162,7 @@ class ControllerStats:
     saturated_steps: int = 0
     lost_steps: int = 0
     lost_episodes: int = 0
+    short_gaps: int = 0
     windup_frozen_steps: int = 0
     events: list = field(default_factory=list)
 
@@ -348,6 +354,12 @@ class OpenLoop(_Controller):
 class _Feedback(_Controller):
     """Shared lost-tracking and integral bookkeeping of the closed-loop controllers.
 
+    A gap in tracking counts as an episode of lost tracking (an event, and
+    ``stats.lost_episodes``) once it has lasted :attr:`blind_after_s`, 0.5 s:
+    longer than the few frames a passing occluder hides a marker for (the
+    virtual cameras' random occlusions last 2 to 12 frames), short enough
+    that a real loss is told while it lasts.
+
     ``cameras`` (the rig's calibrated cameras, given at construction) set
     :attr:`sight`: None for two or more (the tip is triangulated), else the
     one camera's centre (m, base frame). One camera measures only across its
@@ -356,6 +368,8 @@ class _Feedback(_Controller):
     along the ray: depth is the model's, what the camera sees is the
     camera's.
     """
+
+    blind_after_s = 0.5
 
     def __init__(self, model, limits, *, kp, ki, integral_limit, lost_timeout_s, dt, cameras=()):
         super().__init__(model, limits, dt)
@@ -371,31 +385,44 @@ class _Feedback(_Controller):
         self._last_target = None
         self._seen = False
         self._blind_action = "holding the last command"      # what the controller does while lost (events)
+        self._episode = False        # the current gap has lasted blind_after_s: an episode, told as events
 
     def reset(self):
         super().reset()
         self.integral[:] = 0
-        self._lost_since = None
+        self._lost_since, self._episode = None, False
 
     def _tracking(self, t_s, tracking_ok):
         """True to act on the measurement; False while lost (the controller holds or carries on); raise after the timeout.
 
+        Every frame without a measurement is blind (nothing is acted on). A gap
+        is an episode of lost tracking once it has lasted ``blind_after_s``:
+        then, and only then, it is counted in ``stats.lost_episodes`` and told as
+        an event dated at its start ("tracking lost"), and its end as another
+        ("tracking back"). A shorter gap (a marker occluded for a few frames)
+        is counted in ``stats.short_gaps``; the run summarises those once.
         Before the first measurement (the filter's start-up) nothing is lost yet.
         """
         if tracking_ok:
             self._seen = True
             if self._lost_since is not None:
-                self.stats.events.append((t_s, f"tracking back after {t_s - self._lost_since:.2f} s; resuming"))
-                self._lost_since = None
+                if self._episode:
+                    self.stats.events.append((t_s, f"tracking back after {t_s - self._lost_since:.2f} s; resuming"))
+                else:
+                    self.stats.short_gaps += 1
+                self._lost_since, self._episode = None, False
             return True
         if not self._seen:
             return False
         self.stats.lost_steps += 1
         if self._lost_since is None:
             self._lost_since = t_s
+        gone = t_s - self._lost_since
+        if not self._episode and (gone >= self.blind_after_s - 1e-9 or gone > self.lost_timeout_s):
+            self._episode = True       # (a timeout shorter than the gate still ends an episode, told as one)
             self.stats.lost_episodes += 1
-            self.stats.events.append((t_s, f"tracking lost; {self._blind_action}"))
-        elif t_s - self._lost_since > self.lost_timeout_s:
+            self.stats.events.append((self._lost_since, f"tracking lost; {self._blind_action}"))
+        if t_s - self._lost_since > self.lost_timeout_s:
             raise RigFault(f"tracking lost for {t_s - self._lost_since:.2f} s (> {self.lost_timeout_s:.2f} s) "
                            f"at t = {t_s:.2f} s; stopped with the actuators held")
         return False

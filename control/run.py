@@ -420,7 +420,14 @@ def _summary(name: str, buffers: RunBuffers, traj: Trajectory, hold: float, rig,
             summary.update(summarise(settled_errors(st, traj.tip[:n_done], t, buffers.tip_true[:n], None,
                                                     t_end=t_end), "true"))
     stats = controller.stats
-    summary.update({"saturated_steps": stats.saturated_steps, "lost_episodes": stats.lost_episodes})
+    # one definition of an episode, the controller's (each one is also a "tracking lost" event); shorter gaps
+    # are frames without a measurement, said once here
+    summary.update({"saturated_steps": stats.saturated_steps, "lost_episodes": stats.lost_episodes,
+                    "lost_short_gaps": stats.short_gaps})
+    if summary["tracking_lost_frames"]:
+        log.info("%s: %d of %d frames without a tip measurement%s%s", name, summary["tracking_lost_frames"], n,
+                 f"; {stats.lost_episodes} episode(s) of lost tracking (the events)" if stats.lost_episodes else "",
+                 f"; {stats.short_gaps} shorter gap(s), ridden out" if stats.short_gaps else "")
     summary.update(rig.counters())
     if summary.get("actuator_clamps", {}).get("speed"):
         log.info("%s: %d actuator command(s) asked for more than the speed limit; the actuators moved at the limit",

@@ -362,6 +362,57 @@ def test_a_run_rides_out_a_short_loss_of_tracking_and_stops_on_a_long_one(tmp_pa
     assert meta["complete"] is False and "tracking lost" in meta["fault"]
 
 
+def _gaps(ok, t_s):
+    """Gaps in the recorded tracking as the controller saw them (frame k's flag at step k + 1, so the last
+    frame's is never seen): (start time of each gap the controller saw, its duration to its last blind step,
+    closed?), counted from the recording alone."""
+    seen = ok[:-1]
+    first = int(np.argmax(seen)) if seen.any() else len(seen)
+    out, k = [], first
+    while k < len(seen):
+        if seen[k]:
+            k += 1
+            continue
+        j = k
+        while j < len(seen) and not seen[j]:
+            j += 1
+        out.append((t_s[k + 1], t_s[j] - t_s[k + 1], j < len(seen)))
+        k = j
+    return out
+
+
+@pytest.mark.parametrize("lost_s", [0.3, 1.0])
+def test_a_runs_lost_tracking_events_summary_and_report_count_the_same_episodes(tmp_path, caplog, lost_s):
+    import logging
+
+    from tdcr.control.compare import report_markdown
+    from tdcr.control.rigs import Faults
+    caplog.set_level(logging.INFO, logger="tdcr.control.run")
+    run = _run(tmp_path, "lossy", faults=Faults(lost_tracking=(4.0, lost_s)))
+    s, gate = run.summary, TaskSpacePI.blind_after_s
+    assert run.fault is None and not np.any(run.tracking_ok[(run.t_s >= 4.0 + 1e-6) & (run.t_s < 4.0 + lost_s - 1e-6)])
+    gaps = _gaps(run.tracking_ok, run.t_s)
+    long = [g for g in gaps if g[1] >= gate - 1e-9]
+    short = [g for g in gaps if g[1] < gate - 1e-9 and g[2]]
+    # the injected loss is one of them: an episode when it outlasts the gate, a short gap when not
+    assert any(abs(g[0] - (4.0 + DT)) < 1e-6 for g in (long if lost_s > gate else short))
+    # events, summary and the recording's own flags: one count of episodes, one of short gaps
+    lost_ev = [t for t, msg in run.events if msg.startswith("tracking lost")]
+    back_ev = [t for t, msg in run.events if msg.startswith("tracking back")]
+    assert s["lost_episodes"] == len(lost_ev) == len(long) and len(back_ev) == sum(g[2] for g in long)
+    assert lost_ev == pytest.approx([g[0] for g in long])          # each dated at the start of its gap
+    assert s["lost_short_gaps"] == len(short) and s["tracking_lost_frames"] == int(np.sum(~run.tracking_ok))
+    # said once, at INFO, with the same counts; report.md repeats them
+    said = [r for r in caplog.records if "without a tip measurement" in r.getMessage()]
+    assert len(said) == 1 and said[0].levelno == logging.INFO
+    assert f"{s['tracking_lost_frames']} of {s['frames']} frames" in said[0].getMessage()
+    assert (f"{s['lost_episodes']} episode(s)" in said[0].getMessage()) == bool(s["lost_episodes"])
+    assert (f"{s['lost_short_gaps']} shorter gap(s)" in said[0].getMessage()) == bool(s["lost_short_gaps"])
+    md = report_markdown({"modes": {"closed_loop": s}})
+    assert f"closed_loop {s['tracking_lost_frames']} of {s['frames']}" in md
+    assert (f"{s['lost_episodes']} episode(s) of lost tracking" in md) == bool(s["lost_episodes"])
+
+
 def test_a_run_stops_within_a_second_of_a_jammed_actuator_being_asked_to_move(tmp_path):
     from tdcr.control.run import StallDetector
     t_jam = 4.0
