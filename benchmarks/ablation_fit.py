@@ -55,6 +55,8 @@ def run(which, rows=ROWS):
         for label, extra in rows:
             # the physics terms alone, as measured before the hybrid recipe (docs/calibration.md)
             extra = [*extra, "--residual", "none", "--unconstrained"]
+            if "--kind" not in extra:
+                extra += ["--kind", "inextensible"]     # the rows' backbone (the default, auto, would choose)
             out = Path(tmp) / "fit.json"
             t0 = time.perf_counter()
             import contextlib

@@ -36,7 +36,7 @@ def _cli_spec(robot_name, *extra):
 
 # the physics fits of docs/calibration.md's tables (before the physical ranges; the hybrid is bench_hybrid.py)
 ARMLAB_FULL = _cli_spec("armlab_tdcr", "--kind", "extensible", "--unconstrained")
-OPENCR_FULL = _cli_spec("opencr_ftdcr_v4", "--unconstrained")
+OPENCR_FULL = _cli_spec("opencr_ftdcr_v4", "--kind", "inextensible", "--unconstrained")
 
 
 def _timed(fn, repeats=1):

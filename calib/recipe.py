@@ -105,6 +105,9 @@ class Recipe:
         physics on a random subsample of this size; 0: on all samples.
     kind_folds : int
         Folds of the kind's cross-validation (0: none unless ``kind="auto"``, which uses 3).
+    kind_samples : int
+        Score the kinds on a random this many of the fit samples when there are
+        more (0: on all); the chosen kind is then fitted on all of them.
     seed : int
         Seed of the subsamples and of the cross-validation folds.
     """
@@ -112,7 +115,7 @@ class Recipe:
     def __init__(self, kind="inextensible", physics="default", *, extensions=DEFAULT_EXTENSIONS, base_known=False,
                  slack=True, loss="soft_l1", f_scale=0.02, starts=1, physical=True, candidates=CANDIDATES,
                  group_blocks=3, group_margin=0.005, spec=None, center=None, residual=True, uncertainty=True, physics_samples=0,
-                 kind_folds=0, seed=0):
+                 kind_folds=0, kind_samples=0, seed=0):
         self.kind = kind
         self.physics = physics
         self.extensions = tuple(extensions)
@@ -131,10 +134,12 @@ class Recipe:
         self.uncertainty = uncertainty
         self.physics_samples = physics_samples
         self.kind_folds = kind_folds
+        self.kind_samples = kind_samples
         self.seed = seed
 
     _SETTINGS = ("kind", "physics", "extensions", "base_known", "slack", "loss", "f_scale", "starts", "physical",
-                 "candidates", "group_blocks", "group_margin", "spec", "center", "residual", "uncertainty", "physics_samples", "kind_folds", "seed")
+                 "candidates", "group_blocks", "group_margin", "spec", "center", "residual", "uncertainty", "physics_samples", "kind_folds",
+                 "kind_samples", "seed")
 
     def get_params(self) -> dict:
         """The settings (scikit-learn's ``get_params``): ``Recipe(**r.get_params())`` is an unfitted copy."""
@@ -203,6 +208,9 @@ class Recipe:
 
     def _choose_kind(self, q, tip, robot, d):
         """Cross-validated scores of every candidate kind: (best kind, its first-fold fit, scores)."""
+        if self.kind_samples and len(q) > self.kind_samples:
+            keep = np.sort(np.random.default_rng(self.seed + 1).permutation(len(q))[:self.kind_samples])
+            q, tip, d = q[keep], tip[keep], None if d is None else d[keep]
         at = (lambda idx: None) if d is None else (lambda idx: d[idx])
         kinds = ("extensible", "inextensible") if self.kind == "auto" else (self.kind,)
         n = len(q)
@@ -310,7 +318,7 @@ class Recipe:
         self.seconds_ = time.perf_counter() - t0
         self.result_ = CalibrationResult(model=self.model_, physics=phys, residual=self.residual_report_,
                                          n_physics=self.n_physics_, seconds=self.seconds_, prior=self.prior_report_,
-                                         groups=self.groups_report_)
+                                         groups=self.groups_report_, kinds=_kind_choice(self.kind_scores_))
         return self
 
     def predict(self, q, direction=None, *, return_std=False):
@@ -409,7 +417,8 @@ def calibrate(q, tip, robot: Robot, *, direction=None, spec: FitSpec | None = No
     labels : sequence of str, optional
         As :meth:`Recipe.fit`.
     **spec_options
-        Keyword arguments of :func:`default_spec` (kind, extensions, base_known, ...).
+        Keyword arguments of :func:`default_spec` (kind, extensions, base_known, ...), and
+        :class:`Recipe`'s ``kind_samples`` (with ``kind="auto"``).
 
     Returns
     -------
@@ -471,6 +480,15 @@ def ray_errors(model, q, tip, center=None, direction=None):
         d = d / np.linalg.norm(d, axis=1, keepdims=True)
         e = e - np.einsum("ij,ij->i", e, d)[:, None] * d
     return np.linalg.norm(e, axis=1)
+
+
+def _kind_choice(scores):
+    """What FIT.json keeps of the kinds' cross-validation: the kind chosen, how, each kind's figure (m)."""
+    if scores is None:
+        return None
+    return {"kind": scores["kind"], "chosen_by": scores["chosen_by"],
+            "n": scores["n_train"] + scores["n_test"],
+            "cv_rmse_m": {k: v["cv_rmse"] for k, v in scores["kinds"].items()}}
 
 
 def _scores(model, q, tip, center=None, direction=None) -> dict:

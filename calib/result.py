@@ -40,6 +40,10 @@ class CalibrationResult:
     groups : dict or None
         Which optional model groups the fit data kept, by blocked cross-validation
         (:func:`tdcr.calib.groups.select_groups`), None if none were candidates.
+    kinds : dict or None
+        How the backbone kind was chosen: ``kind``, ``chosen_by``, ``n`` (samples
+        scored) and ``cv_rmse_m`` {kind: cross-validated RMSE (m)}; None when the
+        kind was given and not scored.
     """
 
     model: HybridModel
@@ -52,6 +56,7 @@ class CalibrationResult:
     test_start: dict | None = None
     prior: dict | None = None
     groups: dict | None = None
+    kinds: dict | None = None
 
     def with_test(self, q, tip, direction=None, start: CalibratedModel | None = None) -> CalibrationResult:
         """A copy with held-out statistics of the hybrid, its physics and the nominal start.
@@ -79,7 +84,7 @@ class CalibrationResult:
 
     def table(self) -> str:
         """Human-readable report (mm): the physics table, then the residual and the hybrid's errors."""
-        lines = [self.physics.table(), ""]
+        lines = [_kind_line(self.kinds, self.model.kind), self.physics.table(), ""]
         n_fit = self.residual["n"] if self.residual else self.physics.after["n"]
         if self.n_physics < n_fit:
             lines.append(f"physics fitted on a random {self.n_physics} of the {n_fit} samples; "
@@ -133,7 +138,7 @@ class CalibrationResult:
         d["model"] = self.model.to_dict()
         d.update({"residual": self.residual, "n_physics": self.n_physics, "seconds_total": self.seconds,
                   "test": self.test, "test_physics": self.test_physics, "test_start": self.test_start,
-                  "prior": self.prior, "groups": self.groups})
+                  "prior": self.prior, "groups": self.groups, "kind_choice": self.kinds})
         return d
 
     def to_json(self, **kw) -> str:
@@ -178,6 +183,14 @@ def evaluate_hybrid(model, q, tip, direction=None) -> dict:
         s["support_mean"] = float(np.mean(support))
         s["distance_median"] = None if model.prior is None else float(np.median(model.prior.distance(q)[0]))
     return s
+
+
+def _kind_line(k, kind):
+    """The table's first line: the backbone kind, and how the data chose it (each kind's figure, mm)."""
+    if k is None:
+        return f"backbone: {kind} (given, not chosen)"
+    figures = ", ".join(f"{name} {v * 1e3:.3f} mm" for name, v in sorted(k["cv_rmse_m"].items(), key=lambda kv: kv[1]))
+    return f"backbone: {k['kind']}, chosen by {k['chosen_by']}; on {k['n']} fit samples {figures}"
 
 
 def _group_lines(g):

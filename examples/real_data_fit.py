@@ -5,7 +5,8 @@ Fetch the data first (`tdcr data fetch armlab`, into ./data), then run from the 
     python examples/real_data_fit.py [DATA_DIR]
 
 It fits the default recipe on a random two thirds and scores the held-out third, as
-docs/calibration.md's table does. The printed output is in examples/real_data_fit.out.
+docs/calibration.md's table does; the backbone kind is the default's choice (both kinds
+cross-validated on the training samples). The printed output is in examples/real_data_fit.out.
 """
 
 import json
@@ -22,6 +23,8 @@ with tempfile.TemporaryDirectory() as tmp:
     subprocess.run([sys.executable, "-m", "tdcr.control.cli", "fit", f"armlab:{data}", "--robot", "armlab_tdcr",
                     "--out", str(fit)], check=True, capture_output=True)
     result = json.loads(fit.read_text())
-test, physics = result["test"], result["test_physics"]
+test, physics, choice = result["test"], result["test_physics"], result["kind_choice"]
+figures = ", ".join(f"{k} {v * 1e3:.2f} mm" for k, v in sorted(choice["cv_rmse_m"].items(), key=lambda kv: kv[1]))
+print(f"backbone: {choice['kind']} (cross-validated on {choice['n']} training samples: {figures})")
 print(f"held-out tip RMSE {test['rmse'] * 1e3:.2f} mm on {test['n']} samples (the physics alone: "
       f"{physics['rmse'] * 1e3:.2f} mm); {100 * test['coverage_2sigma']:.0f} % of the errors within 2 sigma")

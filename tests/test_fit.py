@@ -225,24 +225,30 @@ def test_cli_flags_reach_the_fit_spec():
     from tdcr.control.cli.fit import spec_from_args
     robot = builtin_robot("opencr_ftdcr_v4")
 
-    def spec(*flags):
-        return spec_from_args(build_parser().parse_args(["fit", "D", "--robot", "R", "--out", "F", *flags]), robot)
+    def spec(*flags, kind=None):
+        args = build_parser().parse_args(["fit", "D", "--robot", "R", "--out", "F", *flags])
+        return spec_from_args(args, robot, kind) if kind or "--kind" in flags else (args.kind, args)
 
-    s = spec()
+    # the default fits both kinds (a choice, not one spec); each kind's spec carries the flags
+    kind, args = spec()
+    assert kind == "auto"
+    with pytest.raises(ValueError, match="both backbone kinds"):
+        spec_from_args(args, robot)
+    s = spec(kind="inextensible")
     assert s.kind == "inextensible" and s.slack and s.loss == "soft_l1" and s.f_scale == pytest.approx(0.02)
     # physical recipe: relative gains per segment, d carries their common scale; ranges bound
     assert "base" in s.free and "rotation[1,2]" in s.free and "offset" in s.free and "stiffness" in s.free
     assert "gain[1,2,4,5,7,8]" in s.free and s.bounds["gain"] == (0.7, 1.3)
-    s = spec("--unconstrained")
+    s = spec("--unconstrained", kind="inextensible")
     assert "offset" not in s.free and "gain" in s.free and s.bounds == {}
     s = spec("--kind", "extensible", "--extensions", "none", "--base-known", "--loss", "huber", "--f-scale-mm", "3",
              "--starts", "4")
     assert s.kind == "extensible" and s.free == ("length", "offset", "rotation") and s.loss == "huber"
     assert s.f_scale == pytest.approx(0.003) and s.starts == 4 and s.prior == {}
-    s = spec("--no-slack", "--extensions", "zero,stiffness")
+    s = spec("--no-slack", "--extensions", "zero,stiffness", kind="inextensible")
     assert not s.slack and "zero" in s.free and "stiffness" not in s.free and s.prior == {"zero": 2e-3}
     with pytest.raises(ValueError, match="unknown"):
-        spec("--extensions", "magic")
+        spec("--extensions", "magic", kind="extensible")
 
 
 def test_evaluate_prints_mm_and_json_in_si(tmp_path, capsys):

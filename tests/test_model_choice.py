@@ -104,3 +104,70 @@ def test_a_dominating_reachability_floor_is_said():
     r["modes"]["closed_loop"]["rmse_floor_m"] = 4.0e-3
     session_warnings(r, said.append)
     assert any("reachability floor" in m and "closed_loop" in m for m in said)
+
+
+# ------------------------------------------------- `tdcr fit --kind auto` (the default) on data of a known kind
+
+def _bends_and_common_mode(robot, rng, n):
+    """Bends up to 12 mm of tendon travel in every direction plus a common-mode pull of 0 to 2 % of the
+    length (what tells a backbone that shortens from one that does not), displacements (n, 3) in m."""
+    sigma = np.radians([90.0, 210.0, 330.0])
+    phi, amp = rng.uniform(0, 2 * np.pi, n), rng.uniform(0, 0.012, n)
+    return amp[:, None] * np.cos(sigma[None] - phi[:, None]) + rng.uniform(0, 0.02 * robot.length, (n, 1))
+
+
+def _extensible_model_data(robot, seed, n=150):
+    """The extensible CC model, perturbed as a real robot is, with 0.1 mm tracking noise."""
+    rng = np.random.default_rng(seed)
+    s0 = robot.segments[0]
+    truth = CalibratedModel.nominal(robot, kind="extensible", length=[s0.length * rng.uniform(0.96, 1.04)],
+                                    offset=[s0.tendon_offset * rng.uniform(0.95, 1.05)],
+                                    rotation=[rng.uniform(-0.1, 0.1)], zero=rng.uniform(-1.5e-3, 1.5e-3, 3),
+                                    base2sensor=[0.01, -0.015, 0.0, 1e-3, -2e-3, 0.5e-3])
+    q = _bends_and_common_mode(robot, rng, n)
+    return q, truth.tip(q) + rng.normal(0, 1e-4, (n, 3))
+
+
+def _rod_plant_data(robot, seed, n=150):
+    """The virtual rig's inextensible rod plant (its own quasi-static mechanics, true parameters drawn from
+    the seed), stepped through the displacements in order, with 0.1 mm tracking noise."""
+    from tdcr.control.sim.plants import RodPlant, draw_rod_params
+    rng = np.random.default_rng(seed)
+    plant = RodPlant(robot, draw_rod_params(robot, np.random.default_rng(seed + 100)))
+    q = _bends_and_common_mode(robot, rng, n)
+    tip = []
+    for qk in q:
+        assert plant.step(qk).converged
+        tip.append(plant.tip())
+    return q, np.array(tip) + rng.normal(0, 1e-4, (n, 3))
+
+
+@pytest.mark.parametrize(("made_by", "kind"), [(_extensible_model_data, "extensible"), (_rod_plant_data, "inextensible")],
+                         ids=["extensible-model", "rod-plant"])
+def test_tdcr_fit_by_default_keeps_the_kind_that_made_the_data_and_says_by_what_figures(robot, tmp_path, capsys,
+                                                                                       made_by, kind):
+    import json
+
+    from tdcr.calib.tipdata import TipData, save_csv
+    from tdcr.control.cli import main
+    q, tip = made_by(robot, seed=1)
+    save_csv(TipData(q, tip), tmp_path / "d.csv")
+    # the residual is learned after the kind is chosen: physics only keeps the test short
+    argv = ["fit", str(tmp_path / "d.csv"), "--robot", "mosqueda2018", "--residual", "none"]
+    assert main([*argv, "--out", str(tmp_path / "auto.json")]) == 0
+    out = capsys.readouterr().out
+    fit = json.loads((tmp_path / "auto.json").read_text())
+    choice, other = fit["kind_choice"], {"extensible": "inextensible", "inextensible": "extensible"}[kind]
+    assert choice["kind"] == kind == fit["model"]["kind"] and choice["n"] == fit["data"]["n_train"]
+    cv = choice["cv_rmse_m"]
+    assert set(cv) == {kind, other} and cv[kind] < cv[other] and cv[kind] < 5e-4   # near the noise (x sqrt 3)
+    if kind == "inextensible":
+        assert cv[other] > 2 * cv[kind]          # the CC model's length follows the pulls; the rod's does not
+    line = next(ln for ln in out.splitlines() if ln.startswith("backbone:"))
+    assert line.startswith(f"backbone: {kind}, chosen by 3-fold cross-validated RMSE")
+    assert f"{kind} {cv[kind] * 1e3:.3f} mm" in line and f"{other} {cv[other] * 1e3:.3f} mm" in line
+    # an explicit kind is fitted as given, and said so
+    assert main([*argv, "--kind", other, "--out", str(tmp_path / "given.json")]) == 0
+    given = json.loads((tmp_path / "given.json").read_text())
+    assert given["model"]["kind"] == other and given["kind_choice"] is None
+    assert f"backbone: {other} (given, not chosen)" in capsys.readouterr().out

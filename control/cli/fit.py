@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -38,8 +39,11 @@ def add_fit_arguments(p):
                    help="hold out a random fraction for evaluation (default 1/3 unless --test)")
     g.add_argument("--test", metavar="DATA2", help="evaluate on this dataset instead of a held-out split")
     p.add_argument("--seed", type=int, default=0, help="seed of the held-out split (default 0)")
-    p.add_argument("--kind", choices=("inextensible", "extensible"), default="inextensible",
-                   help="backbone model (default inextensible: equal pulls do not move it)")
+    p.add_argument("--kind", choices=("auto", "inextensible", "extensible"), default="auto",
+                   help="backbone model: auto (default) fits both and keeps the one with the lower 3-fold "
+                        f"cross-validated RMSE on the training samples (on a random {KIND_SAMPLES} of them when "
+                        "there are more), as a session does; inextensible: equal pulls do not move it; "
+                        "extensible: equal pulls shorten it")
     p.add_argument("--no-slack", action="store_true", help="inextensible model: bilateral tendons (no slack)")
     p.add_argument("--extensions", default=",".join(DEFAULT_EXTENSIONS),
                    help=f"comma-separated model extensions to fit, from {','.join(EXTENSIONS)}; "
@@ -81,7 +85,33 @@ def add_evaluate_arguments(p):
     p.add_argument("--json", action="store_true", help="print JSON (SI) instead of the table")
 
 
-def spec_from_args(args, robot):
+# auto: the kinds are scored on at most this many training samples (each kind's 3-fold cross-validation on
+# all 20,000 ARM-Lab training samples made the fit 7 times slower than one kind's; docs/calibration.md)
+KIND_SAMPLES = 2000
+
+
+def spec_options(args) -> dict:
+    """The :func:`tdcr.calib.recipe.default_spec` options (all but ``kind``) the `tdcr fit` options describe.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed `tdcr fit` options.
+
+    Returns
+    -------
+    dict
+    """
+    ext = [] if args.extensions.strip().lower() in ("", "none") else [e.strip() for e in args.extensions.split(",")]
+    bad = [e for e in ext if e not in EXTENSIONS]
+    if bad:
+        raise InputError(f"--extensions: unknown {bad}; choose from {','.join(EXTENSIONS)} or 'none'")
+    return {"extensions": ext, "base_known": args.base_known, "slack": not args.no_slack, "loss": args.loss,
+            "f_scale": args.f_scale_mm * 1e-3, "starts": args.starts,
+            "physical": not getattr(args, "unconstrained", False)}
+
+
+def spec_from_args(args, robot, kind=None):
     """The :class:`~tdcr.calib.fit.FitSpec` the options describe (:func:`tdcr.calib.recipe.default_spec`).
 
     Parameters
@@ -89,19 +119,19 @@ def spec_from_args(args, robot):
     args : argparse.Namespace
         Parsed `tdcr fit` options.
     robot : Robot
+    kind : {"inextensible", "extensible"}, optional
+        The backbone to describe; default ``args.kind`` (``auto`` fits both: give one).
 
     Returns
     -------
     FitSpec
     """
     from tdcr.calib.recipe import default_spec
-    ext = [] if args.extensions.strip().lower() in ("", "none") else [e.strip() for e in args.extensions.split(",")]
-    bad = [e for e in ext if e not in EXTENSIONS]
-    if bad:
-        raise InputError(f"--extensions: unknown {bad}; choose from {','.join(EXTENSIONS)} or 'none'")
-    return default_spec(robot, kind=args.kind, extensions=ext, base_known=args.base_known, slack=not args.no_slack,
-                        loss=args.loss, f_scale=args.f_scale_mm * 1e-3, starts=args.starts,
-                        physical=not getattr(args, "unconstrained", False))
+    kind = args.kind if kind is None else kind
+    if kind == "auto":
+        raise InputError("--kind auto fits both backbone kinds: spec_from_args needs kind='inextensible' or "
+                         "'extensible'")
+    return default_spec(robot, kind=kind, **spec_options(args))
 
 
 def _mm(stats):
@@ -159,7 +189,9 @@ def run_fit(args) -> int:
     data = _degenerate(args.data, data)
     if args.physics_samples < 0:
         raise InputError(f"--physics-samples must be >= 0, got {args.physics_samples}")
-    spec = spec_from_args(args, robot)
+    kinds = ("inextensible", "extensible") if args.kind == "auto" else (args.kind,)
+    specs = {k: spec_from_args(args, robot, k) for k in kinds}
+    spec = specs[kinds[0]]            # the one with the most free parameters
     if args.test:
         train, test = data, load_fit_data(args.test)
         if test.n_tendons != robot.n_tendons:
@@ -172,16 +204,27 @@ def run_fit(args) -> int:
         split_info = {"holdout": frac, "seed": args.seed}
         if len(test) == 0:
             raise InputError(f"--holdout {frac}: holds out none of the {len(data)} samples of {args.data}")
-    _enough_samples(args, robot, spec, data, train)
+    # auto: each fold of the kinds' cross-validation fits on two thirds of the (scored) training samples
+    _enough_samples(args, robot, spec, data, train, 2 / 3 if len(kinds) > 1 else 1.0)
     test = _not_copies(args.test or args.data, test, train)
     claim_outputs([args.out], "--out", force=getattr(args, "force", False), backup=False)   # the inputs first
     if not args.json:
-        print(f"fitting {spec.kind} model of {robot.name} on {len(train)} samples "
-              f"({len(test)} held out), free: {', '.join(spec.free)}; residual: {args.residual}", flush=True)
-    res = calibrate(train.q, train.tip, robot, direction=train.direction, spec=spec,
-                    residual=args.residual != "none", physics_samples=args.physics_samples, labels=train.labels,
-                    candidates=CANDIDATES if args.extensions == ",".join(DEFAULT_EXTENSIONS) else ())
-    start = res_start(res.physics, CalibratedModel.nominal(robot, spec.kind), train)
+        what = (f"{spec.kind} model" if len(kinds) == 1 else
+                "inextensible and extensible models (the lower 3-fold cross-validated RMSE on the training "
+                "samples is kept)")
+        print(f"fitting the {what} of {robot.name} on {len(train)} samples ({len(test)} held out), free"
+              f"{'' if len(kinds) == 1 else ' (inextensible)'}: {', '.join(spec.free)}; residual: {args.residual}",
+              flush=True)
+    candidates = CANDIDATES if args.extensions == ",".join(DEFAULT_EXTENSIONS) else ()
+    common = {"direction": train.direction, "residual": args.residual != "none",
+              "physics_samples": args.physics_samples, "labels": train.labels, "candidates": candidates}
+    if len(kinds) == 1:
+        res = calibrate(train.q, train.tip, robot, spec=spec, **common)
+    else:
+        # the same choice a session makes (Recipe(kind="auto"): 3-fold cross-validation of both kinds)
+        res = calibrate(train.q, train.tip, robot, kind="auto", kind_samples=KIND_SAMPLES, **spec_options(args),
+                        **common)
+    start = res_start(res.physics, CalibratedModel.nominal(robot, res.physics.spec.kind), train)
     res = res.with_test(test.q, test.tip, test.direction, start=start)
     out = res.to_dict()
     out["data"] = {"train": str(args.data), **split_info, "n_train": len(train), "n_test": len(test)}
@@ -264,16 +307,20 @@ def _check_fit_options(args) -> None:
         raise InputError(f"--starts must be >= 1, got {args.starts}")
 
 
-def _enough_samples(args, robot, spec, data, train) -> None:
-    """A fit needs 3 residuals per free parameter at least: refuse a dataset or split that leaves fewer."""
+def _enough_samples(args, robot, spec, data, train, share=1.0) -> None:
+    """A fit needs 3 residuals per free parameter at least: refuse a dataset or split that leaves fewer.
+
+    ``share``: the fraction of the training samples the smallest fit sees (2/3 in the kinds' cross-validation).
+    """
     from tdcr.calib.fit import n_free_parameters
     n_free = n_free_parameters(robot, spec)
-    need = -(-n_free // 3)
+    need = -(-int(math.ceil(n_free / share)) // 3)
     if len(train) < need:
         why = f"--holdout {args.holdout} leaves {len(train)}" if args.holdout and len(data) >= need else \
             f"{len(train)} distinct training samples"
         raise InputError(f"{args.data}: {why} of {len(data)} samples for {n_free} free parameters "
-                         f"({', '.join(spec.free)}): need at least {need} (or --extensions none)")
+                         f"({', '.join(spec.free)}): need at least {need} (or --extensions none"
+                         + (", or --kind inextensible|extensible" if share < 1 else "") + ")")
 
 
 def res_start(res, start, train):
@@ -476,7 +523,7 @@ def fit_jobs(args: argparse.Namespace) -> list[Job]:
 
 def _fit_line(d) -> str:
     t = d.get("test") or {}
-    return f"held-out RMSE {t.get('rmse', float('nan')) * 1e3:.3f} mm"
+    return f"{(d.get('model') or {}).get('kind', '?')} backbone, held-out RMSE {t.get('rmse', float('nan')) * 1e3:.3f} mm"
 
 
 def run_fit_batch(args: argparse.Namespace) -> int:
