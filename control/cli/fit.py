@@ -85,8 +85,9 @@ def add_evaluate_arguments(p):
     p.add_argument("--json", action="store_true", help="print JSON (SI) instead of the table")
 
 
-# auto: the kinds are scored on at most this many training samples (each kind's 3-fold cross-validation on
-# all 20,000 ARM-Lab training samples made the fit 7 times slower than one kind's; docs/calibration.md)
+# auto: the kinds are scored on at most this many training samples (the 3-fold cross-validation fits each
+# kind three times); the kind kept is then fitted on all of them (docs/calibration.md gives the cost and
+# the choices on the real datasets, benchmarks/bench_kind_choice.py measures them)
 KIND_SAMPLES = 2000
 
 
