@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 from tdcr.control.cli import main
 from tdcr.tracking.calibration import BoardPoints, calibrate_views, detect_points, heldout_errors, parse_board
+from tdcr.tracking.camera import find_chessboard
 from tdcr.tracking.coverage import coverage
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -92,6 +93,38 @@ def test_real_photographs_board_found_and_predicted_better_than_opencv_plain(lef
     # scored on the same reference corners (OpenCV's SB finder's), then each on its own corners
     assert _heldout_on(ours_c, ref, size) < _heldout_on(plain_c, ref, size)
     assert _heldout_on(ours_c, ours_c, size) < 0.8 * _heldout_on(plain_c, plain_c, size)
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_real_photographs_predicted_no_worse_than_the_better_opencv_recipe(side):
+    """The issue's figure on both real cameras: held out, scored on SB's corners, tdcr <= min(plain, SB) + 0.5 %.
+
+    Two folds (view k in fold k % 2), every recipe's calibration scored on the
+    SB finder's corners of the views it did not see, which favours the SB
+    recipe (its intrinsics absorb part of its own corners' bias). 0.5 %: one
+    split of these 13 views moves the ratio of two recipes' figures by 3-5 %
+    (std over 20 random half splits), so a difference below 0.5 % is no
+    difference; before the blended corners tdcr was 2.1 % behind on the right
+    camera.
+    """
+    images = _grey(sorted((DATA / "opencv_stereo").glob(f"{side}*.jpg")))
+    ours = [detect_points(g, BOARD) for g in images]
+    plain, sb = [_plain(g) for g in images], [_sb(g) for g in images]
+    assert all(isinstance(p, BoardPoints) for p in ours) and all(c is not None for c in plain + sb)
+    ref = sb
+    ours_c = [_aligned(p.image_points, r) for p, r in zip(ours, ref)]
+    plain_c = [_aligned(c, r) for c, r in zip(plain, ref)]
+    size = images[0].shape[::-1]
+    h_ours, h_plain, h_sb = (_heldout_on(c, ref, size) for c in (ours_c, plain_c, sb))
+    print(f"{side}: held-out on SB corners: tdcr {h_ours:.4f}, plain {h_plain:.4f}, SB {h_sb:.4f} px")
+    assert h_ours <= 1.005 * min(h_plain, h_sb)
+    # scored on the plain recipe's corners instead, SB's calibration falls behind tdcr's: SB's lead on its
+    # own corners is its corners' bias, not better intrinsics
+    assert _heldout_on(ours_c, plain_c, size) < _heldout_on(sb, plain_c, size)
+
+
+def _aligned(c, ref):
+    return c[::-1] if np.abs(c[::-1] - ref).mean() < np.abs(c - ref).mean() else c
 
 
 def test_refined_corners_are_nearer_the_truth_than_the_sector_finders_on_another_renderer(mujoco, mujoco_points):
@@ -190,19 +223,24 @@ def _glare(gray):
 
 
 def test_cascade_finds_boards_under_glare_where_the_first_finder_fails(left):
-    """Real photographs with a glare spot: the later finders take over, and their corners are the clean image's."""
+    """Real photographs with a glare spot: the later finders take over, and their corners are the clean image's.
+
+    The later stages' corners are cornerSubPix's saddle points alone, so they
+    are compared with the clean image's saddle points; a view the first
+    finder still finds is compared with the clean view's blended corners.
+    """
     finders = []
     for g in left[:8]:
-        clean = detect_points(g, BOARD)
         p = detect_points(_glare(g), BOARD)
         assert isinstance(p, BoardPoints), p
         finders.append(p.finder)
+        clean, _ = find_chessboard(g, BOARD, **({} if p.finder == "SB" else {"saddle_weight": 1.0}))
         c = p.image_points
-        if np.abs(c[::-1] - clean.image_points).mean() < np.abs(c - clean.image_points).mean():
+        if np.abs(c[::-1] - clean).mean() < np.abs(c - clean).mean():
             c = c[::-1]
-        d = np.linalg.norm(c - clean.image_points, axis=1)
+        d = np.linalg.norm(c - clean, axis=1)
         # where the glare adds little the corners are where they were; inside it, clipped, they move
-        u, v = clean.image_points.T
+        u, v = clean.T
         added = 200 * np.exp(-((u - g.shape[1] / 2) ** 2 + (v - g.shape[0] / 2) ** 2) / (2 * 80.0 ** 2))
         assert np.sqrt(np.mean(d[added < 20] ** 2)) < 0.1 and d.max() < 3, (p.finder, d[added < 20].max(), d.max())
     assert _sb(_glare(left[0])) is None  # the first finder alone misses it

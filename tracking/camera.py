@@ -560,6 +560,17 @@ def _gray(image):
 FINDERS = ("SB", "SB exhaustive", "classic", "SB (CLAHE)", "SB exhaustive (CLAHE)", "classic (CLAHE)")
 
 
+#: Share of cornerSubPix's saddle point in a corner that the first finder (SB on the image as it is)
+#: found; the rest is the SB finder's own estimate (CALIB_CB_ACCURACY). The two estimators err in
+#: different ways (the saddle point of a small window against SB's fit of the whole grid), so their
+#: weighted mean is nearer the truth than either where the truth is known, and it predicts real
+#: photographs' held-out views as well as SB's corners do (docs/vision.md: the measurement, its
+#: command, and which test sets the weight was chosen on). The later stages keep the saddle point
+#: alone: they are for hard views (glare, dim light, occlusion), where SB's own corners move with
+#: image content far from the corner and the saddle points do not.
+SADDLE_WEIGHT = 0.7
+
+
 def _refine(gray, corners: np.ndarray) -> np.ndarray:
     """cornerSubPix (the saddle point of the intensity) in a window of about 0.4 square, 7 x 7 to 23 x 23 px."""
     c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)  # OpenCV 5 may return (n, 2) or (n, 1, 2)
@@ -569,10 +580,11 @@ def _refine(gray, corners: np.ndarray) -> np.ndarray:
     return np.asarray(cv2.cornerSubPix(gray, c, (half, half), (-1, -1), crit), dtype=np.float64).reshape(-1, 2)
 
 
-def _sb(gray, pattern_size, exhaustive: bool):
-    # no CALIB_CB_ACCURACY: cornerSubPix follows, and after it the corners were the same to 1e-4 px at a
-    # quarter of the cost (0.14 s against 0.52 s a 1280x720 view)
-    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_EXHAUSTIVE if exhaustive else 0)
+def _sb(gray, pattern_size, exhaustive: bool, accurate: bool = False):
+    # the search runs without CALIB_CB_ACCURACY, which costs several times the search even where there
+    # is no board; a view where the board is found is searched again with it
+    flags = (cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_EXHAUSTIVE if exhaustive else 0)
+             | (cv2.CALIB_CB_ACCURACY if accurate else 0))
     ok, corners = cv2.findChessboardCornersSB(gray, pattern_size, flags=flags)
     return corners if ok and corners is not None else None
 
@@ -583,7 +595,21 @@ def _classic(gray, pattern_size):
     return corners if ok and corners is not None else None
 
 
-def find_chessboard(image, board: Chessboard) -> tuple[np.ndarray | None, str]:
+def _blend(saddle: np.ndarray, sector, weight: float) -> np.ndarray:
+    """``weight`` x the saddle points + the rest x the SB finder's, when both are the same grid."""
+    if sector is None or weight >= 1.0:
+        return saddle
+    sector = np.asarray(sector, np.float64).reshape(-1, 2)
+    if len(sector) != len(saddle):
+        return saddle
+    if np.abs(sector[::-1] - saddle).max() < np.abs(sector - saddle).max():
+        sector = sector[::-1]  # the second search started from the other end
+    if np.abs(sector - saddle).max() > 3.0:  # not the same grid: keep the saddle points
+        return saddle
+    return weight * saddle + (1.0 - weight) * sector
+
+
+def find_chessboard(image, board: Chessboard, saddle_weight: float = SADDLE_WEIGHT) -> tuple[np.ndarray | None, str]:
     """Inner chessboard corners by a cascade of OpenCV's finders, and which one found them.
 
     In order (:data:`FINDERS`), the first that finds the whole board wins:
@@ -592,8 +618,11 @@ def find_chessboard(image, board: Chessboard) -> tuple[np.ndarray | None, str]:
     findChessboardCorners with adaptive thresholds; then all three again on a
     contrast-normalised copy (CLAHE). Whichever finds them, the corners are
     then refined by cornerSubPix in a window of about 0.4 square (on the
-    original image): on real photographs and on another renderer's views the
-    sector finder's own corners were the less accurate ones (docs/vision.md
+    original image); where the first finder found them, each corner is the
+    weighted mean (``saddle_weight``) of that saddle point and the SB
+    finder's own estimate with CALIB_CB_ACCURACY: closer to the truth on
+    another renderer's views than either alone, and predicting real
+    photographs' held-out views as well as OpenCV's SB recipe (docs/vision.md
     has the measurement and the command).
 
     Parameters
@@ -601,6 +630,9 @@ def find_chessboard(image, board: Chessboard) -> tuple[np.ndarray | None, str]:
     image : ndarray
         BGR or grey image.
     board : Chessboard
+    saddle_weight : float
+        Share of the saddle point where the first finder found the board, in
+        [0, 1] (1: cornerSubPix's saddle points alone, the later stages' corners).
 
     Returns
     -------
@@ -609,16 +641,21 @@ def find_chessboard(image, board: Chessboard) -> tuple[np.ndarray | None, str]:
     finder : str
         The :data:`FINDERS` entry that found them, or "" when none did.
     """
+    if not 0.0 <= saddle_weight <= 1.0:
+        raise InputError(f"saddle_weight must be in [0, 1], got {saddle_weight}")
     gray = _gray(image)
     size = board.pattern_size
     for tag, g in (("", gray), (" (CLAHE)", None)):
         if g is None:
             g = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
-        for name, find in (("SB", lambda x: _sb(x, size, False)), ("SB exhaustive", lambda x: _sb(x, size, True)),
-                           ("classic", lambda x: _classic(x, size))):
-            c = find(g)
-            if c is not None and np.asarray(c).size == 2 * board.cols * board.rows:
-                return _refine(gray, c), name + tag
+        for name, exhaustive in (("SB", False), ("SB exhaustive", True), ("classic", None)):
+            c = _classic(g, size) if exhaustive is None else _sb(g, size, exhaustive)
+            if c is None or np.asarray(c).size != 2 * board.cols * board.rows:
+                continue
+            saddle = _refine(gray, c)
+            if name == "SB" and not tag and saddle_weight < 1.0:
+                saddle = _blend(saddle, _sb(g, size, False, accurate=True), saddle_weight)
+            return saddle, name + tag
     return None, ""
 
 
