@@ -8,7 +8,9 @@ Sets (docs/vision.md says what each is and what it cannot show):
   (kept aside until then): 14 views each from MuJoCo's renderer with lights
   and shadows, lens distortion, blur, vignetting, noise and JPEG added
   (tests/data/mujoco_board, benchmarks/render_mujoco_board.py), true camera known;
-- ``tdcr-render``: 14 views from tdcr's own renderer (control/sim/render.py), true camera known.
+- ``tdcr-render``: 14 views from tdcr's own renderer (control/sim/render.py), true camera known;
+- any ``--extra DIR`` written by ``benchmarks/render_mujoco_board.py`` (e.g. seeds 2 and 3, which
+  were rendered only to confirm the choice of SADDLE_WEIGHT and are not in tests/data).
 
 Recipes, each calibrated with cv2.calibrateCamera (5 coefficients):
 
@@ -18,11 +20,16 @@ Recipes, each calibrated with cv2.calibrateCamera (5 coefficients):
 
 Held-out RMS: on the views every recipe found, view k goes to fold k % 2; each
 recipe calibrates on one fold and, on each view of the other, the pose is
-solved with those intrinsics and the corners reprojected. ``held-out (SB
-corners)`` scores every recipe on the SB finder's corners of the held-out
-views (the same reference for all); ``held-out (own)`` on the recipe's own
-corners. The truth sets add the worst of fx, fy (relative) and of cx, cy (px)
-from a calibration on all views.
+solved with those intrinsics and the corners reprojected. ``SB k%2`` scores
+every recipe on the SB finder's corners of the held-out views (the same
+reference for all; the issue's figure); ``SB rand`` the same over 20 random
+half splits, each used both ways (one split of 13 views moves the ratio of two
+recipes by 3-5 %); ``plain`` on the plain recipe's corners, ``own`` on the
+recipe's own. A calibration scores best on the corners it was trained on
+(each finder's bias is partly absorbed by the intrinsics), which is why more
+than one reference is printed. The truth sets add the worst of fx, fy
+(relative) and of cx, cy (px) from a calibration on all views, and the RMS
+distance of the recipe's corners from the true ones.
 
     python benchmarks/bench_camera_calibration.py
 """
@@ -86,26 +93,47 @@ def _pose_rms(c, K, d):
     return float(np.mean(np.sum((p.reshape(-1, 2) - c) ** 2, axis=1)))
 
 
-def heldout(train, score, size) -> float:
-    """Two-fold held-out RMS (px): calibrate on ``train`` of one fold, score ``score`` corners of the other."""
+def _splits(n: int, random_splits: int = 0):
+    """(train, test) index lists: k % 2 two-fold, or ``random_splits`` seeded random halves used both ways."""
+    if not random_splits:
+        return [([k for k in range(n) if k % 2 != f], [k for k in range(n) if k % 2 == f]) for f in (0, 1)]
+    rng, out = np.random.default_rng(0), []
+    for _ in range(random_splits):
+        p = rng.permutation(n)
+        out += [(list(p[:n // 2]), list(p[n // 2:])), (list(p[n // 2:]), list(p[:n // 2]))]
+    return out
+
+
+def heldout(train, score, size, random_splits: int = 0) -> float:
+    """Held-out RMS (px): calibrate on ``train`` corners of a split's one side, score ``score``'s of the other."""
     errs = []
-    for f in (0, 1):
-        K, d = _calibrate([c for k, c in enumerate(train) if k % 2 != f], size)
-        errs += [_pose_rms(c, K, d) for k, c in enumerate(score) if k % 2 == f]
+    for tr, te in _splits(len(train), random_splits):
+        K, d = _calibrate([train[k] for k in tr], size)
+        errs += [_pose_rms(score[k], K, d) for k in te]
     return float(np.sqrt(np.mean(errs)))
 
 
-def load_sets(quick: bool):
-    """name -> (grey images, true K or None)."""
+def _aligned(c, ref):
+    """``c`` in ``ref``'s corner order (a chessboard's grid can be found from either end)."""
+    return c[::-1] if np.abs(c[::-1] - ref).mean() < np.abs(c - ref).mean() else c
+
+
+def _mujoco_set(d: Path):
+    truth = json.loads((d / "truth.json").read_text())
+    return ([cv2.imread(str(d / v["name"]), cv2.IMREAD_GRAYSCALE) for v in truth["views"]],
+            np.array(truth["camera_matrix"]), [np.asarray(v["corners_px"], np.float64) for v in truth["views"]])
+
+
+def load_sets(quick: bool, extra=()):
+    """name -> (grey images, true K or None, true corners or None)."""
     sets = {}
     for side in ("left", "right"):
         files = sorted((DATA / "opencv_stereo").glob(f"{side}*.jpg"))
-        sets[f"opencv-{side}"] = ([cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files], None)
+        sets[f"opencv-{side}"] = ([cv2.imread(str(f), cv2.IMREAD_GRAYSCALE) for f in files], None, None)
     for seed in (0, 1):
-        d = DATA / "mujoco_board" / f"seed{seed}"
-        truth = json.loads((d / "truth.json").read_text())
-        sets[f"mujoco-{seed}"] = ([cv2.imread(str(d / v["name"]), cv2.IMREAD_GRAYSCALE) for v in truth["views"]],
-                                  np.array(truth["camera_matrix"]))
+        sets[f"mujoco-{seed}"] = _mujoco_set(DATA / "mujoco_board" / f"seed{seed}")
+    for d in extra:
+        sets[f"extra-{Path(d).name}"] = _mujoco_set(Path(d))
     if not quick:
         from tdcr.calib.robot import load_robot
         from tdcr.control.sim.render import SceneRenderer, board_poses_covering
@@ -119,24 +147,28 @@ def load_sets(quick: bool):
         r = SceneRenderer(cam, robot, seed=0)
         poses = board_poses_covering(cam, BOARD, 14, np.random.default_rng(0))
         sets["tdcr-render"] = ([cv2.cvtColor(r.render_board_view(BOARD, T, passes=4, blur_px=0.8),
-                                             cv2.COLOR_BGR2GRAY) for T in poses], K)
+                                             cv2.COLOR_BGR2GRAY) for T in poses], K, None)
     return sets
 
 
-def measure(quick: bool = False) -> list[dict]:
-    """One dict per (set, recipe): found, held-out RMS (SB corners, own), focal and principal-point errors."""
+def measure(quick: bool = False, extra=()) -> list[dict]:
+    """One dict per (set, recipe): found, held-out RMS on each reference, focal and principal-point errors."""
     out = []
-    for name, (images, K_true) in load_sets(quick).items():
+    for name, (images, K_true, corners_true) in load_sets(quick, extra).items():
         size = images[0].shape[::-1]
         found = {k: [f(g) for g in images] for k, f in RECIPES.items()}
         either = [i for i in range(len(images)) if found["plain"][i] is not None or found["SB"][i] is not None]
         common = [i for i in range(len(images)) if all(found[k][i] is not None for k in RECIPES)]
         ref = [found["SB"][i] for i in common]
+        ref_plain = [_aligned(found["plain"][i], r) for i, r in zip(common, ref)]
         for k, cs in found.items():
+            own = [_aligned(cs[i], r) for i, r in zip(common, ref)]
             row = {"set": name, "recipe": k, "views": len(images), "found": sum(c is not None for c in cs),
                    "missed_where_opencv_found": sum(cs[i] is None for i in either),
-                   "heldout_sb_px": heldout([cs[i] for i in common], ref, size),
-                   "heldout_own_px": heldout([cs[i] for i in common], [cs[i] for i in common], size)}
+                   "heldout_sb_px": heldout(own, ref, size),
+                   "heldout_sb_rand_px": heldout(own, ref, size, random_splits=20),
+                   "heldout_plain_px": heldout(own, ref_plain, size),
+                   "heldout_own_px": heldout(own, own, size)}
             if K_true is not None:
                 usable = [c for c in cs if c is not None]
                 if k == "tdcr":
@@ -146,6 +178,9 @@ def measure(quick: bool = False) -> list[dict]:
                     K, _ = _calibrate(usable, size)
                 row["focal_err"] = float(np.abs(K[[0, 1], [0, 1]] / K_true[[0, 1], [0, 1]] - 1).max())
                 row["pp_err_px"] = float(np.abs(K[:2, 2] - K_true[:2, 2]).max())
+            if corners_true is not None:
+                e = [_aligned(c, t) - t for c, t in zip(cs, corners_true) if c is not None]
+                row["corner_err_px"] = float(np.sqrt(np.mean(np.sum(np.concatenate(e) ** 2, axis=1))))
             out.append(row)
     return out
 
@@ -170,17 +205,24 @@ def main():
     """Print the table (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="leave out the tdcr-render set (it renders 14 views)")
+    ap.add_argument("--extra", nargs="*", default=(), metavar="DIR",
+                    help="more sets written by benchmarks/render_mujoco_board.py")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    res = measure(args.quick)
-    print(f"{'set':<12} {'recipe':<6} {'found':>6} {'missed':>6} {'held-out SB px':>14} {'held-out own px':>15}"
-          f" {'focal err':>9} {'pp err px':>9}")
+    res = measure(args.quick, args.extra)
+    print("held-out RMS (px) scored on: SB corners (k % 2 folds; 20 random half splits), plain's corners, own")
+    print(f"{'set':<14} {'recipe':<6} {'found':>6} {'missed':>6} {'SB k%2':>7} {'SB rand':>7} {'plain':>7}"
+          f" {'own':>7} {'vs best':>8} {'corner px':>9} {'focal err':>9} {'pp px':>6}")
     for r in res:
+        best = min(x["heldout_sb_px"] for x in res if x["set"] == r["set"] and x["recipe"] in ("plain", "SB"))
         f = f"{r['focal_err']:.4%}" if "focal_err" in r else "-"
         pp = f"{r['pp_err_px']:.3f}" if "pp_err_px" in r else "-"
-        print(f"{r['set']:<12} {r['recipe']:<6} {r['found']:>3}/{r['views']:<2} {r['missed_where_opencv_found']:>6}"
-              f" {r['heldout_sb_px']:>14.4f} {r['heldout_own_px']:>15.4f} {f:>9} {pp:>9}")
-    print(f"(missed: views where plain or SB found the board and this recipe did not; {time.perf_counter() - t0:.0f} s)")
+        ce = f"{r['corner_err_px']:.4f}" if "corner_err_px" in r else "-"
+        print(f"{r['set']:<14} {r['recipe']:<6} {r['found']:>3}/{r['views']:<2} {r['missed_where_opencv_found']:>6}"
+              f" {r['heldout_sb_px']:>7.4f} {r['heldout_sb_rand_px']:>7.4f} {r['heldout_plain_px']:>7.4f}"
+              f" {r['heldout_own_px']:>7.4f} {r['heldout_sb_px'] / best - 1:>+8.2%} {ce:>9} {f:>9} {pp:>6}")
+    print("(vs best: SB k%2 against the better of plain and SB; corner px: RMS distance from the true corners;"
+          f" missed: views where plain or SB found the board and this recipe did not; {time.perf_counter() - t0:.0f} s)")
 
 
 if __name__ == "__main__":

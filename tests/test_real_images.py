@@ -102,7 +102,7 @@ def test_real_photographs_predicted_no_worse_than_the_better_opencv_recipe(side)
     Two folds (view k in fold k % 2), every recipe's calibration scored on the
     SB finder's corners of the views it did not see, which favours the SB
     recipe (its intrinsics absorb part of its own corners' bias). 0.5 %: one
-    split of these 13 views moves the ratio of two recipes' figures by 3-5 %
+    split of these 13 views moves the ratio of two recipes' figures by 2.6-5 %
     (std over 20 random half splits), so a difference below 0.5 % is no
     difference; before the blended corners tdcr was 2.1 % behind on the right
     camera.
