@@ -8,7 +8,8 @@ Sets (docs/vision.md says what each is and what it cannot show):
   (kept aside until then): 14 views each from MuJoCo's renderer with lights
   and shadows, lens distortion, blur, vignetting, noise and JPEG added
   (tests/data/mujoco_board, benchmarks/render_mujoco_board.py), true camera known;
-- ``tdcr-render``: 14 views from tdcr's own renderer (control/sim/render.py), true camera known;
+- ``tdcr-render``: 14 views from tdcr's own renderer (control/sim/render.py), true camera known
+  (``--tdcr-seeds N``: seeds 0..N-1, the later ones as ``tdcr-render-SEED``);
 - any ``--extra DIR`` written by ``benchmarks/render_mujoco_board.py`` (e.g. seeds 2 and 3, which
   were rendered only to confirm the choice of SADDLE_WEIGHT and are not in tests/data).
 
@@ -43,7 +44,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tdcr.tracking.calibration import BoardPoints, calibrate_views, detect_points, parse_board
+from tdcr.tracking.calibration import BoardPoints, blend_estimates, calibrate_views, detect_points, parse_board
 
 DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
 BOARD = parse_board("chessboard:9x6:0.025")
@@ -67,9 +68,9 @@ def sector(gray):
 
 
 def tdcr(gray):
-    """tdcr's cascade and refinement."""
-    p = detect_points(gray, BOARD)
-    return None if isinstance(p, str) else p.image_points
+    """tdcr's cascade and refinement: BoardPoints with both corner estimates (blended per set, see measure)."""
+    p = detect_points(gray, BOARD, sector=True)
+    return None if isinstance(p, str) else p
 
 
 RECIPES = {"plain": plain, "SB": sector, "tdcr": tdcr}
@@ -124,7 +125,7 @@ def _mujoco_set(d: Path):
             np.array(truth["camera_matrix"]), [np.asarray(v["corners_px"], np.float64) for v in truth["views"]])
 
 
-def load_sets(quick: bool, extra=()):
+def load_sets(quick: bool, extra=(), tdcr_seeds: int = 1):
     """name -> (grey images, true K or None, true corners or None)."""
     sets = {}
     for side in ("left", "right"):
@@ -144,19 +145,27 @@ def load_sets(quick: bool, extra=()):
         K[0, 2] += 7.3
         K[1, 2] -= 4.1
         cam = Camera(K, cam.dist_coeffs, cam.width, cam.height, cam.base2camera)
-        r = SceneRenderer(cam, robot, seed=0)
-        poses = board_poses_covering(cam, BOARD, 14, np.random.default_rng(0))
-        sets["tdcr-render"] = ([cv2.cvtColor(r.render_board_view(BOARD, T, passes=4, blur_px=0.8),
-                                             cv2.COLOR_BGR2GRAY) for T in poses], K, None)
+        for seed in range(tdcr_seeds):
+            r = SceneRenderer(cam, robot, seed=seed)
+            poses = board_poses_covering(cam, BOARD, 14, np.random.default_rng(seed))
+            name = "tdcr-render" if seed == 0 else f"tdcr-render-{seed}"
+            sets[name] = ([cv2.cvtColor(r.render_board_view(BOARD, T, passes=4, blur_px=0.8), cv2.COLOR_BGR2GRAY)
+                           for T in poses], K, None)
     return sets
 
 
-def measure(quick: bool = False, extra=()) -> list[dict]:
+def measure(quick: bool = False, extra=(), tdcr_seeds: int = 1) -> list[dict]:
     """One dict per (set, recipe): found, held-out RMS on each reference, focal and principal-point errors."""
     out = []
-    for name, (images, K_true, corners_true) in load_sets(quick, extra).items():
+    for name, (images, K_true, corners_true) in load_sets(quick, extra, tdcr_seeds).items():
         size = images[0].shape[::-1]
         found = {k: [f(g) for g in images] for k, f in RECIPES.items()}
+        # what calibrate_views does with tdcr's two estimates: blended on the views it is given
+        raw = found["tdcr"]
+        found["tdcr"] = [None] * len(images)
+        for i, p in zip([i for i, p in enumerate(raw) if p is not None],
+                        blend_estimates([p for p in raw if p is not None], size)[0]):
+            found["tdcr"][i] = p.image_points
         either = [i for i in range(len(images)) if found["plain"][i] is not None or found["SB"][i] is not None]
         common = [i for i in range(len(images)) if all(found[k][i] is not None for k in RECIPES)]
         ref = [found["SB"][i] for i in common]
@@ -207,9 +216,10 @@ def main():
     ap.add_argument("--quick", action="store_true", help="leave out the tdcr-render set (it renders 14 views)")
     ap.add_argument("--extra", nargs="*", default=(), metavar="DIR",
                     help="more sets written by benchmarks/render_mujoco_board.py")
+    ap.add_argument("--tdcr-seeds", type=int, default=1, metavar="N", help="tdcr-render sets, seeds 0..N-1")
     args = ap.parse_args()
     t0 = time.perf_counter()
-    res = measure(args.quick, args.extra)
+    res = measure(args.quick, args.extra, args.tdcr_seeds)
     print("held-out RMS (px) scored on: SB corners (k % 2 folds; 20 random half splits), plain's corners, own")
     print(f"{'set':<14} {'recipe':<6} {'found':>6} {'missed':>6} {'SB k%2':>7} {'SB rand':>7} {'plain':>7}"
           f" {'own':>7} {'vs best':>8} {'corner px':>9} {'focal err':>9} {'pp px':>6}")

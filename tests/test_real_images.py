@@ -17,8 +17,14 @@ import cv2
 import numpy as np
 import pytest
 from tdcr.control.cli import main
-from tdcr.tracking.calibration import BoardPoints, calibrate_views, detect_points, heldout_errors, parse_board
-from tdcr.tracking.camera import find_chessboard
+from tdcr.tracking.calibration import (
+    BoardPoints,
+    blend_estimates,
+    calibrate_views,
+    detect_points,
+    heldout_errors,
+    parse_board,
+)
 from tdcr.tracking.coverage import coverage
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -44,7 +50,7 @@ def mujoco():
 
 @pytest.fixture(scope="module")
 def mujoco_points(mujoco):
-    return [detect_points(g, BOARD) for g in mujoco[0]]
+    return [detect_points(g, BOARD, sector=True) for g in mujoco[0]]
 
 
 def _plain(gray):
@@ -101,20 +107,24 @@ def test_real_photographs_predicted_no_worse_than_the_better_opencv_recipe(side)
 
     Two folds (view k in fold k % 2), every recipe's calibration scored on the
     SB finder's corners of the views it did not see, which favours the SB
-    recipe (its intrinsics absorb part of its own corners' bias). 0.5 %: one
+    recipe (its intrinsics absorb part of its own corners' bias). tdcr's
+    corners are those calibrate_views uses: the saddle points and SB's own
+    estimate, weighed by their scatter (blend_estimates). 0.5 %: one
     split of these 13 views moves the ratio of two recipes' figures by 2.6-5 %
     (std over 20 random half splits), so a difference below 0.5 % is no
-    difference; before the blended corners tdcr was 2.1 % behind on the right
+    difference; with the saddle points alone tdcr was 2.1 % behind on the right
     camera.
     """
     images = _grey(sorted((DATA / "opencv_stereo").glob(f"{side}*.jpg")))
-    ours = [detect_points(g, BOARD) for g in images]
+    size = images[0].shape[::-1]
+    found = [detect_points(g, BOARD, sector=True) for g in images]
     plain, sb = [_plain(g) for g in images], [_sb(g) for g in images]
-    assert all(isinstance(p, BoardPoints) for p in ours) and all(c is not None for c in plain + sb)
+    assert all(isinstance(p, BoardPoints) for p in found) and all(c is not None for c in plain + sb)
+    ours, w = blend_estimates(found, size)  # what calibrate_views does with them
+    assert 0.5 < w < 0.8  # SB's corners scatter more than the saddle points on these photographs
     ref = sb
     ours_c = [_aligned(p.image_points, r) for p, r in zip(ours, ref)]
     plain_c = [_aligned(c, r) for c, r in zip(plain, ref)]
-    size = images[0].shape[::-1]
     h_ours, h_plain, h_sb = (_heldout_on(c, ref, size) for c in (ours_c, plain_c, sb))
     print(f"{side}: held-out on SB corners: tdcr {h_ours:.4f}, plain {h_plain:.4f}, SB {h_sb:.4f} px")
     assert h_ours <= 1.005 * min(h_plain, h_sb)
@@ -189,6 +199,27 @@ def test_heldout_rms_is_the_noise_and_the_training_rms_is_below_it():
     assert np.allclose(np.sqrt(np.mean(held ** 2)), res.heldout_rms_px, rtol=1e-9)
 
 
+def test_blend_weighs_two_estimates_by_their_scatter_and_scatters_less_than_either():
+    """Two independent noisy estimates of every corner (0.04 and 0.08 px): w = 0.08^2 / (0.04^2 + 0.08^2) = 0.8.
+
+    The inverse-variance mean has sigma 0.04 * 0.08 / sqrt(0.04^2 + 0.08^2) = 0.036 px, below both.
+    """
+    rng = np.random.default_rng(5)
+    exact = _synthetic_views(rng, 14, 0.0)
+    s1, s2 = 0.04, 0.08
+    views = [BoardPoints(p.object_points, p.image_points + rng.normal(0, s1, p.image_points.shape), p.of, "SB",
+                         p.image_points + rng.normal(0, s2, p.image_points.shape)) for p, _ in exact]
+    blended, w = blend_estimates(views, (1280, 720))
+    assert abs(w - s2 ** 2 / (s1 ** 2 + s2 ** 2)) < 0.05
+    err = np.concatenate([b.image_points - p.image_points for b, (p, _) in zip(blended, exact)])
+    sigma = np.sqrt(np.mean(err ** 2))
+    assert abs(sigma - s1 * s2 / np.hypot(s1, s2)) < 0.004 and sigma < s1
+    assert all(b.sector_points is None for b in blended)
+    # views without a second estimate are left as they are, and too few with one means no blend
+    same, w1 = blend_estimates([p for p, _ in exact[:2]] + views[:2], (1280, 720))
+    assert np.isnan(w1) and all(a is b for a, b in zip(same, [p for p, _ in exact[:2]] + views[:2]))
+
+
 def test_coverage_warns_about_views_that_never_leave_the_centre():
     rng = np.random.default_rng(4)
     centre = _synthetic_views(rng, 10, 0.0, centre_only=True)
@@ -223,24 +254,19 @@ def _glare(gray):
 
 
 def test_cascade_finds_boards_under_glare_where_the_first_finder_fails(left):
-    """Real photographs with a glare spot: the later finders take over, and their corners are the clean image's.
-
-    The later stages' corners are cornerSubPix's saddle points alone, so they
-    are compared with the clean image's saddle points; a view the first
-    finder still finds is compared with the clean view's blended corners.
-    """
+    """Real photographs with a glare spot: the later finders take over, and their corners are the clean image's."""
     finders = []
     for g in left[:8]:
+        clean = detect_points(g, BOARD)
         p = detect_points(_glare(g), BOARD)
         assert isinstance(p, BoardPoints), p
         finders.append(p.finder)
-        clean, _ = find_chessboard(g, BOARD, **({} if p.finder == "SB" else {"saddle_weight": 1.0}))
         c = p.image_points
-        if np.abs(c[::-1] - clean).mean() < np.abs(c - clean).mean():
+        if np.abs(c[::-1] - clean.image_points).mean() < np.abs(c - clean.image_points).mean():
             c = c[::-1]
-        d = np.linalg.norm(c - clean, axis=1)
+        d = np.linalg.norm(c - clean.image_points, axis=1)
         # where the glare adds little the corners are where they were; inside it, clipped, they move
-        u, v = clean.T
+        u, v = clean.image_points.T
         added = 200 * np.exp(-((u - g.shape[1] / 2) ** 2 + (v - g.shape[0] / 2) ** 2) / (2 * 80.0 ** 2))
         assert np.sqrt(np.mean(d[added < 20] ** 2)) < 0.1 and d.max() < 3, (p.finder, d[added < 20].max(), d.max())
     assert _sb(_glare(left[0])) is None  # the first finder alone misses it

@@ -34,11 +34,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tdcr.tracking.camera import Camera, Chessboard, find_chessboard
+from tdcr.tracking.camera import Camera, Chessboard, chessboard_estimates, find_chessboard
 from tdcr.tracking.exceptions import FileFormatError, InputError
 
 __all__ = ["DEFAULT_DICTIONARY", "MIN_POINTS", "BoardPoints", "CharucoBoard", "IntrinsicsResult", "LocateResult",
-           "ViewResult", "board_spec", "calibrate_views", "detect_points", "find_pattern_size", "heldout_errors",
+           "ViewResult", "blend_estimates", "board_spec", "calibrate_views", "detect_points", "find_pattern_size", "heldout_errors",
            "is_auto_spec", "load_board2base", "locate_camera",
            "parse_board", "CalibrationReport", "calibrate_intrinsics"]
 
@@ -260,12 +260,17 @@ class BoardPoints:
         Points the whole board has.
     finder : str
         Which detector found them (:data:`~tdcr.tracking.camera.FINDERS`, or ``"CharucoDetector"``).
+    sector_points : ndarray, shape (n, 2), or None
+        A second estimate of the same points (the SB finder's own, see
+        :func:`~tdcr.tracking.camera.chessboard_estimates`), which
+        :func:`blend_estimates` weighs against ``image_points``.
     """
 
     object_points: np.ndarray
     image_points: np.ndarray
     of: int
     finder: str = ""
+    sector_points: np.ndarray | None = None
 
 
 def _gray(image) -> np.ndarray:
@@ -297,7 +302,7 @@ def _markers_painted_out(gray: np.ndarray, marker_corners) -> np.ndarray:
     return out
 
 
-def detect_points(image, board: Chessboard | CharucoBoard) -> BoardPoints | str:
+def detect_points(image, board: Chessboard | CharucoBoard, sector: bool = False) -> BoardPoints | str:
     """Find the board's points in an image.
 
     Chessboards: :func:`~tdcr.tracking.camera.find_chessboard`'s cascade
@@ -308,6 +313,10 @@ def detect_points(image, board: Chessboard | CharucoBoard) -> BoardPoints | str:
     ----------
     image : ndarray, shape (h, w) or (h, w, 3)
     board : Chessboard or CharucoBoard
+    sector : bool
+        Chessboards: also the SB finder's own estimate of the corners
+        (``sector_points``, :func:`~tdcr.tracking.camera.chessboard_estimates`),
+        for a calibration to blend in; it costs a second search of the view.
 
     Returns
     -------
@@ -318,11 +327,14 @@ def detect_points(image, board: Chessboard | CharucoBoard) -> BoardPoints | str:
     """
     gray = _gray(image)
     if isinstance(board, Chessboard):
-        c, finder = find_chessboard(gray, board)
+        if sector:
+            c, c_sector, finder = chessboard_estimates(gray, board)
+        else:
+            (c, finder), c_sector = find_chessboard(gray, board), None
         if c is None:
             return f"no board found (no {board.cols}x{board.rows} inner corners by SB, SB exhaustive, classic, " \
                 "nor after CLAHE)"
-        return BoardPoints(board.object_points(), c, board.cols * board.rows, finder)
+        return BoardPoints(board.object_points(), c, board.cols * board.rows, finder, c_sector)
     corners, ids, marker_corners, marker_ids = cv2.aruco.CharucoDetector(board.cv_board).detectBoard(gray)
     n = 0 if ids is None else len(ids)
     if n == 0:
@@ -483,12 +495,61 @@ def _pooled_rms(errs, n) -> float:
     return float(np.sqrt(np.sum(n * np.square(errs)) / n.sum()))
 
 
+def blend_estimates(points, size, flags: int = 0, min_views: int = 3) -> tuple[list, float]:
+    """Each view's points as the inverse-variance weighted mean of its two estimates.
+
+    Where views carry a second estimate (``sector_points``: the SB finder's
+    own corners beside cornerSubPix's saddle points), each estimate's scatter
+    is measured by calibrating on it alone (its RMS reprojection error r over
+    the views that have both), and each point becomes
+    ``w * saddle + (1 - w) * sector`` with ``w = r_sector^2 / (r_sector^2 +
+    r_saddle^2)``: the two estimators err in different ways (the saddle point
+    of a small window against SB's fit of the whole grid), so the weighted
+    mean scatters less than either, and the weight follows the camera (a
+    sharp render where SB's corners scatter three times more gets w near
+    0.9, a real photograph about 0.65).
+
+    Parameters
+    ----------
+    points : sequence of BoardPoints
+    size : (int, int)
+        Image (width, height) (px).
+    flags : int
+        ``cv2.calibrateCamera`` flags of the scatter measurement.
+    min_views : int
+        Fewest views with both estimates for a blend; with fewer, the points are returned as they are.
+
+    Returns
+    -------
+    points : list of BoardPoints
+        Blended where both estimates exist (``sector_points`` then None), the others unchanged.
+    weight : float
+        w, the saddle points' share; NaN when nothing was blended.
+    """
+    points = list(points)
+    both = [i for i, p in enumerate(points) if p.sector_points is not None]
+    if len(both) < min_views:
+        return points, float("nan")
+    r = []
+    for attr in ("image_points", "sector_points"):
+        views = [BoardPoints(points[i].object_points, getattr(points[i], attr), points[i].of) for i in both]
+        _, _, errs, _, _ = _calibrate(views, size, flags)
+        r.append(_pooled_rms(errs, [len(v.image_points) for v in views]))
+    w = r[1] ** 2 / (r[0] ** 2 + r[1] ** 2)
+    for i in both:
+        p = points[i]
+        points[i] = BoardPoints(p.object_points, w * p.image_points + (1.0 - w) * p.sector_points, p.of, p.finder)
+    return points, float(w)
+
+
 def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min_px: float = 0.5,
                     flags: int = 0, min_views: int = 3, heldout_folds: int = 2) -> tuple[Camera, IntrinsicsResult]:
     """Intrinsics and distortion from the board points of several views.
 
-    Calibrates (``cv2.calibrateCamera``, OpenCV's 5-coefficient plumb-bob
-    model unless ``flags`` say otherwise) on every usable view; while the
+    Views whose points carry a second estimate (``sector_points``) are first
+    blended (:func:`blend_estimates`). Calibrates (``cv2.calibrateCamera``,
+    OpenCV's 5-coefficient plumb-bob model unless ``flags`` say otherwise) on
+    every usable view; while the
     worst view's RMS reprojection error exceeds
     ``max(reject_factor * median, reject_min_px)`` (a moved board, a wrong
     detection, a frame through another lens), rejects it and calibrates again.
@@ -540,6 +601,12 @@ def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min
         raise InputError(f"the board was found in {len(good)} of {len(views)} views; calibration needs >= "
                          f"{min_views}" + (f" (first problem: {names[min(reasons)]}: {reasons[min(reasons)]})"
                                            if reasons else ""))
+    # chessboard views carrying SB's own corners beside the saddle points: one blend, weighed by the
+    # scatter of each (blend_estimates), before anything is judged on them
+    blended, _ = blend_estimates([views[i][0] for i in good], size, flags, min_views)
+    views = list(views)
+    for i, pts in zip(good, blended):
+        views[i] = (pts, views[i][1])
     # drop the worst view while it is an outlier: one bad view inflates every
     # other view's error, so rejecting all above the limit at once also threw
     # out good views (measured: a view at 0.03 px in the end, 0.99 px before)
@@ -774,7 +841,7 @@ def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0
     for i, im in enumerate(views):
         if np.asarray(im).shape[:2] != (h, w):
             raise InputError(f"view {i} is {np.asarray(im).shape[:2]}, expected {(h, w)}")
-        detections.append((detect_points(im, board), (w, h)))
+        detections.append((detect_points(im, board, sector=True), (w, h)))
         if on_view is not None:
             on_view()
     cam, res = calibrate_views(detections, reject_factor=reject_factor, reject_min_px=reject_min_px, flags=flags,

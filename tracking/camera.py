@@ -28,7 +28,7 @@ from tdcr.tracking.exceptions import FileFormatError, InputError
 
 __all__ = ["Camera", "Chessboard", "BoardTarget", "load_camera", "save_camera",
            "project", "undistort_pixels", "rays_from_pixels", "plane_from_pixels", "triangulate",
-           "detect_board", "find_chessboard", "FINDERS", "extrinsics_from_target", "default_camera",
+           "detect_board", "find_chessboard", "chessboard_estimates", "FINDERS", "extrinsics_from_target", "default_camera",
            "camera_center", "look_at", "default_target"]
 
 
@@ -560,17 +560,6 @@ def _gray(image):
 FINDERS = ("SB", "SB exhaustive", "classic", "SB (CLAHE)", "SB exhaustive (CLAHE)", "classic (CLAHE)")
 
 
-#: Share of cornerSubPix's saddle point in a corner that the first finder (SB on the image as it is)
-#: found; the rest is the SB finder's own estimate (CALIB_CB_ACCURACY). The two estimators err in
-#: different ways (the saddle point of a small window against SB's fit of the whole grid), so their
-#: weighted mean is nearer the truth than either where the truth is known, and it predicts real
-#: photographs' held-out views as well as SB's corners do (docs/vision.md: the measurement, its
-#: command, and which test sets the weight was chosen on). The later stages keep the saddle point
-#: alone: they are for hard views (glare, dim light, occlusion), where SB's own corners move with
-#: image content far from the corner and the saddle points do not.
-SADDLE_WEIGHT = 0.7
-
-
 def _refine(gray, corners: np.ndarray) -> np.ndarray:
     """cornerSubPix (the saddle point of the intensity) in a window of about 0.4 square, 7 x 7 to 23 x 23 px."""
     c = np.asarray(corners, dtype=np.float32).reshape(-1, 1, 2)  # OpenCV 5 may return (n, 2) or (n, 1, 2)
@@ -595,54 +584,7 @@ def _classic(gray, pattern_size):
     return corners if ok and corners is not None else None
 
 
-def _blend(saddle: np.ndarray, sector, weight: float) -> np.ndarray:
-    """``weight`` x the saddle points + the rest x the SB finder's, when both are the same grid."""
-    if sector is None or weight >= 1.0:
-        return saddle
-    sector = np.asarray(sector, np.float64).reshape(-1, 2)
-    if len(sector) != len(saddle):
-        return saddle
-    if np.abs(sector[::-1] - saddle).max() < np.abs(sector - saddle).max():
-        sector = sector[::-1]  # the second search started from the other end
-    if np.abs(sector - saddle).max() > 3.0:  # not the same grid: keep the saddle points
-        return saddle
-    return weight * saddle + (1.0 - weight) * sector
-
-
-def find_chessboard(image, board: Chessboard, saddle_weight: float = SADDLE_WEIGHT) -> tuple[np.ndarray | None, str]:
-    """Inner chessboard corners by a cascade of OpenCV's finders, and which one found them.
-
-    In order (:data:`FINDERS`), the first that finds the whole board wins:
-    findChessboardCornersSB with CALIB_CB_NORMALIZE_IMAGE;
-    the same with CALIB_CB_EXHAUSTIVE (dim, noisy or partly covered boards);
-    findChessboardCorners with adaptive thresholds; then all three again on a
-    contrast-normalised copy (CLAHE). Whichever finds them, the corners are
-    then refined by cornerSubPix in a window of about 0.4 square (on the
-    original image); where the first finder found them, each corner is the
-    weighted mean (``saddle_weight``) of that saddle point and the SB
-    finder's own estimate with CALIB_CB_ACCURACY: closer to the truth on
-    another renderer's views than either alone, and predicting real
-    photographs' held-out views as well as OpenCV's SB recipe (docs/vision.md
-    has the measurement and the command).
-
-    Parameters
-    ----------
-    image : ndarray
-        BGR or grey image.
-    board : Chessboard
-    saddle_weight : float
-        Share of the saddle point where the first finder found the board, in
-        [0, 1] (1: cornerSubPix's saddle points alone, the later stages' corners).
-
-    Returns
-    -------
-    corners : ndarray, shape (n, 2), or None
-        Pixels (px), in OpenCV's order.
-    finder : str
-        The :data:`FINDERS` entry that found them, or "" when none did.
-    """
-    if not 0.0 <= saddle_weight <= 1.0:
-        raise InputError(f"saddle_weight must be in [0, 1], got {saddle_weight}")
+def _find(image, board: Chessboard, with_sector: bool):
     gray = _gray(image)
     size = board.pattern_size
     for tag, g in (("", gray), (" (CLAHE)", None)):
@@ -653,10 +595,79 @@ def find_chessboard(image, board: Chessboard, saddle_weight: float = SADDLE_WEIG
             if c is None or np.asarray(c).size != 2 * board.cols * board.rows:
                 continue
             saddle = _refine(gray, c)
-            if name == "SB" and not tag and saddle_weight < 1.0:
-                saddle = _blend(saddle, _sb(g, size, False, accurate=True), saddle_weight)
-            return saddle, name + tag
-    return None, ""
+            sector = None
+            if with_sector and name == "SB" and not tag:
+                sector = _same_grid(saddle, _sb(g, size, False, accurate=True))
+            return saddle, sector, name + tag
+    return None, None, ""
+
+
+def _same_grid(saddle: np.ndarray, sector) -> np.ndarray | None:
+    """The SB finder's corners in the saddle points' order, or None when they are not the same grid."""
+    if sector is None:
+        return None
+    sector = np.asarray(sector, np.float64).reshape(-1, 2)
+    if len(sector) != len(saddle):
+        return None
+    if np.abs(sector[::-1] - saddle).max() < np.abs(sector - saddle).max():
+        sector = sector[::-1]  # the second search started from the other end
+    return sector if np.abs(sector - saddle).max() <= 3.0 else None
+
+
+def find_chessboard(image, board: Chessboard) -> tuple[np.ndarray | None, str]:
+    """Inner chessboard corners by a cascade of OpenCV's finders, and which one found them.
+
+    In order (:data:`FINDERS`), the first that finds the whole board wins:
+    findChessboardCornersSB with CALIB_CB_NORMALIZE_IMAGE;
+    the same with CALIB_CB_EXHAUSTIVE (dim, noisy or partly covered boards);
+    findChessboardCorners with adaptive thresholds; then all three again on a
+    contrast-normalised copy (CLAHE). Whichever finds them, the corners are
+    then refined by cornerSubPix in a window of about 0.4 square (on the
+    original image): the saddle points. A calibration also takes the SB
+    finder's own estimate (:func:`chessboard_estimates`) and weighs the two
+    by their measured scatter (:func:`tdcr.tracking.calibration.blend_estimates`).
+
+    Parameters
+    ----------
+    image : ndarray
+        BGR or grey image.
+    board : Chessboard
+
+    Returns
+    -------
+    corners : ndarray, shape (n, 2), or None
+        Pixels (px), in OpenCV's order.
+    finder : str
+        The :data:`FINDERS` entry that found them, or "" when none did.
+    """
+    saddle, _, finder = _find(image, board, False)
+    return saddle, finder
+
+
+def chessboard_estimates(image, board: Chessboard) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """:func:`find_chessboard`'s corners, and the SB finder's own estimate of them where it found the board.
+
+    The second estimate is findChessboardCornersSB with CALIB_CB_ACCURACY,
+    searched again on a view the first finder (SB on the image as it is)
+    found; the later stages give none: they are for hard views (glare, dim
+    light, occlusion), where SB's own corners move with image content far
+    from the corner and the saddle points do not.
+
+    Parameters
+    ----------
+    image : ndarray
+        BGR or grey image.
+    board : Chessboard
+
+    Returns
+    -------
+    saddle : ndarray, shape (n, 2), or None
+        cornerSubPix's saddle points (px), OpenCV's order.
+    sector : ndarray, shape (n, 2), or None
+        SB's estimate of the same corners, same order (px), or None.
+    finder : str
+    """
+    return _find(image, board, True)
 
 
 def detect_board(image, board: Chessboard) -> np.ndarray | None:

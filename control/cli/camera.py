@@ -250,7 +250,7 @@ def collect_views(source: FrameSource, board, *, live: bool, n_views: int, save_
     names, views, last, seen = [], [], None, 0
     for name, image in source.frames():
         seen += 1
-        pts = detect_points(image, board)
+        pts = detect_points(image, board, sector=True)  # calibrate_views blends the two estimates
         size = (image.shape[1], image.shape[0])
         if live:
             if isinstance(pts, str) or not _moved(last, pts):
