@@ -546,13 +546,13 @@ def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min
                     flags: int = 0, min_views: int = 3, heldout_folds: int = 2) -> tuple[Camera, IntrinsicsResult]:
     """Intrinsics and distortion from the board points of several views.
 
-    Views whose points carry a second estimate (``sector_points``) are first
-    blended (:func:`blend_estimates`). Calibrates (``cv2.calibrateCamera``,
-    OpenCV's 5-coefficient plumb-bob model unless ``flags`` say otherwise) on
-    every usable view; while the
+    Calibrates (``cv2.calibrateCamera``, OpenCV's 5-coefficient plumb-bob
+    model unless ``flags`` say otherwise) on every usable view; while the
     worst view's RMS reprojection error exceeds
     ``max(reject_factor * median, reject_min_px)`` (a moved board, a wrong
     detection, a frame through another lens), rejects it and calibrates again.
+    Views kept whose points carry a second estimate (``sector_points``) are
+    then blended (:func:`blend_estimates`) and calibrated again.
     The views kept are then scored held out (:func:`heldout_errors`): the
     training RMS says how well the model fits the views it saw, the held-out
     RMS how well it predicts a view it did not see, the figure to judge a
@@ -601,12 +601,6 @@ def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min
         raise InputError(f"the board was found in {len(good)} of {len(views)} views; calibration needs >= "
                          f"{min_views}" + (f" (first problem: {names[min(reasons)]}: {reasons[min(reasons)]})"
                                            if reasons else ""))
-    # chessboard views carrying SB's own corners beside the saddle points: one blend, weighed by the
-    # scatter of each (blend_estimates), before anything is judged on them
-    blended, _ = blend_estimates([views[i][0] for i in good], size, flags, min_views)
-    views = list(views)
-    for i, pts in zip(good, blended):
-        views[i] = (pts, views[i][1])
     # drop the worst view while it is an outlier: one bad view inflates every
     # other view's error, so rejecting all above the limit at once also threw
     # out good views (measured: a view at 0.03 px in the end, 0.99 px before)
@@ -618,6 +612,14 @@ def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min
         if errs[worst] <= limit or len(good) - 1 < min_views:
             break
         outliers.append(good.pop(worst))
+    # chessboard views carrying SB's own corners beside the saddle points: blended, weighed by the
+    # scatter of each on the views kept (an outlier view would inflate both and pull w toward 0.5)
+    blended, w = blend_estimates([views[i][0] for i in good], size, flags, min_views)
+    if np.isfinite(w):
+        views = list(views)
+        for i, pts in zip(good, blended):
+            views[i] = (pts, views[i][1])
+        K, d, errs, std, tilts = _calibrate([views[i][0] for i in good], size, flags)
     held = (heldout_errors([views[i][0] for i in good], size, flags, heldout_folds, min_views)
             if heldout_folds >= 2 else np.full(len(good), np.nan))
     results = []
