@@ -28,7 +28,7 @@ from tdcr.tracking.exceptions import FileFormatError, InputError
 
 __all__ = ["Camera", "Chessboard", "BoardTarget", "load_camera", "save_camera",
            "project", "undistort_pixels", "rays_from_pixels", "plane_from_pixels", "triangulate",
-           "detect_board", "find_chessboard", "FINDERS", "extrinsics_from_target", "default_camera",
+           "detect_board", "find_chessboard", "chessboard_estimates", "FINDERS", "extrinsics_from_target", "default_camera",
            "camera_center", "look_at", "default_target"]
 
 
@@ -569,10 +569,11 @@ def _refine(gray, corners: np.ndarray) -> np.ndarray:
     return np.asarray(cv2.cornerSubPix(gray, c, (half, half), (-1, -1), crit), dtype=np.float64).reshape(-1, 2)
 
 
-def _sb(gray, pattern_size, exhaustive: bool):
-    # no CALIB_CB_ACCURACY: cornerSubPix follows, and after it the corners were the same to 1e-4 px at a
-    # quarter of the cost (0.14 s against 0.52 s a 1280x720 view)
-    flags = cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_EXHAUSTIVE if exhaustive else 0)
+def _sb(gray, pattern_size, exhaustive: bool, accurate: bool = False):
+    # the search runs without CALIB_CB_ACCURACY, which costs several times the search even where there
+    # is no board; a view where the board is found is searched again with it
+    flags = (cv2.CALIB_CB_NORMALIZE_IMAGE | (cv2.CALIB_CB_EXHAUSTIVE if exhaustive else 0)
+             | (cv2.CALIB_CB_ACCURACY if accurate else 0))
     ok, corners = cv2.findChessboardCornersSB(gray, pattern_size, flags=flags)
     return corners if ok and corners is not None else None
 
@@ -581,6 +582,36 @@ def _classic(gray, pattern_size):
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     ok, corners = cv2.findChessboardCorners(gray, pattern_size, flags=flags)
     return corners if ok and corners is not None else None
+
+
+def _find(image, board: Chessboard, with_sector: bool):
+    gray = _gray(image)
+    size = board.pattern_size
+    for tag, g in (("", gray), (" (CLAHE)", None)):
+        if g is None:
+            g = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
+        for name, exhaustive in (("SB", False), ("SB exhaustive", True), ("classic", None)):
+            c = _classic(g, size) if exhaustive is None else _sb(g, size, exhaustive)
+            if c is None or np.asarray(c).size != 2 * board.cols * board.rows:
+                continue
+            saddle = _refine(gray, c)
+            sector = None
+            if with_sector and name == "SB" and not tag:
+                sector = _same_grid(saddle, _sb(g, size, False, accurate=True))
+            return saddle, sector, name + tag
+    return None, None, ""
+
+
+def _same_grid(saddle: np.ndarray, sector) -> np.ndarray | None:
+    """The SB finder's corners in the saddle points' order, or None when they are not the same grid."""
+    if sector is None:
+        return None
+    sector = np.asarray(sector, np.float64).reshape(-1, 2)
+    if len(sector) != len(saddle):
+        return None
+    if np.abs(sector[::-1] - saddle).max() < np.abs(sector - saddle).max():
+        sector = sector[::-1]  # the second search started from the other end
+    return sector if np.abs(sector - saddle).max() <= 3.0 else None
 
 
 def find_chessboard(image, board: Chessboard) -> tuple[np.ndarray | None, str]:
@@ -592,9 +623,9 @@ def find_chessboard(image, board: Chessboard) -> tuple[np.ndarray | None, str]:
     findChessboardCorners with adaptive thresholds; then all three again on a
     contrast-normalised copy (CLAHE). Whichever finds them, the corners are
     then refined by cornerSubPix in a window of about 0.4 square (on the
-    original image): on real photographs and on another renderer's views the
-    sector finder's own corners were the less accurate ones (docs/vision.md
-    has the measurement and the command).
+    original image): the saddle points. A calibration also takes the SB
+    finder's own estimate (:func:`chessboard_estimates`) and weighs the two
+    by their measured scatter (:func:`tdcr.tracking.calibration.blend_estimates`).
 
     Parameters
     ----------
@@ -609,17 +640,34 @@ def find_chessboard(image, board: Chessboard) -> tuple[np.ndarray | None, str]:
     finder : str
         The :data:`FINDERS` entry that found them, or "" when none did.
     """
-    gray = _gray(image)
-    size = board.pattern_size
-    for tag, g in (("", gray), (" (CLAHE)", None)):
-        if g is None:
-            g = cv2.createCLAHE(clipLimit=3.0, tileGridSize=(8, 8)).apply(gray)
-        for name, find in (("SB", lambda x: _sb(x, size, False)), ("SB exhaustive", lambda x: _sb(x, size, True)),
-                           ("classic", lambda x: _classic(x, size))):
-            c = find(g)
-            if c is not None and np.asarray(c).size == 2 * board.cols * board.rows:
-                return _refine(gray, c), name + tag
-    return None, ""
+    saddle, _, finder = _find(image, board, False)
+    return saddle, finder
+
+
+def chessboard_estimates(image, board: Chessboard) -> tuple[np.ndarray | None, np.ndarray | None, str]:
+    """:func:`find_chessboard`'s corners, and the SB finder's own estimate of them where it found the board.
+
+    The second estimate is findChessboardCornersSB with CALIB_CB_ACCURACY,
+    searched again on a view the first finder (SB on the image as it is)
+    found; the later stages give none: they are for hard views (glare, dim
+    light, occlusion), where SB's own corners move with image content far
+    from the corner and the saddle points do not.
+
+    Parameters
+    ----------
+    image : ndarray
+        BGR or grey image.
+    board : Chessboard
+
+    Returns
+    -------
+    saddle : ndarray, shape (n, 2), or None
+        cornerSubPix's saddle points (px), OpenCV's order.
+    sector : ndarray, shape (n, 2), or None
+        SB's estimate of the same corners, same order (px), or None.
+    finder : str
+    """
+    return _find(image, board, True)
 
 
 def detect_board(image, board: Chessboard) -> np.ndarray | None:
