@@ -519,6 +519,10 @@ def long_run(minutes: float) -> dict:
 # test runs of 22 samples (--quick 4): at --quick 8 both open loops could finish in the second the signal
 # waits, leaving no run to interrupt; no task rounds (the signals, not the calibration, are under test)
 SESSION_ARGS = ["--quick", "4", "--fps", "5", "--cameras", "1", "--no-video", "--no-rerun", "--task-rounds", "0"]
+#: The signalled session's: test runs of every second sample (about 5 s each here), long beside the 1.2 s from
+#: seeing them record to the signal, so a run is still under way when it comes (at ``--quick 4`` an open loop
+#: that solves each held target once could finish first)
+SIGNAL_ARGS = ["--quick", "2", *SESSION_ARGS[2:]]
 
 
 def _procs() -> dict:
@@ -583,7 +587,7 @@ def signal_session(signum: int, *, group: bool = False, timeout_s: float = 600.0
     work = Path(tempfile.mkdtemp(prefix="tdcr_signal_"))
     out = work / "s"
     try:
-        p = subprocess.Popen([sys.executable, "-m", "tdcr.control.cli", "session", *SESSION_ARGS, "--out", str(out)],
+        p = subprocess.Popen([sys.executable, "-m", "tdcr.control.cli", "session", *SIGNAL_ARGS, "--out", str(out)],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True)
         deadline = time.monotonic() + timeout_s
         tree = {}

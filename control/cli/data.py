@@ -127,10 +127,10 @@ DATASETS: dict[str, tuple[Remote, ...]] = {
 
 # The `tdcr fit` command that reads each dataset, with {dir} the fetch folder (README's real-robot rows).
 FIT_COMMANDS = {
-    "armlab": "tdcr fit armlab:{dir}/armlab-tdcr/Dataset.txt --robot armlab_tdcr --out FIT.json",
+    "armlab": "tdcr fit armlab:{dir}/armlab-tdcr/Dataset.txt --robot armlab_tdcr --out FIT_armlab.json",
     "opencr-v4": "tdcr fit opencr:{dir}/opencr-ftdcr/ftdcr_v4/tdcr_sysid_20260511-183002_train.csv "
                  "--test opencr:{dir}/opencr-ftdcr/ftdcr_v4/tdcr_sysid_20260511-183002_val.csv "
-                 "--robot opencr_ftdcr_v4 --out FIT.json",
+                 "--robot opencr_ftdcr_v4 --out FIT_opencr.json",
 }
 
 
