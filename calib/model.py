@@ -118,6 +118,12 @@ GROUPS = ("length", "offset", "rotation", "angle", "zero", "gain", "base", "mark
 KINDS = ("inextensible", "extensible")
 _FORMAT = "tdcr.calibrated_model"
 
+# Cost of a multi-segment extensible inverse's common-mode steps against its bends' (per unit of
+# displacement, as a ratio of step sizes): :meth:`CalibratedModel.inverse`.
+COMMON_MODE_COST = 10.0
+# Largest tendon step of one such iteration (m): a far target cannot throw it past a half turn.
+MAX_STEP_M = 5e-3
+
 
 @dataclass(frozen=True)
 class Backbone:
@@ -731,6 +737,11 @@ class CalibratedModel:
         clipped to the bounds; in the inextensible model the steps use only
         the differential modes and each segment's common mode is then set so
         that its least-stretched tendon keeps ``pretension`` of stretch (m).
+        The extensible model of several segments is redundant (n tendons, a 3D
+        target): its steps weigh each segment's common mode ``COMMON_MODE_COST``
+        times its bends, so the bends reach the target and a segment's length
+        changes only where bending cannot (released tendons go slack), and a
+        step moves no tendon by more than ``MAX_STEP_M``.
 
         Parameters
         ----------
@@ -831,10 +842,19 @@ class CalibratedModel:
         n = self.n_tendons
         seg_of = self.robot.tendon_segment
         m = len(self.robot.segments)
+        # each segment's common mode (unit columns) and an orthonormal basis of the differential modes
+        C = np.stack([(seg_of == j) / math.sqrt(np.sum(seg_of == j)) for j in range(m)], axis=1)
+        D = np.linalg.svd(np.eye(n) - C @ C.T)[0][:, : n - m]
+        cap = np.inf
         if self.backbone.equilibrium and not compress:
-            # orthonormal basis of the differential modes (orthogonal to each segment's common mode)
-            C = np.stack([(seg_of == j) / math.sqrt(np.sum(seg_of == j)) for j in range(m)], axis=1)
-            B = np.linalg.svd(np.eye(n) - C @ C.T)[0][:, : n - m]
+            B = D
+        elif m > 1 and not self.backbone.equilibrium:
+            # extensible, several segments: a 3D target leaves n - 3 directions free, and the plain
+            # minimum-norm step spends them on lengthening one segment and shortening another (released
+            # tendons, slack on a real robot). Steps in the common modes cost COMMON_MODE_COST^2 times
+            # more, so the bends reach the target and the lengths change only where bends cannot.
+            # Those steps are long from the straight robot (its lateral Jacobian is small): capped.
+            B, cap = np.concatenate([D, C / COMMON_MODE_COST], axis=1), MAX_STEP_M
         else:
             B = np.eye(n)
         lam2 = (damping * self.robot.length) ** 2
@@ -852,7 +872,9 @@ class CalibratedModel:
             JB = jacobian(q) @ B                                # (..., 3, n')
             JJt = JB @ np.swapaxes(JB, -1, -2) + lam2 * np.eye(3)
             dz = np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, e[..., None])[..., 0])
-            q = np.clip(q + dz @ B.T, lo, hi)
+            dq = dz @ B.T
+            big = np.max(np.abs(dq), axis=-1, keepdims=True)
+            q = np.clip(q + dq * np.minimum(1.0, cap / np.maximum(big, 1e-300)), lo, hi)
         if self.backbone.equilibrium:
             q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
         return q, used

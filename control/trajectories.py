@@ -297,7 +297,12 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common
     bends (each segment's displacements sum to zero: the nominal CC bend at
     constant length) plus a common-mode pull ``c >= 0`` per segment that
     starts at 0, grows over the first third of the run in small steps and
-    then swings between 0 and ``common_max`` of the segment's length.
+    then swings between 0 and ``common_max`` of the segment's length. On a
+    robot of several segments each segment after the first turns against the
+    first and swings between straight and its full share of the bend, and each
+    segment's common mode swings a quarter period after the one before it: the
+    segments' bends and shortenings vary independently, so that each
+    segment's own parameters are seen (one segment: the plain spiral).
 
     Why: on a spring backbone the common mode shortens the robot (what the
     extensible model needs to see), on an inextensible rod it only raises
@@ -343,18 +348,30 @@ def excitation_trajectory(robot: Robot, n_samples: int, hold_s: float, *, common
     u = np.linspace(0, 1, n_samples)
     L = np.array([s.length for s in robot.segments])
     theta_max = L / 0.14
-    theta = np.sqrt(u)[:, None] * theta_max * 1.05 * bend_fraction
-    phi = np.repeat((2 * np.pi * 2.5 * u - np.pi)[:, None], m, 1)
+    # segment j > 0 turns against the first and swings between straight and its full bend (rates:
+    # :func:`_segment_rates`), so that each segment's bend is excited on its own:
+    # a spiral with every segment alike leaves the segments' lengths and offsets confounded
+    turns, swings = _segment_rates(m)
+    swing_bend = 0.5 * (1 + np.cos(2 * np.pi * swings * u[:, None]))
+    theta = np.sqrt(u)[:, None] * theta_max * 1.05 * bend_fraction * swing_bend
+    phi = (2 * np.pi * 2.5 * u - np.pi)[:, None] + 2 * np.pi * turns * u[:, None]
     ell = np.tile(L, (n_samples, 1))
     bend = from_arcs("excitation", robot, np.arange(n_samples) * hold_s, theta / ell, phi, ell)
     # envelope: 0 -> 1 over the first third in steps of a sixth, times a swing between 0 and 1
     envelope = np.minimum(np.ceil(np.minimum(3 * u, 1) * 6) / 6, 1.0)
-    swing = 0.5 * (1 - np.cos(2 * np.pi * 3.3 * u))
-    common = (envelope * swing)[:, None] * common_max * L                    # (K, m), m of displacement
+    # each segment's swing a quarter period after the one before it: their shortenings are told apart
+    swing = 0.5 * (1 - np.cos(2 * np.pi * 3.3 * u[:, None] - 0.5 * np.pi * np.arange(m)))
+    common = envelope[:, None] * swing * common_max * L                      # (K, m), m of displacement
     q = bend.q + common[:, robot.tendon_segment]
     # the desired tips of the extensible model (the common mode shortens it): only recorded, never servoed
     tip = from_arcs("excitation", robot, bend.t_s, theta / (ell - common), phi, ell - common).tip
     return replace(bend, q=q, tip=tip, common=common)
+
+
+def _segment_rates(m: int):
+    """Per segment: turns against the first segment's phi and swings of its bend over a spiral (0 for the first)."""
+    j = np.arange(m)
+    return 1.5 * j, 1.7 * j
 
 
 def settling_holds(traj: Trajectory, speed: float, *, min_hold_s: float, settle_s: float = 0.8) -> Trajectory:

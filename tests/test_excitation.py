@@ -104,3 +104,42 @@ def test_a_test_run_controller_does_not_back_off(robot):
     lim = Limits.from_robot(robot)
     assert not OpenLoop(m, lim).back_off(1.0, 0)
     assert not TaskSpacePI(m, lim).back_off(1.0, 0)
+
+
+def _bend_coords(traj, robot):
+    """Each sample's bend (theta cos phi, theta sin phi) per segment, (K, 2 m)."""
+    kappa, phi, ell = K.arcs_from_displacements(traj.q - traj.common[:, robot.tendon_segment], robot, tol=None)
+    theta = kappa * ell
+    return np.concatenate([theta * np.cos(phi), theta * np.sin(phi)], axis=1)
+
+
+@pytest.mark.parametrize("name", ["seed_two_segment", "seed_three_segment"])
+def test_a_multi_segment_spiral_bends_and_shortens_each_segment_on_its_own(name):
+    # every segment alike (one phi, thetas in proportion) left the bends on a 2D plane of the 2m-dimensional
+    # bend space: the segments' parameters were confounded (a two-segment session's open loop 3.5 mm)
+    multi = builtin_robot(name)
+    m = len(multi.segments)
+    traj = excitation_trajectory(multi, 60, 1.2)
+    s = np.linalg.svd(_bend_coords(traj, multi), compute_uv=False)
+    assert s[-1] > 0.2 * s[0]                          # all 2 m bend directions, none much weaker
+    # the segments' shortenings are not in proportion either
+    c = traj.common / np.array([seg.length for seg in multi.segments])
+    assert np.linalg.matrix_rank(c, tol=1e-3 * np.abs(c).max()) == m
+    # and it stays as safe: pure bends of at most half the seed's, a non-negative common mode
+    assert np.all(traj.common >= 0) and traj.common.max() <= 0.02 * max(seg.length for seg in multi.segments)
+    theta = np.hypot(*np.split(_bend_coords(traj, multi), 2, axis=1))
+    assert np.all(theta <= 0.525 * np.array([seg.length for seg in multi.segments]) / 0.14 + 1e-9)
+
+
+def test_a_one_segment_spiral_is_the_plain_spiral(robot):
+    # the per-segment turns and swings start at the second segment: the seed robot's spiral is unchanged
+    traj = excitation_trajectory(robot, 36, 1.2)
+    u = np.linspace(0, 1, 36)
+    L = robot.segments[0].length
+    theta = np.sqrt(u) * L / 0.14 * 1.05 * 0.5
+    plain = from_arcs("plain", robot, u, (theta / L)[:, None], (2 * np.pi * 2.5 * u - np.pi)[:, None],
+                      np.full((36, 1), L))
+    np.testing.assert_allclose(traj.q - traj.common[:, robot.tendon_segment], plain.q, atol=1e-12)
+    envelope = np.minimum(np.ceil(np.minimum(3 * u, 1) * 6) / 6, 1.0)
+    np.testing.assert_allclose(traj.common[:, 0], envelope * 0.5 * (1 - np.cos(2 * np.pi * 3.3 * u)) * 0.02 * L,
+                               atol=1e-15)

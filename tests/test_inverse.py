@@ -90,3 +90,24 @@ def test_work_is_bounded_off_the_surface_for_every_kind(robot):
             assert np.all(q >= limits.q_min - 1e-12) and np.all(q <= limits.q_max + 1e-12)
             e = np.linalg.norm(model.tip(q) - target)
             assert e <= np.linalg.norm(model.tip(np.zeros(3)) - target) + 1e-9
+
+
+def test_a_two_segment_extensible_inverse_bends_to_its_targets_and_keeps_each_segments_length():
+    # 6 tendons for a 3D target: 3 directions are free. Targets made by random bends at constant length
+    # (each segment's tendons sum to zero) lie on the constant-length set, so the inverse can reach them by
+    # bending alone; the plain minimum-norm step released some tendons by tens of mm there instead (a
+    # lengthened segment, slack tendons on the spring plant) and threw the straight robot past a half turn.
+    from tdcr.calib import kinematics as K
+    two = builtin_robot("seed_two_segment")
+    model = CalibratedModel.nominal(two, kind="extensible")
+    L = np.array([s.length for s in two.segments])
+    rng = np.random.default_rng(3)
+    theta = rng.uniform(0.1, 0.8, (20, 2)) * L / 0.14
+    phi = rng.uniform(-np.pi, np.pi, (20, 2))
+    q_true = K.displacements_from_arcs(theta / L, phi, np.tile(L, (20, 1)), two)
+    target = model.tip(q_true)
+    q = model.inverse(target)
+    np.testing.assert_allclose(model.tip(q), target, atol=1e-8)
+    _, _, ell = K.arcs_from_displacements(q, two, tol=None)
+    # within 1 mm (0.2 mm here); the unweighted step changed them by up to 5 mm on these targets
+    np.testing.assert_allclose(ell, np.tile(L, (20, 1)), atol=1e-3)

@@ -17,13 +17,17 @@ from tdcr.control.exceptions import InputError
 from tdcr.control.recording import MODES
 from tdcr.control.rigs import Faults, RigOptions
 
-__all__ = ["SessionOptions", "MODES", "MAX_FPS", "MIN_FIT_SAMPLES", "Flag", "flag_specs", "options_from_args", "check_quick", "MIN_QUICK_SAMPLES"]
+__all__ = ["SessionOptions", "MODES", "MAX_FPS", "MIN_FIT_SAMPLES",
+           "EXCITATION_SAMPLES_PER_PARAMETER", "Flag", "flag_specs", "options_from_args", "check_quick", "MIN_QUICK_SAMPLES"]
 
 #: Highest --fps accepted (Hz): the cameras of a real rig do 30 to 120, and a virtual session's work grows
 #: with the frame rate.
 MAX_FPS = 240.0
 #: Fewer settled excitation holds than this cannot identify the session model's parameters.
 MIN_FIT_SAMPLES = 12
+# Spiral configurations per free parameter of the session's fit: the seed robot's 36 for its 16 (the
+# inextensible fit's with backlash), a multi-segment robot's in proportion
+EXCITATION_SAMPLES_PER_PARAMETER = 2.25
 
 
 #: Fewest test samples a ``--quick N`` session may keep: fewer is no RMSE worth a number.
@@ -152,8 +156,10 @@ class SessionOptions:
         chosen), ``extensible`` or ``inextensible``.
     strict : bool
         Exit non-zero when the session warns that calibration or feedback made things worse.
-    excitation_samples : int
-        Configurations held during the excitation run.
+    excitation_samples : int or None
+        Configurations held during the excitation run (half in ``quick``); None:
+        :data:`EXCITATION_SAMPLES_PER_PARAMETER` times the free parameters of the richer backbone kind's
+        fit (:func:`tdcr.control.session.steps.spiral_samples`).
     hold_s : float
         Shortest hold per excitation configuration (s); longer where the actuators need the time to get
         there and settle.
@@ -221,7 +227,7 @@ class SessionOptions:
                                    choices=("auto", "extensible", "inextensible")))
     strict: bool = _opt(False, _flag("--strict", "exit 1 when calibration is worse than nominal on held-out data "
                                      "or the closed loop is worse than the open loop", action="store_true"))
-    excitation_samples: int = 36
+    excitation_samples: int | None = None
     hold_s: float = 1.2
     task_rounds: int = _opt(4, _flag("--task-rounds", "at most N rounds of excitation along the test trajectory's "
                                      "displacements after the spiral, while each round improves the held-out "

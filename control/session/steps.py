@@ -7,22 +7,26 @@ folder with the same inputs (``--resume``) is read back instead of run.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tdcr.calib.fit import n_free_parameters
+from tdcr.calib.model import KINDS
 from tdcr.calib.recipe import fit_session_model, ray_errors
 from tdcr.calib.robot import Robot
+from tdcr.calib.specs import excitation_spec
 from tdcr.control.controllers import ExcitationPlayback, Limits
 from tdcr.control.exceptions import InputError, RigFault
 from tdcr.control.eyes import make_eyes
 from tdcr.control.run import run_trajectory, settled_pairs
-from tdcr.control.session.options import MIN_FIT_SAMPLES, SessionOptions
+from tdcr.control.session.options import EXCITATION_SAMPLES_PER_PARAMETER, MIN_FIT_SAMPLES, SessionOptions
 from tdcr.control.trajectories import Trajectory, excitation_trajectory, settling_holds, task_excitation, with_lead_in
 from tdcr.tracking.camera import camera_center
 
-__all__ = ["SessionContext", "RigSpec", "spiral_excitation", "session_limits", "check_one_camera", "files_in", "cameras_step",
+__all__ = ["SessionContext", "RigSpec", "spiral_excitation", "spiral_samples", "session_limits", "check_one_camera", "files_in", "cameras_step",
            "excitation_step", "task_step", "one_camera_center"]
 
 
@@ -182,8 +186,31 @@ def spiral_excitation(robot: Robot, opts: SessionOptions) -> Trajectory:
     -------
     Trajectory
     """
-    exc = excitation_trajectory(robot, max(12, opts.excitation_samples // (2 if opts.quick else 1)), opts.hold_s)
+    exc = excitation_trajectory(robot, spiral_samples(robot, opts), opts.hold_s)
     return settling_holds(exc, robot.actuators.speed, min_hold_s=opts.hold_s)
+
+
+def spiral_samples(robot: Robot, opts: SessionOptions) -> int:
+    """Configurations of the spiral: ``opts.excitation_samples`` or, by default, a number sized to the fit.
+
+    By default :data:`EXCITATION_SAMPLES_PER_PARAMETER` per free parameter of the richer of the two
+    backbone kinds' fits (:func:`tdcr.calib.specs.excitation_spec` with backlash, fitted to points):
+    36 for the seed robot's 16, 59 for a two-segment robot's 26. Half (at least 12) in a quick session.
+
+    Parameters
+    ----------
+    robot : Robot
+    opts : SessionOptions
+
+    Returns
+    -------
+    int
+    """
+    n = opts.excitation_samples
+    if n is None:
+        k = max(n_free_parameters(robot, excitation_spec(kind, hysteresis=True)) for kind in KINDS)
+        n = math.ceil(EXCITATION_SAMPLES_PER_PARAMETER * k)
+    return max(12, int(n) // (2 if opts.quick else 1))
 
 
 def fit_eyes(cameras, robot: Robot):
