@@ -49,6 +49,8 @@ _POST = ("base", "marker")
 _LIFTED = ("friction",)
 # Scale-like groups, fitted as their logarithm (positive, and a relative step means the same at any size).
 _LOG = ("stiffness", "slack_width", "tendon")
+# Every residual of a trial step the model cannot evaluate (m): far above any real tip error
+_INVALID_RESIDUAL_M = 1.0
 _START_INSIDE = 0.02
 
 
@@ -492,7 +494,15 @@ class _Problem:
     def residual(self, x):
         self.nfev += 1
         model = self.p.model_of(x)
-        e = self._perp(self._post(model, self._tip2base(model, update=True)) - self.tip).ravel()
+        try:
+            T = self._tip2base(model, update=True)
+        except InputError:
+            # a trial step whose parameters no arc explains for some sample (extensible: an arc length
+            # <= 0 where a short segment's tendons are pulled far): the worst residual there is, so the
+            # trust region rejects the step and shrinks instead of the whole fit stopping
+            n_body = 0 if self.body is None else int(self.seen.sum())
+            return np.full(3 * len(self.q) + n_body + self.has_prior.size, _INVALID_RESIDUAL_M)
+        e = self._perp(self._post(model, T) - self.tip).ravel()
         return np.concatenate([e, self._body(model), self.prior_w[self.has_prior] * (x - self.x0_prior)[self.has_prior]])
 
     def _perp(self, e):
@@ -546,7 +556,14 @@ class _Problem:
                 dg = self._force(mk, w0) - g0
                 T = self._T_from_w(mk, w0 - np.einsum("nab,nb->na", Hinv, dg))
             else:
-                T = self._tip2base(mk, update=False)
+                try:
+                    T = self._tip2base(mk, update=False)
+                except InputError:
+                    # x is on the edge of what the model can evaluate (see residual): difference backwards
+                    h = -h
+                    xk[k_] = x[k_] + h
+                    mk = self.p.model_of(xk)
+                    T = self._tip2base(mk, update=False)
             J[: f0.size, k_] = self._perp((self._post(mk, T).ravel() - f0).reshape(-1, 3) / h).ravel()
             if b0.size:
                 J[f0.size: f0.size + b0.size, k_] = (self._body(mk) - b0) / h

@@ -845,22 +845,39 @@ class CalibratedModel:
         # each segment's common mode (unit columns) and an orthonormal basis of the differential modes
         C = np.stack([(seg_of == j) / math.sqrt(np.sum(seg_of == j)) for j in range(m)], axis=1)
         D = np.linalg.svd(np.eye(n) - C @ C.T)[0][:, : n - m]
-        cap = np.inf
         if self.backbone.equilibrium and not compress:
-            B = D
+            phases = [(D, np.inf, stall)]
         elif m > 1 and not self.backbone.equilibrium:
             # extensible, several segments: a 3D target leaves n - 3 directions free, and the plain
             # minimum-norm step spends them on lengthening one segment and shortening another (released
             # tendons, slack on a real robot). Steps in the common modes cost COMMON_MODE_COST^2 times
-            # more, so the bends reach the target and the lengths change only where bends cannot.
-            # Those steps are long from the straight robot (its lateral Jacobian is small): capped.
-            B, cap = np.concatenate([D, C / COMMON_MODE_COST], axis=1), MAX_STEP_M
+            # more, so the bends reach the target and the lengths change only where bends cannot;
+            # those steps are long from the straight robot (its lateral Jacobian is small): capped.
+            # Where they stop short (a short robot's bends are far from linear over a step), the plain
+            # steps go on from there.
+            weighted = np.concatenate([D, C / COMMON_MODE_COST], axis=1)
+            phases = [(weighted, MAX_STEP_M, 1e-3 if stall is None else stall), (np.eye(n), np.inf, stall)]
         else:
-            B = np.eye(n)
+            phases = [(np.eye(n), np.inf, stall)]
         lam2 = (damping * self.robot.length) ** 2
-        worst, idle, patience = np.inf, 0, 2
         used = 0
-        for used in range(1, iterations + 1):  # noqa: B007 (the count is returned)
+        for B, cap, phase_stall in phases:
+            q, used, err = self._dls(tip, jacobian, target, q, B, cap, lam2, pretension, lo, hi, iterations - used,
+                                     tol, phase_stall, compress, used)
+            if err < tol:
+                break
+        if self.backbone.equilibrium:
+            q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
+        return q, used
+
+    def _dls(self, tip, jacobian, target, q, B, cap, lam2, pretension, lo, hi, iterations, tol, stall, compress,
+             used):
+        """Damped least-squares steps ``dq = B dz`` (each at most ``cap`` on any tendon) until ``tol``, a
+        stall or ``iterations``; (q, iterations used in all, worst tip error)."""
+        worst, idle, patience = np.inf, 0, 2
+        err = np.inf
+        for _ in range(max(iterations, 0)):
+            used += 1                     # iterations are counted as checks of the error, the last included
             if self.backbone.equilibrium:
                 q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
             e = target - tip(q)
@@ -875,9 +892,7 @@ class CalibratedModel:
             dq = dz @ B.T
             big = np.max(np.abs(dq), axis=-1, keepdims=True)
             q = np.clip(q + dq * np.minimum(1.0, cap / np.maximum(big, 1e-300)), lo, hi)
-        if self.backbone.equilibrium:
-            q = self._set_pretension(q, pretension, lo, hi, floor_only=compress)
-        return q, used
+        return q, used, err
 
     def _tip_from_bend(self, w):
         """Inextensible model without compression: tip marker (..., 3) in the sensor frame from bends (..., m, 2)."""
