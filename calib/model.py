@@ -123,6 +123,8 @@ _FORMAT = "tdcr.calibrated_model"
 COMMON_MODE_COST = 10.0
 # Largest tendon step of one such iteration (m): a far target cannot throw it past a half turn.
 MAX_STEP_M = 5e-3
+# Common mode left (m) below which such an inverse counts as relaxed (see CalibratedModel._dls)
+RELAXED_M = 1e-6
 
 
 @dataclass(frozen=True)
@@ -846,7 +848,7 @@ class CalibratedModel:
         C = np.stack([(seg_of == j) / math.sqrt(np.sum(seg_of == j)) for j in range(m)], axis=1)
         D = np.linalg.svd(np.eye(n) - C @ C.T)[0][:, : n - m]
         if self.backbone.equilibrium and not compress:
-            phases = [(D, np.inf, stall)]
+            phases = [(D, np.inf, stall, None)]
         elif m > 1 and not self.backbone.equilibrium:
             # extensible, several segments: a 3D target leaves n - 3 directions free, and the plain
             # minimum-norm step spends them on lengthening one segment and shortening another (released
@@ -855,15 +857,18 @@ class CalibratedModel:
             # those steps are long from the straight robot (its lateral Jacobian is small): capped.
             # Where they stop short (a short robot's bends are far from linear over a step), the plain
             # steps go on from there.
+            # Each step also relaxes the common modes toward zero inside the steps' null space (what a
+            # warm start from another solution, or a controller's correction, left there stays otherwise:
+            # a closed loop walked a segment's common mode to 20 mm along a run).
             weighted = np.concatenate([D, C / COMMON_MODE_COST], axis=1)
-            phases = [(weighted, MAX_STEP_M, 1e-3 if stall is None else stall), (np.eye(n), np.inf, stall)]
+            phases = [(weighted, MAX_STEP_M, 1e-3 if stall is None else stall, C), (np.eye(n), np.inf, stall, None)]
         else:
-            phases = [(np.eye(n), np.inf, stall)]
+            phases = [(np.eye(n), np.inf, stall, None)]
         lam2 = (damping * self.robot.length) ** 2
         used = 0
-        for B, cap, phase_stall in phases:
+        for B, cap, phase_stall, relax in phases:
             q, used, err = self._dls(tip, jacobian, target, q, B, cap, lam2, pretension, lo, hi, iterations - used,
-                                     tol, phase_stall, compress, used)
+                                     tol, phase_stall, compress, used, relax)
             if err < tol:
                 break
         if self.backbone.equilibrium:
@@ -871,9 +876,10 @@ class CalibratedModel:
         return q, used
 
     def _dls(self, tip, jacobian, target, q, B, cap, lam2, pretension, lo, hi, iterations, tol, stall, compress,
-             used):
+             used, relax=None):
         """Damped least-squares steps ``dq = B dz`` (each at most ``cap`` on any tendon) until ``tol``, a
-        stall or ``iterations``; (q, iterations used in all, worst tip error)."""
+        stall or ``iterations``; (q, iterations used in all, worst tip error). With ``relax`` (n, m: the
+        last m columns of B scaled), half of ``relax^T q`` is also removed per step inside the null space."""
         worst, idle, patience = np.inf, 0, 2
         err = np.inf
         for _ in range(max(iterations, 0)):
@@ -884,11 +890,19 @@ class CalibratedModel:
             err = np.max(np.abs(e), initial=0.0)
             if stall is not None:
                 worst, idle = (err, 0) if err < worst * (1 - stall) else (worst, idle + 1)
-            if err < tol or idle >= patience:
+            left = 0.0 if relax is None else np.max(np.abs(q @ relax), initial=0.0)
+            if (err < tol and left < RELAXED_M) or idle >= patience:
                 break                     # reached, or no longer improving: the nearest reachable point
             JB = jacobian(q) @ B                                # (..., 3, n')
             JJt = JB @ np.swapaxes(JB, -1, -2) + lam2 * np.eye(3)
             dz = np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, e[..., None])[..., 0])
+            if relax is not None:
+                # secondary task: common modes -> 0, projected on the null space of the primary step
+                # (B's common columns are C / COMMON_MODE_COST, so a z step of -c COST moves them by -c)
+                sz = np.zeros(dz.shape)
+                sz[..., -relax.shape[1]:] = -0.5 * COMMON_MODE_COST * (q @ relax)
+                sz = sz - np.einsum("...ji,...j->...i", JB, np.linalg.solve(JJt, JB @ sz[..., None])[..., 0])
+                dz = dz + sz
             dq = dz @ B.T
             big = np.max(np.abs(dq), axis=-1, keepdims=True)
             q = np.clip(q + dq * np.minimum(1.0, cap / np.maximum(big, 1e-300)), lo, hi)

@@ -111,3 +111,22 @@ def test_a_two_segment_extensible_inverse_bends_to_its_targets_and_keeps_each_se
     _, _, ell = K.arcs_from_displacements(q, two, tol=None)
     # within 1 mm (0.2 mm here); the unweighted step changed them by up to 5 mm on these targets
     np.testing.assert_allclose(ell, np.tile(L, (20, 1)), atol=1e-3)
+
+
+def test_a_two_segment_extensible_inverse_relaxes_a_warm_starts_common_mode():
+    # a controller warm-starts every inverse from its last command: whatever common mode that held (a
+    # correction of the last target, another solution) must not stay, or a closed loop walks it along a run
+    from tdcr.calib import kinematics as K
+    two = builtin_robot("seed_two_segment")
+    model = CalibratedModel.nominal(two, kind="extensible")
+    L = np.array([s.length for s in two.segments])
+    rng = np.random.default_rng(4)
+    theta = rng.uniform(0.1, 0.8, (10, 2)) * L / 0.14
+    phi = rng.uniform(-np.pi, np.pi, (10, 2))
+    q_true = K.displacements_from_arcs(theta / L, phi, np.tile(L, (10, 1)), two)
+    target = model.tip(q_true)
+    common = rng.uniform(2e-3, 8e-3, (10, 2))[:, two.tendon_segment]      # each segment shortened 2-8 mm
+    q = model.inverse(target, q_true + common)
+    np.testing.assert_allclose(model.tip(q), target, atol=1e-8)
+    _, _, ell = K.arcs_from_displacements(q, two, tol=None)
+    np.testing.assert_allclose(ell, np.tile(L, (10, 1)), atol=1e-3)
