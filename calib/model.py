@@ -742,8 +742,10 @@ class CalibratedModel:
         The extensible model of several segments is redundant (n tendons, a 3D
         target): its steps weigh each segment's common mode ``COMMON_MODE_COST``
         times its bends, so the bends reach the target and a segment's length
-        changes only where bending cannot (released tendons go slack), and a
-        step moves no tendon by more than ``MAX_STEP_M``.
+        changes only where bending cannot (released tendons go slack); each
+        step also takes the common modes toward zero inside the tip's null
+        space (so a warm start leaves none behind) and moves no tendon by more
+        than ``MAX_STEP_M``; where those steps stop short, plain ones go on.
 
         Parameters
         ----------
