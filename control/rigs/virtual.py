@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -450,29 +451,49 @@ def calibrate_rendered_cameras(robot: Robot, true_cameras, renderers, out, *, n_
     board = Chessboard(9, 6, 0.025)
     target = default_target(robot.length, robot.markers[0].offset[1] if robot.markers else 0.0)
     rng = np.random.default_rng(seed)
-    cams, report = [], []
+    # every camera's board poses drawn first, in camera order (the same poses whatever runs in parallel)
+    poses = [[board_pose(rng, board) for _ in range(n_views)] for _ in true_cameras]
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
     from tdcr.control.console import progress_bar
-    for k, (true, renderer) in enumerate(zip(true_cameras, renderers)):
-        # n views rendered, their corners searched, then the calibration itself
-        with progress_bar(2 * n_views + 1, f"camera {k} calibration", unit="step", every_s=10.0) as bar:
-            views = []
-            for _ in range(n_views):
-                views.append(renderer.render_board_view(board, board_pose(rng, board)))
+    lock = threading.Lock()
+
+    def one(k, bar):
+        true, renderer = true_cameras[k], renderers[k]
+
+        def step():
+            with lock:
                 bar.update(1)
-            cam, rep = calibrate_intrinsics(views, board, on_view=lambda: bar.update(1))
-            bar.update(1)
+
+        # n views rendered, their corners searched, then the calibration itself
+        views = []
+        for pose in poses[k]:
+            views.append(renderer.render_board_view(board, pose))
+            step()
+        cam, rep = calibrate_intrinsics(views, board, on_view=step)
+        step()
         T = extrinsics_from_target(cam, renderer.render_target(target), target)
         cam = cam.with_extrinsics(T)
-        save_camera(cam, out / f"camera{k}.yaml")
-        cams.append(cam)
         R_err = true.base2camera[:3, :3].T @ T[:3, :3]
-        report.append({
+        return cam, {
             "camera": k, "views_used": len(rep.used), "views_rejected": len(rep.rejected),
             "reprojection_rms_px": float(rep.rms_px),
             "focal_error_rel": float(cam.focal_px / true.focal_px - 1),
             "rotation_error_deg": float(np.degrees(np.arccos(np.clip((np.trace(R_err) - 1) / 2, -1, 1)))),
             "centre_error_m": float(np.linalg.norm(camera_center(cam) - camera_center(true))),
-        })
+        }
+
+    # one thread per camera: OpenCV's finders and calibrateCamera release the GIL, so two cameras take the
+    # time of one on two cores; each camera's result depends only on its own views
+    n = len(true_cameras)
+    with progress_bar(n * (2 * n_views + 1), f"{n} camera calibration{'s' if n > 1 else ''}", unit="step",
+                      every_s=10.0) as bar, ThreadPoolExecutor(max_workers=max(1, min(n, os.cpu_count() or 1)),
+                                                               thread_name_prefix="calibrate") as pool:
+        done = list(pool.map(lambda k: one(k, bar), range(n)))
+    cams, report = [c for c, _ in done], [r for _, r in done]
+    for k, cam in enumerate(cams):
+        save_camera(cam, out / f"camera{k}.yaml")
     return cams, {"cameras": report}
 
 def run_open_loop(rig: Rig, traj, writer=None, duration: float | None = None, *, interpolate: bool = False):
