@@ -73,7 +73,7 @@ def _previous_release(tmp: Path) -> Path | None:
                              capture_output=True, check=True).stdout
     except (OSError, subprocess.CalledProcessError):
         return None
-    root = tmp / "previous"
+    root = tmp / "previous_release"
     (root / "src").mkdir(parents=True)
     with tarfile.open(fileobj=io.BytesIO(tar)) as t:
         t.extractall(root / "src", filter="data")
@@ -90,8 +90,11 @@ def _cli_session(pythonpath: Path | None, args: list[str], out: Path) -> tuple[d
         env["PYTHONPATH"] = str(pythonpath)
     kids = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "tdcr.control.cli", "session", *args, "--out", str(out)], env=env,
-                   check=True, capture_output=True)
+    p = subprocess.run([sys.executable, "-m", "tdcr.control.cli", "session", *args, "--out", str(out)], env=env,
+                       capture_output=True, text=True)
+    if p.returncode != 0:
+        raise RuntimeError(f"tdcr session {' '.join(args)} ({'this version' if pythonpath is None else pythonpath}) "
+                           f"exited {p.returncode}: {p.stderr[-3000:]}")
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = after.ru_utime + after.ru_stime - kids.ru_utime - kids.ru_stime
@@ -121,8 +124,8 @@ def previous_rows(quick: bool, tmp: Path) -> list[dict]:
     tag = f"seed 0, {'quick' if quick else 'default'} session; baseline {PREVIOUS}, the previous release"
     figs = {}
     for who, path in (("previous", prev), ("now", None)):
-        report, wall, cpu = _cli_session(path, args, tmp / who)
-        figs[who] = (wall, cpu, measured_robot_time(tmp / who, report["modes"]))
+        report, wall, cpu = _cli_session(path, args, tmp / f"session_{who}")
+        figs[who] = (wall, cpu, measured_robot_time(tmp / f"session_{who}", report["modes"]))
     out = []
     for i, (what, unit) in enumerate((("wall time", "s"), ("CPU time (with its workers)", "s"))):
         out.append({"figure": f"session {what} ({tag})", "value": figs["now"][i], "unit": unit,
