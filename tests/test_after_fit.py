@@ -25,6 +25,15 @@ def calibrated(tmp_path_factory):
     return out
 
 
+def test_unchanged_the_closed_loop_passes_the_deadband_and_vision_agrees(calibrated):
+    # issue 20: the actuators stop within 0.05 mm of their command; the loop must still put the tip within
+    # 0.10 mm, as the cameras measure it to 0.05 mm
+    m = json.loads((calibrated / "report.json").read_text())["modes"]
+    cl = m["closed_loop"]
+    assert cl["rmse_true_m"] <= 0.10e-3 < m["open_loop_calibrated"]["rmse_true_m"]
+    assert abs(cl["rmse_vision_m"] - cl["rmse_true_m"]) <= 0.05e-3
+
+
 @pytest.mark.parametrize("change", ["payload:0.02", "creep:1:0.5", "bump:0.5,0.3"])
 def test_the_closed_loop_holds_the_tip_after_a_change_the_fit_never_saw(calibrated, tmp_path, change):
     out = tmp_path / "s"

@@ -57,8 +57,30 @@ def test_one_camera_calibrates_from_rays(tmp_path):
     assert report["fit"]["held_out"]["metric"] == "distance to the camera ray"
     # issue 12 measured 81.8 mm calibrated and 77.3 mm closed loop (quick 8) before the ray fit
     assert m["open_loop_calibrated"]["rmse_true_m"] < 3.5e-3
-    assert m["closed_loop"]["rmse_true_m"] < 3.5e-3
+    # issue 20: the loop corrects across the ray what the camera sees, the depth is the model's
+    assert m["closed_loop"]["rmse_true_m"] <= 0.5e-3 < m["open_loop_calibrated"]["rmse_true_m"]
     assert m["open_loop_calibrated"]["rmse_true_m"] < m["open_loop_nominal"]["rmse_true_m"] / 3
+
+
+def test_on_the_rod_the_closed_loop_beats_the_open_loop_where_the_targets_are_reachable(rod_session, tmp_path):
+    # the seed trajectory's targets moved to the nearest tip the rod session's calibrated model reaches
+    # within the actuator limits (docs/closed_loop.md): a trajectory inside the calibrated reachable set
+    from tdcr.calib.hybrid import model_from_dict
+    from tdcr.control.controllers import Limits
+    from tdcr.control.trajectories import seed_bend
+    out, _ = rod_session
+    model = model_from_dict(json.loads((out / "fit.json").read_text())["model"])
+    lim = Limits.from_robot(ROBOT)
+    traj = seed_bend(ROBOT)
+    tip = model.tip(model.inverse(traj.tip, q_min=lim.q_min, q_max=lim.q_max, pretension=lim.pretension))
+    csv_path = tmp_path / "reachable.csv"
+    csv_path.write_text("t_s,x_m,y_m,z_m\n" + "".join(f"{float(t)!r},{float(p[0])!r},{float(p[1])!r},{float(p[2])!r}\n"
+                                                    for t, p in zip(traj.t_s, tip)))
+    opts = SessionOptions(plant="rod", quick=8, video=False, rerun=False, progress=False, trajectory=str(csv_path),
+                          modes=("open_loop_calibrated", "closed_loop"))
+    m = run_session(tmp_path / "s", ROBOT, opts)["modes"]
+    assert m["closed_loop"]["rmse_floor_m"] < 0.1e-3                         # the targets are in reach
+    assert m["closed_loop"]["rmse_true_m"] < 0.7 * m["open_loop_calibrated"]["rmse_true_m"]
 
 
 def test_strict_fails_a_session_whose_closed_loop_is_worse(tmp_path, capsys):
