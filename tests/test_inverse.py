@@ -92,20 +92,28 @@ def test_work_is_bounded_off_the_surface_for_every_kind(robot):
             assert e <= np.linalg.norm(model.tip(np.zeros(3)) - target) + 1e-9
 
 
+def _bent_at_constant_length(n, rng):
+    """The two-segment robot's nominal extensible model and n random bends at each segment's own length.
+
+    Returns the robot, the model, the segments' lengths, the displacements and their tips.
+    """
+    from tdcr.calib import kinematics as K
+    two = builtin_robot("seed_two_segment")
+    model = CalibratedModel.nominal(two, kind="extensible")
+    L = np.array([s.length for s in two.segments])
+    theta = rng.uniform(0.1, 0.8, (n, 2)) * L / 0.14
+    phi = rng.uniform(-np.pi, np.pi, (n, 2))
+    q_true = K.displacements_from_arcs(theta / L, phi, np.tile(L, (n, 1)), two)
+    return two, model, L, q_true, model.tip(q_true)
+
+
 def test_a_two_segment_extensible_inverse_bends_to_its_targets_and_keeps_each_segments_length():
     # 6 tendons for a 3D target: 3 directions are free. Targets made by random bends at constant length
     # (each segment's tendons sum to zero) lie on the constant-length set, so the inverse can reach them by
     # bending alone; the plain minimum-norm step released some tendons by tens of mm there instead (a
     # lengthened segment, slack tendons on the spring plant) and threw the straight robot past a half turn.
     from tdcr.calib import kinematics as K
-    two = builtin_robot("seed_two_segment")
-    model = CalibratedModel.nominal(two, kind="extensible")
-    L = np.array([s.length for s in two.segments])
-    rng = np.random.default_rng(3)
-    theta = rng.uniform(0.1, 0.8, (20, 2)) * L / 0.14
-    phi = rng.uniform(-np.pi, np.pi, (20, 2))
-    q_true = K.displacements_from_arcs(theta / L, phi, np.tile(L, (20, 1)), two)
-    target = model.tip(q_true)
+    two, model, L, _, target = _bent_at_constant_length(20, np.random.default_rng(3))
     q = model.inverse(target)
     np.testing.assert_allclose(model.tip(q), target, atol=1e-8)
     _, _, ell = K.arcs_from_displacements(q, two, tol=None)
@@ -117,14 +125,8 @@ def test_a_two_segment_extensible_inverse_relaxes_a_warm_starts_common_mode():
     # a controller warm-starts every inverse from its last command: whatever common mode that held (a
     # correction of the last target, another solution) must not stay, or a closed loop walks it along a run
     from tdcr.calib import kinematics as K
-    two = builtin_robot("seed_two_segment")
-    model = CalibratedModel.nominal(two, kind="extensible")
-    L = np.array([s.length for s in two.segments])
     rng = np.random.default_rng(4)
-    theta = rng.uniform(0.1, 0.8, (10, 2)) * L / 0.14
-    phi = rng.uniform(-np.pi, np.pi, (10, 2))
-    q_true = K.displacements_from_arcs(theta / L, phi, np.tile(L, (10, 1)), two)
-    target = model.tip(q_true)
+    two, model, L, q_true, target = _bent_at_constant_length(10, rng)
     common = rng.uniform(2e-3, 8e-3, (10, 2))[:, two.tendon_segment]      # each segment shortened 2-8 mm
     q = model.inverse(target, q_true + common)
     np.testing.assert_allclose(model.tip(q), target, atol=1e-8)
