@@ -204,7 +204,11 @@ def _pct(v):
 
 
 def _groups(r):
-    return ", ".join(f"{g} {'kept' if v['kept'] else 'dropped'} ({v['gain_m'] * 1e3:+.3f})"
+    def bought(v):
+        if "gain" not in v:
+            return f"{v['gain_m'] * 1e3:+.3f} mm"
+        return " / ".join(f"{100 * x:+.1f} %" for x in v["gain"].values())
+    return ", ".join(f"{g} {'kept' if v['kept'] else 'dropped'} ({bought(v)})"
                      for g, v in r["groups"].items()) or "none applicable"
 
 
@@ -224,7 +228,8 @@ def markdown(rows, extra) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     lines.append("")
     lines.append("Optional groups the default recipe's fit kept, and what each bought on held-out blocks of its "
-                 "own training data (mm, cross-validated tip RMSE without it minus with it):")
+                 "own training data (relative gain of the cross-validated tip RMSE, blocks in recording order / "
+                 "blocks of the workspace; kept when either is above the 0.5 % margin):")
     lines.append("")
     for r in rows:
         mem = "" if "memory_kept" not in r else f"; with the memory candidate the data kept {r['memory_kept'] or 'nothing'}"

@@ -6,17 +6,36 @@ the tendons have a toe (``slack_width``), whether they rub on the disks
 off their own radius (``through``) or are softer (``tendon``) differs between
 robots. :func:`select_groups` decides each candidate on the data being fitted:
 
-1. cut the fit data into ``n_blocks`` contiguous blocks in recording order,
-   never inside a pattern when the samples carry pattern labels
+1. cut the fit data into blocks of two kinds, the two questions new data can ask
+   of a fit: ``n_blocks`` contiguous blocks in recording order, never inside a
+   pattern when the samples carry pattern labels
    (:func:`tdcr.calib.hybrid.pattern_blocks`): a held-out block is a part of
-   the run the fit has not seen, as the next run is;
+   the run the fit has not seen, as the next run is (mostly the same
+   workspace); and blocks of the workspace (:func:`workspace_blocks`: the outer
+   third of the standardised q along its first principal axis, both ways, and
+   the outer third by distance from the median q): a held-out block is a
+   region the fit has not reached, as a test beyond the training workspace is;
 2. for each block, refit the physics without the block (warm from the fit on
    all samples, on at most ``n_max`` samples and ``max_nfev`` evaluations),
    then the same refit with one candidate group freed (started from the
    first: it can only fit the training data better), and score both on the block;
-3. keep a candidate when its cross-validated tip RMSE is below the base's by
-   more than ``margin`` (relative); the groups are judged one at a time
+3. per kind of block, the candidate's relative gain is
+   1 - cv_rmse(with it) / cv_rmse(without); keep it when its gain on at least
+   one kind is more than ``margin``. The groups are judged one at a time
    against the same base.
+
+Why both kinds, and why either: blocks in recording order measure how a fit
+does on the next stretch of the run (with pattern labels: on patterns it has
+not seen), mostly inside the same workspace, so they drop a group that is
+nearly redundant inside the data and matters beyond them; blocks of the
+workspace measure extrapolation and cannot see a pattern the run has not
+combined yet. The fit's data cannot say which question its user's next data
+will ask, and a group that only fits the training data better gains on
+neither. Checked on the training parts of the benchmark's splits only (each
+cut once more into a fit part and a held-out part of the same kind as its
+split, the test parts never used): the tendons' toe width paid on each held-out
+part, and it gained on one kind of block of its fit part each time while
+losing on the other, so the mean of the two gains dropped it each time.
 
 The report says which groups the data kept and what each bought on the
 held-out blocks.
@@ -33,11 +52,15 @@ from tdcr.calib.hysteresis import PlayOperators, default_radii, fit_play
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
 from tdcr.calib.specs import PRIORS, group_entry
+from tdcr.calib.uncertainty import spatial_folds
 
-__all__ = ["applicable", "spec_with", "select_groups", "fit_memory", "MEMORY"]
+__all__ = ["applicable", "spec_with", "select_groups", "workspace_blocks", "fit_memory", "MEMORY", "SCHEMES"]
 
 # the candidate that gives the model a memory (tdcr.calib.hysteresis) instead of a per-tendon backlash
 MEMORY = "memory"
+
+# the kinds of held-out block of select_groups: the next stretch of the run, a region beyond the data
+SCHEMES = ("recording", "workspace")
 
 
 def applicable(robot: Robot, spec: FitSpec, group: str) -> bool:
@@ -126,9 +149,34 @@ def _rmse(model, q, tip, d):
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
 
 
+def workspace_blocks(q, holdout: float = 1 / 3, n_axes: int = 1) -> list:
+    """Blocks of the workspace to hold out: the outer ``holdout`` of the standardised q along its first
+    ``n_axes`` principal axes (both ways) and by distance from the median q
+    (:func:`tdcr.calib.uncertainty.spatial_folds`).
+
+    Parameters
+    ----------
+    q : array_like, shape (N, n)
+        Displacements (m).
+    holdout : float
+        Fraction of the samples in each block.
+    n_axes : int
+        Principal axes used.
+
+    Returns
+    -------
+    list of ndarray of int
+        Sample indices of each block (sorted), the empty blocks left out.
+    """
+    q = np.asarray(q, float)
+    scale = q.std(0)
+    z = (q - q.mean(0)) / np.where(scale > 1e-12, scale, 1.0)
+    return [np.flatnonzero(m) for _, m in spatial_folds(z, holdout, n_axes) if 0 < m.sum() < len(q)]
+
+
 def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, candidates, *, direction=None,
-                  labels=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8, margin: float = 0.005,
-                  seed: int = 0):
+                  labels=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
+                  workspace_budget=(600, 6), margin: float = 0.005, schemes=SCHEMES, seed: int = 0):
     """Which candidate groups the data keep (the module docstring's procedure).
 
     Parameters
@@ -147,11 +195,20 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
         memory's state runs through the whole recording, held-out rows included, as it does on the robot).
     direction : array_like, shape (N, n), optional
     labels : sequence of str, optional
-        Pattern labels: blocks are cut only between patterns.
+        Pattern labels: the recording-order blocks are cut only between patterns.
     n_blocks, n_max, max_nfev : int
-        Blocks, samples per refit (at most) and evaluations per refit.
+        Recording-order blocks, samples per refit (at most) and evaluations per refit.
+    workspace_budget : (int, int)
+        Samples per refit (at most) and evaluations per refit on the workspace blocks: fewer evaluations,
+        so that the two kinds of block cost about 1.3 times what the recording-order blocks alone do
+        (on 400 samples instead of 600 the workspace blocks' gains changed sign on two of three fits of
+        real data: too few samples to compare groups).
     margin : float
-        Relative improvement of the cross-validated RMSE a group must buy to be kept.
+        Relative improvement of the cross-validated RMSE a group must buy on at least one kind of block
+        to be kept.
+    schemes : sequence of str
+        Kinds of held-out block, from :data:`SCHEMES` (``recording``: ``n_blocks`` blocks in
+        recording order; ``workspace``: :func:`workspace_blocks`).
     seed : int
         Seed of the subsamples.
 
@@ -159,41 +216,64 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
     -------
     kept : tuple of str
     report : dict
-        ``blocks``, ``cut`` (how the blocks were cut), ``base_cv_rmse_m``,
-        ``groups`` {group: {cv_rmse_m, gain_m (base - with), kept}}, ``skipped`` (not applicable).
+        ``blocks`` (all of them), ``cut`` (how the recording-order blocks were cut), ``schemes``
+        {scheme: number of blocks}, ``base_cv_rmse_m`` (over every held-out block), ``base_cv_m``
+        {scheme: RMSE}, ``groups`` {group: {cv_rmse_m, gain_m (base - with, over every block),
+        cv_m {scheme: RMSE}, gain {scheme: relative gain}, score (the larger), kept}}, ``skipped``
+        (not applicable).
     """
     q, tip = np.asarray(q, float), np.asarray(tip, float)
+    bad = [s for s in schemes if s not in SCHEMES]
+    if bad or not schemes:
+        raise ValueError(f"select_groups: schemes must be some of {SCHEMES}, got {tuple(schemes)}")
     d = None if direction is None else np.asarray(direction, float)
     at = (lambda idx: None) if d is None else (lambda idx: d[idx])
     todo = [g for g in candidates if g == MEMORY or applicable(robot, spec, g)]
     skipped = [g for g in candidates if g not in todo]
     patterns = None if labels is None else [pattern_of(str(v)) for v in labels]
-    blocks = pattern_blocks(len(q), n_blocks, patterns)
-    report = {"blocks": len(blocks), "cut": "between patterns" if patterns else "in recording order",
+    folds = {}
+    if "recording" in schemes:
+        folds["recording"] = pattern_blocks(len(q), n_blocks, patterns)
+    if "workspace" in schemes and len(q) >= 3 * n_blocks:
+        folds["workspace"] = workspace_blocks(q)
+    folds = {s: f for s, f in folds.items() if len(f) >= 2}
+    report = {"blocks": sum(len(f) for f in folds.values()),
+              "cut": "between patterns" if patterns else "in recording order",
+              "schemes": {s: len(f) for s, f in folds.items()},
               "base_cv_rmse_m": None, "groups": {}, "skipped": skipped}
-    if not todo or len(blocks) < 2:
+    if not todo or not folds:
         return (), report
     rng = np.random.default_rng(seed)
-    fast = replace(spec, max_nfev=max_nfev, presample=0, starts=1)
-    sse = {g: 0.0 for g in [None] + todo}
-    n_test = 0
-    for test in blocks:
-        train = np.setdiff1d(np.arange(len(q)), test)
-        tr = train if len(train) <= n_max else np.sort(rng.choice(train, n_max, replace=False))
-        te = test if len(test) <= n_max else np.sort(rng.choice(test, n_max, replace=False))
-        b = fit(q[tr], tip[tr], robot, fast, init=base, direction=at(tr)).model
-        sse[None] += _rmse(b, q[te], tip[te], at(te)) ** 2 * len(te)
-        for g in todo:
-            if g == MEMORY:
-                mm = fit_memory(q, tip, robot, fast, b, rows=tr)[0]
-                e = mm.tip(q, mm.history_from_sequence(q))[te] - tip[te]
-                sse[g] += float(np.sum(e * e))
-                continue
-            m = fit(q[tr], tip[tr], robot, spec_with(fast, robot, [g]), init=b, direction=at(tr)).model
-            sse[g] += _rmse(m, q[te], tip[te], at(te)) ** 2 * len(te)
-        n_test += len(te)
-    cv = {g: float(np.sqrt(v / n_test)) for g, v in sse.items()}
-    report["base_cv_rmse_m"] = cv[None]
-    kept = tuple(g for g in todo if cv[g] < cv[None] * (1 - margin))
-    report["groups"] = {g: {"cv_rmse_m": cv[g], "gain_m": cv[None] - cv[g], "kept": g in kept} for g in todo}
-    return kept, report
+    sse = {(s, g): 0.0 for s in folds for g in [None] + todo}
+    n_test = dict.fromkeys(folds, 0)
+    for s, blocks in folds.items():
+        cap, nfev = workspace_budget if s == "workspace" else (n_max, max_nfev)
+        fast = replace(spec, max_nfev=nfev, presample=0, starts=1)
+        for test in blocks:
+            train = np.setdiff1d(np.arange(len(q)), test)
+            tr = train if len(train) <= cap else np.sort(rng.choice(train, cap, replace=False))
+            te = test if len(test) <= n_max else np.sort(rng.choice(test, n_max, replace=False))
+            b = fit(q[tr], tip[tr], robot, fast, init=base, direction=at(tr)).model
+            sse[s, None] += _rmse(b, q[te], tip[te], at(te)) ** 2 * len(te)
+            for g in todo:
+                if g == MEMORY:
+                    mm = fit_memory(q, tip, robot, fast, b, rows=tr)[0]
+                    e = mm.tip(q, mm.history_from_sequence(q))[te] - tip[te]
+                    sse[s, g] += float(np.sum(e * e))
+                    continue
+                m = fit(q[tr], tip[tr], robot, spec_with(fast, robot, [g]), init=b, direction=at(tr)).model
+                sse[s, g] += _rmse(m, q[te], tip[te], at(te)) ** 2 * len(te)
+            n_test[s] += len(te)
+    cv = {k: float(np.sqrt(v / n_test[k[0]])) for k, v in sse.items()}
+    total = sum(n_test.values())
+    overall = {g: float(np.sqrt(sum(sse[s, g] for s in folds) / total)) for g in [None] + todo}
+    report["base_cv_rmse_m"] = overall[None]
+    report["base_cv_m"] = {s: cv[s, None] for s in folds}
+    groups = {}
+    for g in todo:
+        gain = {s: 1 - cv[s, g] / cv[s, None] for s in folds}
+        best = max(gain.values())
+        groups[g] = {"cv_rmse_m": overall[g], "gain_m": overall[None] - overall[g],
+                     "cv_m": {s: cv[s, g] for s in folds}, "gain": gain, "score": best, "kept": best > margin}
+    report["groups"] = groups
+    return tuple(g for g in todo if groups[g]["kept"]), report

@@ -44,7 +44,7 @@ from dataclasses import replace
 import numpy as np
 from tdcr.calib.exceptions import InputError
 from tdcr.calib.fit import FitResult, FitSpec, evaluate, fit, split
-from tdcr.calib.groups import MEMORY, fit_memory, select_groups, spec_with
+from tdcr.calib.groups import MEMORY, SCHEMES, fit_memory, select_groups, spec_with
 from tdcr.calib.hybrid import HybridModel, fit_residual, pattern_of
 from tdcr.calib.model import KINDS, CalibratedModel
 from tdcr.calib.result import CalibrationResult, evaluate_hybrid
@@ -88,9 +88,13 @@ class Recipe:
         Optional groups kept or dropped per fit by cross-validation on blocks of
         the fit's own data (:func:`tdcr.calib.groups.select_groups`); empty: none.
     group_blocks : int
-        Blocks of that cross-validation.
+        Blocks in recording order of that cross-validation.
     group_margin : float
-        Relative improvement of the held-out blocks' RMSE a candidate must buy to be kept.
+        Relative improvement of the held-out blocks' RMSE a candidate must buy, on at least one kind of
+        block, to be kept.
+    group_schemes : sequence of str
+        Kinds of held-out block of that cross-validation (:data:`tdcr.calib.groups.SCHEMES`: blocks
+        in recording order, blocks of the workspace).
     spec : FitSpec, optional
         The physics fit, given explicitly (replaces the family; its kind is used).
     center : array_like (3,), optional
@@ -114,7 +118,8 @@ class Recipe:
 
     def __init__(self, kind="inextensible", physics="default", *, extensions=DEFAULT_EXTENSIONS, base_known=False,
                  slack=True, loss="soft_l1", f_scale=0.02, starts=1, physical=True, candidates=CANDIDATES,
-                 group_blocks=3, group_margin=0.005, spec=None, center=None, residual=True, uncertainty=True, physics_samples=0,
+                 group_blocks=3, group_margin=0.005, group_schemes=SCHEMES, spec=None, center=None, residual=True,
+                 uncertainty=True, physics_samples=0,
                  kind_folds=0, kind_samples=0, seed=0):
         self.kind = kind
         self.physics = physics
@@ -128,6 +133,7 @@ class Recipe:
         self.candidates = tuple(candidates)
         self.group_blocks = group_blocks
         self.group_margin = group_margin
+        self.group_schemes = tuple(group_schemes)
         self.spec = spec
         self.center = center
         self.residual = residual
@@ -138,7 +144,8 @@ class Recipe:
         self.seed = seed
 
     _SETTINGS = ("kind", "physics", "extensions", "base_known", "slack", "loss", "f_scale", "starts", "physical",
-                 "candidates", "group_blocks", "group_margin", "spec", "center", "residual", "uncertainty", "physics_samples", "kind_folds",
+                 "candidates", "group_blocks", "group_margin", "group_schemes", "spec", "center", "residual",
+                 "uncertainty", "physics_samples", "kind_folds",
                  "kind_samples", "seed")
 
     def get_params(self) -> dict:
@@ -193,6 +200,8 @@ class Recipe:
             raise InputError(f"Recipe physics must be one of {_PHYSICS}, got {self.physics!r}")
         if self.kind not in KINDS + ("auto",):
             raise InputError(f"Recipe kind must be one of {KINDS + ('auto',)}, got {self.kind!r}")
+        if not self.group_schemes or set(self.group_schemes) - set(SCHEMES):
+            raise InputError(f"Recipe group_schemes must be some of {SCHEMES}, got {self.group_schemes!r}")
         bad = [e for e in self.extensions + self.candidates if e not in EXTENSIONS + (MEMORY,)]
         if bad:
             raise InputError(f"extensions: unknown {bad}; choose from {','.join(EXTENSIONS)}")
@@ -291,7 +300,7 @@ class Recipe:
                 self.groups_, self.groups_report_ = select_groups(
                     q[sub], tip[sub], robot, spec, phys.model, self.candidates, direction=ds,
                     labels=None if labels is None else [labels[i] for i in sub], n_blocks=self.group_blocks,
-                    margin=self.group_margin, seed=self.seed)
+                    margin=self.group_margin, schemes=self.group_schemes, seed=self.seed)
                 if set(self.groups_) - {MEMORY}:
                     spec = spec_with(spec, robot, [g for g in self.groups_ if g != MEMORY])
                     phys = self._physics_fit(q[sub], tip[sub], robot, spec, ds, phys.model)

@@ -199,11 +199,24 @@ def _group_lines(g):
         return []
     if g["base_cv_rmse_m"] is None:
         return [f"optional groups: none applies to this model ({', '.join(g['skipped']) or '-'} skipped)"]
-    out = [f"optional groups, cross-validated on {g['blocks']} held-out blocks of the fit data (cut {g['cut']}): "
-           f"without them {g['base_cv_rmse_m'] * 1e3:.3f} mm"]
-    for name, r in g["groups"].items():
-        out.append(f"  {name:<12} {'kept' if r['kept'] else 'dropped':<8} held-out RMSE {r['cv_rmse_m'] * 1e3:.3f} mm "
-                   f"({r['gain_m'] * 1e3:+.3f} mm bought)")
+    if "schemes" not in g:                                  # a FIT.json of the release with recording-order blocks only
+        out = [f"optional groups, cross-validated on {g['blocks']} held-out blocks of the fit data (cut {g['cut']}): "
+               f"without them {g['base_cv_rmse_m'] * 1e3:.3f} mm"]
+        for name, r in g["groups"].items():
+            out.append(f"  {name:<12} {'kept' if r['kept'] else 'dropped':<8} held-out RMSE {r['cv_rmse_m'] * 1e3:.3f} mm "
+                       f"({r['gain_m'] * 1e3:+.3f} mm bought)")
+    else:
+        kinds = {"recording": f"in recording order, cut {g['cut']}", "workspace": "of the workspace"}
+        sch = list(g["schemes"])
+        out = [f"optional groups, cross-validated on {g['blocks']} held-out blocks of the fit data ("
+               + "; ".join(f"{n} {kinds[s]}" for s, n in g["schemes"].items()) + "): without them "
+               + ", ".join(f"{g['base_cv_m'][s] * 1e3:.3f} mm ({s})" for s in sch)
+               + "; a group is kept when it gains more than the margin on either"]
+        for name, r in g["groups"].items():
+            out.append(f"  {name:<12} {'kept' if r['kept'] else 'dropped':<8} held-out RMSE "
+                       + " / ".join(f"{r['cv_m'][s] * 1e3:.3f}" for s in sch) + " mm ("
+                       + " / ".join(f"{100 * r['gain'][s]:+.1f} %" for s in sch)
+                       + " bought)")
     if g["skipped"]:
         out.append(f"  not applicable to this model: {', '.join(g['skipped'])}")
     return out

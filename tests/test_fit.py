@@ -304,4 +304,4 @@ def test_the_recipe_keeps_the_optional_groups_the_data_have_and_drops_the_others
         r = Recipe(residual=False, uncertainty=False).fit(q, truth.tip(q) + rng.normal(0, 5e-5, q.shape), robot)
         assert r.groups_ == kept, r.groups_report_
         assert set(r.groups_report_["groups"]) == {"slack_width", "friction"}     # through, tendon: one segment
-        assert "optional groups, cross-validated on 3 held-out blocks" in r.result_.table()
+        assert "optional groups, cross-validated on 6 held-out blocks of the fit data (3 in recording order" in r.result_.table()
