@@ -16,7 +16,8 @@ robots. :func:`select_groups` decides each candidate on the data being fitted:
    the outer third by distance from the median q): a held-out block is a
    region the fit has not reached, as a test beyond the training workspace is;
 2. for each block, refit the physics without the block (warm from the fit on
-   all samples, on at most ``n_max`` samples and ``max_nfev`` evaluations),
+   all samples, on at most ``n_max`` samples and ``max_nfev`` evaluations;
+   ``workspace_budget`` on the workspace blocks),
    then the same refit with one candidate group freed (started from the
    first: it can only fit the training data better), and score both on the block;
 3. per kind of block, the candidate's relative gain is
@@ -31,11 +32,8 @@ nearly redundant inside the data and matters beyond them; blocks of the
 workspace measure extrapolation and cannot see a pattern the run has not
 combined yet. The fit's data cannot say which question its user's next data
 will ask, and a group that only fits the training data better gains on
-neither. Checked on the training parts of the benchmark's splits only (each
-cut once more into a fit part and a held-out part of the same kind as its
-split, the test parts never used): the tendons' toe width paid on each held-out
-part, and it gained on one kind of block of its fit part each time while
-losing on the other, so the mean of the two gains dropped it each time.
+neither. docs/calibration.md ("Groups chosen per fit") has the check on
+training data behind this rule.
 
 The report says which groups the data kept and what each bought on the
 held-out blocks.
@@ -201,8 +199,7 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
     workspace_budget : (int, int)
         Samples per refit (at most) and evaluations per refit on the workspace blocks: fewer evaluations,
         so that the two kinds of block cost about 1.3 times what the recording-order blocks alone do
-        (on 400 samples instead of 600 the workspace blocks' gains changed sign on two of three fits of
-        real data: too few samples to compare groups).
+        (fewer samples instead left too few to compare groups: docs/calibration.md).
     margin : float
         Relative improvement of the cross-validated RMSE a group must buy on at least one kind of block
         to be kept.
