@@ -542,6 +542,276 @@ def blend_estimates(points, size, flags: int = 0, min_views: int = 3) -> tuple[l
     return points, float(w)
 
 
+# ------------------------------------------- refinement of control points
+
+#: half-window of the saddle fit in the canonical image, as a fraction of a square: it must stay inside the
+#: printed squares around the outer corners (a board cut half a square beyond them is common)
+REFINE_HALF = 0.3
+#: canonical scale limits (px per square)
+_CANON_MIN_PX, _CANON_MAX_PX = 12, 64
+_TWO_BY_SQRT_PI = 2.0 / math.sqrt(math.pi)
+
+
+def _grid_square(object_points: np.ndarray) -> float:
+    """The square of a board's corner grid (m): the smallest distance between two of its points."""
+    xy = np.asarray(object_points, np.float64)[:, :2]
+    gaps = np.linalg.norm(xy[:, None] - xy[None], axis=-1)
+    np.fill_diagonal(gaps, np.inf)
+    return float(gaps.min())
+
+
+def image_from_canonical(uv, origin, square, px_per_square, K, d, rvec, tvec) -> np.ndarray:
+    """Image pixels of canonical board-image pixels (the board plane seen fronto-parallel).
+
+    The canonical image of a view shows the board plane at ``px_per_square``
+    pixels per square, board point ``origin`` at canonical pixel (0, 0), x and
+    y along the board's: canonical ``(u, v)`` is the board point
+    ``origin + (u, v) * square / px_per_square`` (z = 0), seen through the
+    view's pose and the camera's intrinsics and distortion.
+
+    Parameters
+    ----------
+    uv : array_like, shape (..., 2)
+        Canonical pixels.
+    origin : array_like, shape (2,)
+        Board point (m) at canonical (0, 0).
+    square : float
+        Side of a square (m).
+    px_per_square : float
+        Canonical scale.
+    K, d : ndarray
+        Camera matrix (3, 3) and distortion coefficients (OpenCV's order).
+    rvec, tvec : array_like, shape (3,)
+        The view's board2camera (Rodrigues vector, m).
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        Image pixels (px).
+    """
+    uv = np.asarray(uv, np.float64)
+    xy = np.asarray(origin, np.float64) + uv.reshape(-1, 2) * (square / px_per_square)
+    obj = np.concatenate([xy, np.zeros((len(xy), 1))], axis=1).reshape(-1, 1, 3)
+    img, _ = cv2.projectPoints(obj, np.asarray(rvec, np.float64), np.asarray(tvec, np.float64), K, d)
+    return img.reshape(uv.shape)
+
+
+def canonical_from_image(uv, origin, square, px_per_square, K, d, rvec, tvec) -> np.ndarray:
+    """The inverse of :func:`image_from_canonical`: canonical pixels of image pixels.
+
+    Each pixel is undistorted to its ray (``cv2.undistortPointsIter`` to
+    1e-12) and the ray met with the board plane.
+
+    Parameters
+    ----------
+    uv : array_like, shape (..., 2)
+        Image pixels (px).
+    origin, square, px_per_square, K, d, rvec, tvec
+        As :func:`image_from_canonical`.
+
+    Returns
+    -------
+    ndarray, shape (..., 2)
+        Canonical pixels.
+    """
+    uv = np.asarray(uv, np.float64)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+    xy = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), K, d, None, None, crit).reshape(-1, 2)
+    R = cv2.Rodrigues(np.asarray(rvec, np.float64))[0]
+    t = np.asarray(tvec, np.float64).reshape(3)
+    # board point P = [x, y, 0]: R[:, :2] @ [x, y] + t = lambda * [xn, yn, 1], three equations in x, y, lambda
+    rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    A = np.stack([np.broadcast_to(R[:, 0], rays.shape), np.broadcast_to(R[:, 1], rays.shape), -rays], axis=-1)
+    sol = np.linalg.solve(A, np.broadcast_to(-t, rays.shape)[..., None])[..., 0]
+    return ((sol[:, :2] - np.asarray(origin, np.float64)) * (px_per_square / square)).reshape(uv.shape)
+
+
+def _saddle_fit(patches, X, Y, sigma0: float, iters: int = 8):
+    """Least-squares fit of an ideal blurred right-angled saddle to each patch, about the patch's centre.
+
+    Model, per patch (canonical pixel offsets X, Y from the patch centre)::
+
+        I = (b0 + b1 X + b2 Y) + (a0 + a1 X + a2 Y) erf((X - x0) / s) erf((Y - y0) / s)
+
+    the printed corner blurred by a Gaussian of width s, under an
+    illumination and a contrast that vary linearly across the window (a
+    spotlight, vignetting, a shadow's edge: without them a brightness
+    gradient pulls the corner sideways). The six coefficients are linear
+    and projected out (variable projection); (x0, y0, s) by damped
+    Gauss-Newton.
+
+    Parameters
+    ----------
+    patches : ndarray, shape (n, m)
+        Intensities at the offsets.
+    X, Y : ndarray, shape (m,)
+        Offsets (canonical px).
+    sigma0 : float
+        Starting blur (canonical px).
+    iters : int
+
+    Returns
+    -------
+    xy : ndarray, shape (n, 2)
+        (x0, y0), the corner's offset from the patch centre.
+    ok : ndarray of bool, shape (n,)
+        The fit converged to a corner inside half the window.
+    """
+    from scipy.special import erf
+    n = len(patches)
+    half = float(np.abs(X).max())
+    base = np.stack([np.ones_like(X), X, Y])  # (3, m)
+    x0, y0, s = np.zeros(n), np.zeros(n), np.full(n, float(sigma0))
+    lam = np.full(n, 1e-3)
+    eye6 = 1e-9 * np.eye(6)
+
+    def linear(x0, y0, s):
+        u = (X - x0[:, None]) / s[:, None]
+        v = (Y - y0[:, None]) / s[:, None]
+        ex, ey = erf(u), erf(v)
+        L = np.concatenate([np.broadcast_to(base, (n, 3, X.size)), (ex * ey)[:, None] * base], axis=1)  # (n, 6, m)
+        LL = np.einsum("nkm,njm->nkj", L, L) + eye6
+        coef = np.linalg.solve(LL, np.einsum("nkm,nm->nk", L, patches)[..., None])[..., 0]
+        res = np.einsum("nkm,nk->nm", L, coef) - patches
+        return u, v, ex, ey, L, LL, coef, res
+
+    u, v, ex, ey, L, LL, coef, res = linear(x0, y0, s)
+    cost = np.einsum("nm,nm->n", res, res)
+    for _ in range(iters):
+        a = coef[:, 3:4] + coef[:, 4:5] * X + coef[:, 5:6] * Y
+        gx = -_TWO_BY_SQRT_PI * np.exp(-u * u) / s[:, None]  # d erf(u) / d x0
+        gy = -_TWO_BY_SQRT_PI * np.exp(-v * v) / s[:, None]
+        J = np.stack([a * gx * ey, a * ex * gy, a * (gx * u * ey + ex * gy * v)], axis=1)  # (n, 3, m)
+        # Kaufman's variable projection: the Jacobian with its part in the span of the linear terms removed
+        P = np.linalg.solve(LL, np.einsum("nkm,njm->njk", J, L))  # (n, 6, 3)
+        Jp = J - np.einsum("njm,njk->nkm", L, P)
+        JtJ = np.einsum("nkm,njm->nkj", Jp, Jp)
+        g = np.einsum("nkm,nm->nk", Jp, res)
+        damp = lam[:, None, None] * (np.diagonal(JtJ, axis1=1, axis2=2)[:, :, None] * np.eye(3) + 1e-12 * np.eye(3))
+        step = -np.linalg.solve(JtJ + damp, g[..., None])[..., 0]
+        trial = (x0 + step[:, 0], y0 + step[:, 1], np.clip(s + step[:, 2], 0.3, half))
+        t_u, t_v, t_ex, t_ey, t_L, t_LL, t_coef, t_res = linear(*trial)
+        t_cost = np.einsum("nm,nm->n", t_res, t_res)
+        better = t_cost < cost
+        x0, y0, s = (np.where(better, new, old) for new, old in zip(trial, (x0, y0, s)))
+        b3, b2 = better[:, None, None], better[:, None]
+        u, v, ex, ey = (np.where(b2, new, old) for new, old in zip((t_u, t_v, t_ex, t_ey), (u, v, ex, ey)))
+        L, LL = np.where(b3, t_L, L), np.where(b3, t_LL, LL)
+        coef, res, cost = np.where(b2, t_coef, coef), np.where(b2, t_res, res), np.where(better, t_cost, cost)
+        lam = np.where(better, lam * 0.3, lam * 10.0)
+    ok = (np.abs(x0) < half / 2) & (np.abs(y0) < half / 2) & np.isfinite(x0) & np.isfinite(y0)
+    return np.stack([x0, y0], axis=1), ok
+
+
+def refine_view(image, points: BoardPoints, K, d, rvec, tvec, half_square: float = REFINE_HALF) -> BoardPoints:
+    """One view's corners localised again in its canonical (fronto-parallel) board image.
+
+    Iterative refinement of control points (Datta, Kim and Kanade,
+    "Accurate camera calibration using iterative refinement of control
+    points", ICCV Workshops 2009): under the current intrinsics and the
+    view's pose the image is resampled (bicubic) onto the board plane
+    (:func:`image_from_canonical`), where every corner is an ideal
+    right-angled saddle of known size whatever the perspective and the lens
+    did to it; a saddle model is fitted there around each corner's
+    predicted place (:func:`_saddle_fit`: the whole window of +- ``half_square``
+    square, not only the gradients near the corner), and the fitted corner
+    is mapped back to the image through the same projection. The
+    canonical scale is the view's largest square in the image (px per
+    square, 12 to 64), so that the image is never undersampled.
+
+    Parameters
+    ----------
+    image : ndarray, shape (h, w) or (h, w, 3)
+    points : BoardPoints
+        The view's chessboard corners (their object points give the grid).
+    K, d : ndarray
+        Camera matrix and distortion coefficients of the current calibration.
+    rvec, tvec : array_like, shape (3,)
+        The view's board2camera under that calibration.
+    half_square : float
+        Half-window of the fit (squares).
+
+    Returns
+    -------
+    BoardPoints
+        Same points, refined image positions; a corner whose window leaves
+        the image, or whose fit does not converge, keeps its position.
+        ``sector_points`` are kept.
+    """
+    gray = _gray(image).astype(np.float32)
+    h_img, w_img = gray.shape
+    obj = np.asarray(points.object_points, np.float64)
+    square = _grid_square(obj)
+    spacing = float(np.max(np.linalg.norm(points.image_points[:, None] - points.image_points[None], axis=-1)
+                           [np.isclose(np.linalg.norm(obj[:, None, :2] - obj[None, :, :2], axis=-1), square)]))
+    p = int(np.clip(math.ceil(spacing), _CANON_MIN_PX, _CANON_MAX_PX))
+    half = max(2, int(round(half_square * p)))
+    origin = obj[:, :2].min(axis=0)
+    centres = (obj[:, :2] - origin) * (p / square)  # exact grid positions, whole canonical pixels
+    r = np.arange(-half, half + 1, dtype=np.float64)
+    Yo, Xo = (a.ravel() for a in np.meshgrid(r, r, indexing="ij"))
+    canon = centres[:, None, :] + np.stack([Xo, Yo], axis=-1)[None]  # (n, m, 2)
+    where = image_from_canonical(canon, origin, square, p, K, d, rvec, tvec).astype(np.float32)
+    inside = ((where[..., 0] >= 0) & (where[..., 0] <= w_img - 1) & (where[..., 1] >= 0)
+              & (where[..., 1] <= h_img - 1)).all(axis=1)
+    patches = cv2.remap(gray, where[..., 0], where[..., 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
+    xy, ok = _saddle_fit(patches.astype(np.float64), Xo, Yo, sigma0=max(1.0, 0.04 * p))
+    ok &= inside
+    new = image_from_canonical(centres + xy, origin, square, p, K, d, rvec, tvec)
+    img = np.where(ok[:, None], new, points.image_points)
+    return BoardPoints(points.object_points, img, points.of, points.finder, points.sector_points)
+
+
+def refine_views(images, points, size, flags: int = 0, rounds: int = 4, tol_px: float = 0.01):
+    """Iterative refinement of control points over a calibration's views (:func:`refine_view`).
+
+    Calibrate; localise every view's corners again in its canonical image
+    under that calibration; calibrate again; until no intrinsic (fx, fy, cx,
+    cy) moves by more than ``tol_px`` or after ``rounds`` localisations
+    (2-3 on the sets measured). Each round localises afresh from the
+    canonical grid, so the corners are those of the final calibration's
+    warp, not an accumulation.
+
+    Parameters
+    ----------
+    images : sequence of ndarray
+        One image per entry of ``points``.
+    points : sequence of BoardPoints
+        Chessboard corners (a ChArUco view's markers would enter the window: pass those unrefined).
+    size : (int, int)
+        Image (width, height) (px).
+    flags : int
+        ``cv2.calibrateCamera`` flags.
+    rounds : int
+        Most localisations.
+    tol_px : float
+        Convergence threshold on the intrinsics (px).
+
+    Returns
+    -------
+    list of BoardPoints
+    """
+    start = list(points)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
+    def calibrate(pts):
+        _, K, d, rv, tv = cv2.calibrateCamera([p.object_points.astype(np.float32) for p in pts],
+                                              [p.image_points.astype(np.float32) for p in pts], size, None, None,
+                                              flags=flags, criteria=crit)
+        return K, d, rv, tv
+
+    K, d, rv, tv = calibrate(start)
+    out = start
+    for _ in range(rounds):
+        out = [refine_view(im, p, K, d, r, t) for im, p, r, t in zip(images, start, rv, tv)]
+        K_new, d, rv, tv = calibrate(out)
+        moved = float(np.abs(K_new - K).max())
+        K = K_new
+        if moved < tol_px:
+            break
+    return out
+
+
 def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min_px: float = 0.5,
                     flags: int = 0, min_views: int = 3, heldout_folds: int = 2) -> tuple[Camera, IntrinsicsResult]:
     """Intrinsics and distortion from the board points of several views.
