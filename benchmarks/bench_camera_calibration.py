@@ -17,7 +17,14 @@ Recipes, each calibrated with cv2.calibrateCamera (5 coefficients):
 
 - ``plain``: findChessboardCorners + cornerSubPix(11 x 11), OpenCV's tutorial;
 - ``SB``: findChessboardCornersSB with CALIB_CB_NORMALIZE_IMAGE | CALIB_CB_ACCURACY;
-- ``tdcr``: tdcr.tracking.calibration.detect_points + calibrate_views (what the command does).
+- ``tdcr``: tdcr.tracking.calibration.detect_points + calibrate_views (what the command does: the
+  two estimates blended, combine_estimates);
+- ``tdcr-rc``: the same with ``--refine-corners`` (the images given: the corners localised again in
+  each view's canonical board image, iterated with the calibration, blended again).
+
+The refinement uses a calibration, so tdcr's training corners of each held-out split are refined
+under a calibration on that split's training views only (the test views' corners are SB's or
+plain's, never refined with their own views).
 
 Held-out RMS: on the views every recipe found, view k goes to fold k % 2; each
 recipe calibrates on one fold and, on each view of the other, the pose is
@@ -44,7 +51,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tdcr.tracking.calibration import BoardPoints, blend_estimates, calibrate_views, detect_points, parse_board
+from tdcr.tracking.calibration import BoardPoints, calibrate_views, combine_estimates, detect_points, parse_board
 
 DATA = Path(__file__).resolve().parent.parent / "tests" / "data"
 BOARD = parse_board("chessboard:9x6:0.025")
@@ -73,7 +80,7 @@ def tdcr(gray):
     return None if isinstance(p, str) else p
 
 
-RECIPES = {"plain": plain, "SB": sector, "tdcr": tdcr}
+RECIPES = {"plain": plain, "SB": sector, "tdcr": tdcr, "tdcr-rc": tdcr}
 
 
 def _points(c) -> BoardPoints:
@@ -105,11 +112,15 @@ def _splits(n: int, random_splits: int = 0):
     return out
 
 
-def heldout(train, score, size, random_splits: int = 0) -> float:
-    """Held-out RMS (px): calibrate on ``train`` corners of a split's one side, score ``score``'s of the other."""
+def heldout(train, score, size, random_splits: int = 0, refit=None) -> float:
+    """Held-out RMS (px): calibrate on ``train`` corners of a split's one side, score ``score``'s of the other.
+
+    ``refit(indices)``, when given, returns the training corners of those views (a recipe whose corners
+    depend on the views calibrated together); otherwise ``train``'s are used.
+    """
     errs = []
     for tr, te in _splits(len(train), random_splits):
-        K, d = _calibrate([train[k] for k in tr], size)
+        K, d = _calibrate(refit(tr) if refit is not None else [train[k] for k in tr], size)
         errs += [_pose_rms(score[k], K, d) for k in te]
     return float(np.sqrt(np.mean(errs)))
 
@@ -154,43 +165,68 @@ def load_sets(quick: bool, extra=(), tdcr_seeds: int = 1):
     return sets
 
 
+def _measure_set(name, images, K_true, corners_true) -> list[dict]:
+    """measure's rows of one set."""
+    out = []
+    size = images[0].shape[::-1]
+    found = {k: [f(g) for g in images] for k, f in RECIPES.items() if k != "tdcr-rc"}
+    raw = found.pop("tdcr")
+    idx = [i for i, p in enumerate(raw) if p is not None]
+
+    cache = {}
+
+    def combined(views, with_images):
+        """tdcr's corners of views (indices into idx) as calibrate_views makes them from those views."""
+        key = (tuple(int(k) for k in views), with_images)
+        if key not in cache:
+            pts, _ = combine_estimates([raw[idx[k]] for k in views], size,
+                                       images=[images[idx[k]] for k in views] if with_images else None)
+            cache[key] = [p.image_points for p in pts]
+        return cache[key]
+
+    for k, with_images in (("tdcr", False), ("tdcr-rc", True)):
+        found[k] = [None] * len(images)
+        for i, c in zip(idx, combined(range(len(idx)), with_images)):
+            found[k][i] = c
+    either = [i for i in range(len(images)) if found["plain"][i] is not None or found["SB"][i] is not None]
+    common = [i for i in range(len(images)) if all(found[k][i] is not None for k in RECIPES)]
+    ref = [found["SB"][i] for i in common]
+    ref_plain = [_aligned(found["plain"][i], r) for i, r in zip(common, ref)]
+    for k, cs in found.items():
+        own = [_aligned(cs[i], r) for i, r in zip(common, ref)]
+        refit = None
+        if k.startswith("tdcr"):
+            at = [idx.index(i) for i in common]
+
+            def refit(tr, k=k, at=at):
+                return [_aligned(c, ref[j]) for j, c in zip(tr, combined([at[j] for j in tr], k == "tdcr-rc"))]
+        row = {"set": name, "recipe": k, "views": len(images), "found": sum(c is not None for c in cs),
+               "missed_where_opencv_found": sum(cs[i] is None for i in either),
+               "heldout_sb_px": heldout(own, ref, size, refit=refit),
+               "heldout_sb_rand_px": heldout(own, ref, size, random_splits=20, refit=refit),
+               "heldout_plain_px": heldout(own, ref_plain, size, refit=refit),
+               "heldout_own_px": heldout(own, own, size)}
+        if K_true is not None:
+            usable = [c for c in cs if c is not None]
+            if k.startswith("tdcr"):
+                est, _ = calibrate_views([(_points(c), size) for c in usable], heldout_folds=0)
+                K = est.camera_matrix
+            else:
+                K, _ = _calibrate(usable, size)
+            row["focal_err"] = float(np.abs(K[[0, 1], [0, 1]] / K_true[[0, 1], [0, 1]] - 1).max())
+            row["pp_err_px"] = float(np.abs(K[:2, 2] - K_true[:2, 2]).max())
+        if corners_true is not None:
+            e = [_aligned(c, t) - t for c, t in zip(cs, corners_true) if c is not None]
+            row["corner_err_px"] = float(np.sqrt(np.mean(np.sum(np.concatenate(e) ** 2, axis=1))))
+        out.append(row)
+    return out
+
+
 def measure(quick: bool = False, extra=(), tdcr_seeds: int = 1) -> list[dict]:
     """One dict per (set, recipe): found, held-out RMS on each reference, focal and principal-point errors."""
     out = []
     for name, (images, K_true, corners_true) in load_sets(quick, extra, tdcr_seeds).items():
-        size = images[0].shape[::-1]
-        found = {k: [f(g) for g in images] for k, f in RECIPES.items()}
-        # what calibrate_views does with tdcr's two estimates: blended on the views it is given
-        raw = found["tdcr"]
-        found["tdcr"] = [None] * len(images)
-        for i, p in zip([i for i, p in enumerate(raw) if p is not None],
-                        blend_estimates([p for p in raw if p is not None], size)[0]):
-            found["tdcr"][i] = p.image_points
-        either = [i for i in range(len(images)) if found["plain"][i] is not None or found["SB"][i] is not None]
-        common = [i for i in range(len(images)) if all(found[k][i] is not None for k in RECIPES)]
-        ref = [found["SB"][i] for i in common]
-        ref_plain = [_aligned(found["plain"][i], r) for i, r in zip(common, ref)]
-        for k, cs in found.items():
-            own = [_aligned(cs[i], r) for i, r in zip(common, ref)]
-            row = {"set": name, "recipe": k, "views": len(images), "found": sum(c is not None for c in cs),
-                   "missed_where_opencv_found": sum(cs[i] is None for i in either),
-                   "heldout_sb_px": heldout(own, ref, size),
-                   "heldout_sb_rand_px": heldout(own, ref, size, random_splits=20),
-                   "heldout_plain_px": heldout(own, ref_plain, size),
-                   "heldout_own_px": heldout(own, own, size)}
-            if K_true is not None:
-                usable = [c for c in cs if c is not None]
-                if k == "tdcr":
-                    est, _ = calibrate_views([(_points(c), size) for c in usable], heldout_folds=0)
-                    K = est.camera_matrix
-                else:
-                    K, _ = _calibrate(usable, size)
-                row["focal_err"] = float(np.abs(K[[0, 1], [0, 1]] / K_true[[0, 1], [0, 1]] - 1).max())
-                row["pp_err_px"] = float(np.abs(K[:2, 2] - K_true[:2, 2]).max())
-            if corners_true is not None:
-                e = [_aligned(c, t) - t for c, t in zip(cs, corners_true) if c is not None]
-                row["corner_err_px"] = float(np.sqrt(np.mean(np.sum(np.concatenate(e) ** 2, axis=1))))
-            out.append(row)
+        out += _measure_set(name, images, K_true, corners_true)
     return out
 
 
@@ -210,6 +246,46 @@ def rows(quick: bool) -> list[dict]:
     return out
 
 
+def cost(quick: bool = False, extra=()) -> list[dict]:
+    """CPU (process time, all threads) per view of ``tdcr camera calibrate``'s work, with and without the refinement.
+
+    Per set: detection (detect_points with SB's second estimate) plus calibrate_views with its
+    held-out score, the images given (refined) or not; and the session's camera step on tdcr's
+    renderer (the virtual rig's board views, rendered, then calibrate_intrinsics with refine on or off),
+    8 views as ``--quick`` sessions take.
+    """
+    out = []
+    for name, (images, _, _) in load_sets(True, extra).items():
+        size = images[0].shape[::-1]
+        t0 = time.process_time()
+        views = [(detect_points(g, BOARD, sector=True), size) for g in images]
+        t_detect = time.process_time() - t0
+        row = {"set": name, "views": len(images), "detect_s": t_detect / len(images)}
+        for key, ims in (("plain_s", None), ("refined_s", images)):
+            t0 = time.process_time()
+            calibrate_views(views, images=ims)
+            row[key] = (t_detect + time.process_time() - t0) / len(images)
+        out.append(row)
+    if not quick:
+        from tdcr.calib.robot import load_robot
+        from tdcr.control.sim.render import SceneRenderer, board_pose
+        from tdcr.tracking.calibration import calibrate_intrinsics
+        from tdcr.tracking.camera import Chessboard, default_camera
+        robot = load_robot("mosqueda2018")
+        board = Chessboard(9, 6, 0.025)
+        row = {"set": "session (8)", "views": 8}
+        for key, refine in (("plain_s", False), ("refined_s", True)):
+            r = SceneRenderer(default_camera(robot, dist_coeffs=DIST), robot, seed=0)
+            rng = np.random.default_rng(0)
+            t0 = time.process_time()
+            calibrate_intrinsics([r.render_board_view(board, board_pose(rng, board)) for _ in range(8)], board,
+                                 refine=refine)
+            row[key] = (time.process_time() - t0) / 8
+        row["detect_s"] = float("nan")
+        out.append(row)
+    return out
+
+
 def main():
     """Print the table (see the module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -217,18 +293,28 @@ def main():
     ap.add_argument("--extra", nargs="*", default=(), metavar="DIR",
                     help="more sets written by benchmarks/render_mujoco_board.py")
     ap.add_argument("--tdcr-seeds", type=int, default=1, metavar="N", help="tdcr-render sets, seeds 0..N-1")
+    ap.add_argument("--cost", action="store_true", help="print the CPU per view with and without the refinement instead")
     args = ap.parse_args()
     t0 = time.perf_counter()
+    if args.cost:
+        print("CPU s per view (process time, all threads): detection; detection + calibrate_views (held-out score "
+              "included), corners as detected / refined; session: rendering + calibrate_intrinsics")
+        print(f"{'set':<14} {'views':>5} {'detect':>7} {'as found':>8} {'refined':>8} {'ratio':>6}")
+        for r in cost(args.quick, args.extra):
+            print(f"{r['set']:<14} {r['views']:>5} {r['detect_s']:>7.3f} {r['plain_s']:>8.3f} {r['refined_s']:>8.3f}"
+                  f" {r['refined_s'] / r['plain_s']:>6.2f}")
+        print(f"({time.perf_counter() - t0:.0f} s)")
+        return
     res = measure(args.quick, args.extra, args.tdcr_seeds)
     print("held-out RMS (px) scored on: SB corners (k % 2 folds; 20 random half splits), plain's corners, own")
-    print(f"{'set':<14} {'recipe':<6} {'found':>6} {'missed':>6} {'SB k%2':>7} {'SB rand':>7} {'plain':>7}"
+    print(f"{'set':<14} {'recipe':<7} {'found':>6} {'missed':>6} {'SB k%2':>7} {'SB rand':>7} {'plain':>7}"
           f" {'own':>7} {'vs best':>8} {'corner px':>9} {'focal err':>9} {'pp px':>6}")
     for r in res:
         best = min(x["heldout_sb_px"] for x in res if x["set"] == r["set"] and x["recipe"] in ("plain", "SB"))
         f = f"{r['focal_err']:.4%}" if "focal_err" in r else "-"
         pp = f"{r['pp_err_px']:.3f}" if "pp_err_px" in r else "-"
         ce = f"{r['corner_err_px']:.4f}" if "corner_err_px" in r else "-"
-        print(f"{r['set']:<14} {r['recipe']:<6} {r['found']:>3}/{r['views']:<2} {r['missed_where_opencv_found']:>6}"
+        print(f"{r['set']:<14} {r['recipe']:<7} {r['found']:>3}/{r['views']:<2} {r['missed_where_opencv_found']:>6}"
               f" {r['heldout_sb_px']:>7.4f} {r['heldout_sb_rand_px']:>7.4f} {r['heldout_plain_px']:>7.4f}"
               f" {r['heldout_own_px']:>7.4f} {r['heldout_sb_px'] / best - 1:>+8.2%} {ce:>9} {f:>9} {pp:>6}")
     print("(vs best: SB k%2 against the better of plain and SB; corner px: RMS distance from the true corners;"

@@ -34,11 +34,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tdcr.tracking.camera import Camera, Chessboard, chessboard_estimates, find_chessboard
+from tdcr.tracking.camera import FINDERS, Camera, Chessboard, chessboard_estimates, find_chessboard
 from tdcr.tracking.exceptions import FileFormatError, InputError
 
 __all__ = ["DEFAULT_DICTIONARY", "MIN_POINTS", "BoardPoints", "CharucoBoard", "IntrinsicsResult", "LocateResult",
-           "ViewResult", "blend_estimates", "board_spec", "calibrate_views", "detect_points", "find_pattern_size", "heldout_errors",
+           "REFINE_HALF", "ViewResult", "blend_estimates", "board_spec", "calibrate_views", "combine_estimates",
+           "canonical_from_image", "image_from_canonical", "refine_view", "refine_views", "detect_points", "find_pattern_size", "heldout_errors",
            "is_auto_spec", "load_board2base", "locate_camera",
            "parse_board", "CalibrationReport", "calibrate_intrinsics"]
 
@@ -599,8 +600,8 @@ def image_from_canonical(uv, origin, square, px_per_square, K, d, rvec, tvec) ->
 def canonical_from_image(uv, origin, square, px_per_square, K, d, rvec, tvec) -> np.ndarray:
     """The inverse of :func:`image_from_canonical`: canonical pixels of image pixels.
 
-    Each pixel is undistorted to its ray (``cv2.undistortPointsIter`` to
-    1e-12) and the ray met with the board plane.
+    Each pixel is undistorted to its ray (``cv2.undistortPoints`` iterated
+    to 1e-12) and the ray met with the board plane.
 
     Parameters
     ----------
@@ -616,7 +617,7 @@ def canonical_from_image(uv, origin, square, px_per_square, K, d, rvec, tvec) ->
     """
     uv = np.asarray(uv, np.float64)
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    xy = cv2.undistortPointsIter(uv.reshape(-1, 1, 2), K, d, None, None, crit).reshape(-1, 2)
+    xy = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, d, criteria=crit).reshape(-1, 2)
     R = cv2.Rodrigues(np.asarray(rvec, np.float64))[0]
     t = np.asarray(tvec, np.float64).reshape(3)
     # board point P = [x, y, 0]: R[:, :2] @ [x, y] + t = lambda * [xn, yn, 1], three equations in x, y, lambda
@@ -665,40 +666,41 @@ def _saddle_fit(patches, X, Y, sigma0: float, iters: int = 8):
     lam = np.full(n, 1e-3)
     eye6 = 1e-9 * np.eye(6)
 
-    def linear(x0, y0, s):
+    def linear(x0, y0, s, I):
         u = (X - x0[:, None]) / s[:, None]
         v = (Y - y0[:, None]) / s[:, None]
         ex, ey = erf(u), erf(v)
-        L = np.concatenate([np.broadcast_to(base, (n, 3, X.size)), (ex * ey)[:, None] * base], axis=1)  # (n, 6, m)
-        LL = np.einsum("nkm,njm->nkj", L, L) + eye6
-        coef = np.linalg.solve(LL, np.einsum("nkm,nm->nk", L, patches)[..., None])[..., 0]
-        res = np.einsum("nkm,nk->nm", L, coef) - patches
+        L = np.concatenate([np.broadcast_to(base, (len(I), 3, X.size)), (ex * ey)[:, None] * base], axis=1)  # (k, 6, m)
+        LL = L @ L.transpose(0, 2, 1) + eye6
+        coef = np.linalg.solve(LL, L @ I[..., None])[..., 0]
+        res = (coef[:, None, :] @ L)[:, 0] - I
         return u, v, ex, ey, L, LL, coef, res
 
-    u, v, ex, ey, L, LL, coef, res = linear(x0, y0, s)
-    cost = np.einsum("nm,nm->n", res, res)
+    active = np.arange(n)  # corners whose last step moved them by more than 1e-4 canonical px
     for _ in range(iters):
+        k = active
+        I = patches[k]
+        u, v, ex, ey, L, LL, coef, res = linear(x0[k], y0[k], s[k], I)
+        sk = s[k][:, None]
         a = coef[:, 3:4] + coef[:, 4:5] * X + coef[:, 5:6] * Y
-        gx = -_TWO_BY_SQRT_PI * np.exp(-u * u) / s[:, None]  # d erf(u) / d x0
-        gy = -_TWO_BY_SQRT_PI * np.exp(-v * v) / s[:, None]
-        J = np.stack([a * gx * ey, a * ex * gy, a * (gx * u * ey + ex * gy * v)], axis=1)  # (n, 3, m)
+        gx = -_TWO_BY_SQRT_PI * np.exp(-u * u) / sk  # d erf(u) / d x0
+        gy = -_TWO_BY_SQRT_PI * np.exp(-v * v) / sk
+        J = np.stack([a * gx * ey, a * ex * gy, a * (gx * u * ey + ex * gy * v)], axis=1)  # (k, 3, m)
         # Kaufman's variable projection: the Jacobian with its part in the span of the linear terms removed
-        P = np.linalg.solve(LL, np.einsum("nkm,njm->njk", J, L))  # (n, 6, 3)
-        Jp = J - np.einsum("njm,njk->nkm", L, P)
-        JtJ = np.einsum("nkm,njm->nkj", Jp, Jp)
-        g = np.einsum("nkm,nm->nk", Jp, res)
-        damp = lam[:, None, None] * (np.diagonal(JtJ, axis1=1, axis2=2)[:, :, None] * np.eye(3) + 1e-12 * np.eye(3))
+        P = np.linalg.solve(LL, L @ J.transpose(0, 2, 1))  # (k, 6, 3)
+        Jp = J - P.transpose(0, 2, 1) @ L
+        JtJ = Jp @ Jp.transpose(0, 2, 1)
+        g = (Jp @ res[..., None])[..., 0]
+        damp = lam[k][:, None, None] * (np.diagonal(JtJ, axis1=1, axis2=2)[:, :, None] * np.eye(3) + 1e-12 * np.eye(3))
         step = -np.linalg.solve(JtJ + damp, g[..., None])[..., 0]
-        trial = (x0 + step[:, 0], y0 + step[:, 1], np.clip(s + step[:, 2], 0.3, half))
-        t_u, t_v, t_ex, t_ey, t_L, t_LL, t_coef, t_res = linear(*trial)
-        t_cost = np.einsum("nm,nm->n", t_res, t_res)
-        better = t_cost < cost
-        x0, y0, s = (np.where(better, new, old) for new, old in zip(trial, (x0, y0, s)))
-        b3, b2 = better[:, None, None], better[:, None]
-        u, v, ex, ey = (np.where(b2, new, old) for new, old in zip((t_u, t_v, t_ex, t_ey), (u, v, ex, ey)))
-        L, LL = np.where(b3, t_L, L), np.where(b3, t_LL, LL)
-        coef, res, cost = np.where(b2, t_coef, coef), np.where(b2, t_res, res), np.where(better, t_cost, cost)
-        lam = np.where(better, lam * 0.3, lam * 10.0)
+        trial = (x0[k] + step[:, 0], y0[k] + step[:, 1], np.clip(s[k] + step[:, 2], 0.3, half))
+        t_res = linear(*trial, I)[-1]
+        better = np.sum(t_res * t_res, axis=1) < np.sum(res * res, axis=1)
+        x0[k], y0[k], s[k] = (np.where(better, new, old) for new, old in zip(trial, (x0[k], y0[k], s[k])))
+        lam[k] = np.where(better, lam[k] * 0.3, lam[k] * 10.0)
+        active = k[np.abs(step[:, :2]).max(axis=1) >= 1e-4]
+        if not len(active):
+            break
     ok = (np.abs(x0) < half / 2) & (np.abs(y0) < half / 2) & np.isfinite(x0) & np.isfinite(y0)
     return np.stack([x0, y0], axis=1), ok
 
@@ -774,10 +776,11 @@ def refine_views(images, points, size, flags: int = 0, rounds: int = 4, tol_px: 
 
     Parameters
     ----------
-    images : sequence of ndarray
-        One image per entry of ``points``.
+    images : sequence of ndarray or None
+        One image per entry of ``points``; None: the view takes part in the
+        calibrations unrefined (a ChArUco view, whose markers would enter the window).
     points : sequence of BoardPoints
-        Chessboard corners (a ChArUco view's markers would enter the window: pass those unrefined).
+        Chessboard corners.
     size : (int, int)
         Image (width, height) (px).
     flags : int
@@ -803,7 +806,7 @@ def refine_views(images, points, size, flags: int = 0, rounds: int = 4, tol_px: 
     K, d, rv, tv = calibrate(start)
     out = start
     for _ in range(rounds):
-        out = [refine_view(im, p, K, d, r, t) for im, p, r, t in zip(images, start, rv, tv)]
+        out = [p if im is None else refine_view(im, p, K, d, r, t) for im, p, r, t in zip(images, start, rv, tv)]
         K_new, d, rv, tv = calibrate(out)
         moved = float(np.abs(K_new - K).max())
         K = K_new
@@ -812,8 +815,49 @@ def refine_views(images, points, size, flags: int = 0, rounds: int = 4, tol_px: 
     return out
 
 
+def combine_estimates(points, size, flags: int = 0, min_views: int = 3, images=None) -> tuple[list, bool]:
+    """A calibration's final corners: the two estimates blended, refined in the canonical images, blended again.
+
+    :func:`blend_estimates` on the views given; then, with the images, the
+    chessboard views' corners are localised again (:func:`refine_views`,
+    starting from the blended corners' calibration) and blended again with
+    SB's estimate, the weight measured anew (the refined corners scatter less).
+
+    Parameters
+    ----------
+    points : sequence of BoardPoints
+        The views a calibration keeps.
+    size : (int, int)
+        Image (width, height) (px).
+    flags : int
+        ``cv2.calibrateCamera`` flags.
+    min_views : int
+        Fewest views for a blend.
+    images : sequence of ndarray or None, optional
+        One per view (None entries: not refined; ChArUco views never are).
+
+    Returns
+    -------
+    points : list of BoardPoints
+    changed : bool
+        Whether any view's corners differ from those given.
+    """
+    kept = list(points)
+    blended, w = blend_estimates(kept, size, flags, min_views)
+    changed = bool(np.isfinite(w))
+    if images is None:
+        return blended, changed
+    chess = [im if im is not None and p.finder in FINDERS else None for im, p in zip(images, kept)]
+    if all(im is None for im in chess) or len(kept) < min_views:
+        return blended, changed
+    # SB's estimate carried through the refinement for the second blend
+    start = [BoardPoints(b.object_points, b.image_points, b.of, b.finder, k.sector_points) for b, k in zip(blended, kept)]
+    return blend_estimates(refine_views(chess, start, size, flags), size, flags, min_views)[0], True
+
+
 def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min_px: float = 0.5,
-                    flags: int = 0, min_views: int = 3, heldout_folds: int = 2) -> tuple[Camera, IntrinsicsResult]:
+                    flags: int = 0, min_views: int = 3, heldout_folds: int = 2,
+                    images=None) -> tuple[Camera, IntrinsicsResult]:
     """Intrinsics and distortion from the board points of several views.
 
     Calibrates (``cv2.calibrateCamera``, OpenCV's 5-coefficient plumb-bob
@@ -822,7 +866,11 @@ def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min
     ``max(reject_factor * median, reject_min_px)`` (a moved board, a wrong
     detection, a frame through another lens), rejects it and calibrates again.
     Views kept whose points carry a second estimate (``sector_points``) are
-    then blended (:func:`blend_estimates`) and calibrated again.
+    then blended (:func:`blend_estimates`); given the images, the kept
+    chessboard views' corners are then localised again in each view's
+    canonical board image (:func:`refine_views`, iterated with the
+    calibration) and blended again (:func:`combine_estimates`); then
+    calibrated again.
     The views kept are then scored held out (:func:`heldout_errors`): the
     training RMS says how well the model fits the views it saw, the held-out
     RMS how well it predicts a view it did not see, the figure to judge a
@@ -841,7 +889,12 @@ def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min
     min_views : int
         Fewest usable views.
     heldout_folds : int
-        Folds of the held-out score (0: none).
+        Folds of the held-out score (0: none). The views' corners are those
+        refined under the calibration on all views kept.
+    images : sequence of ndarray or None, optional
+        The views' images, in the order of ``views`` (None entries allowed):
+        refines the chessboard corners (see above). Without them the
+        corners are used as detected.
 
     Returns
     -------
@@ -884,8 +937,13 @@ def calibrate_views(views, *, names=None, reject_factor: float = 3.0, reject_min
         outliers.append(good.pop(worst))
     # chessboard views carrying SB's own corners beside the saddle points: blended, weighed by the
     # scatter of each on the views kept (an outlier view would inflate both and pull w toward 0.5)
-    blended, w = blend_estimates([views[i][0] for i in good], size, flags, min_views)
-    if np.isfinite(w):
+    if images is not None:
+        images = list(images)
+        if len(images) != len(views):
+            raise InputError(f"{len(images)} images for {len(views)} views")
+    blended, changed = combine_estimates([views[i][0] for i in good], size, flags, min_views,
+                                         None if images is None else [images[i] for i in good])
+    if changed:
         views = list(views)
         for i, pts in zip(good, blended):
             views[i] = (pts, views[i][1])
@@ -1077,14 +1135,15 @@ class CalibrationReport:
 
 
 def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0, reject_min_px: float = 0.5,
-                         flags: int = 0, on_view=None) -> tuple[Camera, CalibrationReport]:
+                         flags: int = 0, on_view=None, refine: bool = False) -> tuple[Camera, CalibrationReport]:
     """Intrinsic calibration from chessboard views.
 
     :func:`tdcr.tracking.calibration.calibrate_views` on the corners of
     :func:`detect_board`: calibrates on all views where the board is found,
     then, while the worst view's RMS reprojection error exceeds
     ``max(reject_factor * median, reject_min_px)``, rejects it and calibrates
-    again.
+    again; with ``refine``, the corners are then refined in each view's
+    canonical board image (:func:`refine_views`).
 
     Parameters
     ----------
@@ -1097,6 +1156,9 @@ def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0
         ``cv2.calibrateCamera`` flags.
     on_view : callable, optional
         Called with no argument after each view's corners are searched (a caller's progress).
+    refine : bool
+        Refine the corners in the canonical board images (:func:`refine_views`). Off by default: on the
+        session's sharp renders it biases the focal length (docs/vision.md).
 
     Returns
     -------
@@ -1116,8 +1178,9 @@ def calibrate_intrinsics(views, board: Chessboard, *, reject_factor: float = 3.0
         detections.append((detect_points(im, board, sector=True), (w, h)))
         if on_view is not None:
             on_view()
+    # CalibrationReport has no held-out figure: skip its cost
     cam, res = calibrate_views(detections, reject_factor=reject_factor, reject_min_px=reject_min_px, flags=flags,
-                               heldout_folds=0)  # CalibrationReport has no held-out figure: skip its cost
+                               heldout_folds=0, images=views if refine else None)
     v = res.views
     return cam, CalibrationReport(
         res.rms_px, tuple(r.rms_px for r in v), tuple(i for i, r in enumerate(v) if r.used),

@@ -139,6 +139,10 @@ def add_camera_arguments(p: argparse.ArgumentParser) -> None:
     c.add_argument("--save-views", metavar="DIR", help="--device: also save the views taken as PNG files here")
     c.add_argument("--fix-k3", action="store_true", help="fit k1, k2, p1, p2 only (k3 = 0): lenses with little "
                    "distortion, or few views")
+    c.add_argument("--refine-corners", action="store_true",
+                   help="localise the chessboard corners again in each view's fronto-parallel board image, "
+                   "iterated with the calibration (docs/vision.md: nearer the truth on rendered views, not on real "
+                   "photographs' held-out figure, so off by default)")
     c.add_argument("--name", metavar="NAME", help="camera_name in the ROS file (default: the --out file's stem)")
     c.add_argument("--force", action="store_true", help="overwrite existing output files")
     c.set_defaults(_camera_run=run_calibrate)
@@ -246,8 +250,11 @@ def collect_views(source: FrameSource, board, *, live: bool, n_views: int, save_
     -------
     names : list of str
     views : list of (BoardPoints or str, (width, height))
+    images : list of ndarray
+        Each view's image in grey, for the calibration's refinement of the corners
+        (:func:`~tdcr.tracking.calibration.calibrate_views`).
     """
-    names, views, last, seen = [], [], None, 0
+    names, views, images, last, seen = [], [], [], None, 0
     for name, image in source.frames():
         seen += 1
         pts = detect_points(image, board, sector=True)  # calibrate_views blends the two estimates
@@ -261,12 +268,13 @@ def collect_views(source: FrameSource, board, *, live: bool, n_views: int, save_
                 cv2.imwrite(str(Path(save_dir) / f"view{len(views):03d}.png"), image)
         names.append(name)
         views.append((pts, size))
+        images.append(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
         if live and len(views) >= n_views:
             break
     if live and len(views) < n_views:
         print(f"warning: the source ended after {seen} frames with {len(views)} of {n_views} views "
               f"(the board must be found and move by > 20 px between views)", flush=True)
-    return names, views
+    return names, views, images
 
 
 def _table(result) -> str:
@@ -335,12 +343,13 @@ def run_calibrate(args: argparse.Namespace) -> int:
     board = resolve_board(args.board, source) if is_auto_spec(args.board) else _board(args.board)
     if args.save_views:
         Path(args.save_views).mkdir(parents=True, exist_ok=True)
-    names, views = collect_views(source, board, live=args.device is not None, n_views=args.frames,
-                                 save_dir=args.save_views)
+    names, views, images = collect_views(source, board, live=args.device is not None, n_views=args.frames,
+                                         save_dir=args.save_views)
     if not any(isinstance(p, BoardPoints) for p, _ in views):
         where = f"--device {args.device}" if args.device is not None else f"{len(views)} images"
         raise InputError(f"no board {args.board} found in any view ({where})")
-    cam, result = calibrate_views(views, names=names, flags=cv2.CALIB_FIX_K3 if args.fix_k3 else 0)
+    cam, result = calibrate_views(views, names=names, flags=cv2.CALIB_FIX_K3 if args.fix_k3 else 0,
+                                  images=images if args.refine_corners else None)
     print(_table(result))
     K = cam.camera_matrix
     held = "-" if math.isnan(result.heldout_rms_px) else f"{result.heldout_rms_px:.3f} px"
