@@ -127,3 +127,23 @@ def test_calibrate_views_with_images_nearer_the_true_camera(rendered):
 
     (f0, c0), (f1, c1) = err(plain), err(refined)
     assert f1 < f0 and c1 < c0, (f0, c0, f1, c1)
+
+
+def test_cli_refine_corners_reaches_the_calibration(tmp_path):
+    """``tdcr camera calibrate --refine-corners`` writes the camera calibrate_views gives with the images; without it, without."""
+    from pathlib import Path
+
+    from tdcr.control.cli import main
+    from tdcr.tracking.camera import load_camera
+    paths = sorted((Path(__file__).resolve().parent / "data" / "opencv_stereo").glob("left*.jpg"))[:8]
+    images = [cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in paths]
+    views = [(detect_points(g, BOARD, sector=True), (640, 480)) for g in images]
+    expect = {False: calibrate_views(views)[0], True: calibrate_views(views, images=images)[0]}
+    assert np.abs(expect[True].camera_matrix - expect[False].camera_matrix).max() > 1e-3
+    for flag in (False, True):
+        out = tmp_path / f"cam_{flag}.yaml"
+        args = ["camera", "calibrate", *map(str, paths), "--board", "chessboard:9x6:0.025", "--out", str(out)]
+        assert main(args + (["--refine-corners"] if flag else [])) == 0
+        got = load_camera(out)
+        assert np.allclose(got.camera_matrix, expect[flag].camera_matrix, rtol=0, atol=1e-6)
+        assert np.allclose(got.dist_coeffs, expect[flag].dist_coeffs, rtol=0, atol=1e-9)

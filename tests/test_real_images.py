@@ -21,6 +21,7 @@ from tdcr.tracking.calibration import (
     BoardPoints,
     blend_estimates,
     calibrate_views,
+    combine_estimates,
     detect_points,
     heldout_errors,
     parse_board,
@@ -166,6 +167,33 @@ def test_calibration_on_another_renderer_within_its_own_uncertainty(mujoco, mujo
     assert res.n_used == 14
     assert df < 3 * res.std_focal_px and np.all(dc < 3 * np.asarray(res.std_principal_px))
     assert df / K0[0, 0] < 5e-4 and dc.max() < 1.0
+
+
+def test_refine_corners_meets_the_issue_target_on_another_renderer(mujoco, mujoco_points):
+    """``--refine-corners`` on 14 held-aside MuJoCo views: focal within 0.02 %, principal point within 0.3 px.
+
+    The issue's target; and the refined corners nearer the true projections than the unrefined blend
+    (calibrate_views' corners without the images).
+    """
+    images, truth = mujoco
+    size = images[0].shape[::-1]
+    K0 = np.asarray(truth["camera_matrix"])
+    out = {}
+    for refine in (False, True):
+        pts, _ = combine_estimates(mujoco_points, size, images=images if refine else None)
+        err = []
+        for p, v in zip(pts, truth["views"]):
+            t = np.asarray(v["corners_px"])
+            c = p.image_points[::-1] if np.abs(p.image_points[::-1] - t).mean() < np.abs(p.image_points - t).mean() \
+                else p.image_points
+            err.append(np.sum((c - t) ** 2, axis=1))
+        cam, _ = calibrate_views([(p, size) for p in pts], heldout_folds=0)
+        K = cam.camera_matrix
+        out[refine] = (float(np.sqrt(np.mean(np.concatenate(err)))),
+                       float(np.abs(K[[0, 1], [0, 1]] / K0[[0, 1], [0, 1]] - 1).max()), float(np.abs(K[:2, 2] - K0[:2, 2]).max()))
+    print(f"corner RMS / focal / pp: unrefined {out[False]}, refined {out[True]}")
+    assert out[True][0] < 0.6 * out[False][0]
+    assert out[True][1] < 2e-4 and out[True][2] < 0.3
 
 
 def _synthetic_views(rng, n, sigma, centre_only=False):
