@@ -769,8 +769,8 @@ def refine_views(images, points, size, flags: int = 0, rounds: int = 4, tol_px: 
 
     Calibrate; localise every view's corners again in its canonical image
     under that calibration; calibrate again; until no intrinsic (fx, fy, cx,
-    cy) moves by more than ``tol_px`` or after ``rounds`` localisations
-    (2-3 on the sets measured). Each round localises afresh from the
+    cy) moves by more than ``tol_px`` or after ``rounds`` localisations.
+    Each round localises afresh from the
     canonical grid, so the corners are those of the final calibration's
     warp, not an accumulation.
 

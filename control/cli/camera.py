@@ -231,7 +231,7 @@ def _moved(prev: BoardPoints | None, cur: BoardPoints, min_px: float = 20.0) -> 
     return not shifts or float(np.mean(shifts)) > min_px
 
 
-def collect_views(source: FrameSource, board, *, live: bool, n_views: int, save_dir=None):
+def collect_views(source: FrameSource, board, *, live: bool, n_views: int, save_dir=None, keep_images: bool = False):
     """Detect the board in every frame of a source.
 
     Parameters
@@ -245,14 +245,17 @@ def collect_views(source: FrameSource, board, *, live: bool, n_views: int, save_
     n_views : int
     save_dir : Path, optional
         Save the views kept here (PNG).
+    keep_images : bool
+        Also return each view's image (``--refine-corners`` needs them; a set of
+        high-resolution photographs is large in memory).
 
     Returns
     -------
     names : list of str
     views : list of (BoardPoints or str, (width, height))
-    images : list of ndarray
-        Each view's image in grey, for the calibration's refinement of the corners
-        (:func:`~tdcr.tracking.calibration.calibrate_views`).
+    images : list of ndarray, or None
+        With ``keep_images``, each view's image in grey, for the calibration's refinement of the
+        corners (:func:`~tdcr.tracking.calibration.calibrate_views`); otherwise None.
     """
     names, views, images, last, seen = [], [], [], None, 0
     for name, image in source.frames():
@@ -268,13 +271,14 @@ def collect_views(source: FrameSource, board, *, live: bool, n_views: int, save_
                 cv2.imwrite(str(Path(save_dir) / f"view{len(views):03d}.png"), image)
         names.append(name)
         views.append((pts, size))
-        images.append(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
+        if keep_images:
+            images.append(image if image.ndim == 2 else cv2.cvtColor(image, cv2.COLOR_BGR2GRAY))
         if live and len(views) >= n_views:
             break
     if live and len(views) < n_views:
         print(f"warning: the source ended after {seen} frames with {len(views)} of {n_views} views "
               f"(the board must be found and move by > 20 px between views)", flush=True)
-    return names, views, images
+    return names, views, images if keep_images else None
 
 
 def _table(result) -> str:
@@ -344,12 +348,12 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if args.save_views:
         Path(args.save_views).mkdir(parents=True, exist_ok=True)
     names, views, images = collect_views(source, board, live=args.device is not None, n_views=args.frames,
-                                         save_dir=args.save_views)
+                                         save_dir=args.save_views, keep_images=args.refine_corners)
     if not any(isinstance(p, BoardPoints) for p, _ in views):
         where = f"--device {args.device}" if args.device is not None else f"{len(views)} images"
         raise InputError(f"no board {args.board} found in any view ({where})")
     cam, result = calibrate_views(views, names=names, flags=cv2.CALIB_FIX_K3 if args.fix_k3 else 0,
-                                  images=images if args.refine_corners else None)
+                                  images=images)
     print(_table(result))
     K = cam.camera_matrix
     held = "-" if math.isnan(result.heldout_rms_px) else f"{result.heldout_rms_px:.3f} px"
