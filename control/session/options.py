@@ -168,7 +168,7 @@ class SessionOptions:
         displacements after the spiral (0: none). Rounds go on while each new round's error, predicted
         before it is learned, is at least ``task_gain`` smaller than the last.
     task_samples : int
-        Samples per task round (at most the trajectory's; half in ``quick``).
+        Samples per task round (at most the trajectory's).
     task_gain : float
         Relative improvement of the held-out error a round must bring for the next to run.
     task_spread_m : float
@@ -232,8 +232,8 @@ class SessionOptions:
     task_rounds: int = _opt(4, _flag("--task-rounds", "at most N rounds of excitation along the test trajectory's "
                                      "displacements after the spiral, while each round improves the held-out "
                                      "error by --task-gain (default {default}; 0: none)", type=int, metavar="N"))
-    task_samples: int = _opt(40, _flag("--task-samples", "samples per task-excitation round (default {default}; "
-                                       "half with --quick)", type=int, metavar="N"))
+    task_samples: int = _opt(20, _flag("--task-samples", "samples per task-excitation round (default {default})",
+                                       type=int, metavar="N"))
     task_gain: float = _opt(0.1, _flag("--task-gain", "relative held-out improvement a task round must bring for "
                                        "the next to run (default {default})", type=float, metavar="FRACTION"))
     task_spread_m: float = 5e-4

@@ -282,8 +282,8 @@ def task_rounds(opts: SessionOptions) -> int:
 
 
 def task_round_samples(opts: SessionOptions) -> int:
-    """Samples a task round asks for (halved in a quick session)."""
-    return max(4, opts.task_samples // (2 if opts.quick else 1))
+    """Samples a task round asks for: the same in a quick session and a full one (the full one may run more rounds)."""
+    return max(4, int(opts.task_samples))
 
 
 def one_camera_center(cameras):
