@@ -435,12 +435,20 @@ def _view_rms(obj, img, rvec, tvec, K, d) -> float:
     return float(np.sqrt(np.mean(np.sum((proj.reshape(-1, 2) - img) ** 2, axis=1))))
 
 
-def _calibrate(points: list[BoardPoints], size, flags):
+def _solve(points: list[BoardPoints], size, flags):
+    """cv2.calibrateCameraExtended on the views: K, d, each view's rvec and tvec, the intrinsics' std."""
     obj = [p.object_points.astype(np.float32) for p in points]
     img = [p.image_points.astype(np.float32) for p in points]
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
     _, K, d, rv, tv, std_in, _, _ = cv2.calibrateCameraExtended(obj, img, size, None, None, flags=flags,
                                                                  criteria=crit)
+    return K, d, rv, tv, std_in
+
+
+def _calibrate(points: list[BoardPoints], size, flags):
+    K, d, rv, tv, std_in = _solve(points, size, flags)
+    obj = [p.object_points.astype(np.float32) for p in points]
+    img = [p.image_points.astype(np.float32) for p in points]
     errs = [_view_rms(o, i, r, t, K, d) for o, i, r, t in zip(obj, img, rv, tv)]
     tilts = [math.degrees(math.acos(min(1.0, abs(float(cv2.Rodrigues(r)[0][2, 2]))))) for r in rv]
     return K, np.asarray(d, np.float64).reshape(-1), errs, np.asarray(std_in, np.float64).reshape(-1), tilts
@@ -795,19 +803,11 @@ def refine_views(images, points, size, flags: int = 0, rounds: int = 4, tol_px: 
     list of BoardPoints
     """
     start = list(points)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-
-    def calibrate(pts):
-        _, K, d, rv, tv = cv2.calibrateCamera([p.object_points.astype(np.float32) for p in pts],
-                                              [p.image_points.astype(np.float32) for p in pts], size, None, None,
-                                              flags=flags, criteria=crit)
-        return K, d, rv, tv
-
-    K, d, rv, tv = calibrate(start)
+    K, d, rv, tv, _ = _solve(start, size, flags)
     out = start
     for _ in range(rounds):
         out = [p if im is None else refine_view(im, p, K, d, r, t) for im, p, r, t in zip(images, start, rv, tv)]
-        K_new, d, rv, tv = calibrate(out)
+        K_new, d, rv, tv, _ = _solve(out, size, flags)
         moved = float(np.abs(K_new - K).max())
         K = K_new
         if moved < tol_px:
