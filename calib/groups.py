@@ -50,7 +50,7 @@ from tdcr.calib.hysteresis import PlayOperators, default_radii, fit_play
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
 from tdcr.calib.specs import PRIORS, group_entry
-from tdcr.calib.uncertainty import spatial_folds
+from tdcr.calib.uncertainty import spatial_folds, standardise
 
 __all__ = ["applicable", "spec_with", "select_groups", "workspace_blocks", "fit_memory", "MEMORY", "SCHEMES"]
 
@@ -166,10 +166,8 @@ def workspace_blocks(q, holdout: float = 1 / 3, n_axes: int = 1) -> list:
     list of ndarray of int
         Sample indices of each block (sorted), the empty blocks left out.
     """
-    q = np.asarray(q, float)
-    scale = q.std(0)
-    z = (q - q.mean(0)) / np.where(scale > 1e-12, scale, 1.0)
-    return [np.flatnonzero(m) for _, m in spatial_folds(z, holdout, n_axes) if 0 < m.sum() < len(q)]
+    z = standardise(q)[0]
+    return [np.flatnonzero(m) for _, m in spatial_folds(z, holdout, n_axes) if 0 < m.sum() < len(z)]
 
 
 def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, candidates, *, direction=None,

@@ -62,7 +62,7 @@ from scipy.spatial import cKDTree
 from tdcr.calib.exceptions import InputError
 from tdcr.calib.hysteresis import PlayOperators
 from tdcr.calib.model import CalibratedModel
-from tdcr.calib.uncertainty import PhysicsPrior, growth
+from tdcr.calib.uncertainty import PhysicsPrior, growth, standardise
 from tdcr.calib.uncertainty import pack_array as _pack
 from tdcr.calib.uncertainty import unpack_array as _unpack
 
@@ -772,9 +772,7 @@ def _mse(parts, r, k, radius, fade):
 def _space(q, direction, schemes, kmax):
     """One input space: raw inputs, standardisation, median nearest-neighbour spacing, CV neighbours."""
     x = q if direction is None else np.hstack([q, np.asarray(direction, float)])
-    center, scale = x.mean(0), x.std(0)
-    scale = np.where(scale > 1e-12, scale, 1.0)
-    z = (x - center) / scale
+    z, center, scale = standardise(x)
     dnn = _knn(z, z, 2)[0][:, 1]
     spacing = float(np.median(dnn)) or float(np.mean(dnn)) or 1.0
     return x, center, scale, spacing, _cv_neighbours(z, schemes, kmax)

@@ -48,7 +48,7 @@ from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 from tdcr.calib.exceptions import InputError
 
-__all__ = ["PhysicsPrior", "fit_prior", "spatial_folds", "pack_array", "unpack_array"]
+__all__ = ["PhysicsPrior", "fit_prior", "spatial_folds", "standardise", "pack_array", "unpack_array"]
 
 _FORMAT = "tdcr.physics_prior"
 
@@ -246,6 +246,25 @@ class PhysicsPrior:
 
 # ------------------------------------------------------------------ the fit
 
+def standardise(x):
+    """Each column centred on its mean and divided by its standard deviation (1 where it is constant).
+
+    Parameters
+    ----------
+    x : array_like, shape (N, n)
+
+    Returns
+    -------
+    z : ndarray, shape (N, n)
+    center, scale : ndarray, shape (n,)
+        ``z = (x - center) / scale``.
+    """
+    x = np.asarray(x, float)
+    center, scale = x.mean(0), x.std(0)
+    scale = np.where(scale > 1e-12, scale, 1.0)
+    return (x - center) / scale, center, scale
+
+
 def spatial_folds(z, holdout=1 / 3, n_axes=2):
     """Blocks of the workspace to leave out in turn: the outer ``holdout`` along each principal axis
     (both ways) and by distance from the median.
@@ -367,9 +386,7 @@ def fit_prior(q, tip, physics, refit=None, direction=None, *, n_neighbours=50, h
     d = None if direction is None else np.asarray(direction, float)
     N = len(q)
     r = tip - physics.tip(q, d)
-    center, scale = q.mean(0), q.std(0)
-    scale = np.where(scale > 1e-12, scale, 1.0)
-    z = (q - center) / scale
+    z, center, scale = standardise(q)
     spacing, k = _spacing(z), int(max(1, min(n_neighbours, N)))
     tree = cKDTree(z)
     v_local = _local_level(z, r, k, tree)
