@@ -70,7 +70,9 @@ class RunData:
         if not len(self.t_s):
             return {"frames": 0, "samples_total": k, "samples_unfinished": k, "samples_vision": 0,
                     "samples_missing_vision": k}
-        n, ends = completed_holds(self.samples_t, self.t_s)
+        end = self.meta.get("samples_end_s")     # holds that ended when settled: the last one's end is recorded
+        last = float(end) - float(self.samples_t[-1]) if end is not None and k else None
+        n, ends = completed_holds(self.samples_t, self.t_s, hold_s=last)
         out = {"frames": int(len(self.t_s)), "samples_total": k, "samples_unfinished": k - n}
         if n:
             # the last hold's settle window ends at its last frame (as the live run scores it, tdcr.control.run)

@@ -368,10 +368,12 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
                                                       position=position))
     profile.stop()
     run_traj, t_end = clock.as_run(traj), None
+    if settle is not None:
+        t_end = clock.end if clock.end is not None else float(run_traj.t_s[-1] + hold)
+        hold = t_end - float(run_traj.t_s[-1])      # the last hold ended when it settled
     summary = _summary(name, buffers, run_traj, hold, rig, controller, fault, profile)
     as_run = {}
     if settle is not None:
-        t_end = clock.end if clock.end is not None else float(run_traj.t_s[-1] + hold)
         as_run = {"samples_t_s": run_traj.t_s.tolist(), "samples_end_s": t_end, "settled_holds": jsonable(
             {"still_s": settle.still_s, "tol_m": settle.tol})}
     recording.finish(complete=fault is None, summary=jsonable(summary), fault=fault, **as_run)

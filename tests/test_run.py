@@ -138,3 +138,9 @@ def test_holds_that_end_when_the_actuators_settle_give_the_same_samples_in_less_
     q2, p2, _ = recorded_pairs(tmp_path / "fast")
     np.testing.assert_allclose(q2, q1, atol=1e-12)
     np.testing.assert_allclose(p2, p1, atol=1e-12)
+    # and it is scored as the live run scored it: every hold finished (the last one ended when it settled)
+    from tdcr.control.compare import load_run
+    back = load_run(tmp_path / "fast").summary()
+    assert back["samples_unfinished"] == fast.summary["samples_unfinished"] == 0
+    for k in ("rmse_vision_m", "rmse_true_m", "samples_vision"):
+        assert back[k] == pytest.approx(fast.summary[k], rel=1e-9), k

@@ -198,6 +198,11 @@ class SessionOptions:
         Processes for the test runs of a virtual session (they are independent given the fit).
     lead_in_s : float
         Extra hold of every run's first sample, to reach the start pose (s).
+    test_holds : str
+        ``settled``: an open-loop test run's hold ends once the encoders have been still for half a second
+        (:class:`tdcr.control.holds.SettledHolds`), the rest of the trajectory moving up; ``planned``: every
+        hold lasts as long as the trajectory says. The closed loop's holds are always planned: it corrects
+        until a hold's end, so its encoders are rarely still for long before it.
     """
 
     seed: int = _opt(0, _flag("--seed", "virtual rig seed (true parameters, noise), 0 .. 2**32-1", type=int))
@@ -265,6 +270,9 @@ class SessionOptions:
     progress: bool | None = None
     workers: int = 2
     lead_in_s: float = 3.0
+    test_holds: str = _opt("settled", _flag("--test-holds", "settled (default): an open-loop test run's hold "
+                                            "ends once the encoders have been still for 0.5 s; planned: each hold "
+                                            "lasts as long as the trajectory says (the closed loop's always do)", choices=("settled", "planned")))
 
     def __post_init__(self):
         self._check_basic()
@@ -287,6 +295,8 @@ class SessionOptions:
             raise InputError(f"--codec must be one of {sorted(_codecs())}, got {self.codec!r}")
         if int(self.quick) != self.quick or self.quick < 0:
             raise InputError(f"--quick takes a whole number of samples to step by, got {self.quick!r}")
+        if self.test_holds not in ("settled", "planned"):
+            raise InputError(f"--test-holds must be settled or planned, got {self.test_holds!r}")
         if self.kind not in ("auto", "extensible", "inextensible"):
             raise InputError(f"--kind must be auto, extensible or inextensible, got {self.kind!r}")
 

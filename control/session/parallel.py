@@ -15,7 +15,7 @@ from tdcr.control.controllers import Limits, OpenLoop, make_controller
 from tdcr.control.eyes import make_eyes
 from tdcr.control.metrics import rmse_floor
 from tdcr.control.recording import jsonable
-from tdcr.control.run import RunResult, run_trajectory
+from tdcr.control.run import RunResult, SettledHolds, run_trajectory
 from tdcr.control.session.options import MODES, SessionOptions
 from tdcr.control.session.steps import RigSpec, SessionContext, files_in
 from tdcr.control.trajectories import Trajectory
@@ -79,6 +79,15 @@ def _controller(job: TestJob):
                            **dict(job.opts.gains))
 
 
+def _holds(job: TestJob) -> SettledHolds | None:
+    """An open-loop run's holds end once its encoders have settled (``--test-holds settled``); the closed loop's never.
+
+    The closed loop corrects until a hold's end, so its encoders seldom stay still for long before it, and
+    a hold cut at the first still moment would score it before it has converged.
+    """
+    return SettledHolds() if job.opts.test_holds == "settled" and job.mode != "closed_loop" else None
+
+
 def run_test_job(job: TestJob, viz=None, rig=None) -> RunResult:
     """One test run (a worker process's job, or inline with the session's viewer and rig).
 
@@ -114,7 +123,7 @@ def run_test_job(job: TestJob, viz=None, rig=None) -> RunResult:
         run = run_trajectory(job.mode, rig, make_eyes(job.cameras, job.robot), _controller(job), job.traj,
                              job.out / job.mode, cameras=job.cameras, video=job.opts.video, viz=viz,
                              progress=job.opts.progress, position=list(MODES).index(job.mode), codec=job.opts.codec,
-                             extra_meta=job.meta)
+                             extra_meta=job.meta, settle=_holds(job))
         if own_viz is not None:
             own_viz.log_summary({job.mode: run})
         return run
@@ -149,7 +158,8 @@ def _run_jobs(ctx: SessionContext, jobs: list[TestJob]) -> dict:
     parallel = ctx.rig.parallel and ctx.rig_spec is not None
     workers = min(len(jobs), os.cpu_count() or 1, ctx.opts.workers) if parallel else 1
     if workers > 1:
-        named = [Job(j.mode, (j,), {}) for j in jobs]
+        # the longest first (the closed loop: its holds never end early), so the shorter two share the other worker
+        named = [Job(j.mode, (j,), {}) for j in sorted(jobs, key=lambda j: _holds(j) is not None)]
     else:
         # inline: the runs log into the session's own viewer and drive fresh copies of the session's rig
         named = [Job(j.mode, (j,), {"viz": ctx.viz, "rig": ctx.rig.fresh()}) for j in jobs]
