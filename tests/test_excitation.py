@@ -143,3 +143,24 @@ def test_a_one_segment_spiral_is_the_plain_spiral(robot):
     envelope = np.minimum(np.ceil(np.minimum(3 * u, 1) * 6) / 6, 1.0)
     np.testing.assert_allclose(traj.common[:, 0], envelope * 0.5 * (1 - np.cos(2 * np.pi * 3.3 * u)) * 0.02 * L,
                                atol=1e-15)
+
+
+def test_task_rounds_stop_when_the_task_is_predicted_as_well_as_the_fit_or_a_round_stops_paying():
+    """The learning-curve rule: go on while a round is predicted worse than the model's own cross-validated
+    error and better than the round before by ``--task-gain``."""
+    from tdcr.control.session.steps import _round_stop
+
+    def rnd(r, err, cv):
+        return {"round": r, "held_out_rmse_m": err, "cv_rmse_m": cv}
+    gain = 0.1
+    # the spiral's model misses the task's region by 3x its own CV error: another round is needed
+    assert _round_stop([rnd(1, 0.49e-3, 0.17e-3)], gain) is None
+    # the next round is predicted better than the model fits what it has seen: the region is learned
+    why = _round_stop([rnd(1, 0.49e-3, 0.17e-3), rnd(2, 0.12e-3, 0.19e-3)], gain)
+    assert why is not None and "learned" in why
+    # just inside the margin (within 10 % of the CV error) still stops, just outside goes on
+    assert "learned" in _round_stop([rnd(1, 0.5e-3, 0.2e-3), rnd(2, 0.219e-3, 0.2e-3)], gain)
+    assert _round_stop([rnd(1, 0.5e-3, 0.2e-3), rnd(2, 0.221e-3, 0.2e-3)], gain) is None
+    # far above the CV error but no longer improving by 10 %: the rounds stop paying
+    why = _round_stop([rnd(1, 0.5e-3, 0.1e-3), rnd(2, 0.46e-3, 0.1e-3)], gain)
+    assert why is not None and "-8 %" in why

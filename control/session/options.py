@@ -166,7 +166,8 @@ class SessionOptions:
     task_rounds : int
         At most this many rounds (2 with ``quick``) of excitation along the test trajectory's own
         displacements after the spiral (0: none). Rounds go on while each new round's error, predicted
-        before it is learned, is at least ``task_gain`` smaller than the last.
+        before it is learned, is at least ``task_gain`` smaller than the last and more than ``task_gain``
+        above the cross-validated error of the model that predicted it.
     task_samples : int
         Samples per task round (at most the trajectory's).
     task_gain : float
@@ -239,8 +240,10 @@ class SessionOptions:
                                      "error by --task-gain (default {default}; 0: none)", type=int, metavar="N"))
     task_samples: int = _opt(20, _flag("--task-samples", "samples per task-excitation round (default {default})",
                                        type=int, metavar="N"))
-    task_gain: float = _opt(0.1, _flag("--task-gain", "relative held-out improvement a task round must bring for "
-                                       "the next to run (default {default})", type=float, metavar="FRACTION"))
+    task_gain: float = _opt(0.1, _flag("--task-gain", "the next task round runs while the last one's held-out "
+                                       "error improved on the round before by this fraction and is more than "
+                                       "this fraction above the model's own cross-validated error (default "
+                                       "{default})", type=float, metavar="FRACTION"))
     task_spread_m: float = 5e-4
     quick: int = _opt(0, _flag("--quick", "a shortened session: every N-th trajectory sample (N = 4 when not "
                                "given; 0: off, the whole trajectory), half the excitation; N may keep no fewer than "

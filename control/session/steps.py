@@ -21,7 +21,7 @@ from tdcr.calib.specs import excitation_spec
 from tdcr.control.controllers import ExcitationPlayback, Limits
 from tdcr.control.exceptions import InputError, RigFault
 from tdcr.control.eyes import make_eyes
-from tdcr.control.run import run_trajectory, settled_pairs
+from tdcr.control.run import SettledHolds, run_trajectory, settled_pairs
 from tdcr.control.session.options import EXCITATION_SAMPLES_PER_PARAMETER, MIN_FIT_SAMPLES, SessionOptions
 from tdcr.control.trajectories import Trajectory, excitation_trajectory, settling_holds, task_excitation, with_lead_in
 from tdcr.tracking.camera import camera_center
@@ -226,11 +226,16 @@ def fit_eyes(cameras, robot: Robot):
 
 
 def _playback_run(ctx: SessionContext, name: str, traj: Trajectory):
-    """One excitation-like run (the displacements played as they are), with its events said."""
+    """One excitation-like run (the displacements played as they are), with its events said.
+
+    Each hold ends once the encoders have been still for half a second, the fit's averaging window and
+    the command latency (:class:`tdcr.control.holds.SettledHolds`): a lead-in to a start pose the
+    actuators are already at, or reach early, is not waited out.
+    """
     ctrl = ExcitationPlayback(traj, ctx.robot, ctx.limits, 1 / ctx.opts.fps)
     run = run_trajectory(name, ctx.rig.fresh(), fit_eyes(ctx.cameras, ctx.robot), ctrl, traj, ctx.out / name,
                          cameras=ctx.cameras, video=ctx.opts.video, viz=ctx.viz, progress=ctx.opts.progress,
-                         codec=ctx.opts.codec)
+                         codec=ctx.opts.codec, settle=SettledHolds())
     for t_ev, msg in run.events:
         ctx.say(f"{name} t={t_ev:.2f} s: {msg}")
     return run, ctrl
@@ -306,8 +311,10 @@ def task_step(ctx: SessionContext, test_traj: Trajectory, data: dict) -> dict:
 
     Each round's samples are first predicted by the model fitted on everything before them (held out by
     construction: the round was not recorded yet), then added. The curve of those errors against the
-    samples learned from is the excitation's learning curve; the rounds stop when a round improves on
-    the last by less than ``opts.task_gain``.
+    samples learned from is the excitation's learning curve. The rounds stop when a round's samples were
+    predicted within ``opts.task_gain`` of that model's own cross-validated error (the task's region is
+    then predicted as well as what the model was fitted on), or when a round improves on the last by less
+    than ``opts.task_gain``.
 
     Parameters
     ----------
@@ -350,11 +357,31 @@ def task_step(ctx: SessionContext, test_traj: Trajectory, data: dict) -> dict:
     return data
 
 
+def _own_cv_rmse(scores: dict) -> float:
+    """The cross-validated RMSE of the model a session fit returns (m): the residual's where it is used.
+
+    Parameters
+    ----------
+    scores : dict
+        :func:`tdcr.calib.recipe.fit_session_model`'s scores.
+
+    Returns
+    -------
+    float
+        The residual's random-fold CV RMSE when the hybrid uses it, else the chosen physics kind's.
+    """
+    res = scores.get("residual")
+    if res is not None and res.get("chosen") is not None:
+        return float(res["cv_rmse_m"]["random"])
+    return float(scores["cv_rmse"])
+
+
 def _task_round(ctx: SessionContext, test_traj: Trajectory, data: dict, r: int, curve: list, report: dict):
     """One task round: predicted by the model of everything before it, then learned; (data, reason to stop)."""
     opts, center = ctx.opts, one_camera_center(ctx.cameras)
-    result, _ = fit_session_model(ctx.robot, data["q"], data["tip"], opts.kind, seed=opts.seed, center=center,
-                                  direction=data["direction"])
+    result, scores = fit_session_model(ctx.robot, data["q"], data["tip"], opts.kind, seed=opts.seed, center=center,
+                                       direction=data["direction"])
+    cv = _own_cv_rmse(scores)
     lim = ctx.limits
     q_task = result.model.inverse(np.asarray(test_traj.tip, dtype=float), q_min=lim.q_min, q_max=lim.q_max,
                                   pretension=lim.pretension)
@@ -371,16 +398,39 @@ def _task_round(ctx: SessionContext, test_traj: Trajectory, data: dict, r: int, 
         return data, stop
     err = float(np.sqrt(np.mean(ray_errors(result.model, q, tip, center, d) ** 2)))
     curve.append({"samples_learned": int(len(data["q"])), "held_out_rmse_m": err, "round": r,
-                  "round_samples": int(len(q))})
+                  "round_samples": int(len(q)), "cv_rmse_m": cv})
     data = {k: np.concatenate([data[k], v]) for k, v in (("q", q), ("tip", tip), ("direction", d))}
     ctx.say(f"{name}: {len(q)} settled samples; the model of the {curve[-1]['samples_learned']} before them "
-            f"predicted them to {err * 1e3:.3f} mm RMS")
+            f"predicted them to {err * 1e3:.3f} mm RMS (its cross-validated RMSE {cv * 1e3:.3f} mm)")
     report["rounds"].append(name)
-    if r > 1 and err > (1 - opts.task_gain) * curve[-2]["held_out_rmse_m"]:
-        gain = 1 - err / curve[-2]["held_out_rmse_m"]
-        return data, (f"round {r} changed the held-out error by {-100 * gain:+.0f} % "
-                      f"(a round must improve it by {100 * opts.task_gain:.0f} % to go on)")
-    return data, None
+    return data, _round_stop(curve, opts.task_gain)
+
+
+def _round_stop(curve: list, gain: float) -> str | None:
+    """Why the task rounds stop after the last round of ``curve``, or None to run another.
+
+    Parameters
+    ----------
+    curve : list of dict
+        The rounds so far: ``round``, ``held_out_rmse_m`` (the round's samples predicted by the model before
+        it) and ``cv_rmse_m`` (that model's own cross-validated error).
+    gain : float
+        ``--task-gain``.
+
+    Returns
+    -------
+    str or None
+    """
+    last = curve[-1]
+    r, err, cv = last["round"], last["held_out_rmse_m"], last["cv_rmse_m"]
+    if err <= (1 + gain) * cv:
+        return (f"round {r}'s samples were predicted to {err * 1e3:.3f} mm, within {100 * gain:.0f} % of the "
+                f"model's own cross-validated {cv * 1e3:.3f} mm: the task's region is learned")
+    if len(curve) > 1 and err > (1 - gain) * curve[-2]["held_out_rmse_m"]:
+        change = err / curve[-2]["held_out_rmse_m"] - 1
+        return (f"round {r} changed the held-out error by {100 * change:+.0f} % "
+                f"(a round must improve it by {100 * gain:.0f} % to go on)")
+    return None
 
 
 def session_limits(rig, robot: Robot) -> Limits:
