@@ -169,10 +169,17 @@ def test_the_plan_and_the_step_lines_come_first_and_its_robot_time_is_what_the_r
     msgs = [m for _, m in rep["events"]]
     steps = [m.split("]")[0] + "]" for m in msgs if re.match(r"\[\d/\d\] ", m)]
     assert steps == [f"[{k}/6]" for k in range(1, 7)]
-    assert msgs[0].startswith("plan: 6 steps") and msgs[1].startswith("plan: robot time about ")
-    # the estimate from the trajectories against the frames the runs recorded (one frame each at most)
-    said = float(re.search(r"robot time about (\d+) s", msgs[1]).group(1))
+    assert msgs[0].startswith("plan: 6 steps") and msgs[1].startswith("plan: robot time at most ")
+    # the planned holds bound the frames the runs recorded (their holds end once the actuators settle), and
+    # the report's robot time is those frames
+    said = float(re.search(r"robot time at most (\d+) s", msgs[1]).group(1))
     fps = rep.get("fps") or json.loads((session / "excitation" / "recording.json").read_text())["fps"]
-    took = sum(len((session / run / "frames.csv").read_text().splitlines()) - 1
-               for run in ("excitation", "open_loop_nominal")) / fps
-    assert abs(said - took) <= 0.5 + 2 / fps
+    runs = ("excitation", "open_loop_nominal")
+    took = sum(len((session / run / "frames.csv").read_text().splitlines()) - 1 for run in runs) / fps
+    assert took <= said + 0.5 + 2 / fps
+    assert rep["robot_time_s"]["total"] == pytest.approx(took, abs=len(runs) / fps)
+    # what ended early is what the recordings say: each run's last hold ended at its recorded end
+    for run in runs:
+        meta = json.loads((session / run / "recording.json").read_text())
+        frames = len((session / run / "frames.csv").read_text().splitlines()) - 1
+        assert meta["samples_end_s"] == pytest.approx(frames / fps, abs=1.5 / fps)

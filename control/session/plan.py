@@ -72,8 +72,9 @@ def plan_lines(robot: Robot, opts: SessionOptions, test_traj, rig_kind: str = "v
               if rt["task_rounds"] else "")
     return [f"plan: {len(STEPS)} steps on the {rig_kind} rig: " + ", ".join(f"[{k}] {n}" for k, n in
                                                                           enumerate(STEPS, 1)),
-            f"plan: robot time about {rt['total_s']:.0f} s (excitation {rt['excitation_s']:.0f} s{rounds}, "
-            f"{rt['test_runs']} test run(s) x {rt['test_run_s']:.0f} s: {', '.join(opts.modes)})"]
+            f"plan: robot time at most {rt['total_s']:.0f} s (excitation {rt['excitation_s']:.0f} s{rounds}, "
+            f"{rt['test_runs']} test run(s) x {rt['test_run_s']:.0f} s: {', '.join(opts.modes)}; holds end "
+            f"early once the actuators settle)"]
 
 
 def _camera_lines(rig) -> tuple[list, list]:
