@@ -17,13 +17,13 @@ from pathlib import Path
 import numpy as np
 from tdcr.calib.robot import Robot, robot_from_dict
 from tdcr.control.eyes import FrameTracker, MultiCameraTracker
-from tdcr.control.recording import TrackWriter, camera_from_dict, read_meta
+from tdcr.control.recording import TrackWriter, camera_from_dict, read_csv_table, read_meta
 from tdcr.control.robots import marker_appearances, open_robot
 from tdcr.tracking.camera import Camera, load_camera
 from tdcr.tracking.exceptions import FileFormatError, InputError
 from tdcr.tracking.video import VideoReader
 
-__all__ = ["ReplayResult", "replay_video", "replay_recording", "replay_source"]
+__all__ = ["ReplayResult", "replay_video", "replay_recording", "replay_source", "truth_error"]
 
 
 @dataclass(frozen=True)
@@ -257,3 +257,59 @@ def replay_source(source, *, camera=None, robot=None, out=None, **kw) -> ReplayR
         raise InputError("a plain video needs --camera CAMERA.yaml and --robot ROBOT.toml")
     out = out if out is not None else src.with_name(src.stem + "_replay")
     return replay_video(src, load_camera(camera), open_robot(robot), out, **kw)
+
+
+def truth_error(track_csv, truth_csv) -> dict | None:
+    """How far a replay's filtered (and smoothed) tip is from a simulated rig's truth, frame by frame.
+
+    The frames are matched by time (a replay of a recording folder keeps the recording's frame times);
+    every frame where both the replayed tip and the truth are finite counts.
+
+    Parameters
+    ----------
+    track_csv : path
+        The replay's track.csv.
+    truth_csv : path
+        The recording's truth.csv (``t_s``, ``tip_x``, ``tip_y``, ``tip_z``).
+
+    Returns
+    -------
+    dict or None
+        ``frames`` (matched frames), ``filtered_rmse_m`` and ``smoothed_rmse_m`` (RMS of the 3D
+        distance; the smoothed one NaN where the replay wrote none); None when no frame matched.
+
+    Raises
+    ------
+    FileFormatError
+        A table that is not a numeric CSV with those columns.
+    """
+    tc, td, _ = read_csv_table(Path(track_csv))
+    uc, ud, _ = read_csv_table(Path(truth_csv))
+    for path, cols, need in ((track_csv, tc, ["t_s", "tip_filt_x_m", "tip_filt_y_m", "tip_filt_z_m"]),
+                             (truth_csv, uc, ["t_s", "tip_x", "tip_y", "tip_z"])):
+        missing = [c for c in need if c not in cols]
+        if missing:
+            raise FileFormatError(Path(path), missing[0], f"missing column; expected {need}")
+    t_track, t_truth = td[:, tc.index("t_s")], ud[:, uc.index("t_s")]
+    if not len(t_track) or not len(t_truth):
+        return None
+    # nearest truth row for each replayed frame, kept when within half the median frame period
+    j = np.clip(np.searchsorted(t_truth, t_track), 1, len(t_truth) - 1) if len(t_truth) > 1 else np.zeros(
+        len(t_track), int)
+    if len(t_truth) > 1:
+        j = np.where(np.abs(t_truth[j - 1] - t_track) <= np.abs(t_truth[j] - t_track), j - 1, j)
+    period = float(np.median(np.diff(t_truth))) if len(t_truth) > 1 else np.inf
+    near = np.abs(t_truth[j] - t_track) <= 0.5 * period + 1e-9
+    truth = ud[j][:, [uc.index(c) for c in ("tip_x", "tip_y", "tip_z")]]
+
+    def rms(names):
+        if not all(c in tc for c in names):
+            return float("nan"), 0
+        e = np.linalg.norm(td[:, [tc.index(c) for c in names]] - truth, axis=1)
+        ok = near & np.isfinite(e)
+        return (float(np.sqrt(np.mean(e[ok] ** 2))) if ok.any() else float("nan")), int(ok.sum())
+    filt, n = rms(["tip_filt_x_m", "tip_filt_y_m", "tip_filt_z_m"])
+    if not n:
+        return None
+    smooth, _ = rms(["tip_smooth_x_m", "tip_smooth_y_m", "tip_smooth_z_m"])
+    return {"frames": n, "filtered_rmse_m": filt, "smoothed_rmse_m": smooth}

@@ -25,9 +25,14 @@ def test_compare_on_the_demo_reproduces_its_report():
         assert rows[mode]["rmse_vision_m"] == pytest.approx(s["rmse_vision_m"], rel=1e-6)
 
 
-def test_replay_of_a_demo_recording_tracks_the_tip_in_3d(tmp_path):
+def test_replay_of_a_demo_recording_tracks_the_tip_in_3d(tmp_path, capsys):
     out = tmp_path / "replay"
     assert main(["replay", str(DEMO / "closed_loop"), "--out", str(out), "--no-rrd", "--max-frames", "40"]) == 0
+    # a simulated rig's recording: the replay scores itself against truth.csv, as computed here below
+    import re
+    said = re.search(r"truth.csv \(the simulated rig's truth\), (\d+) frames: filtered tip ([\d.]+) mm RMS",
+                     capsys.readouterr().out)
+    assert said and int(said.group(1)) == 40
     import csv
     rows = list(csv.DictReader((out / "track.csv").open()))
     tip = np.array([[float(r[f"tip_filt_{a}_m"]) for a in "xyz"] for r in rows])
@@ -35,3 +40,6 @@ def test_replay_of_a_demo_recording_tracks_the_tip_in_3d(tmp_path):
     ok = np.array([r["accepted"] == "1" for r in rows])
     # two cameras, triangulated from mp4v video: sub-millimetre against the rig's truth
     assert ok.mean() > 0.9 and np.sqrt(np.mean(np.sum((tip[ok] - truth[ok]) ** 2, axis=1))) < 0.5e-3
+    every = np.isfinite(tip).all(1)
+    assert float(said.group(2)) == pytest.approx(np.sqrt(np.mean(np.sum((tip[every] - truth[every]) ** 2, 1))) * 1e3,
+                                                 abs=5e-4)

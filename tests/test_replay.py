@@ -234,3 +234,25 @@ def test_virtual_rig_recording_replays_with_no_other_argument(tmp_path, robot):
           f"plane; {flagged.sum()} frames flagged")
     assert rms_ray < 1e-4
     assert np.all(np.abs(tip - truth)[ok] <= 3 * sd[ok])
+
+
+def test_truth_error_matches_frames_by_time_and_skips_what_it_cannot_match(tmp_path):
+    """A replay 1 mm off the truth along x: 1 mm RMS; a NaN frame and a frame with no truth near it are left out."""
+    from tdcr.control.replay import truth_error
+    t = np.arange(20) / 15.0
+    tip = np.stack([0.01 * np.sin(t), 0.002 * t, 0.2 + 0.0 * t], 1)
+    rows = ["t_s,tip_x,tip_y,tip_z"] + [",".join(repr(float(v)) for v in (a, *p)) for a, p in zip(t, tip)]
+    (tmp_path / "truth.csv").write_text("\n".join(rows) + "\n")
+    rep_t = t + 0.2 / 15.0                      # the replay's clock a fifth of a frame off: still the same frames
+    rep_t[-1] += 2.0 / 15.0                     # past the truth's end: no truth row within half a period
+    rep = tip + [1e-3, 0.0, 0.0]
+    rep[3] = np.nan                             # the filter had no tip yet
+    smooth = tip + [0.0, 0.0, 2e-3]
+    head = "t_s,tip_filt_x_m,tip_filt_y_m,tip_filt_z_m,tip_smooth_x_m,tip_smooth_y_m,tip_smooth_z_m"
+    lines = [head] + [",".join(repr(float(v)) for v in (a, *p, *q)) for a, p, q in zip(rep_t, rep, smooth)]
+    (tmp_path / "track.csv").write_text("\n".join(lines) + "\n")
+    e = truth_error(tmp_path / "track.csv", tmp_path / "truth.csv")
+    assert e["frames"] == 18
+    assert e["filtered_rmse_m"] == pytest.approx(1e-3, rel=1e-9)
+    # frame 3's smoothed tip is there, so it counts; the last frame still has no truth
+    assert e["smoothed_rmse_m"] == pytest.approx(2e-3, rel=1e-9)

@@ -71,6 +71,12 @@ def add_replay(p: argparse.ArgumentParser):
         print(f"{r.n_frames} frames in {r.seconds:.1f} s ({r.n_frames / max(r.seconds, 1e-9):.0f} frames/s): "
               f"tip accepted in {r.n_accepted}, coasting in {r.n_coasting}, lost in {r.n_lost}")
         print(f"wrote {r.track_csv}" + (f" and {r.rrd}" if r.rrd else ""))
+        if src.is_dir() and (src / "truth.csv").is_file():
+            from tdcr.control.replay import truth_error
+            e = truth_error(r.track_csv, src / "truth.csv")
+            if e is not None:
+                print(f"against {src / 'truth.csv'} (the simulated rig's truth), {e['frames']} frames: filtered "
+                      f"tip {e['filtered_rmse_m'] * 1e3:.3f} mm RMS, smoothed {e['smoothed_rmse_m'] * 1e3:.3f} mm")
         return 0
     return run
 
