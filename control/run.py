@@ -345,7 +345,9 @@ def run_trajectory(name: str, rig, eyes, controller, traj: Trajectory, folder: P
     """
     from tdcr.control.console import progress_bar
     hold = _hold(traj)
-    n_frames = int(math.floor((traj.duration + hold) * rig.fps + 1e-9))
+    # the frame at or just after the last hold's end: a floor left that hold up to a period short of it, and
+    # unscored (completed_holds wants a frame within 1.25 periods of a hold's end)
+    n_frames = int(math.ceil((traj.duration + hold) * rig.fps - 1e-9))
     robot, stages = rig.robot, StageTimes()
     videos = VideoSink(folder, rig.fps, codec) if video else None
     meta = _recording_meta(name, rig, controller, traj, cameras, videos.filenames(len(cameras)) if video else [],

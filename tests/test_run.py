@@ -120,6 +120,10 @@ def test_holds_that_end_when_the_actuators_settle_give_the_same_samples_in_less_
     full = _excitation_run(tmp_path / "full", None)
     fast = _excitation_run(tmp_path / "fast", SettledHolds())
     assert full.fault is None and fast.fault is None
+    # a planned run's last hold is not a whole number of frames (1.6 periods past its last frame with a floor
+    # on the frame count): the run's frames still reach its end, and it is scored
+    assert (full.traj.duration + float(np.median(np.diff(full.traj.t_s)))) * FPS % 1 > 0.25
+    assert full.summary["samples_unfinished"] == 0
     assert len(fast.t_s) < 0.9 * len(full.t_s)
     # each hold but the last ended once every encoder had been still for still_s (0.5 s); the last one, as
     # settling_holds plans it, is a median hold and ends with the trajectory (its actuators may still move)
