@@ -506,6 +506,15 @@ class HybridModel:
             return bool(np.any(self.memory.weights))
         return self.physics.uses_history or self.uses_direction
 
+    @property
+    def carries_history(self) -> bool:
+        """A controller carries the history through a run and inverts at it: with a memory whose tip depends on it.
+
+        The memory's inverse at a state steps the plays to the solution, so the
+        command it gives is the one whose own move leaves the effective
+        displacements asked for (:meth:`inverse`)."""
+        return self.memory is not None and self.uses_history
+
     def history_of_run(self, q, direction=None):
         """The history of recorded samples: the directions as recorded, or with a memory its state along q.
 
@@ -577,6 +586,13 @@ class HybridModel:
         direction : array_like, shape (n,), optional
             Direction each tendon will have moved in (the physics' hysteresis and
             the residual's direction input); None: the middle of the backlash.
+            With a memory, its state before the move (n K,) (None: at rest at
+            the solution): the solution q is the command whose own move from
+            that state gives the effective displacements the target needs,
+            v(q; state stepped to q) = v*, exact in one solve because the
+            memory's inverse at a state is piecewise linear and steps the plays
+            to q (a move that reaches q monotonically, as a slewed one does,
+            leaves the same state as the one step).
         **kw
             As :meth:`CalibratedModel.inverse` (q_min, q_max, pretension, iterations, damping, tol).
 

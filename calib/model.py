@@ -325,6 +325,10 @@ class CalibratedModel:
         """The tip depends on the history (the direction of the last moves: backlash or friction)."""
         return self.uses_direction or bool(np.any(self.friction))
 
+    # the direction after a move is the move's own sign, which the inverse does not know in advance: the
+    # controllers choose it by their heading (tdcr.control.controllers), they do not carry it
+    carries_history = property(lambda self: False, doc="A controller carries the history and inverts at it: no.")
+
     def start_history(self, q):
         """History of a robot at rest at q: no tendon has moved yet (direction 0), (..., n).
 

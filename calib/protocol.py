@@ -27,6 +27,12 @@ history
     For the backlash models the history is the direction of each tendon's
     last move (+1 pull, -1 release, 0 not moved); for the play-operator model
     (:mod:`tdcr.calib.hysteresis`) it is the operators' outputs.
+    ``carries_history`` says whether a controller carries the history through
+    a run itself and inverts at it: True where the inverse at a history solves
+    for the state the move leaves (a play memory: the plays are stepped to the
+    solution inside the inverse), False for the backlash-direction models,
+    whose direction after a move is its sign, which the controllers choose by
+    their own heading.
 ``to_dict()``
     the plain-JSON form that :func:`tdcr.calib.hybrid.model_from_dict` reads back.
 
@@ -55,12 +61,15 @@ class Model(Protocol):
         Numbers of history state per sample (0: none).
     uses_history : bool
         The tip depends on the history state.
+    carries_history : bool
+        A controller carries the history through a run and inverts at it (the module docstring).
     """
 
     robot: object
     n_tendons: int
     history_size: int
     uses_history: bool
+    carries_history: bool
 
     def tip(self, q, history=None) -> np.ndarray:
         """Tip marker position (..., 3) in the sensor frame (m)."""

@@ -8,6 +8,16 @@ with the interface of :class:`tdcr.calib.model.CalibratedModel`:
 - ``tip(q) -> (..., 3)``, ``jacobian(q) -> (..., 3, n)``,
 - ``inverse(target, q0=None, *, q_min, q_max, pretension) -> q``.
 
+The robot's memory travels with the run. A model whose history a controller
+carries (``model.carries_history``: a play-operator memory,
+:mod:`tdcr.calib.hysteresis`) has it started at the run's first
+configuration (the homed zero, ``start_history``) and advanced after every
+command actually sent (after clamping and slewing, ``advance``); each inverse
+is solved at that state (``inverse(target, q0, direction=history)``), which
+gives the command whose own move leaves the effective displacements the
+target needs. A model with a backlash direction (``uses_direction``) is
+inverted at the direction each tendon heads in instead (:meth:`_Controller._heading`).
+
 Three kinds, simplest first:
 
 - :class:`OpenLoop`: the model's inverse kinematics, nothing fed back;
@@ -187,6 +197,9 @@ class _Controller:
         self._anchor = None
         self._keep_heading = False
         self._held = None           # (target, solution) of the held target (OpenLoop)
+        # memory: the model's history state after the last command sent (None before the run's first)
+        self.remembers = model is not None and model.carries_history
+        self.history = None
 
     def _heading(self, q_goal):
         """Direction of each tendon's move toward ``q_goal`` (-1, 0, +1; kept while the goal stays put).
@@ -210,11 +223,18 @@ class _Controller:
 
         A model with hysteresis (:attr:`hysteretic`) is inverted at the
         direction each tendon is heading in: the goal without it says which
-        way, the second solve where to stop on that side of the backlash.
+        way, the second solve where to stop on that side of the backlash. A
+        model with a memory (:attr:`remembers`) is inverted at the history
+        the run has left (:meth:`_history_now`).
         """
         kw = dict(q_min=self.limits.q_min, q_max=self.limits.q_max, pretension=self.limits.pretension)
         d = None
-        if self.hysteretic and self._keep_heading and self.direction is not None:
+        if self.remembers:
+            # at the state the run has left (homed at zero before the first command): the model's inverse
+            # steps its memory to the solution, so one solve is the command whose own move gives the target
+            d = self._history_now()
+            q = self.model.inverse(target, q0, direction=d, **kw)
+        elif self.hysteretic and self._keep_heading and self.direction is not None:
             # a controller that corrects within a set-point keeps the backlash side it chose for it (see
             # TaskSpacePI): one solve at that side, from the last goal
             d = self.direction
@@ -234,6 +254,19 @@ class _Controller:
         self._saturated = saturated
         return q
 
+    def _history_now(self):
+        """The model's history after the last command sent; before the first, at rest at the homed zero."""
+        if self.history is None:
+            return self.model.start_history(np.zeros(self.model.n_tendons))
+        return self.history
+
+    def _sent(self, q):
+        """Record ``q`` as the command sent: the memory's history steps to it (a no-op without a memory)."""
+        if self.remembers:
+            prev = np.zeros_like(q) if self.q is None else self.q
+            self.history = self.model.advance(self._history_now(), prev, q)
+        return q
+
     def _note_time(self, t_s):
         """The time since the last step: the slew budget (frames may come slower than 1/dt on a real rig)."""
         t_s = float(t_s)
@@ -249,14 +282,15 @@ class _Controller:
         if self.q is None:
             # a rig starts at its homed zero (virtual and hardware alike) and a command at t = 0 has had no
             # time to move: the first command holds home, slewing starts from there on the next frame
-            return np.zeros_like(qc)
-        return self.limits.slew(qc, self.q, self._dt_now)
+            return self._sent(np.zeros_like(qc))
+        return self._sent(self.limits.slew(qc, self.q, self._dt_now))
 
     def reset(self):
         """Forget the last command (the next step starts from the homed zero)."""
         self.q = None
         self._t_prev = None
         self.direction = self._anchor = None
+        self.history = None
 
     def back_off(self, t_s, tendon) -> bool:
         """A stalled actuator stops the run (a test run must not be altered behind the user's back).
@@ -353,7 +387,13 @@ class OpenLoop(_Controller):
 
         A held target is solved once: its solution is kept until the target
         changes (the inverse depends on the target alone, and on the heading,
-        which a repeated goal does not change).
+        which a repeated goal does not change). With a memory the one solve is
+        at the state the run has when the target comes, and its solution is
+        the command whose own move leaves the effective displacements the
+        target needs; the slewed move toward it is monotone in every tendon,
+        so it leaves the state the solve assumed, and the same solve at any
+        state along the way, or at its end, gives the same command (a fixed
+        point: tests/test_memory_control.py).
         """
         self.stats.steps += 1
         self._note_time(t_s)
@@ -486,7 +526,9 @@ class TaskSpacePI(_Feedback):
     so the command leads the goal by a learned width on the side each tendon
     approaches from (:meth:`_through_deadband`). Each tendon's backlash side
     (a hysteretic model's direction) is chosen on a set-point's first frame
-    and kept through it.
+    and kept through it; a model with a memory is inverted at the history the
+    commands have left and its tip at the encoders evaluated at the history
+    of the encoders' own path.
     A separate integral of e (``ki`` > 0) is redundant with it and, worse,
     becomes an offset that decays only at rate ki (0.45 mm against 0.1-0.2 mm
     on the virtual rig at 15 fps), so ``ki`` defaults to 0; when used it is
@@ -547,12 +589,14 @@ class TaskSpacePI(_Feedback):
             raise InputError(f"vision_std_m must be > 0 m, got {vision_std_m}")
         self.vision_std_m, self.use_sigma = float(vision_std_m), bool(use_sigma)
         self.bias_var = None        # variance of the observer's estimate per axis (m^2); None: fixed gain kp
+        self._enc_history = self._enc_q = None      # a memory's state along the encoder readings
 
     def reset(self):
         super().reset()
         self.bias[:] = 0
         self.pass_m = self.approach = self._enc_prev = None
         self.bias_var = None
+        self._enc_history = self._enc_q = None
 
     def model_sigma(self, q):
         """The model's predictive standard deviation of the tip per axis at ``q`` (m, (3,)), or None without one.
@@ -569,6 +613,8 @@ class TaskSpacePI(_Feedback):
         if not self.use_sigma or predict is None:
             return None
         d = self.direction if self.hysteretic and self.direction is not None else None
+        if self.remembers:
+            d = self._history_now()
         _, sigma = predict(np.asarray(q, dtype=float), d, return_std=True)     # the Model protocol
         sigma = np.asarray(sigma, dtype=float)
         return sigma if sigma.shape == (3,) and np.all(np.isfinite(sigma)) else None
@@ -626,16 +672,18 @@ class TaskSpacePI(_Feedback):
         seen = self._tracking(t_s, tracking_ok and measured is not None)
         # the model's sigma where the new set-point takes the robot (its inverse without the backlash side)
         new_setpoint = not self._keep_heading
+        at = {"direction": self._history_now()} if self.remembers else {}
         q_at = self.model.inverse(target - self.bias, self.q, q_min=self.limits.q_min, q_max=self.limits.q_max,
-                                  pretension=self.limits.pretension) \
+                                  pretension=self.limits.pretension, **at) \
             if new_setpoint and self.use_sigma and hasattr(self.model, "predict") else self.q
         gain = self._observer_gain(q_at, new_setpoint, seen)
         if seen:
             measured = np.asarray(measured, dtype=float)
             if q_measured is not None:
-                # at the direction the tendons last moved: the backlash side they sit on
-                r = self._across(measured - np.asarray(self.model.tip(np.asarray(q_measured, dtype=float),
-                                                                      self.direction if self.hysteretic else None)),
+                # at the direction the tendons last moved: the backlash side they sit on; with a memory at
+                # the history of the encoders' own path (they lag the commands)
+                q_enc = np.asarray(q_measured, dtype=float)
+                r = self._across(measured - np.asarray(self.model.tip(q_enc, self._measured_history(q_enc))),
                                  measured)
             else:
                 r = self.bias + self._across(measured - target, measured)
@@ -654,6 +702,21 @@ class TaskSpacePI(_Feedback):
         self.q = self._clamped(q)
         self._slewed = bool(np.any(np.abs(self.q - self.limits.clamp(q)) > 1e-12))
         return self.q
+
+    def _measured_history(self, q_enc):
+        """The history the model's tip at the encoders ``q_enc`` is evaluated at.
+
+        The backlash direction of the commands, or with a memory its state
+        along the encoder readings (homed at zero, stepped to each reading);
+        None for a model without either.
+        """
+        if not self.remembers:
+            return self.direction if self.hysteretic else None
+        start = self.model.start_history(np.zeros(self.model.n_tendons)) if self._enc_history is None \
+            else self._enc_history
+        prev = np.zeros_like(q_enc) if self._enc_q is None else self._enc_q
+        self._enc_history, self._enc_q = self.model.advance(start, prev, q_enc), q_enc
+        return self._enc_history
 
     def _through_deadband(self, goal, q_measured, seen=True):
         """The command's offset from ``goal`` (m, (n,)) that makes each actuator stop on it, not short of it.
@@ -759,7 +822,8 @@ class ResolvedRate(_Feedback):
             return self.q
         measured = np.asarray(measured, dtype=float)
         if self.J is None or not self.broyden:
-            self.J = np.asarray(self.model.jacobian(self.q), dtype=float)
+            # with a memory at the state the run has left (the plays at rest there flatten dv / dq)
+            self.J = np.asarray(self.model.jacobian(self.q, self.history if self.remembers else None), dtype=float)
         elif self._last is not None:
             dq = self.q - self._last[0]
             if np.linalg.norm(dq) > self.broyden_min_step:

@@ -2,10 +2,17 @@
 
 Sits between a controller's commanded tendon displacements and the plant:
 commanded q -> (clamped) set-point -> command latency -> position loop with
-deadband and speed limit -> motor position -> backlash -> true tendon
-displacement (what the plant sees); the encoder reads the motor side, before
-the backlash, quantised to its resolution, so encoder and truth differ the way
-they do on a real rig.
+deadband and speed limit -> motor position -> backlash -> (optionally) a
+Prandtl-Ishlinskii operator -> true tendon displacement (what the plant sees);
+the encoder reads the motor side, before the backlash, quantised to its
+resolution, so encoder and truth differ the way they do on a real rig.
+
+The Prandtl-Ishlinskii option (``play_radii``, ``play_weights``; drawn from a
+seed by :meth:`ActuatorParams.with_hysteresis`) is rate-independent
+hysteresis beyond the one play: the tendon end follows the backlash's output
+u through plays y_k of radii r_k, ``x = u + sum_k w_k (y_k - u)``, the
+memory of :mod:`tdcr.calib.hysteresis` (friction along the tendon's sheath
+that grows with the size of a reversal until it saturates).
 
 Actuator coordinate: ``a = home + q`` (m), within ``[0, stroke]``; q > 0 pulls
 the tendon. ``home`` is where the straight robot sits (mid-stroke by default),
@@ -21,7 +28,7 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from tdcr.control.exceptions import InputError
@@ -58,6 +65,11 @@ class ActuatorParams:
         stops pulling further but holds; releasing still works.
     warn_interval : float
         At most one warning per kind of clamp per this many simulated seconds (s).
+    play_radii : tuple of float
+        Radii (m) of a Prandtl-Ishlinskii operator between the backlash and the
+        tendon (the module docstring); empty: none.
+    play_weights : tuple of float
+        Its weights, one per radius (the same on every tendon), >= 0 and summing to at most 1.
     """
 
     stroke: float = 0.150
@@ -70,6 +82,8 @@ class ActuatorParams:
     gain: float = 10.0
     stall_force: float = 150.0
     warn_interval: float = 1.0
+    play_radii: tuple = ()
+    play_weights: tuple = ()
 
     def __post_init__(self):
         if not (self.stroke > 0 and self.speed > 0 and self.gain > 0 and self.stall_force > 0):
@@ -82,6 +96,40 @@ class ActuatorParams:
                 raise InputError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not self.encoder_resolution > 0:
             raise InputError(f"encoder_resolution must be > 0, got {self.encoder_resolution}")
+        r, w = tuple(float(x) for x in self.play_radii), tuple(float(x) for x in self.play_weights)
+        if len(r) != len(w) or not all(x > 0 and math.isfinite(x) for x in r) or not all(x >= 0 for x in w) \
+                or sum(w) > 1 + 1e-12:
+            raise InputError(f"play_radii and play_weights: as many radii (> 0 m) as weights (>= 0, sum <= 1), "
+                             f"got {r} and {w}")
+        object.__setattr__(self, "play_radii", r)
+        object.__setattr__(self, "play_weights", w)
+
+    def with_hysteresis(self, seed: int, k: int = 3, *, radius_m: tuple = (1e-4, 1.5e-3),
+                        total_weight: tuple = (0.4, 0.7)) -> ActuatorParams:
+        """These parameters with a Prandtl-Ishlinskii operator drawn from ``seed``.
+
+        ``k`` radii log-uniform in ``radius_m`` (sorted), weights uniform then
+        scaled to a total drawn uniform in ``total_weight``.
+
+        Parameters
+        ----------
+        seed : int
+        k : int
+            Number of plays.
+        radius_m : (float, float)
+            Range of the radii (m).
+        total_weight : (float, float)
+            Range of the weights' sum.
+
+        Returns
+        -------
+        ActuatorParams
+        """
+        rng = np.random.default_rng([int(seed), 2126])       # a stream of its own: the plant's draws are unchanged
+        radii = np.sort(np.exp(rng.uniform(np.log(radius_m[0]), np.log(radius_m[1]), int(k))))
+        w = rng.uniform(0.2, 1.0, int(k))
+        w *= rng.uniform(*total_weight) / w.sum()
+        return replace(self, play_radii=tuple(radii.tolist()), play_weights=tuple(w.tolist()))
 
     @classmethod
     def from_robot(cls, robot, **overrides) -> ActuatorParams:
@@ -92,7 +140,7 @@ class ActuatorParams:
 
     def to_dict(self) -> dict:
         """The parameters as plain JSON types (recorded in recording.json)."""
-        return dict(self.__dict__)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in self.__dict__.items()}
 
 
 def _move(a, target, tau, p: ActuatorParams):
@@ -145,6 +193,9 @@ class Actuators:
         p = params
         self.motor = np.full(self.n, p.home)          # actuator coordinate, encoder side
         self.output = np.full(self.n, p.home)         # tendon side of the backlash
+        self._radii = np.asarray(p.play_radii, dtype=float)
+        self._weights = np.asarray(p.play_weights, dtype=float)
+        self._plays = np.full((self.n, self._radii.size), p.home)     # the PI operator's plays, centred
         self._target = np.full(self.n, p.home)        # last accepted (stroke-clamped) set-point
         self._active = np.full(self.n, p.home)        # set-point the loop currently acts on
         self._queue: list[tuple[float, np.ndarray]] = []
@@ -216,6 +267,8 @@ class Actuators:
             # play operator: the tendon end moves only when the motor pushes it at an edge
             half = p.backlash / 2
             self.output = np.clip(self.output, self.motor - half, self.motor + half)
+            # within an interval the motor moves monotonically, so one clip is the play's exact step
+            self._plays = np.clip(self._plays, self.output[:, None] - self._radii, self.output[:, None] + self._radii)
             self._t = t_next
         while self._queue and self._queue[0][0] <= self._t:
             self._active = self._queue.pop(0)[1]
@@ -268,8 +321,9 @@ class Actuators:
         return self.true_q(), self.encoder_q()
 
     def true_q(self) -> np.ndarray:
-        """Tendon displacements at the robot (m), shape (n,)."""
-        return self.output - self.params.home
+        """Tendon displacements at the robot (m), shape (n,): after the backlash and the PI operator."""
+        x = self.output + np.sum(self._weights * (self._plays - self.output[:, None]), axis=-1)
+        return x - self.params.home
 
     def encoder_q(self) -> np.ndarray:
         """Encoder readings as tendon displacements (m), shape (n,)."""
