@@ -511,7 +511,7 @@ def _scores(model, q, tip, center=None, direction=None) -> dict:
 
 
 def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0, center=None, direction=None,
-                      residual: bool = True):
+                      residual: bool = True, memory: bool = False):
     """A session's calibrated model: ``Recipe(kind, physics="excitation", kind_folds=3, ...)`` fitted.
 
     Both backbone kinds (``kind="auto"``) or the one given are scored by 3-fold
@@ -539,6 +539,12 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
         Direction of each tendon's last move before each sample.
     residual : bool
         Learn the residual.
+    memory : bool
+        Also offer a play-operator memory (:data:`tdcr.calib.groups.MEMORY`,
+        :mod:`tdcr.calib.hysteresis`) in place of the backlash, kept only if it
+        wins the group selection's cross-validation on these samples (the
+        samples must then be in recording order, each reached from the one
+        before). Points only: with ``center`` it is not offered.
 
     Returns
     -------
@@ -550,7 +556,7 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
         ``n_train``, ``n_test``, ``residual`` (its cross-validation report, or None).
     """
     r = Recipe(kind, "excitation", center=center, residual=residual, uncertainty=False, kind_folds=3, seed=seed,
-               candidates=())
+               candidates=(MEMORY,) if memory else ())
     r.fit(q, tip, robot, direction=direction)
     return r.result_, {**r.kind_scores_, "residual": r.residual_report_}
 

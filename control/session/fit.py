@@ -38,13 +38,26 @@ def fit_step(ctx: SessionContext, data: dict):
     # one camera sees rays: the fit takes them as such (the plane its eyes assume is wrong off the test's plane)
     center = one_camera_center(ctx.cameras)
     result, fit_eval = fit_session_model(ctx.robot, data["q"], data["tip"], ctx.opts.kind, seed=ctx.opts.seed,
-                                         center=center, direction=data["direction"])
+                                         center=center, direction=data["direction"], memory=ctx.opts.memory)
     write_text_atomic(ctx.out / "fit.json", result.to_json())
     ctx.report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
                          "parameters": jsonable(result.to_dict().get("parameters", {}))}
     ctx.done("fit", [ctx.out / "fit.json"], {"fit": ctx.report["fit"]})
     _say_fit(ctx, fit_eval, result.model, len(data["q"]), center)
+    if ctx.opts.memory:
+        ctx.say(_memory_line(result.groups, center))
     return result.model
+
+
+def _memory_line(groups, center) -> str:
+    """What the fit made of the memory it was offered (--memory), from its group selection's report."""
+    mem = (groups or {}).get("groups", {}).get("memory")
+    if mem is None:
+        return ("memory: not offered (one camera: the samples are rays, not points)" if center is not None
+                else "memory: not evaluated")
+    verdict = "kept: the controllers carry its state" if mem["kept"] else "not kept"
+    return (f"memory: {verdict} (cross-validated {mem['cv_rmse_m'] * 1e3:.3f} mm against "
+            f"{groups['base_cv_rmse_m'] * 1e3:.3f} mm with the backlash)")
 
 
 def _say_fit(ctx: SessionContext, fit_eval: dict, model, n: int, center) -> None:

@@ -154,6 +154,11 @@ class SessionOptions:
     kind : str
         Backbone model fitted and used: ``auto`` (both fitted, the one with the lower held-out error
         chosen), ``extensible`` or ``inextensible``.
+    memory : bool
+        Also offer the fit a play-operator memory of each tendon's history
+        (:mod:`tdcr.calib.hysteresis`) in place of the backlash, kept only where
+        it wins cross-validation on the session's samples; when kept, the
+        controllers carry its state through every run and invert at it.
     strict : bool
         Exit non-zero when the session warns that calibration or feedback made things worse.
     excitation_samples : int or None
@@ -231,6 +236,10 @@ class SessionOptions:
     kind: str = _opt("auto", _flag("--kind", "backbone model to fit and control with (default {default}: both "
                                    "fitted, the better on held-out samples used)",
                                    choices=("auto", "extensible", "inextensible")))
+    memory: bool = _opt(False, _flag("--memory", "also offer the fit a play-operator memory of each tendon's "
+                                     "history (hysteresis) in place of the backlash; kept only if it wins "
+                                     "cross-validation on the session's samples, and then carried by the "
+                                     "controllers through every run", action="store_true"))
     strict: bool = _opt(False, _flag("--strict", "exit 1 when calibration is worse than nominal on held-out data "
                                      "or the closed loop is worse than the open loop", action="store_true"))
     excitation_samples: int | None = None

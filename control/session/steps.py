@@ -380,7 +380,7 @@ def _task_round(ctx: SessionContext, test_traj: Trajectory, data: dict, r: int, 
     """One task round: predicted by the model of everything before it, then learned; (data, reason to stop)."""
     opts, center = ctx.opts, one_camera_center(ctx.cameras)
     result, scores = fit_session_model(ctx.robot, data["q"], data["tip"], opts.kind, seed=opts.seed, center=center,
-                                       direction=data["direction"])
+                                       direction=data["direction"], memory=opts.memory)
     cv = _own_cv_rmse(scores)
     lim = ctx.limits
     q_task = result.model.inverse(np.asarray(test_traj.tip, dtype=float), q_min=lim.q_min, q_max=lim.q_max,
