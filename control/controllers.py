@@ -200,6 +200,7 @@ class _Controller:
         # memory: the model's history state after the last command sent (None before the run's first)
         self.remembers = model is not None and model.carries_history
         self.history = None
+        self._setpoint_history = None   # the history a set-point's first solve was at (kept through it)
 
     def _heading(self, q_goal):
         """Direction of each tendon's move toward ``q_goal`` (-1, 0, +1; kept while the goal stays put).
@@ -225,14 +226,21 @@ class _Controller:
         direction each tendon is heading in: the goal without it says which
         way, the second solve where to stop on that side of the backlash. A
         model with a memory (:attr:`remembers`) is inverted at the history
-        the run has left (:meth:`_history_now`).
+        the run has left (:meth:`_history_now`), or, for a correction within a
+        set-point, at the history that set-point began from.
         """
         kw = dict(q_min=self.limits.q_min, q_max=self.limits.q_max, pretension=self.limits.pretension)
         d = None
         if self.remembers:
             # at the state the run has left (homed at zero before the first command): the model's inverse
-            # steps its memory to the solution, so one solve is the command whose own move gives the target
-            d = self._history_now()
+            # steps its memory to the solution, so one solve is the command whose own move gives the target. A
+            # controller that corrects within a set-point solves its corrections at the state the set-point
+            # began from (as one move from there, as it keeps a backlash side): at the state its own last
+            # correction left, a small reversal sits in the plays' dead zone, where the model's slope is
+            # 1 - sum w and the command jumps by up to the plays' widths each frame (a limit cycle)
+            if not (self._keep_heading and self._setpoint_history is not None):
+                self._setpoint_history = self._history_now()
+            d = self._setpoint_history
             q = self.model.inverse(target, q0, direction=d, **kw)
         elif self.hysteretic and self._keep_heading and self.direction is not None:
             # a controller that corrects within a set-point keeps the backlash side it chose for it (see
@@ -290,7 +298,7 @@ class _Controller:
         self.q = None
         self._t_prev = None
         self.direction = self._anchor = None
-        self.history = None
+        self.history = self._setpoint_history = None
 
     def back_off(self, t_s, tendon) -> bool:
         """A stalled actuator stops the run (a test run must not be altered behind the user's back).
@@ -527,8 +535,9 @@ class TaskSpacePI(_Feedback):
     approaches from (:meth:`_through_deadband`). Each tendon's backlash side
     (a hysteretic model's direction) is chosen on a set-point's first frame
     and kept through it; a model with a memory is inverted at the history the
-    commands have left and its tip at the encoders evaluated at the history
-    of the encoders' own path.
+    commands had left on a set-point's first frame (its corrections through
+    the set-point are solved as one move from there) and its tip at the
+    encoders evaluated at the history of the encoders' own path.
     A separate integral of e (``ki`` > 0) is redundant with it and, worse,
     becomes an offset that decays only at rate ki (0.45 mm against 0.1-0.2 mm
     on the virtual rig at 15 fps), so ``ki`` defaults to 0; when used it is

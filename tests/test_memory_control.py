@@ -188,15 +188,22 @@ def test_the_backlash_direction_models_do_not_carry_a_history():
         assert not ctrl.remembers and ctrl.history is None
 
 
-@pytest.mark.parametrize("cls", [TaskSpacePI, ResolvedRate])
-def test_the_closed_loops_at_the_exact_memory_land_on_target(cls):
-    """With the exact memory the PI observer sees no model error at the encoders (their own path's history):
-    its bias stays at the solver's tolerance, where the memoryless model's bias is the hysteresis."""
+@pytest.mark.parametrize(("cls", "plant"), [(TaskSpacePI, "pi"), (TaskSpacePI, "play"), (ResolvedRate, "pi")])
+def test_the_closed_loops_at_the_memory_land_on_target(cls, plant):
+    """With the exact PI memory the observer sees no model error at the encoders (their own path's history):
+    its bias stays at the solver's tolerance, where the memoryless model's bias is the hysteresis. On the
+    play plant (the memory at weight MAX_WEIGHT, 5 % short) the corrections within a set-point are solved as
+    one move from where it began: solved at the state the last correction left, a small reversal sits in
+    the dead zone, where the model's slope is 1 - MAX_WEIGHT, and the command hunts across it."""
     targets = _targets()
-    ctrl = cls(HybridModel(BACKBONE, memory=_memory_of(PI)), LIMITS, dt=DT)
-    err = np.linalg.norm(_drive(PI, ctrl, targets, hold_s=6.0) - targets, axis=1)
+    if plant == "pi":
+        params, memory = PI, _memory_of(PI)
+    else:
+        params, memory = PLAY, PlayOperators([HALF], [[MAX_WEIGHT]] * 3)
+    ctrl = cls(HybridModel(BACKBONE, memory=memory), LIMITS, dt=DT)
+    err = np.linalg.norm(_drive(params, ctrl, targets, hold_s=6.0) - targets, axis=1)
     assert err.max() < 2e-5
-    if cls is TaskSpacePI:
+    if cls is TaskSpacePI and plant == "pi":
         assert np.linalg.norm(ctrl.bias) < 1e-5
         blind = TaskSpacePI(BACKBONE, LIMITS, dt=DT)
         _drive(PI, blind, targets, hold_s=6.0)
