@@ -70,7 +70,7 @@ def main():
             exact = PlayOperators(params.play_radii, np.tile(params.play_weights, (3, 1)))
         else:
             exact = PlayOperators([HALF], [[MAX_WEIGHT]] * 3)
-        d = np.sign(np.diff(np.vstack([np.zeros(3), q]), axis=0))
+        d = BACKBONE.history_from_sequence(q)          # each tendon's last direction of motion
         session, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d, memory=True)
         plain, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d)
         kept = session.groups["groups"]["memory"]["kept"]

@@ -240,7 +240,7 @@ def test_a_fit_json_with_a_memory_loads_and_drives_the_controller_identically(tm
 
 def test_the_session_fit_offers_the_memory_only_when_asked():
     q, tip = _excitation(PI, n=40)
-    d = np.sign(np.diff(np.vstack([np.zeros(3), q]), axis=0))
+    d = BACKBONE.history_from_sequence(q)             # each tendon's last direction of motion
     offered, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d, memory=True, residual=False)
     plain, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d, residual=False)
     assert "memory" in offered.groups["groups"] and plain.groups is None
