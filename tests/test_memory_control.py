@@ -16,6 +16,7 @@ from tdcr.calib.hysteresis import MAX_WEIGHT, PlayOperators, fit_play, play
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.modelfile import load_model
 from tdcr.calib.recipe import fit_session_model
+from tdcr.control.cli import build_parser, session_options_from_args
 from tdcr.control.controllers import Limits, OpenLoop, ResolvedRate, TaskSpacePI, make_controller
 from tdcr.control.recording import write_text_atomic
 from tdcr.control.sim.actuators import ActuatorParams, Actuators
@@ -239,6 +240,8 @@ def test_a_fit_json_with_a_memory_loads_and_drives_the_controller_identically(tm
 
 
 def test_the_session_fit_offers_the_memory_only_when_asked():
+    parse = lambda *flags: session_options_from_args(build_parser().parse_args(["session", *flags]))  # noqa: E731
+    assert parse("--memory").memory and not parse().memory
     q, tip = _excitation(PI, n=40)
     d = BACKBONE.history_from_sequence(q)             # each tendon's last direction of motion
     offered, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d, memory=True, residual=False)
