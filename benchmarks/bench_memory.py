@@ -11,6 +11,10 @@ targets'); the session row is ``fit_session_model(..., memory=True)`` on that wa
 too), with whether its group selection kept the memory.
 
 Run: ``python benchmarks/bench_memory.py``.
+
+:func:`pi_rig` is the session's virtual rig with that Prandtl-Ishlinskii operator in its actuators, a
+rig plug-in for trying ``--memory`` in a whole session:
+``PYTHONPATH=benchmarks tdcr session --rig bench_memory:pi_rig --quick 8 --no-video --no-rerun --memory``.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ from tdcr.calib.hysteresis import MAX_WEIGHT, PlayOperators, fit_play
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.recipe import fit_session_model
 from tdcr.control.controllers import Limits, OpenLoop, TaskSpacePI
+from tdcr.control.rigs.virtual import VirtualRig, virtual_cameras
 from tdcr.control.sim.actuators import ActuatorParams, Actuators
 
 ROBOT = builtin_robot()
@@ -32,6 +37,22 @@ EXACT = dict(deadband=1e-7, encoder_resolution=1e-9)
 HALF = 3e-4
 PLANTS = {"play 0.3 mm": ActuatorParams.from_robot(ROBOT, backlash=2 * HALF, **EXACT),
           "PI seed 0": ActuatorParams.from_robot(ROBOT, backlash=0.0, **EXACT).with_hysteresis(0)}
+
+
+def pi_rig(robot, options):
+    """The session's virtual rig (``open_virtual_rig``) with ``with_hysteresis(0)`` in its actuators.
+
+    Parameters
+    ----------
+    robot : Robot
+    options : RigOptions
+
+    Returns
+    -------
+    VirtualRig
+    """
+    return VirtualRig(robot, seed=options.seed, fps=options.fps, cameras=virtual_cameras(robot, options.n_cameras),
+                      plant=options.plant, actuator_params=ActuatorParams.from_robot(robot).with_hysteresis(0))
 
 
 def drive(params, ctrl, targets, hold_s=4.0):
