@@ -42,6 +42,9 @@ def fit_step(ctx: SessionContext, data: dict):
     write_text_atomic(ctx.out / "fit.json", result.to_json())
     ctx.report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
                          "parameters": jsonable(result.to_dict().get("parameters", {}))}
+    if ctx.opts.memory:
+        # the group selection's verdict on the memory it was offered (None: not evaluated, e.g. one camera)
+        ctx.report["fit"]["memory"] = jsonable((result.groups or {}).get("groups", {}).get("memory"))
     ctx.done("fit", [ctx.out / "fit.json"], {"fit": ctx.report["fit"]})
     _say_fit(ctx, fit_eval, result.model, len(data["q"]), center)
     if ctx.opts.memory:
