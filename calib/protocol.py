@@ -32,7 +32,8 @@ history
     for the state the move leaves (a play memory: the plays are stepped to the
     solution inside the inverse), False for the backlash-direction models,
     whose direction after a move is its sign, which the controllers choose by
-    their own heading.
+    their own heading. The controllers read it with a default of False, so a
+    model written before it existed keeps the backlash-direction path.
 ``to_dict()``
     the plain-JSON form that :func:`tdcr.calib.hybrid.model_from_dict` reads back.
 

@@ -198,7 +198,7 @@ class _Controller:
         self._keep_heading = False
         self._held = None           # (target, solution) of the held target (OpenLoop)
         # memory: the model's history state after the last command sent (None before the run's first)
-        self.remembers = model is not None and model.carries_history
+        self.remembers = model is not None and bool(getattr(model, "carries_history", False))
         self.history = None
         self._setpoint_history = None   # the history a set-point's first solve was at (kept through it)
 
