@@ -181,7 +181,7 @@ class SessionOptions:
         Random perturbation of a task round's displacements (m, standard deviation).
     quick : int
         0 for the full session; N > 0 for a shortened one (every N-th sample of the trajectory, half the
-        excitation, at most 2 task rounds, fewer board views).
+        excitation, at most 2 task rounds).
     modes : tuple of str
         The test runs, a subset of :data:`MODES`.
     codec : str

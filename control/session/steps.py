@@ -160,8 +160,9 @@ def cameras_step(ctx: SessionContext) -> list:
 def _calibrate(ctx: SessionContext) -> list:
     """Whatever the rig declares it can do (rendered boards, or its configured camera files)."""
     t0 = time.perf_counter()
-    cameras, cam_report = ctx.rig.calibrate_cameras(ctx.out / "cameras", n_views=8 if ctx.opts.quick else 12,
-                                                    seed=ctx.opts.seed)
+    # as many board views in a quick session as in a full one: the closed loop is no better than the cameras'
+    # calibration, whose bias it cannot see (docs/performance.md)
+    cameras, cam_report = ctx.rig.calibrate_cameras(ctx.out / "cameras", n_views=12, seed=ctx.opts.seed)
     ctx.report["camera_calibration"] = cam_report
     parts = []
     for c in cam_report["cameras"]:
