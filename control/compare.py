@@ -509,6 +509,38 @@ def _trajectory_figure(plt, data, styles, errs):
     return fig
 
 
+def _sample_axis(samples_t, ends, t_s) -> tuple[np.ndarray, np.ndarray]:
+    """Frames and samples on a common axis: hold k (from 1) spans k - 1 .. k, whatever its length in time.
+
+    Runs whose holds ended when the actuators settled take different times for the same samples; on
+    this axis every mode's sample k lines up.
+
+    Parameters
+    ----------
+    samples_t : array_like, shape (K,)
+        Each hold's start as run (s).
+    ends : array_like, shape (n,)
+        The ends of the first n holds (s).
+    t_s : array_like, shape (F,)
+        Frame times (s).
+
+    Returns
+    -------
+    frame_x : ndarray, shape (F,)
+        NaN past the last hold's end.
+    sample_x : ndarray, shape (n,)
+        1 .. n.
+    """
+    starts, ends = np.asarray(samples_t, float)[:len(ends)], np.asarray(ends, float)
+    t = np.asarray(t_s, float)
+    if not len(ends):
+        return np.full(len(t), np.nan), np.empty(0)
+    k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(ends) - 1)
+    frac = (t - starts[k]) / np.maximum(ends[k] - starts[k], 1e-9)
+    x = np.where((t >= starts[0]) & (t <= ends[-1] + 1e-9), k + np.clip(frac, 0.0, 1.0), np.nan)
+    return x, np.arange(1, len(ends) + 1, dtype=float)
+
+
 def _error_figure(plt, data, styles, errs):
     """Per sample: the settled error's norm and its x, y, z components (mm) at its hold's end; frames greyed."""
     fig, axes = plt.subplots(4, 1, figsize=(9.0, 8.4), dpi=120, sharex=True,
@@ -522,13 +554,13 @@ def _error_figure(plt, data, styles, errs):
         src = r.tip_true if r.tip_true is not None else np.where(r.tracking_ok[:, None], r.tip_vision, np.nan)
         frame_err = (src - _frame_targets(r)) * 1e3
         sample_err = (se.measured - se.desired) * 1e3
-        t_end = errs[name]["t_end"]
+        frame_x, sample_x = _sample_axis(r.samples_t, errs[name]["t_end"], r.t_s)
         for c, a in enumerate(axes):
             fe = np.linalg.norm(frame_err, axis=1) if c == 0 else frame_err[:, c - 1]
             ye = np.linalg.norm(sample_err, axis=1) if c == 0 else sample_err[:, c - 1]
             # every frame's error to the target it is moving to, grey: large just after each target switch
-            a.plot(r.t_s, fe, "-", color=_MOVE_GREY, lw=0.5, zorder=1)
-            a.plot(t_end, ye, marker=marker, ls=ls, color=colour, mfc="none" if ls != "-" else colour, ms=4,
+            a.plot(frame_x, fe, "-", color=_MOVE_GREY, lw=0.5, zorder=1)
+            a.plot(sample_x, ye, marker=marker, ls=ls, color=colour, mfc="none" if ls != "-" else colour, ms=4,
                    lw=1.0, zorder=5, gid=f"error:{name}:{'norm' if c == 0 else 'xyz'[c - 1]}",
                    label=f"{label} ({which}): RMSE {_rmse_mm(se):.2f} mm" if c == 0 else None)
             ok = ye[np.isfinite(ye)]
@@ -554,7 +586,7 @@ def _error_figure(plt, data, styles, errs):
     axes[0].set_title("tip error of each sample at the end of its hold (where the RMSE is measured)")
     for c, axis in ((1, "x"), (2, "y"), (3, "z")):
         axes[c].set_ylabel(f"{axis} error (mm)")
-    axes[-1].set_xlabel("t (s) in the run")
+    axes[-1].set_xlabel("sample (hold k runs from k - 1 to k; each point at its hold's end)")
     for a in axes:
         a.grid(alpha=0.3, which="both")
     axes[0].legend(fontsize=7, loc="center right", framealpha=0.9)

@@ -166,9 +166,9 @@ def test_plots_draw_each_samples_settled_error_and_its_components(tmp_path):
     (s / "closed_loop" / "truth.csv").unlink()
     runs = {p.name: load_run(p) for p in find_runs([s]) if p.name in MODE_ORDER}
     traj_fig, err_fig = figures(runs)
-    ends = np.append(SAMPLES_T[1:], SAMPLES_T[-1] + HOLD)
-    t, norm = _artist(err_fig, "error:closed_loop:norm")
-    assert np.allclose(t, ends, atol=1 / FPS) and np.allclose(norm, VISION_ERR * 1e3)
+    x, norm = _artist(err_fig, "error:closed_loop:norm")
+    # sample k at k on the plot's sample axis (its hold's end), whatever time the hold took
+    assert np.array_equal(x, np.arange(1, len(SAMPLES_T) + 1)) and np.allclose(norm, VISION_ERR * 1e3)
     for c, axis in enumerate("xyz"):
         _, comp = _artist(err_fig, f"error:closed_loop:{axis}")
         assert np.allclose(comp, VISION_ERR * 1e3 * DIRECTION[c])
@@ -225,3 +225,18 @@ def test_compare_from_disk_reproduces_the_live_run(tmp_path):
             assert row[key] == pytest.approx(value, rel=1e-12, abs=1e-15), key
     # the nominal open loop misses by millimetres on this rig: the figures are not trivially zero
     assert row["rmse_true_m"] > 1e-3
+
+
+def test_the_error_plot_puts_every_modes_sample_k_at_k_whatever_its_holds_took():
+    """Holds of 2 s (planned) and of 0.5-1.5 s (ended when settled) map to the same unit intervals."""
+    from tdcr.control.compare import _sample_axis
+    planned_starts, planned_ends = np.array([0.0, 2.0, 4.0]), np.array([2.0, 4.0, 6.0])
+    settled_starts, settled_ends = np.array([0.0, 1.5, 2.0]), np.array([1.5, 2.0, 3.0])
+    for starts, ends in ((planned_starts, planned_ends), (settled_starts, settled_ends)):
+        mid = (starts + ends) / 2
+        t = np.concatenate([starts, mid, [ends[-1], ends[-1] + 1.0]])
+        x, xs = _sample_axis(starts, ends, t)
+        np.testing.assert_allclose(xs, [1, 2, 3])
+        np.testing.assert_allclose(x[:3], [0, 1, 2])             # each hold's start
+        np.testing.assert_allclose(x[3:6], [0.5, 1.5, 2.5])       # its middle
+        assert x[6] == pytest.approx(3.0) and np.isnan(x[7])     # the last hold's end; past it, nothing
