@@ -21,8 +21,9 @@ def test_a_recordings_pairs_are_its_holds_and_agree_with_its_truth():
     cols, truth, _ = read_csv_table(DEMO / "excitation" / "truth.csv")
     acols, act, _ = read_csv_table(DEMO / "excitation" / "actuators.csv")
     n = q.shape[1]
+    # (the holds ended once settled: the last one's end is the recorded samples_end_s)
     q_true_holds, tip_true = settled_means(meta["samples_t_s"], truth[:, 0], act[:, 1 + n:1 + 2 * n],
-                                           truth[:, 1:4], np.ones(len(truth), bool))
+                                           truth[:, 1:4], np.ones(len(truth), bool), t_end=meta.get("samples_end_s"))
     assert len(tip_true) >= len(tip)
     # pair holds by their encoder readings (a hold with lost tracking is skipped in the tracked set)
     k = [int(np.argmin(np.linalg.norm(q_true_holds - qi, axis=1))) for qi in q]

@@ -125,10 +125,13 @@ def test_the_robot_time_is_what_the_runs_recorded_and_what_the_plan_said(lossy_s
         frames = sum(len(read_recording(out / n).column("frames", "t_s")) for n in names)
         assert rt[part] == pytest.approx(frames / 15.0)
     assert rt["total"] == pytest.approx(sum(rt[p] for p in runs))
-    # the plan printed at the start knew the excitation and each test run to a frame
+    # the plan printed at the start is the planned holds: an upper bound of the runs whose holds end once
+    # settled (the excitation, the open loops), and the closed loop's own length to a frame
     plan = robot_time(ROBOT, SessionOptions(seed=1, quick=8), load_test_trajectory("seed", ROBOT))
-    assert rt["excitation"] == pytest.approx(plan["excitation_s"], abs=1 / 15 + 1e-9)
-    assert rt["test_runs"] == pytest.approx(len(report["modes"]) * plan["test_run_s"], abs=3 / 15 + 1e-9)
+    assert rt["excitation"] <= plan["excitation_s"] + 1 / 15 + 1e-9
+    assert rt["test_runs"] <= len(report["modes"]) * plan["test_run_s"] + 3 / 15 + 1e-9
+    closed = len(read_recording(out / "closed_loop").column("frames", "t_s")) / 15.0
+    assert closed == pytest.approx(plan["test_run_s"], abs=1 / 15 + 1e-9)
     assert "robot time" in (out / "report.md").read_text()
 
 
