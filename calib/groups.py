@@ -100,7 +100,7 @@ def spec_with(spec: FitSpec, robot: Robot, groups) -> FitSpec:
     return replace(spec, free=tuple(spec.free) + tuple(group_entry(g, robot) for g in groups), prior=prior)
 
 
-def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, rows=None, radii=None):
+def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, rows=None, radii=None, runs=None):
     """Physics and a play-operator memory fitted together on a run (rows in recording order).
 
     The memory replaces the direction-based backlash: the physics is refitted
@@ -121,6 +121,8 @@ def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, ro
         Fit on these rows only (default: all).
     radii : array_like, optional
         Play radii (default :func:`tdcr.calib.hysteresis.default_radii` of q).
+    runs : array_like, shape (N,), optional
+        Run of each row: each run's memory starts at home (:meth:`PlayOperators.sequence`). None: one run.
 
     Returns
     -------
@@ -133,7 +135,7 @@ def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, ro
     rows = np.arange(len(q)) if rows is None else np.asarray(rows)
     radii = default_radii(q) if radii is None else np.asarray(radii, float)
     spec = replace(spec, free=tuple(f for f in spec.free if f.split("[")[0] != "hysteresis"))
-    states = PlayOperators(radii, np.zeros((q.shape[1], radii.size))).sequence(q)
+    states = PlayOperators(radii, np.zeros((q.shape[1], radii.size))).sequence(q, runs=runs)
     qr, tr, sr = q[rows], tip[rows], states[rows]
     phys = fit(qr, tr, robot, spec, init=init.replace(hysteresis=np.zeros(q.shape[1]))).model
     ops = fit_play(qr, tr, phys.tip, phys.jacobian, radii, states=sr)
@@ -171,7 +173,7 @@ def workspace_blocks(q, holdout: float = 1 / 3, n_axes: int = 1) -> list:
 
 
 def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, candidates, *, direction=None,
-                  labels=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
+                  labels=None, runs=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
                   workspace_budget=(600, 6), margin: float = 0.005, schemes=SCHEMES, seed: int = 0):
     """Which candidate groups the data keep (the module docstring's procedure).
 
@@ -192,6 +194,8 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
     direction : array_like, shape (N, n), optional
     labels : sequence of str, optional
         Pattern labels: the recording-order blocks are cut only between patterns.
+    runs : array_like, shape (N,), optional
+        Run of each row (the memory's state starts at home at each run's first row). None: one run.
     n_blocks, n_max, max_nfev : int
         Recording-order blocks, samples per refit (at most) and evaluations per refit.
     workspace_budget : (int, int)
@@ -252,8 +256,8 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
             sse[s, None] += _rmse(b, q[te], tip[te], at(te)) ** 2 * len(te)
             for g in todo:
                 if g == MEMORY:
-                    mm = fit_memory(q, tip, robot, fast, b, rows=tr)[0]
-                    e = mm.tip(q, mm.history_from_sequence(q))[te] - tip[te]
+                    mm = fit_memory(q, tip, robot, fast, b, rows=tr, runs=runs)[0]
+                    e = mm.tip(q, mm.history_of_run(q, runs=runs))[te] - tip[te]
                     sse[s, g] += float(np.sum(e * e))
                     continue
                 m = fit(q[tr], tip[tr], robot, spec_with(fast, robot, [g]), init=b, direction=at(tr)).model

@@ -515,7 +515,7 @@ class HybridModel:
         displacements asked for (:meth:`inverse`)."""
         return self.memory is not None and self.uses_history
 
-    def history_of_run(self, q, direction=None):
+    def history_of_run(self, q, direction=None, runs=None):
         """The history of recorded samples: the directions as recorded, or with a memory its state along q.
 
         Parameters
@@ -524,12 +524,15 @@ class HybridModel:
             Displacements in recording order.
         direction : array_like, shape (N, n), optional
             The recorded direction of each tendon's last move.
+        runs : array_like, shape (N,), optional
+            Run of each row; with a memory each run's state starts at home
+            (:meth:`PlayOperators.sequence`). None: one run, at rest at q[0].
 
         Returns
         -------
         ndarray or None
         """
-        return direction if self.memory is None else self.memory.sequence(q)
+        return direction if self.memory is None else self.memory.sequence(q, runs=runs)
 
     def start_history(self, q):
         """History at rest at q (:meth:`CalibratedModel.start_history`).

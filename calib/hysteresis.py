@@ -35,7 +35,7 @@ import numpy as np
 from scipy.optimize import nnls
 from tdcr.calib.exceptions import InputError
 
-__all__ = ["PlayOperators", "play", "fit_play", "default_radii", "MAX_WEIGHT"]
+__all__ = ["PlayOperators", "play", "fit_play", "default_radii", "run_starts", "MAX_WEIGHT"]
 
 _FORMAT = "tdcr.play_operators"
 # sum of a tendon's weights at most this: the map q -> v keeps a slope >= 0.05 (an exact, stable inverse)
@@ -135,22 +135,32 @@ class PlayOperators:
         y = play(q[..., None], y, self.radii)
         return y.reshape(y.shape[:-2] + (self.size,))
 
-    def sequence(self, q, state=None):
-        """State at each row of a run q (N, n) in recording order, from ``state`` (default: at rest at q[0]).
+    def sequence(self, q, state=None, runs=None):
+        """State at each row of q (N, n) in recording order, from ``state`` (default: at rest at q[0]).
 
         Parameters
         ----------
         q : array_like, shape (N, n)
         state : array_like, shape (n K,), optional
+            State before the first row (without ``runs``).
+        runs : array_like, shape (N,), optional
+            Which run each row belongs to (rows of one run consecutive). Each run
+            starts again from the homed robot (:func:`run_starts`): at the first
+            row of a run the state is stepped from ``start(0)``, not from the end
+            of the run before. None: all rows are one run, from ``state``.
 
         Returns
         -------
         ndarray, shape (N, n K)
         """
         q = np.asarray(q, float)
+        first = run_starts(runs, len(q))
+        home = self.start(np.zeros(q.shape[1]))
         s = self.start(q[0]) if state is None else np.asarray(state, float)
         out = np.empty((len(q), self.size))
         for k in range(len(q)):
+            if first[k] and runs is not None:
+                s = home
             s = self.advance(s, q[k])
             out[k] = s
         return out
@@ -249,6 +259,35 @@ class PlayOperators:
         return cls(np.asarray(d["radii_m"], float), np.asarray(d["weights"], float))
 
 
+def run_starts(runs, n: int) -> np.ndarray:
+    """Rows (bool, (n,)) where a run starts: the first row and every row whose run differs from the row before.
+
+    A session's fit rows are several recordings one after the other (the
+    excitation, then each task round), each driven from the homed robot; the
+    memory's state starts again at home at each of these rows.
+
+    Parameters
+    ----------
+    runs : array_like, shape (n,), or None
+        Run of each row (any labels; rows of one run consecutive). None: one run.
+    n : int
+        Number of rows.
+
+    Returns
+    -------
+    ndarray of bool, shape (n,)
+    """
+    first = np.zeros(n, bool)
+    if n:
+        first[0] = True
+    if runs is not None:
+        r = np.asarray(runs)
+        if r.shape != (n,):
+            raise InputError(f"runs must have one entry per row, shape ({n},), got {r.shape}")
+        first[1:] = r[1:] != r[:-1]
+    return first
+
+
 def default_radii(q, k: int = 5):
     """Play radii (m) spread geometrically from 1 % to 20 % of the largest tendon's range in the data.
 
@@ -265,7 +304,7 @@ def default_radii(q, k: int = 5):
     return np.geomspace(0.01, 0.2, k) * max(span, 1e-6)
 
 
-def fit_play(q, tip, tip_of, jacobian_of, radii=None, *, state=None, states=None):
+def fit_play(q, tip, tip_of, jacobian_of, radii=None, *, state=None, states=None, runs=None):
     """Play weights that best explain the tips of a run: non-negative least squares on the linearised model.
 
     ``tip(v) ~ tip_of(q) + J(q) (v - q)`` with ``v - q = sum_k w_ik (y_ik - q_i)``
@@ -287,6 +326,8 @@ def fit_play(q, tip, tip_of, jacobian_of, radii=None, *, state=None, states=None
     states : array_like, shape (N, n K), optional
         The operators' states at the rows, computed on the whole run (for rows
         that are a subsample of it; ``radii`` must then be given).
+    runs : array_like, shape (N,), optional
+        Run of each row: each run starts from home (:meth:`PlayOperators.sequence`).
 
     Returns
     -------
@@ -296,7 +337,7 @@ def fit_play(q, tip, tip_of, jacobian_of, radii=None, *, state=None, states=None
     radii = default_radii(q) if radii is None else np.asarray(radii, float)
     n, K = q.shape[1], radii.size
     ops = PlayOperators(radii, np.zeros((n, K)))
-    y = (ops.sequence(q, state) if states is None else np.asarray(states, float)).reshape(len(q), n, K)
+    y = (ops.sequence(q, state, runs) if states is None else np.asarray(states, float)).reshape(len(q), n, K)
     J = jacobian_of(q)                                            # (N, 3, n)
     A = (J[:, :, :, None] * (y - q[:, :, None])[:, None]).reshape(3 * len(q), n * K)
     b = (tip - tip_of(q)).reshape(-1)

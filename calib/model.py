@@ -369,13 +369,15 @@ class CalibratedModel:
         """
         return directions_from_sequence(q)
 
-    def history_of_run(self, q, direction=None):
+    def history_of_run(self, q, direction=None, runs=None):
         """The history of recorded samples: their recorded directions (None: the middle of the backlash).
 
         Parameters
         ----------
         q : array_like, shape (N, n)
         direction : array_like, shape (N, n), optional
+        runs : array_like, shape (N,), optional
+            Run of each row (the directions are recorded per row: not needed here).
 
         Returns
         -------

@@ -247,7 +247,7 @@ class Recipe:
                   "kinds": per_kind, "n_train": int(n - len(folds[0])), "n_test": int(len(folds[0]))}
         return best, fits[best].model, scores
 
-    def fit(self, q, tip, robot: Robot, *, direction=None, labels=None) -> Recipe:
+    def fit(self, q, tip, robot: Robot, *, direction=None, labels=None, runs=None) -> Recipe:
         """Calibrate ``robot``'s model on tip data; returns this recipe, fitted.
 
         Parameters
@@ -264,6 +264,10 @@ class Recipe:
             Per-sample labels naming the excitation pattern (opencr's
             ``pattern_label``): the residual's block cross-validation then leaves
             out whole patterns (:func:`tdcr.calib.hybrid.pattern_blocks`).
+        runs : array_like, shape (N,), optional
+            Run (recording) of each row, rows of one run consecutive: a memory's
+            state starts at home at each run's first row
+            (:meth:`tdcr.calib.hysteresis.PlayOperators.sequence`). None: one run.
 
         Returns
         -------
@@ -280,6 +284,8 @@ class Recipe:
             raise InputError(f"calibrate needs q (N, {robot.n_tendons}) and tip (N, 3), got {q.shape} and {tip.shape}")
         if labels is not None and len(labels) != len(q):
             raise InputError(f"labels: {len(labels)} entries for {len(q)} samples")
+        if runs is not None and len(runs) != len(q):
+            raise InputError(f"runs: {len(runs)} entries for {len(q)} samples")
         d = None if direction is None else np.asarray(direction, float)
         residual = self.residual and self.center is None
         sub = np.arange(len(q))
@@ -299,7 +305,8 @@ class Recipe:
             if self.candidates and self.center is None:
                 self.groups_, self.groups_report_ = select_groups(
                     q[sub], tip[sub], robot, spec, phys.model, self.candidates, direction=ds,
-                    labels=None if labels is None else [labels[i] for i in sub], n_blocks=self.group_blocks,
+                    labels=None if labels is None else [labels[i] for i in sub],
+                    runs=None if runs is None else np.asarray(runs)[sub], n_blocks=self.group_blocks,
                     margin=self.group_margin, schemes=self.group_schemes, seed=self.seed)
                 if set(self.groups_) - {MEMORY}:
                     spec = spec_with(spec, robot, [g for g in self.groups_ if g != MEMORY])
@@ -307,10 +314,10 @@ class Recipe:
             memory, qv, dv = None, q, d
             if MEMORY in self.groups_:
                 # the memory replaces the backlash: physics, prior and residual see v along the run, no direction
-                mm, phys = fit_memory(q, tip, robot, spec, phys.model, rows=sub)
+                mm, phys = fit_memory(q, tip, robot, spec, phys.model, rows=sub, runs=runs)
                 memory, dv = mm.memory, None
                 spec = replace(spec, free=tuple(f for f in spec.free if f.split("[")[0] != "hysteresis"))
-                qv = memory.effective(q, memory.sequence(q))
+                qv = memory.effective(q, memory.sequence(q, runs=runs))
             prior, self.prior_report_ = None, None
             if self.uncertainty and self.center is None:
                 prior, self.prior_report_ = fit_prior(qv, tip, phys.model, physics_refit(
@@ -511,7 +518,7 @@ def _scores(model, q, tip, center=None, direction=None) -> dict:
 
 
 def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0, center=None, direction=None,
-                      residual: bool = True, memory: bool = False):
+                      residual: bool = True, memory: bool = False, runs=None):
     """A session's calibrated model: ``Recipe(kind, physics="excitation", kind_folds=3, ...)`` fitted.
 
     Both backbone kinds (``kind="auto"``) or the one given are scored by 3-fold
@@ -545,6 +552,9 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
         wins the group selection's cross-validation on these samples (the
         samples must then be in recording order, each reached from the one
         before). Points only: with ``center`` it is not offered.
+    runs : array_like, shape (N,), optional
+        Which run (recording) each sample came from: each run was driven from
+        the homed robot, where the memory's state starts again. None: one run.
 
     Returns
     -------
@@ -557,7 +567,7 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
     """
     r = Recipe(kind, "excitation", center=center, residual=residual, uncertainty=False, kind_folds=3, seed=seed,
                candidates=(MEMORY,) if memory else ())
-    r.fit(q, tip, robot, direction=direction)
+    r.fit(q, tip, robot, direction=direction, runs=runs)
     return r.result_, {**r.kind_scores_, "residual": r.residual_report_}
 
 

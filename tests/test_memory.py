@@ -139,3 +139,50 @@ def test_the_recipe_keeps_a_memory_the_data_have_and_it_pays_on_the_rest_of_the_
         errs[name] = np.sqrt(np.mean(np.sum(e ** 2, 1)))
         assert (m.memory is not None) == (name == "memory") and r.groups_ == cands
     assert errs["memory"] < 0.8 * errs["backlash"], errs
+
+
+def test_each_run_starts_its_memory_from_home_not_from_the_run_before():
+    rng = np.random.default_rng(4)
+    ops = PlayOperators([3e-4, 1e-3], rng.uniform(0, 0.4, (3, 2)))
+    # the first run goes out to 4 mm and back 0.5 mm; the second starts near there, from home: every play
+    # sits at q - r from home, but (for the small radius) above q on the way down from the first run's end
+    a = np.concatenate([np.linspace(0, 0.004, 20), np.linspace(0.004, 0.0035, 10)])[:, None] * [1.0, 0.5, -0.7]
+    b = np.cumsum(rng.normal(0, 5e-4, (30, 3)), axis=0) + np.array([0.0036, 0.0018, -0.0025])
+    q = np.concatenate([a, b])
+    runs = np.r_[np.zeros(len(a)), np.ones(len(b))]
+    home = ops.start(np.zeros(3))
+    states = ops.sequence(q, runs=runs)
+    # the second run's first row: its plays stepped from home (centred on 0), i.e. clip(0, q - r, q + r)
+    expect = np.clip(0.0, b[0][:, None] - ops.radii, b[0][:, None] + ops.radii).reshape(-1)
+    np.testing.assert_allclose(states[len(a)], expect, rtol=0, atol=0)
+    np.testing.assert_array_equal(states[:len(a)], ops.sequence(a, state=home))
+    np.testing.assert_array_equal(states[len(a):], ops.sequence(b, state=home))
+    # ... and not the state run on from the first run's end, which differs there
+    assert np.max(np.abs(ops.sequence(q, state=home)[len(a)] - states[len(a)])) > 1e-4
+    model = HybridModel(CalibratedModel.nominal(builtin_robot("mosqueda2018")), memory=ops)
+    np.testing.assert_array_equal(model.history_of_run(q, runs=runs), states)
+    # without run marks: one run, at rest at the first row, as before
+    np.testing.assert_array_equal(model.history_of_run(q), ops.sequence(q))
+    with pytest.raises(ValueError, match="runs"):
+        ops.sequence(q, runs=runs[:-1])
+
+
+def test_the_weights_fitted_with_run_boundaries_beat_those_that_run_through_them():
+    # a PI plant recorded as four runs, each from home (q = 0, plays centred on 0), concatenated: the fit told
+    # where each run starts recovers the weights; one told nothing runs the state through the boundaries
+    robot = builtin_robot("mosqueda2018")
+    physics = CalibratedModel.nominal(robot, "extensible")
+    radii = np.array([2e-4, 6e-4, 1.8e-3])
+    truth = PlayOperators(radii, [[0.3, 0.0, 0.2], [0.0, 0.4, 0.1], [0.1, 0.1, 0.3]])
+    rng = np.random.default_rng(5)
+    runs = np.repeat(np.arange(4.0), 150)
+    # each run moves out from home to an offset of its own and walks about it: its first rows are far from
+    # where the run before ended
+    q = np.concatenate([np.clip(off + np.cumsum(rng.normal(0, 6e-4, (150, 3)), axis=0), -0.012, 0.012)
+                        for off in rng.uniform(-0.008, 0.008, (4, 3))])
+    tip = physics.tip(truth.effective(q, truth.sequence(q, runs=runs))) + rng.normal(0, 2e-5, q.shape)
+    with_runs = fit_play(q, tip, physics.tip, physics.jacobian, radii, runs=runs)
+    without = fit_play(q, tip, physics.tip, physics.jacobian, radii)
+    err = {k: float(np.max(np.abs(o.weights - truth.weights))) for k, o in (("runs", with_runs), ("none", without))}
+    assert err["runs"] < 0.03, err
+    assert err["runs"] < 0.5 * err["none"], err

@@ -21,7 +21,7 @@ def fit_step(ctx: SessionContext, data: dict):
     ----------
     ctx : SessionContext
     data : dict
-        The settled samples (``q``, ``tip``, ``direction``).
+        The settled samples (``q``, ``tip``, ``direction``, and ``run``: the run each came from).
 
     Returns
     -------
@@ -38,7 +38,8 @@ def fit_step(ctx: SessionContext, data: dict):
     # one camera sees rays: the fit takes them as such (the plane its eyes assume is wrong off the test's plane)
     center = one_camera_center(ctx.cameras)
     result, fit_eval = fit_session_model(ctx.robot, data["q"], data["tip"], ctx.opts.kind, seed=ctx.opts.seed,
-                                         center=center, direction=data["direction"], memory=ctx.opts.memory)
+                                         center=center, direction=data["direction"], memory=ctx.opts.memory,
+                                         runs=data.get("run"))
     write_text_atomic(ctx.out / "fit.json", result.to_json())
     ctx.report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
                          "parameters": jsonable(result.to_dict().get("parameters", {}))}

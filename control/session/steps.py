@@ -253,7 +253,7 @@ def excitation_step(ctx: SessionContext, exc: Trajectory) -> dict:
     Returns
     -------
     dict
-        ``q``, ``tip``, ``direction``: the settled samples.
+        ``q``, ``tip``, ``direction``: the settled samples; ``run``: the run each came from (0 here).
     """
     fault = None
     if "excitation" in ctx.reused:
@@ -278,7 +278,8 @@ def excitation_step(ctx: SessionContext, exc: Trajectory) -> dict:
         raise RigFault(f"the excitation gave {len(q_fit)} settled samples, the fit needs at least {MIN_FIT_SAMPLES}"
                        + (f" ({fault})" if fault else " (tracking lost on most holds?)")
                        + f"; its recording is in {ctx.out / 'excitation'}")
-    return {"q": q_fit, "tip": tip_fit, "direction": d_fit}
+    # each run starts from the homed robot: the fit's memory starts its state again at a run's first row
+    return {"q": q_fit, "tip": tip_fit, "direction": d_fit, "run": np.zeros(len(q_fit))}
 
 
 def task_rounds(opts: SessionOptions) -> int:
@@ -322,19 +323,20 @@ def task_step(ctx: SessionContext, test_traj: Trajectory, data: dict) -> dict:
     test_traj : Trajectory
         The test trajectory as the test runs play it.
     data : dict
-        The samples so far (``q``, ``tip``, ``direction``).
+        The samples so far (``q``, ``tip``, ``direction``, ``run``).
 
     Returns
     -------
     dict
-        The samples with every round's added.
+        The samples with every round's added (round r's ``run`` is r).
     """
     if "task" in ctx.reused:
         saved = ctx.reused["task"]
         ctx.report["task_excitation"] = saved["report"]
         ctx.say(f"task excitation: reused, {saved['report']['samples']} settled samples")
         ctx.done("task")
-        return {k: None if saved[k] is None else np.asarray(saved[k], float) for k in ("q", "tip", "direction")}
+        return {k: None if saved.get(k) is None else np.asarray(saved[k], float)
+                for k in ("q", "tip", "direction", "run")}
     rounds, curve, report = task_rounds(ctx.opts), [], {"rounds": [], "samples": 0}
     if rounds == 0 or data["direction"] is None:
         report["stopped"] = "off (--task-rounds 0)" if rounds == 0 else "reused excitation without directions"
@@ -380,7 +382,7 @@ def _task_round(ctx: SessionContext, test_traj: Trajectory, data: dict, r: int, 
     """One task round: predicted by the model of everything before it, then learned; (data, reason to stop)."""
     opts, center = ctx.opts, one_camera_center(ctx.cameras)
     result, scores = fit_session_model(ctx.robot, data["q"], data["tip"], opts.kind, seed=opts.seed, center=center,
-                                       direction=data["direction"], memory=opts.memory)
+                                       direction=data["direction"], memory=opts.memory, runs=data.get("run"))
     cv = _own_cv_rmse(scores)
     lim = ctx.limits
     q_task = result.model.inverse(np.asarray(test_traj.tip, dtype=float), q_min=lim.q_min, q_max=lim.q_max,
@@ -396,10 +398,13 @@ def _task_round(ctx: SessionContext, test_traj: Trajectory, data: dict, r: int, 
         stop = f"round {r}: {run.fault or 'too few settled samples'}"
         ctx.say(f"task excitation stopped: {stop}")
         return data, stop
-    err = float(np.sqrt(np.mean(ray_errors(result.model, q, tip, center, d) ** 2)))
+    # the round is a run of its own, from home: a memory's state along it, else the recorded directions
+    err = float(np.sqrt(np.mean(ray_errors(result.model, q, tip, center, result.model.history_of_run(q, d)) ** 2)))
     curve.append({"samples_learned": int(len(data["q"])), "held_out_rmse_m": err, "round": r,
                   "round_samples": int(len(q)), "cv_rmse_m": cv})
-    data = {k: np.concatenate([data[k], v]) for k, v in (("q", q), ("tip", tip), ("direction", d))}
+    runs = np.zeros(len(data["q"])) if data.get("run") is None else data["run"]
+    data = {**{k: np.concatenate([data[k], v]) for k, v in (("q", q), ("tip", tip), ("direction", d))},
+            "run": np.concatenate([runs, np.full(len(q), float(r))])}
     ctx.say(f"{name}: {len(q)} settled samples; the model of the {curve[-1]['samples_learned']} before them "
             f"predicted them to {err * 1e3:.3f} mm RMS (its cross-validated RMSE {cv * 1e3:.3f} mm)")
     report["rounds"].append(name)
