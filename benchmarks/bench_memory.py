@@ -40,7 +40,10 @@ PLANTS = {"play 0.3 mm": ActuatorParams.from_robot(ROBOT, backlash=2 * HALF, **E
 
 
 def pi_rig(robot, options):
-    """The session's virtual rig (``open_virtual_rig``) with ``with_hysteresis(0)`` in its actuators.
+    """The session's virtual rig (``open_virtual_rig``) with ``with_hysteresis(seed)`` in its actuators.
+
+    The rig's seed (``--seed``) draws both the plant's true parameters and its
+    Prandtl-Ishlinskii operator, so each seed is another robot with another memory.
 
     Parameters
     ----------
@@ -52,7 +55,7 @@ def pi_rig(robot, options):
     VirtualRig
     """
     return VirtualRig(robot, seed=options.seed, fps=options.fps, cameras=virtual_cameras(robot, options.n_cameras),
-                      plant=options.plant, actuator_params=ActuatorParams.from_robot(robot).with_hysteresis(0))
+                      plant=options.plant, actuator_params=ActuatorParams.from_robot(robot).with_hysteresis(options.seed))
 
 
 def drive(params, ctrl, targets, hold_s=4.0):

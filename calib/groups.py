@@ -100,13 +100,17 @@ def spec_with(spec: FitSpec, robot: Robot, groups) -> FitSpec:
     return replace(spec, free=tuple(spec.free) + tuple(group_entry(g, robot) for g in groups), prior=prior)
 
 
-def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, rows=None, radii=None, runs=None):
+def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, rows=None, radii=None, runs=None,
+               alternations: int = 3, shared: bool = True, n_radii: int = 5):
     """Physics and a play-operator memory fitted together on a run (rows in recording order).
 
     The memory replaces the direction-based backlash: the physics is refitted
-    without directions, the play weights are fitted on its tips
-    (:func:`tdcr.calib.hysteresis.fit_play`), the physics is refitted on the
-    effective displacements v, and the weights once more on that physics.
+    without directions, then ``alternations`` times the play weights are fitted
+    on its tips (:func:`tdcr.calib.hysteresis.fit_play`) and the physics is
+    refitted on the effective displacements v; the weights once more on the last
+    physics. The physics fitted with the backlash has taken the partial reversals
+    for tendon zero offsets; each alternation hands more of them back to the
+    memory (one alternation left most of them in the zeros: docs/calibration.md).
 
     Parameters
     ----------
@@ -123,6 +127,13 @@ def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, ro
         Play radii (default :func:`tdcr.calib.hysteresis.default_radii` of q).
     runs : array_like, shape (N,), optional
         Run of each row: each run's memory starts at home (:meth:`PlayOperators.sequence`). None: one run.
+    alternations : int
+        Weight fits and physics refits, alternated.
+    shared : bool
+        One set of play weights for all tendons (``fit_play(shared=True)``): a session's few dozen
+        samples do not determine n K weights.
+    n_radii : int
+        Play radii when ``radii`` is not given.
 
     Returns
     -------
@@ -133,15 +144,18 @@ def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, ro
     """
     q, tip = np.asarray(q, float), np.asarray(tip, float)
     rows = np.arange(len(q)) if rows is None else np.asarray(rows)
-    radii = default_radii(q) if radii is None else np.asarray(radii, float)
+    radii = default_radii(q, n_radii) if radii is None else np.asarray(radii, float)
     spec = replace(spec, free=tuple(f for f in spec.free if f.split("[")[0] != "hysteresis"))
     states = PlayOperators(radii, np.zeros((q.shape[1], radii.size))).sequence(q, runs=runs)
     qr, tr, sr = q[rows], tip[rows], states[rows]
     phys = fit(qr, tr, robot, spec, init=init.replace(hysteresis=np.zeros(q.shape[1]))).model
-    ops = fit_play(qr, tr, phys.tip, phys.jacobian, radii, states=sr)
-    res = fit(ops.effective(qr, sr), tr, robot, spec, init=phys)
-    ops = fit_play(qr, tr, res.model.tip, res.model.jacobian, radii, states=sr)
-    return HybridModel(res.model, memory=ops), res
+    res = None
+    for _ in range(alternations):
+        ops = fit_play(qr, tr, phys.tip, phys.jacobian, radii, states=sr, shared=shared)
+        res = fit(ops.effective(qr, sr), tr, robot, spec, init=phys)
+        phys = res.model
+    ops = fit_play(qr, tr, phys.tip, phys.jacobian, radii, states=sr, shared=shared)
+    return HybridModel(phys, memory=ops), res
 
 
 def _rmse(model, q, tip, d):

@@ -304,7 +304,8 @@ def default_radii(q, k: int = 5):
     return np.geomspace(0.01, 0.2, k) * max(span, 1e-6)
 
 
-def fit_play(q, tip, tip_of, jacobian_of, radii=None, *, state=None, states=None, runs=None):
+def fit_play(q, tip, tip_of, jacobian_of, radii=None, *, state=None, states=None, runs=None,
+             shared: bool = False):
     """Play weights that best explain the tips of a run: non-negative least squares on the linearised model.
 
     ``tip(v) ~ tip_of(q) + J(q) (v - q)`` with ``v - q = sum_k w_ik (y_ik - q_i)``
@@ -328,6 +329,9 @@ def fit_play(q, tip, tip_of, jacobian_of, radii=None, *, state=None, states=None
         that are a subsample of it; ``radii`` must then be given).
     runs : array_like, shape (N,), optional
         Run of each row: each run starts from home (:meth:`PlayOperators.sequence`).
+    shared : bool
+        One set of K weights for every tendon (tendons driven through the same kind
+        of transmission): K unknowns instead of n K, for short runs.
 
     Returns
     -------
@@ -339,12 +343,13 @@ def fit_play(q, tip, tip_of, jacobian_of, radii=None, *, state=None, states=None
     ops = PlayOperators(radii, np.zeros((n, K)))
     y = (ops.sequence(q, state, runs) if states is None else np.asarray(states, float)).reshape(len(q), n, K)
     J = jacobian_of(q)                                            # (N, 3, n)
-    A = (J[:, :, :, None] * (y - q[:, :, None])[:, None]).reshape(3 * len(q), n * K)
+    A = (J[:, :, :, None] * (y - q[:, :, None])[:, None])                      # (N, 3, n, K)
+    A = A.sum(2).reshape(3 * len(q), K) if shared else A.reshape(3 * len(q), n * K)
     b = (tip - tip_of(q)).reshape(-1)
     scale = np.linalg.norm(A, axis=0)
     scale[scale == 0] = 1.0
     w = nnls(A / scale, b)[0] / scale
-    w = w.reshape(n, K)
+    w = np.broadcast_to(w, (n, K)).copy() if shared else w.reshape(n, K)
     total = w.sum(1, keepdims=True)
     w = np.where(total > MAX_WEIGHT, w * MAX_WEIGHT / np.maximum(total, 1e-300), w)
     return PlayOperators(radii, w)

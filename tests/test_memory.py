@@ -186,3 +186,25 @@ def test_the_weights_fitted_with_run_boundaries_beat_those_that_run_through_them
     err = {k: float(np.max(np.abs(o.weights - truth.weights))) for k, o in (("runs", with_runs), ("none", without))}
     assert err["runs"] < 0.03, err
     assert err["runs"] < 0.5 * err["none"], err
+
+
+def test_shared_weights_recover_a_common_memory_from_a_short_run_better_than_one_per_tendon():
+    # a session's few dozen samples: n K = 9 weights are poorly determined, K = 3 shared ones better (the
+    # same equations, a third of the unknowns); mean weight error over five seeded 30-sample walks
+    robot = builtin_robot("mosqueda2018")
+    physics = CalibratedModel.nominal(robot, "extensible")
+    radii = np.array([2e-4, 6e-4, 1.8e-3])
+    truth = PlayOperators(radii, [[0.25, 0.1, 0.2]] * 3)
+    err = {True: [], False: []}
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        q = np.clip(np.cumsum(rng.normal(0, 1.5e-3, (30, 3)), axis=0), -0.012, 0.012)
+        tip = physics.tip(truth.effective(q, truth.sequence(q))) + rng.normal(0, 1e-4, q.shape)
+        for shared in err:
+            w = fit_play(q, tip, physics.tip, physics.jacobian, radii, shared=shared).weights
+            if shared:
+                assert np.all(w == w[0])                                   # one row for every tendon
+            err[shared].append(float(np.sqrt(np.mean((w - truth.weights) ** 2))))
+    mean = {k: float(np.mean(v)) for k, v in err.items()}
+    assert mean[True] < 0.03, mean
+    assert mean[True] < 0.6 * mean[False], mean
