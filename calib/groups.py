@@ -101,7 +101,7 @@ def spec_with(spec: FitSpec, robot: Robot, groups) -> FitSpec:
 
 
 def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, rows=None, radii=None, runs=None,
-               alternations: int = 3, shared: bool = True, n_radii: int = 5):
+               alternations: int = 1, shared: bool = False, n_radii: int = 5):
     """Physics and a play-operator memory fitted together on a run (rows in recording order).
 
     The memory replaces the direction-based backlash: the physics is refitted
@@ -187,7 +187,7 @@ def workspace_blocks(q, holdout: float = 1 / 3, n_axes: int = 1) -> list:
 
 
 def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, candidates, *, direction=None,
-                  labels=None, runs=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
+                  labels=None, runs=None, memory_options=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
                   workspace_budget=(600, 6), margin: float = 0.005, schemes=SCHEMES, seed: int = 0):
     """Which candidate groups the data keep (the module docstring's procedure).
 
@@ -210,6 +210,8 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
         Pattern labels: the recording-order blocks are cut only between patterns.
     runs : array_like, shape (N,), optional
         Run of each row (the memory's state starts at home at each run's first row). None: one run.
+    memory_options : dict, optional
+        Keywords of :func:`fit_memory` for the memory candidate (``shared``, ``alternations``).
     n_blocks, n_max, max_nfev : int
         Recording-order blocks, samples per refit (at most) and evaluations per refit.
     workspace_budget : (int, int)
@@ -270,7 +272,7 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
             sse[s, None] += _rmse(b, q[te], tip[te], at(te)) ** 2 * len(te)
             for g in todo:
                 if g == MEMORY:
-                    mm = fit_memory(q, tip, robot, fast, b, rows=tr, runs=runs)[0]
+                    mm = fit_memory(q, tip, robot, fast, b, rows=tr, runs=runs, **(memory_options or {}))[0]
                     e = mm.tip(q, mm.history_of_run(q, runs=runs))[te] - tip[te]
                     sse[s, g] += float(np.sum(e * e))
                     continue

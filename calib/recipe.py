@@ -95,6 +95,10 @@ class Recipe:
     group_schemes : sequence of str
         Kinds of held-out block of that cross-validation (:data:`tdcr.calib.groups.SCHEMES`: blocks
         in recording order, blocks of the workspace).
+    memory_shared : bool
+        The memory candidate's play weights shared by the tendons (:func:`tdcr.calib.groups.fit_memory`).
+    memory_alternations : int
+        Its weight fits alternated with physics refits.
     spec : FitSpec, optional
         The physics fit, given explicitly (replaces the family; its kind is used).
     center : array_like (3,), optional
@@ -118,7 +122,8 @@ class Recipe:
 
     def __init__(self, kind="inextensible", physics="default", *, extensions=DEFAULT_EXTENSIONS, base_known=False,
                  slack=True, loss="soft_l1", f_scale=0.02, starts=1, physical=True, candidates=CANDIDATES,
-                 group_blocks=3, group_margin=0.005, group_schemes=SCHEMES, spec=None, center=None, residual=True,
+                 group_blocks=3, group_margin=0.005, group_schemes=SCHEMES, memory_shared=False,
+                 memory_alternations=1, spec=None, center=None, residual=True,
                  uncertainty=True, physics_samples=0,
                  kind_folds=0, kind_samples=0, seed=0):
         self.kind = kind
@@ -134,6 +139,8 @@ class Recipe:
         self.group_blocks = group_blocks
         self.group_margin = group_margin
         self.group_schemes = tuple(group_schemes)
+        self.memory_shared = memory_shared
+        self.memory_alternations = memory_alternations
         self.spec = spec
         self.center = center
         self.residual = residual
@@ -144,7 +151,8 @@ class Recipe:
         self.seed = seed
 
     _SETTINGS = ("kind", "physics", "extensions", "base_known", "slack", "loss", "f_scale", "starts", "physical",
-                 "candidates", "group_blocks", "group_margin", "group_schemes", "spec", "center", "residual",
+                 "candidates", "group_blocks", "group_margin", "group_schemes", "memory_shared",
+                 "memory_alternations", "spec", "center", "residual",
                  "uncertainty", "physics_samples", "kind_folds",
                  "kind_samples", "seed")
 
@@ -194,6 +202,9 @@ class Recipe:
         return default_spec(robot, kind=kind, extensions=self.extensions, base_known=self.base_known,
                             slack=self.slack, loss=self.loss, f_scale=self.f_scale, starts=self.starts,
                             physical=self.physical)
+
+    def _memory_options(self) -> dict:
+        return {"shared": self.memory_shared, "alternations": self.memory_alternations}
 
     def _check(self, robot):
         if self.physics not in _PHYSICS:
@@ -307,14 +318,15 @@ class Recipe:
                     q[sub], tip[sub], robot, spec, phys.model, self.candidates, direction=ds,
                     labels=None if labels is None else [labels[i] for i in sub],
                     runs=None if runs is None else np.asarray(runs)[sub], n_blocks=self.group_blocks,
-                    margin=self.group_margin, schemes=self.group_schemes, seed=self.seed)
+                    margin=self.group_margin, schemes=self.group_schemes, seed=self.seed,
+                    memory_options=self._memory_options())
                 if set(self.groups_) - {MEMORY}:
                     spec = spec_with(spec, robot, [g for g in self.groups_ if g != MEMORY])
                     phys = self._physics_fit(q[sub], tip[sub], robot, spec, ds, phys.model)
             memory, qv, dv = None, q, d
             if MEMORY in self.groups_:
                 # the memory replaces the backlash: physics, prior and residual see v along the run, no direction
-                mm, phys = fit_memory(q, tip, robot, spec, phys.model, rows=sub, runs=runs)
+                mm, phys = fit_memory(q, tip, robot, spec, phys.model, rows=sub, runs=runs, **self._memory_options())
                 memory, dv = mm.memory, None
                 spec = replace(spec, free=tuple(f for f in spec.free if f.split("[")[0] != "hysteresis"))
                 qv = memory.effective(q, memory.sequence(q, runs=runs))
@@ -565,8 +577,10 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
         ``chosen_by``, ``kinds`` {kind: {held_out, held_out_nominal, cv_rmse}} for every kind fitted,
         ``n_train``, ``n_test``, ``residual`` (its cross-validation report, or None).
     """
+    # a session's few dozen samples: one set of play weights for the tendons, alternated with the physics
+    # until the backlash fit's zero offsets are handed back (docs/calibration.md, "The robot's memory")
     r = Recipe(kind, "excitation", center=center, residual=residual, uncertainty=False, kind_folds=3, seed=seed,
-               candidates=(MEMORY,) if memory else ())
+               candidates=(MEMORY,) if memory else (), memory_shared=True, memory_alternations=3)
     r.fit(q, tip, robot, direction=direction, runs=runs)
     return r.result_, {**r.kind_scores_, "residual": r.residual_report_}
 
