@@ -100,13 +100,17 @@ def spec_with(spec: FitSpec, robot: Robot, groups) -> FitSpec:
     return replace(spec, free=tuple(spec.free) + tuple(group_entry(g, robot) for g in groups), prior=prior)
 
 
-def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, rows=None, radii=None):
+def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, rows=None, radii=None, runs=None,
+               alternations: int = 1, shared: bool = False, n_radii: int = 5):
     """Physics and a play-operator memory fitted together on a run (rows in recording order).
 
     The memory replaces the direction-based backlash: the physics is refitted
-    without directions, the play weights are fitted on its tips
-    (:func:`tdcr.calib.hysteresis.fit_play`), the physics is refitted on the
-    effective displacements v, and the weights once more on that physics.
+    without directions, then ``alternations`` times the play weights are fitted
+    on its tips (:func:`tdcr.calib.hysteresis.fit_play`) and the physics is
+    refitted on the effective displacements v; the weights once more on the last
+    physics. The physics fitted with the backlash has taken the partial reversals
+    for tendon zero offsets; each alternation hands more of them back to the
+    memory (one alternation left most of them in the zeros: docs/calibration.md).
 
     Parameters
     ----------
@@ -121,6 +125,15 @@ def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, ro
         Fit on these rows only (default: all).
     radii : array_like, optional
         Play radii (default :func:`tdcr.calib.hysteresis.default_radii` of q).
+    runs : array_like, shape (N,), optional
+        Run of each row: each run's memory starts at home (:meth:`PlayOperators.sequence`). None: one run.
+    alternations : int
+        Weight fits and physics refits, alternated.
+    shared : bool
+        One set of play weights for all tendons (``fit_play(shared=True)``): a session's few dozen
+        samples do not determine n K weights.
+    n_radii : int
+        Play radii when ``radii`` is not given.
 
     Returns
     -------
@@ -131,15 +144,18 @@ def fit_memory(q, tip, robot: Robot, spec: FitSpec, init: CalibratedModel, *, ro
     """
     q, tip = np.asarray(q, float), np.asarray(tip, float)
     rows = np.arange(len(q)) if rows is None else np.asarray(rows)
-    radii = default_radii(q) if radii is None else np.asarray(radii, float)
+    radii = default_radii(q, n_radii) if radii is None else np.asarray(radii, float)
     spec = replace(spec, free=tuple(f for f in spec.free if f.split("[")[0] != "hysteresis"))
-    states = PlayOperators(radii, np.zeros((q.shape[1], radii.size))).sequence(q)
+    states = PlayOperators(radii, np.zeros((q.shape[1], radii.size))).sequence(q, runs=runs)
     qr, tr, sr = q[rows], tip[rows], states[rows]
     phys = fit(qr, tr, robot, spec, init=init.replace(hysteresis=np.zeros(q.shape[1]))).model
-    ops = fit_play(qr, tr, phys.tip, phys.jacobian, radii, states=sr)
-    res = fit(ops.effective(qr, sr), tr, robot, spec, init=phys)
-    ops = fit_play(qr, tr, res.model.tip, res.model.jacobian, radii, states=sr)
-    return HybridModel(res.model, memory=ops), res
+    res = None
+    for _ in range(alternations):
+        ops = fit_play(qr, tr, phys.tip, phys.jacobian, radii, states=sr, shared=shared)
+        res = fit(ops.effective(qr, sr), tr, robot, spec, init=phys)
+        phys = res.model
+    ops = fit_play(qr, tr, phys.tip, phys.jacobian, radii, states=sr, shared=shared)
+    return HybridModel(phys, memory=ops), res
 
 
 def _rmse(model, q, tip, d):
@@ -171,7 +187,7 @@ def workspace_blocks(q, holdout: float = 1 / 3, n_axes: int = 1) -> list:
 
 
 def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, candidates, *, direction=None,
-                  labels=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
+                  labels=None, runs=None, memory_options=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
                   workspace_budget=(600, 6), margin: float = 0.005, schemes=SCHEMES, seed: int = 0):
     """Which candidate groups the data keep (the module docstring's procedure).
 
@@ -192,6 +208,10 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
     direction : array_like, shape (N, n), optional
     labels : sequence of str, optional
         Pattern labels: the recording-order blocks are cut only between patterns.
+    runs : array_like, shape (N,), optional
+        Run of each row (the memory's state starts at home at each run's first row). None: one run.
+    memory_options : dict, optional
+        Keywords of :func:`fit_memory` for the memory candidate (``shared``, ``alternations``).
     n_blocks, n_max, max_nfev : int
         Recording-order blocks, samples per refit (at most) and evaluations per refit.
     workspace_budget : (int, int)
@@ -252,8 +272,8 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
             sse[s, None] += _rmse(b, q[te], tip[te], at(te)) ** 2 * len(te)
             for g in todo:
                 if g == MEMORY:
-                    mm = fit_memory(q, tip, robot, fast, b, rows=tr)[0]
-                    e = mm.tip(q, mm.history_from_sequence(q))[te] - tip[te]
+                    mm = fit_memory(q, tip, robot, fast, b, rows=tr, runs=runs, **(memory_options or {}))[0]
+                    e = mm.tip(q, mm.history_of_run(q, runs=runs))[te] - tip[te]
                     sse[s, g] += float(np.sum(e * e))
                     continue
                 m = fit(q[tr], tip[tr], robot, spec_with(fast, robot, [g]), init=b, direction=at(tr)).model
