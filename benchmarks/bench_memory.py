@@ -26,7 +26,7 @@ from tdcr.calib.hysteresis import MAX_WEIGHT, PlayOperators, fit_play
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.recipe import fit_session_model
 from tdcr.control.controllers import Limits, OpenLoop, TaskSpacePI
-from tdcr.control.rigs.virtual import VirtualRig, virtual_cameras
+from tdcr.control.rigs.virtual import open_virtual_rig
 from tdcr.control.sim.actuators import ActuatorParams, Actuators
 
 ROBOT = builtin_robot()
@@ -54,8 +54,7 @@ def pi_rig(robot, options):
     -------
     VirtualRig
     """
-    return VirtualRig(robot, seed=options.seed, fps=options.fps, cameras=virtual_cameras(robot, options.n_cameras),
-                      plant=options.plant, actuator_params=ActuatorParams.from_robot(robot).with_hysteresis(options.seed))
+    return open_virtual_rig(robot, options, actuator_params=ActuatorParams.from_robot(robot).with_hysteresis(options.seed))
 
 
 def drive(params, ctrl, targets, hold_s=4.0):

@@ -396,20 +396,22 @@ def virtual_cameras(robot: Robot, n: int):
     return [default_camera(robot, azimuth_deg=a) for a in azimuths]
 
 
-def open_virtual_rig(robot: Robot, options: RigOptions = RigOptions()) -> VirtualRig:
+def open_virtual_rig(robot: Robot, options: RigOptions = RigOptions(), *, actuator_params=None) -> VirtualRig:
     """The session's virtual rig: ``options.n_cameras`` rendered cameras and the plant ``options.plant``.
 
     Parameters
     ----------
     robot : Robot
     options : RigOptions
+    actuator_params : ActuatorParams, optional
+        The actuators (default: the robot's own, ``ActuatorParams.from_robot``).
 
     Returns
     -------
     VirtualRig
     """
     return VirtualRig(robot, seed=options.seed, fps=options.fps, cameras=virtual_cameras(robot, options.n_cameras),
-                      plant=options.plant)
+                      plant=options.plant, actuator_params=actuator_params)
 
 
 def calibrate_rendered_cameras(robot: Robot, true_cameras, renderers, out, *, n_views: int,
