@@ -593,9 +593,11 @@ def signal_session(signum: int, *, group: bool = False, timeout_s: float = 600.0
         tree = {}
         while time.monotonic() < deadline and p.poll() is None:
             tree = process_tree(p.pid)
-            # both workers up (plus the resource tracker) and their runs recording
-            if len(tree) >= 3 and all((out / m / "track.csv").exists() for m in ("open_loop_nominal",
-                                                                                  "open_loop_calibrated")):
+            # both workers up (plus the resource tracker) and each recording its first test run (the closed
+            # loop and whichever open loop the other worker took first)
+            recording = [m for m in ("open_loop_nominal", "open_loop_calibrated", "closed_loop")
+                         if (out / m / "track.csv").exists()]
+            if len(tree) >= 3 and len(recording) >= 2:
                 break
             time.sleep(0.2)
         else:
