@@ -27,11 +27,12 @@ IMAGES = ROOT / "docs" / "images"
 def main() -> int:
     with tempfile.TemporaryDirectory(dir=DEMO.parent) as tmp:
         new = Path(tmp) / "demo_session"
-        subprocess.run([sys.executable, "-m", "tdcr.control.cli", "session", "--quick", "--no-rerun", "--out",
-                        str(new)], check=True)
+        # the excitation's video too: the demo is where tdcr markers learn and tdcr replay are tried first
+        subprocess.run([sys.executable, "-m", "tdcr.control.cli", "session", "--quick", "--no-rerun", "--video-runs",
+                        "all", "--out", str(new)], check=True)
         (new / ".tdcr.lock").unlink(missing_ok=True)
         # the command as a user in the repository would type it, not the temporary folder's absolute path
-        (new / "command.txt").write_text("tdcr session --quick --no-rerun --out datasets/demo_session\n")
+        (new / "command.txt").write_text("tdcr session --quick --no-rerun --video-runs all --out datasets/demo_session\n")
         for exc in new.glob("excitation_task_*"):
             shutil.rmtree(exc)      # the task rounds' recordings (fit.json keeps what they taught): 10 MB
         old = Path(tmp) / "old"

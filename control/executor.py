@@ -24,6 +24,7 @@ import io
 import os
 import pickle
 import sys
+import threading
 import time
 import traceback
 import uuid
@@ -37,7 +38,7 @@ from tdcr.calib.exceptions import InputError as _CalibInputError
 from tdcr.control.exceptions import InputError
 from tdcr.tracking.exceptions import InputError as _TrackingInputError
 
-__all__ = ["BAD_INPUT", "Executor", "Job", "Outcome", "check_scheduler", "default_workers", "exit_code", "run_job", "WORKER_CONFIG",
+__all__ = ["BAD_INPUT", "Executor", "Job", "Outcome", "Submitted", "check_scheduler", "default_workers", "exit_code", "run_job", "WORKER_CONFIG",
            "check_distinct_outputs", "report_batch"]
 
 # What counts as the user's fault (exit code 2): tdcr's input and file-format
@@ -105,6 +106,21 @@ class Outcome:
     exception: BaseException | None = None
     traceback: str | None = None
     output: str = ""
+
+
+@dataclass
+class Submitted:
+    """A job started by :meth:`Executor.submit`, to be collected by :meth:`Executor.map`.
+
+    Attributes
+    ----------
+    job : Job
+    future : distributed.Future or None
+        None until the cluster it was submitted to has started.
+    """
+
+    job: Job
+    future: Any = None
 
 
 def _one_line(e: BaseException) -> str:
@@ -214,6 +230,11 @@ class Executor:
         self.progress = progress
         self.cluster = None
         self.client = None
+        self._starting: threading.Thread | None = None
+        self._start_error: BaseException | None = None
+        # jobs submitted while the background start runs: it submits them once the cluster is up
+        self._lock = threading.Lock()
+        self._queued: list | None = None
 
     @property
     def distributed(self) -> bool:
@@ -225,7 +246,8 @@ class Executor:
         return self
 
     def __exit__(self, exc_type, exc, tb):
-        if exc_type is not None and issubclass(exc_type, KeyboardInterrupt) and self.cluster is not None:
+        if exc_type is not None and issubclass(exc_type, KeyboardInterrupt) and (self.cluster is not None
+                                                                                 or self._starting is not None):
             # Ctrl-C or SIGTERM: the workers (which ignore SIGINT, workers.dask_setup) are ended now, not
             # after the cluster's polite shutdown (4 s a worker busy in a job): every process gone in < 2 s
             import signal
@@ -243,6 +265,8 @@ class Executor:
 
     def start(self) -> None:
         """Start the LocalCluster or connect to the scheduler (nothing for ``serial``)."""
+        if self._starting is not None and threading.current_thread() is not self._starting:
+            self._wait_started()
         if not self.distributed or self.client is not None:
             return
         import dask
@@ -269,14 +293,79 @@ class Executor:
             self.close()
             raise
 
+    def start_in_background(self, modules: Iterable[str] = ()) -> None:
+        """Start the cluster in a thread, and import ``modules`` in every worker, while this process works on.
+
+        A LocalCluster takes seconds to start and its workers as long again to import what the first
+        job needs; a caller that knows a batch is coming hides both behind its own work. :meth:`map` and
+        :meth:`close` wait for the start; an error in it is raised by :meth:`map`.
+
+        Parameters
+        ----------
+        modules : iterable of str
+            Modules each worker imports once started (a module that fails to import is left for the job
+            to report).
+        """
+        if not self.distributed or self.client is not None or self._starting is not None:
+            return
+        modules = list(modules)
+        self._queued = []
+
+        def work():
+            try:
+                self.start()
+                with self._lock:
+                    queued, self._queued = self._queued, None
+                for sub, fn, capture in queued:
+                    sub.future = self._submit_now(fn, sub.job, capture)
+                if modules:
+                    self.client.run(_import_modules, modules)
+            except BaseException as e:  # noqa: BLE001 - handed to the thread that maps
+                self._start_error = e
+            finally:
+                with self._lock:
+                    self._queued = None
+
+        self._starting = threading.Thread(target=work, name="ExecutorStart", daemon=True)
+        self._starting.start()
+
+    def _wait_started(self, timeout: float | None = None) -> None:
+        """Wait for :meth:`start_in_background`; raise what it met."""
+        th = self._starting
+        if th is None:
+            return
+        th.join(timeout)
+        if th.is_alive():
+            return
+        self._starting = None
+        e, self._start_error = self._start_error, None
+        if e is not None:
+            raise e
+
+    def close_in_background(self) -> threading.Thread:
+        """:meth:`close` in a thread (a cluster takes seconds to close); join the thread returned before exiting.
+
+        Returns
+        -------
+        threading.Thread
+        """
+        th = threading.Thread(target=self.close, name="ExecutorClose", daemon=True)
+        th.start()
+        return th
+
     def close(self, timeout: float = 5.0) -> None:
         """Close the client and, for ``local``, the cluster and its worker processes.
+
+        A start still running in the background (:meth:`start_in_background`) is waited for first, for up
+        to twice ``timeout``.
 
         Parameters
         ----------
         timeout : float
             Seconds the client gets to close (the cluster twice that).
         """
+        with contextlib.suppress(BaseException):
+            self._wait_started(2 * timeout)
         client, cluster = self.client, self.cluster
         self.client = self.cluster = None
         with contextlib.suppress(Exception):
@@ -291,7 +380,7 @@ class Executor:
             print(f"{self.label}: {msg}", file=sys.stderr if self.progress is True else self.progress, flush=True)
 
     def map(self, fn: Callable, jobs: Iterable[Job], *, capture: bool | None = None,
-            describe: Callable[[Any], str] | None = None) -> Iterator[Outcome]:
+            describe: Callable[[Any], str] | None = None, submitted: Iterable[Submitted] = ()) -> Iterator[Outcome]:
         """Run ``fn`` over ``jobs``; yield an :class:`Outcome` per job as each finishes.
 
         Parameters
@@ -304,6 +393,8 @@ class Executor:
             it would otherwise interleave on the terminal).
         describe : callable or None
             ``describe(value) -> str``: the progress line's summary of a result.
+        submitted : iterable of Submitted
+            Jobs started earlier by :meth:`submit`, collected with these.
 
         Yields
         ------
@@ -311,16 +402,20 @@ class Executor:
             In completion order; failed jobs too (``ok`` False), never an exception.
         """
         jobs = list(jobs)
-        names = [j.name for j in jobs]
+        submitted = list(submitted)
+        if submitted and not self.distributed:
+            raise RuntimeError("submitted jobs need a Dask scheduler")
+        names = [j.name for j in jobs] + [s.job.name for s in submitted]
         if len(set(names)) != len(names):
             dup = sorted({n for n in names if names.count(n) > 1})
             raise InputError(f"two jobs with the same name: {dup}")
         capture = self.distributed if capture is None else capture
-        n = len(jobs)
+        n = len(jobs) + len(submitted)
         where = {"serial": "this process (serial)", "local": f"a LocalCluster of {self.workers or os.cpu_count()} workers"}.get(
             self.scheduler, self.scheduler)
         self._say(f"{n} job{'s' if n != 1 else ''} on {where}")
-        results = self._map_dask(fn, jobs, capture) if self.distributed else (run_job(fn, j, capture) for j in jobs)
+        results = (self._map_dask(fn, jobs, capture, submitted) if self.distributed else
+                   (run_job(fn, j, capture) for j in jobs))
         for done, out in enumerate(results, 1):
             if out.ok:
                 extra = f": {describe(out.value)}" if describe is not None else ""
@@ -329,11 +424,63 @@ class Executor:
                 self._say(f"[{done}/{n}] {out.name} FAILED: {out.error}")
             yield out
 
-    def _map_dask(self, fn, jobs, capture) -> Iterator[Outcome]:
+    def submit(self, fn: Callable, job: Job, *, capture: bool | None = None) -> Submitted:
+        """Start one job now and collect it later, with a batch: ``map(..., submitted=[...])``.
+
+        Parameters
+        ----------
+        fn : callable
+            Module-level, as for :meth:`map`.
+        job : Job
+        capture : bool or None
+            As for :meth:`map`.
+
+        Returns
+        -------
+        Submitted
+        """
+        if not self.distributed:
+            raise RuntimeError("submit needs a Dask scheduler (local or tcp://); serial jobs run in map")
+        capture = self.distributed if capture is None else capture
+        sub = Submitted(job)
+        with self._lock:
+            if self._queued is not None:
+                # the cluster is still starting (start_in_background): its thread submits the job, this one goes on
+                self._queued.append((sub, fn, capture))
+                return sub
+        self._wait_started()
+        self.start()
+        sub.future = self._submit_now(fn, job, capture)
+        return sub
+
+    def wait(self, sub: Submitted) -> Outcome:
+        """Wait for a job started by :meth:`submit` and return its outcome (for a caller that will not map it).
+
+        Parameters
+        ----------
+        sub : Submitted
+
+        Returns
+        -------
+        Outcome
+        """
+        self._wait_started()
+        try:
+            return sub.future.result()
+        except Exception as e:  # noqa: BLE001 - around the job (a lost worker): its outcome, as in map
+            return Outcome(sub.job.name, False, error=_one_line(e), bad_input=False)
+
+    def _submit_now(self, fn, job: Job, capture: bool):
+        # pure=False: the same input twice is two runs
+        return self.client.submit(run_job, fn, job, capture, True, key=f"tdcr-{job.name}-{uuid.uuid4().hex[:8]}",
+                                  pure=False)
+
+    def _map_dask(self, fn, jobs, capture, submitted=()) -> Iterator[Outcome]:
         from distributed import as_completed
+        self._wait_started()
         self.start()
         token = uuid.uuid4().hex[:8]
-        futures = {}
+        futures = {s.future: s.job for s in submitted}
         with warnings.catch_warnings():
             # a job carries its arguments by value (a session's test run: its virtual rig, about
             # 10 MB, as the process pool before); Dask's advice to load data in the graph does not apply
@@ -358,6 +505,14 @@ class Executor:
             if pending and self.client is not None:
                 with contextlib.suppress(Exception):
                     self.client.cancel(pending, force=True)
+
+
+def _import_modules(modules: list[str]) -> None:
+    """A worker's warm-up (:meth:`Executor.start_in_background`): import what its first job will."""
+    import importlib
+    for name in modules:
+        with contextlib.suppress(ImportError):
+            importlib.import_module(name)
 
 
 def default_workers(scheduler: str, workers: int | None, n_jobs: int) -> int | None:

@@ -38,6 +38,7 @@ def test_no_flags_give_the_default_session():
     (["--quick", "8"], {"quick": 8}),
     (["--codec", "mp4v"], {"codec": "mp4v"}),
     (["--no-video"], {"video": False}),
+    (["--video-runs", "all"], {"video_runs": "all"}),
     (["--no-rerun"], {"rerun": False}),
     (["--lose-tracking", "20", "1.5"], {"faults": Faults(lost_tracking=(20.0, 1.5))}),
     (["--stall", "2", "30"], {"faults": Faults(stall=(2, 30.0))}),

@@ -64,6 +64,11 @@ def test_modes_improve_in_order_and_vision_agrees_with_truth(lossy_session):
         assert rows[k]["rmse_true_m"] == pytest.approx(m[k]["rmse_true_m"], rel=1e-6)
     for name in ("report.md", "trajectories.png", "errors.png", "fit.json", "cameras/camera0.yaml"):
         assert (out / name).stat().st_size > 0
+    # --video-runs tests (the default): a video per camera of every test run, none of the fit's runs
+    for k in m:
+        assert sorted(p.name for p in (out / k).glob("video_cam*")) == ["video_cam0.mkv", "video_cam1.mkv"]
+    fit_runs = ["excitation"] + [f"excitation_task_{i + 1}" for i in range(len(curve))]
+    assert all((out / r / "track.csv").is_file() and not list((out / r).glob("video_cam*")) for r in fit_runs)
 
 
 def test_lost_tracking_holds_resumes_and_is_flagged(lossy_session):
@@ -133,6 +138,27 @@ def test_the_robot_time_is_what_the_runs_recorded_and_what_the_plan_said(lossy_s
     closed = len(read_recording(out / "closed_loop").column("frames", "t_s")) / 15.0
     assert closed == pytest.approx(plan["test_run_s"], abs=1 / 15 + 1e-9)
     assert "robot time" in (out / "report.md").read_text()
+
+
+def test_the_nominal_open_loop_started_before_the_fit_is_the_one_run_after_it(lossy_session, tmp_path, monkeypatch):
+    """The nominal open loop starts beside the excitation with a guess of the fit's backbone; a wrong guess is
+    run again with the kind the fit chose, and gives the figures of the right guess to the bit.
+    """
+    from tdcr.control.session import parallel
+    _, report = lossy_session
+    assert any("open_loop_nominal: started beside the excitation" in msg for _, msg in report["events"])
+    chosen = report["fit"]["kind"]
+    monkeypatch.setattr(parallel, "_expected_kind", lambda ctx: "inextensible" if chosen == "extensible" else
+                        "extensible")
+    opts = SessionOptions(seed=1, quick=8, faults=Faults(lost_tracking=(20.0, 2.0)), progress=False, video=False,
+                          rerun=False, modes=("open_loop_nominal", "open_loop_calibrated"))
+    again = run_session(tmp_path, ROBOT, opts)
+    assert again["fit"]["kind"] == chosen
+    assert any(f"run again with the nominal {chosen} backbone" in msg for _, msg in again["events"])
+    for mode in ("open_loop_nominal", "open_loop_calibrated"):
+        assert again["modes"][mode]["rmse_true_m"] == report["modes"][mode]["rmse_true_m"]
+        assert again["modes"][mode]["rmse_vision_m"] == report["modes"][mode]["rmse_vision_m"]
+    assert not list(tmp_path.glob("*.rrd.part"))
 
 
 def test_stalled_actuator_stops_the_run_safely_within_a_second(tmp_path):

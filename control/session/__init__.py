@@ -33,7 +33,7 @@ from tdcr.control.recording import write_json_atomic
 from tdcr.control.rigs import Faults
 from tdcr.control.session.fit import fit_step, reachability_step
 from tdcr.control.session.options import MAX_FPS, MIN_FIT_SAMPLES, MODES, SessionOptions, check_quick
-from tdcr.control.session.parallel import test_runs_step
+from tdcr.control.session.parallel import start_test_workers, test_runs_step
 from tdcr.control.session.plan import STEPS, dry_run, plan_lines
 from tdcr.control.session.report import warnings
 from tdcr.control.session.steps import (
@@ -91,6 +91,7 @@ def run_steps(ctx: SessionContext) -> dict:
     if opts.quick:
         test_traj = quick_trajectory(test_traj, int(opts.quick), speed=ctx.robot.actuators.speed)
     test_traj = with_lead_in(test_traj, opts.lead_in_s)
+    start_test_workers(ctx, test_traj)     # the workers, and the nominal open loop, beside the excitation
     step(ctx, "excitation", "the spiral of bends and common mode, each held until settled")
     data = excitation_step(ctx, with_lead_in(spiral_excitation(ctx.robot, opts), opts.lead_in_s))
     step(ctx, "task excitation", f"up to {task_rounds(opts)} round(s) along the test trajectory's displacements"
@@ -197,14 +198,19 @@ def _session_steps(out, robot, opts, rig, spec, test_traj, rerun_args, resume, b
         if backup is not None:
             ctx.say(f"earlier contents of {out} moved to {backup}")
         runs = run_steps(ctx)
+        closing = ctx.pool.close_in_background() if ctx.pool is not None else None
         step(ctx, "report", "warnings, plots, report.md, report.json" + (", session.rrd" if opts.rerun else ""))
         ctx.report["warnings"] = rp.warnings(ctx.report, ctx.say)
         ctx.report["verdict"] = rp.verdict(ctx.report)
         if ctx.report["verdict"]:
             ctx.say(ctx.report["verdict"])
         rp.write_report(ctx, runs)
+        if closing is not None:
+            closing.join()
         return ctx.report
     except BaseException as e:
+        if ctx.pool is not None:
+            ctx.pool.__exit__(type(e), e, e.__traceback__)
         ctx.report["wall_s"] = time.perf_counter() - t_start
         ctx.report["stopped_by"] = f"{type(e).__name__}: {e}"
         ctx.report["runs"] = store.runs_on_disk(out, opts.modes)

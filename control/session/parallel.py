@@ -7,6 +7,7 @@ device, a thread) is ever pickled or copied.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from dataclasses import dataclass
 
@@ -20,7 +21,7 @@ from tdcr.control.session.options import MODES, SessionOptions
 from tdcr.control.session.steps import RigSpec, SessionContext, files_in
 from tdcr.control.trajectories import Trajectory
 
-__all__ = ["TestJob", "run_test_job", "test_runs_step"]
+__all__ = ["TestJob", "run_test_job", "start_test_workers", "test_runs_step"]
 
 
 @dataclass(frozen=True)
@@ -148,30 +149,112 @@ def _jobs(ctx: SessionContext, modes, nominal, model, traj, meta) -> list[TestJo
             for mode in modes]
 
 
-def _run_jobs(ctx: SessionContext, jobs: list[TestJob]) -> dict:
+def _workers(ctx: SessionContext, n_jobs: int) -> int:
+    """Worker processes for ``n_jobs`` test runs: one per run up to the cores and ``workers``; 1 means inline."""
+    parallel = ctx.rig.parallel and ctx.rig_spec is not None
+    return min(n_jobs, os.cpu_count() or 1, ctx.opts.workers) if parallel else 1
+
+
+#: what a test run's worker imports before its first job (the run loop, the rig, the encoder, the viewer)
+WARM_MODULES = ("tdcr.control.session.parallel", "tdcr.control.rigs.virtual", "tdcr.tracking.video", "av",
+                "tdcr.control.viz")
+
+
+def _expected_kind(ctx: SessionContext) -> str:
+    """The backbone the fit will use: ``--kind`` when given; with ``auto`` the extensible one.
+
+    The nominal open loop runs the nominal model of the kind the fit chooses (so that the two open loops
+    differ only by calibration). Started before the fit, it takes this guess; a fit that chooses the
+    other kind has it run again (:func:`test_runs_step`). On the spring plant and the rod the
+    cross-validation has chosen the extensible backbone: both shorten under load.
+    """
+    return ctx.opts.kind if ctx.opts.kind != "auto" else "extensible"
+
+
+def _early_meta(ctx: SessionContext) -> dict:
+    return {"after_fit": list(ctx.opts.after_fit)} if ctx.opts.after_fit else {}
+
+
+def start_test_workers(ctx: SessionContext, test_traj: Trajectory) -> None:
+    """Start the test runs' workers now, in the background (``ctx.pool``), and the nominal open loop on one.
+
+    A LocalCluster and its workers' imports take seconds that the test-run step would otherwise wait
+    for; started at the excitation, they are ready by the fit. The nominal open loop needs the cameras
+    and the nominal model, not the fit, so it runs beside the excitation and the task rounds
+    (``ctx.early``), on the core they leave idle; :func:`test_runs_step` collects it. The session
+    closes the pool (:func:`tdcr.control.session._session_steps`).
+
+    Parameters
+    ----------
+    ctx : SessionContext
+    test_traj : Trajectory
+        The test trajectory as run.
+    """
+    from tdcr.calib.model import CalibratedModel
+    from tdcr.control.executor import Executor, Job
+    todo = [m for m in ctx.opts.modes if m not in ctx.reused]
+    workers = _workers(ctx, len(todo))
+    if workers <= 1 or ctx.pool is not None:
+        return
+    ctx.pool = Executor("local", workers, progress=False)
+    ctx.pool.start_in_background(WARM_MODULES)
+    if "open_loop_nominal" in todo:
+        kind = _expected_kind(ctx)
+        job = _jobs(ctx, ["open_loop_nominal"], CalibratedModel.nominal(ctx.robot, kind=kind), None, test_traj,
+                    _early_meta(ctx))[0]
+        ctx.early = (kind, ctx.pool.submit(run_test_job, Job(job.mode, (job,), {}), capture=False))
+        ctx.say(f"open_loop_nominal: started beside the excitation on a worker process (it needs no fit; "
+                f"the nominal {kind} backbone)")
+
+
+def _run_jobs(ctx: SessionContext, jobs: list[TestJob], submitted=()) -> dict:
     """The jobs in worker processes when the rig declares ``parallel`` and can be built there, else inline.
 
+    ``submitted``: jobs already running on the session's pool (the nominal open loop), collected with these.
     A signal to the session raises :class:`tdcr.control.workers.Interrupted` in the main process (the CLI
     installs :func:`tdcr.control.workers.signals_raise`); the executor then closes its workers.
     """
     from tdcr.control.executor import Executor, Job
-    parallel = ctx.rig.parallel and ctx.rig_spec is not None
-    workers = min(len(jobs), os.cpu_count() or 1, ctx.opts.workers) if parallel else 1
+    workers = _workers(ctx, len(jobs) + len(submitted)) if submitted else _workers(ctx, len(jobs))
     if workers > 1:
         # the longest first (the closed loop: its holds never end early), so the shorter two share the other worker
         named = [Job(j.mode, (j,), {}) for j in sorted(jobs, key=lambda j: _holds(j) is not None)]
     else:
         # inline: the runs log into the session's own viewer and drive fresh copies of the session's rig
         named = [Job(j.mode, (j,), {"viz": ctx.viz, "rig": ctx.rig.fresh()}) for j in jobs]
-    # SIGINT/SIGTERM: the executor ends its workers at once (no restarts) before it closes (Executor.__exit__)
-    with Executor("local" if workers > 1 else "serial", workers if workers > 1 else None, progress=False) as ex:
+    pool = ctx.pool if workers > 1 and ctx.pool is not None and ctx.pool.workers == workers else None
+    # SIGINT/SIGTERM: the executor ends its workers at once (no restarts) before it closes (Executor.__exit__;
+    # the session's own pool is ended so by the session)
+    with (contextlib.nullcontext(pool) if pool is not None else
+          Executor("local" if workers > 1 else "serial", workers if workers > 1 else None, progress=False)) as ex:
         # capture=False: the runs' progress and warnings reach the terminal as they happen
-        done = {o.name: o for o in ex.map(run_test_job, named, capture=False)}
-    for j in jobs:
-        o = done[j.mode]
+        done = {o.name: o for o in ex.map(run_test_job, named, capture=False, submitted=submitted)}
+    modes = [j.mode for j in jobs] + [s.job.name for s in submitted]
+    for mode in modes:
+        o = done[mode]
         if not o.ok:
-            raise o.exception if o.exception is not None else RuntimeError(f"{j.mode} run failed: {o.error}")
-    return {j.mode: done[j.mode].value for j in jobs}
+            raise o.exception if o.exception is not None else RuntimeError(f"{mode} run failed: {o.error}")
+    return {mode: done[mode].value for mode in modes}
+
+
+def _collect_early(ctx: SessionContext, kind: str) -> tuple:
+    """The early nominal open loop: (submitted jobs to collect, modes still to run).
+
+    Run with the kind the fit chose, it is collected with the other runs, its recording given the
+    reachability it could not know; run with the other kind, it is waited for, and its folder and viewer
+    part removed (a run of a model the session does not use) so that it runs again.
+    """
+    guess, sub = ctx.early
+    ctx.early = None
+    if guess == kind:
+        return [sub], []
+    import shutil
+    ctx.pool.wait(sub)     # it writes into the folder until it ends
+    shutil.rmtree(ctx.out / "open_loop_nominal", ignore_errors=True)
+    (ctx.out / "open_loop_nominal.rrd.part").unlink(missing_ok=True)
+    ctx.say(f"open_loop_nominal: run again with the nominal {kind} backbone the fit chose (it was started with "
+            f"the {guess} one)")
+    return [], ["open_loop_nominal"]
 
 
 def test_runs_step(ctx: SessionContext, nominal, model, test_traj: Trajectory, reach) -> dict:
@@ -199,7 +282,16 @@ def test_runs_step(ctx: SessionContext, nominal, model, test_traj: Trajectory, r
     if ctx.opts.after_fit:
         meta["after_fit"] = ctx.report["after_fit"] = list(ctx.opts.after_fit)
         ctx.say(f"after the fit: {', '.join(ctx.opts.after_fit)} (the calibrated model does not know it)")
-    fresh = _run_jobs(ctx, _jobs(ctx, todo, nominal, model, test_traj, meta)) if todo else {}
+    submitted = []
+    if ctx.early is not None:
+        submitted, again = _collect_early(ctx, model.kind)
+        todo = [m for m in todo if m != "open_loop_nominal"] + again
+    fresh = _run_jobs(ctx, _jobs(ctx, todo, nominal, model, test_traj, meta), submitted) if todo or submitted else {}
+    if submitted:
+        # the early run could not know the calibrated model's reach: its recording gets it now
+        from tdcr.control.recording import read_meta, write_json_atomic
+        folder = ctx.out / "open_loop_nominal"
+        write_json_atomic(folder / "recording.json", {**read_meta(folder), **jsonable(meta)})
     runs = {}
     for mode in ctx.opts.modes:
         if mode in ctx.reused:

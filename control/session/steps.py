@@ -82,6 +82,10 @@ class SessionContext:
         Set by the cameras step.
     limits : Limits
         Set after the cameras step.
+    pool : Executor or None
+        The test runs' worker processes, started early (:func:`~.parallel.start_test_workers`).
+    early : tuple or None
+        (backbone kind, Submitted): the nominal open loop started before the fit.
     """
 
     out: Path
@@ -99,6 +103,8 @@ class SessionContext:
     t_start: float = field(default_factory=time.perf_counter)
     cameras: list = field(default_factory=list)
     limits: Limits | None = None
+    pool: object = None
+    early: object = None
 
     def say(self, msg: str) -> None:
         """An event: in the report (seconds since the start), the viewer, on stderr and in ``--log-file``."""
@@ -235,8 +241,8 @@ def _playback_run(ctx: SessionContext, name: str, traj: Trajectory):
     """
     ctrl = ExcitationPlayback(traj, ctx.robot, ctx.limits, 1 / ctx.opts.fps)
     run = run_trajectory(name, ctx.rig.fresh(), fit_eyes(ctx.cameras, ctx.robot), ctrl, traj, ctx.out / name,
-                         cameras=ctx.cameras, video=ctx.opts.video, viz=ctx.viz, progress=ctx.opts.progress,
-                         codec=ctx.opts.codec, settle=SettledHolds())
+                         cameras=ctx.cameras, video=ctx.opts.video and ctx.opts.video_runs == "all", viz=ctx.viz,
+                         progress=ctx.opts.progress, codec=ctx.opts.codec, settle=SettledHolds())
     for t_ev, msg in run.events:
         ctx.say(f"{name} t={t_ev:.2f} s: {msg}")
     return run, ctrl

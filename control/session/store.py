@@ -25,7 +25,7 @@ __all__ = ["step_keys", "reusable_steps", "set_aside_the_rest", "load_cameras", 
            "write_provenance", "runs_on_disk"]
 
 _RESULT_FIELDS = ("seed", "fps", "n_cameras", "rig", "plant", "config", "kind", "excitation_samples", "hold_s",
-                  "quick", "codec", "video", "lead_in_s", "task_rounds", "task_samples", "task_gain", "task_spread_m")
+                  "quick", "codec", "video", "video_runs", "lead_in_s", "task_rounds", "task_samples", "task_gain", "task_spread_m")
 
 
 def step_keys(robot, opts, test_traj, rig_kind: str) -> dict:
