@@ -147,3 +147,31 @@ def test_cli_refine_corners_reaches_the_calibration(tmp_path):
         got = load_camera(out)
         assert np.allclose(got.camera_matrix, expect[flag].camera_matrix, rtol=0, atol=1e-6)
         assert np.allclose(got.dist_coeffs, expect[flag].dist_coeffs, rtol=0, atol=1e-9)
+
+
+def test_rounds_settle_on_sharp_views():
+    """Regression: on views without optical blur (the session's board renders) the rounds settle.
+
+    A pixel-sharp edge reaches the canonical image narrower than the erf model resolves; with the
+    edge width free to collapse (to 0.3 canonical px, where half the corners sat) the fit stayed
+    near the corner the calibration predicted and each round moved fx further from the truth
+    (+0.039 %, +0.050 %, +0.054 %, +0.058 % after rounds 2-5). With the width held at
+    REFINE_MIN_WIDTH the rounds are a fixed point: fx moves by less than 0.005 % after round 2.
+    """
+    from tdcr.control.sim.render import board_pose
+    from tdcr.tracking.calibration import _solve, blend_estimates
+
+    cam = default_camera(load_robot("mosqueda2018"), dist_coeffs=DIST)
+    r = SceneRenderer(cam, load_robot("mosqueda2018"), seed=0)
+    rng = np.random.default_rng(0)
+    images = [cv2.cvtColor(r.render_board_view(BOARD, board_pose(rng, BOARD)), cv2.COLOR_BGR2GRAY) for _ in range(8)]
+    points = [detect_points(g, BOARD, sector=True) for g in images]
+    assert not any(isinstance(p, str) for p in points)
+    start, _ = blend_estimates(points, cam.size)
+    K, d, rv, tv, _ = _solve(start, cam.size, 0)
+    fx = []
+    for _ in range(5):
+        out = [refine_view(g, p, K, d, a, b) for g, p, a, b in zip(images, start, rv, tv)]
+        K, d, rv, tv, _ = _solve(out, cam.size, 0)
+        fx.append(K[0, 0] / cam.camera_matrix[0, 0] - 1)
+    assert abs(fx[-1] - fx[1]) < 5e-5, fx

@@ -38,7 +38,7 @@ from tdcr.tracking.camera import FINDERS, Camera, Chessboard, chessboard_estimat
 from tdcr.tracking.exceptions import FileFormatError, InputError
 
 __all__ = ["DEFAULT_DICTIONARY", "MIN_POINTS", "BoardPoints", "CharucoBoard", "IntrinsicsResult", "LocateResult",
-           "REFINE_HALF", "ViewResult", "blend_estimates", "board_spec", "calibrate_views", "combine_estimates",
+           "REFINE_HALF", "REFINE_MIN_WIDTH", "ViewResult", "blend_estimates", "board_spec", "calibrate_views", "combine_estimates",
            "canonical_from_image", "image_from_canonical", "refine_view", "refine_views", "detect_points", "find_pattern_size", "heldout_errors",
            "is_auto_spec", "load_board2base", "locate_camera",
            "parse_board", "CalibrationReport", "calibrate_intrinsics"]
@@ -556,6 +556,13 @@ def blend_estimates(points, size, flags: int = 0, min_views: int = 3) -> tuple[l
 #: half-window of the saddle fit in the canonical image, as a fraction of a square: it must stay inside the
 #: printed squares around the outer corners (a board cut half a square beyond them is common)
 REFINE_HALF = 0.3
+#: least width s of the saddle fit's edges (canonical px, >= the image's): an edge sharper than a pixel
+#: (a render without optical blur) reaches the canonical image as the pixel's footprint through the bicubic
+#: kernel, which the erf model cannot resolve below about a pixel; left free, s collapses, the residual
+#: stops depending on the corner's place within a pixel, the fit stays where the calibration predicted
+#: the corner, and the calibration rounds walk instead of settling. Blurred views fit s of 1.2-1.5 px and
+#: never reach it.
+REFINE_MIN_WIDTH = 1.0
 #: canonical scale limits (px per square)
 _CANON_MIN_PX, _CANON_MAX_PX = 12, 64
 _TWO_BY_SQRT_PI = 2.0 / math.sqrt(math.pi)
@@ -635,7 +642,7 @@ def canonical_from_image(uv, origin, square, px_per_square, K, d, rvec, tvec) ->
     return ((sol[:, :2] - np.asarray(origin, np.float64)) * (px_per_square / square)).reshape(uv.shape)
 
 
-def _saddle_fit(patches, X, Y, sigma0: float, iters: int = 8):
+def _saddle_fit(patches, X, Y, sigma0: float, iters: int = 8, s_min: float = 0.3):
     """Least-squares fit of an ideal blurred right-angled saddle to each patch, about the patch's centre.
 
     Model, per patch (canonical pixel offsets X, Y from the patch centre)::
@@ -656,8 +663,10 @@ def _saddle_fit(patches, X, Y, sigma0: float, iters: int = 8):
     X, Y : ndarray, shape (m,)
         Offsets (canonical px).
     sigma0 : float
-        Starting blur (canonical px).
+        Starting blur (canonical px), >= ``s_min``.
     iters : int
+    s_min : float
+        Least edge width s (canonical px, :data:`REFINE_MIN_WIDTH`).
 
     Returns
     -------
@@ -701,7 +710,7 @@ def _saddle_fit(patches, X, Y, sigma0: float, iters: int = 8):
         g = (Jp @ res[..., None])[..., 0]
         damp = lam[k][:, None, None] * (np.diagonal(JtJ, axis1=1, axis2=2)[:, :, None] * np.eye(3) + 1e-12 * np.eye(3))
         step = -np.linalg.solve(JtJ + damp, g[..., None])[..., 0]
-        trial = (x0[k] + step[:, 0], y0[k] + step[:, 1], np.clip(s[k] + step[:, 2], 0.3, half))
+        trial = (x0[k] + step[:, 0], y0[k] + step[:, 1], np.clip(s[k] + step[:, 2], s_min, half))
         t_res = linear(*trial, I)[-1]
         better = np.sum(t_res * t_res, axis=1) < np.sum(res * res, axis=1)
         x0[k], y0[k], s[k] = (np.where(better, new, old) for new, old in zip(trial, (x0[k], y0[k], s[k])))
@@ -765,7 +774,8 @@ def refine_view(image, points: BoardPoints, K, d, rvec, tvec, half_square: float
     inside = ((where[..., 0] >= 0) & (where[..., 0] <= w_img - 1) & (where[..., 1] >= 0)
               & (where[..., 1] <= h_img - 1)).all(axis=1)
     patches = cv2.remap(gray, where[..., 0], where[..., 1], cv2.INTER_CUBIC, borderMode=cv2.BORDER_REPLICATE)
-    xy, ok = _saddle_fit(patches.astype(np.float64), Xo, Yo, sigma0=max(1.0, 0.04 * p))
+    xy, ok = _saddle_fit(patches.astype(np.float64), Xo, Yo, sigma0=max(1.0, 0.04 * p, REFINE_MIN_WIDTH),
+                         s_min=REFINE_MIN_WIDTH)
     ok &= inside
     new = image_from_canonical(centres + xy, origin, square, p, K, d, rvec, tvec)
     img = np.where(ok[:, None], new, points.image_points)
