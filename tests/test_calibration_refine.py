@@ -174,4 +174,5 @@ def test_rounds_settle_on_sharp_views():
         out = [refine_view(g, p, K, d, a, b) for g, p, a, b in zip(images, start, rv, tv)]
         K, d, rv, tv, _ = _solve(out, cam.size, 0)
         fx.append(K[0, 0] / cam.camera_matrix[0, 0] - 1)
+    print("fx error after each round: " + ", ".join(f"{f:+.4%}" for f in fx))
     assert abs(fx[-1] - fx[1]) < 5e-5, fx
