@@ -560,8 +560,8 @@ REFINE_HALF = 0.3
 #: (a render without optical blur) reaches the canonical image as the pixel's footprint through the bicubic
 #: kernel, which the erf model cannot resolve below about a pixel; left free, s collapses, the residual
 #: stops depending on the corner's place within a pixel, the fit stays where the calibration predicted
-#: the corner, and the calibration rounds walk instead of settling. Blurred views fit s of 1.2-1.5 px and
-#: never reach it.
+#: the corner, and the calibration rounds walk instead of settling. Blurred views fit s of 1.2-1.5 px
+#: (10th percentile to median), so the floor leaves them as they were.
 REFINE_MIN_WIDTH = 1.0
 #: canonical scale limits (px per square)
 _CANON_MIN_PX, _CANON_MAX_PX = 12, 64
