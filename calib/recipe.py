@@ -99,6 +99,9 @@ class Recipe:
         The memory candidate's play weights shared by the tendons (:func:`tdcr.calib.groups.fit_memory`).
     memory_alternations : int
         Its weight fits alternated with physics refits.
+    memory_radii : array_like, optional
+        Its play radii (m); None: :func:`tdcr.calib.hysteresis.default_radii` of the data. A session
+        gives the radii its reversals identify.
     spec : FitSpec, optional
         The physics fit, given explicitly (replaces the family; its kind is used).
     center : array_like (3,), optional
@@ -123,7 +126,7 @@ class Recipe:
     def __init__(self, kind="inextensible", physics="default", *, extensions=DEFAULT_EXTENSIONS, base_known=False,
                  slack=True, loss="soft_l1", f_scale=0.02, starts=1, physical=True, candidates=CANDIDATES,
                  group_blocks=3, group_margin=0.005, group_schemes=SCHEMES, memory_shared=False,
-                 memory_alternations=1, spec=None, center=None, residual=True,
+                 memory_alternations=1, memory_radii=None, spec=None, center=None, residual=True,
                  uncertainty=True, physics_samples=0,
                  kind_folds=0, kind_samples=0, seed=0):
         self.kind = kind
@@ -141,6 +144,7 @@ class Recipe:
         self.group_schemes = tuple(group_schemes)
         self.memory_shared = memory_shared
         self.memory_alternations = memory_alternations
+        self.memory_radii = None if memory_radii is None else tuple(float(r) for r in memory_radii)
         self.spec = spec
         self.center = center
         self.residual = residual
@@ -152,7 +156,7 @@ class Recipe:
 
     _SETTINGS = ("kind", "physics", "extensions", "base_known", "slack", "loss", "f_scale", "starts", "physical",
                  "candidates", "group_blocks", "group_margin", "group_schemes", "memory_shared",
-                 "memory_alternations", "spec", "center", "residual",
+                 "memory_alternations", "memory_radii", "spec", "center", "residual",
                  "uncertainty", "physics_samples", "kind_folds",
                  "kind_samples", "seed")
 
@@ -204,7 +208,8 @@ class Recipe:
                             physical=self.physical)
 
     def _memory_options(self) -> dict:
-        return {"shared": self.memory_shared, "alternations": self.memory_alternations}
+        return {"shared": self.memory_shared, "alternations": self.memory_alternations,
+                "radii": None if self.memory_radii is None else np.asarray(self.memory_radii)}
 
     def _check(self, robot):
         if self.physics not in _PHYSICS:
@@ -530,7 +535,7 @@ def _scores(model, q, tip, center=None, direction=None) -> dict:
 
 
 def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0, center=None, direction=None,
-                      residual: bool = True, memory: bool = False, runs=None):
+                      residual: bool = True, memory: bool = False, runs=None, memory_radii=None):
     """A session's calibrated model: ``Recipe(kind, physics="excitation", kind_folds=3, ...)`` fitted.
 
     Both backbone kinds (``kind="auto"``) or the one given are scored by 3-fold
@@ -567,6 +572,9 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
     runs : array_like, shape (N,), optional
         Which run (recording) each sample came from: each run was driven from
         the homed robot, where the memory's state starts again. None: one run.
+    memory_radii : array_like, optional
+        The memory's play radii (m): a session passes those its excitation's reversals identify.
+        None: from the data's range (:func:`tdcr.calib.hysteresis.default_radii`).
 
     Returns
     -------
@@ -580,7 +588,8 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
     # a session's few dozen samples: one set of play weights for the tendons, alternated with the physics
     # until the backlash fit's zero offsets are handed back (docs/calibration.md, "The robot's memory")
     r = Recipe(kind, "excitation", center=center, residual=residual, uncertainty=False, kind_folds=3, seed=seed,
-               candidates=(MEMORY,) if memory else (), memory_shared=True, memory_alternations=3)
+               candidates=(MEMORY,) if memory else (), memory_shared=True, memory_alternations=3,
+               memory_radii=memory_radii)
     r.fit(q, tip, robot, direction=direction, runs=runs)
     return r.result_, {**r.kind_scores_, "residual": r.residual_report_}
 

@@ -8,7 +8,7 @@ import numpy as np
 from tdcr.calib.recipe import fit_session_model
 from tdcr.control.metrics import reach_distances, rmse_floor
 from tdcr.control.recording import jsonable, write_text_atomic
-from tdcr.control.session.steps import SessionContext, one_camera_center
+from tdcr.control.session.steps import SessionContext, memory_fit_radii, one_camera_center
 from tdcr.control.trajectories import Trajectory
 
 __all__ = ["fit_step", "reachability_step"]
@@ -39,7 +39,7 @@ def fit_step(ctx: SessionContext, data: dict):
     center = one_camera_center(ctx.cameras)
     result, fit_eval = fit_session_model(ctx.robot, data["q"], data["tip"], ctx.opts.kind, seed=ctx.opts.seed,
                                          center=center, direction=data["direction"], memory=ctx.opts.memory,
-                                         runs=data.get("run"))
+                                         runs=data.get("run"), memory_radii=memory_fit_radii(ctx.opts))
     write_text_atomic(ctx.out / "fit.json", result.to_json())
     ctx.report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
                          "parameters": jsonable(result.to_dict().get("parameters", {}))}

@@ -21,13 +21,14 @@ from tdcr.calib.specs import excitation_spec
 from tdcr.control.controllers import ExcitationPlayback, Limits
 from tdcr.control.exceptions import InputError, RigFault
 from tdcr.control.eyes import make_eyes
+from tdcr.control.memory_excitation import memory_radii, with_memory_identification
 from tdcr.control.run import SettledHolds, run_trajectory, settled_pairs
 from tdcr.control.session.options import EXCITATION_SAMPLES_PER_PARAMETER, MIN_FIT_SAMPLES, SessionOptions
 from tdcr.control.trajectories import Trajectory, excitation_trajectory, settling_holds, task_excitation, with_lead_in
 from tdcr.tracking.camera import camera_center
 
-__all__ = ["SessionContext", "RigSpec", "spiral_excitation", "spiral_samples", "session_limits", "check_one_camera", "files_in", "cameras_step",
-           "excitation_step", "task_step", "one_camera_center"]
+__all__ = ["SessionContext", "RigSpec", "spiral_excitation", "spiral_samples", "memory_fit_radii", "session_limits",
+           "check_one_camera", "files_in", "cameras_step", "excitation_step", "task_step", "one_camera_center"]
 
 
 @dataclass(frozen=True)
@@ -178,6 +179,10 @@ def _calibrate(ctx: SessionContext) -> list:
 def spiral_excitation(robot: Robot, opts: SessionOptions) -> Trajectory:
     """The session's first excitation: the spiral of bends and common mode, each sample held until settled.
 
+    With ``opts.memory`` the spiral is followed by the moves that identify a memory
+    (:func:`tdcr.control.memory_excitation.with_memory_identification`): each tendon's decaying
+    back-and-forth around the spiral's last configuration.
+
     Parameters
     ----------
     robot : Robot
@@ -188,7 +193,24 @@ def spiral_excitation(robot: Robot, opts: SessionOptions) -> Trajectory:
     Trajectory
     """
     exc = excitation_trajectory(robot, spiral_samples(robot, opts), opts.hold_s)
+    if opts.memory:
+        # the memory is seen only on reversals of the plays' sizes, which the spiral's steps are not
+        exc = with_memory_identification(exc, robot, opts.hold_s)
     return settling_holds(exc, robot.actuators.speed, min_hold_s=opts.hold_s)
+
+
+def memory_fit_radii(opts: SessionOptions):
+    """The play radii (m) a session's memory fit uses: those its excitation's reversals identify (None without --memory).
+
+    Parameters
+    ----------
+    opts : SessionOptions
+
+    Returns
+    -------
+    ndarray or None
+    """
+    return memory_radii() if opts.memory else None
 
 
 def spiral_samples(robot: Robot, opts: SessionOptions) -> int:
@@ -383,7 +405,8 @@ def _task_round(ctx: SessionContext, test_traj: Trajectory, data: dict, r: int, 
     """One task round: predicted by the model of everything before it, then learned; (data, reason to stop)."""
     opts, center = ctx.opts, one_camera_center(ctx.cameras)
     result, scores = fit_session_model(ctx.robot, data["q"], data["tip"], opts.kind, seed=opts.seed, center=center,
-                                       direction=data["direction"], memory=opts.memory, runs=data.get("run"))
+                                       direction=data["direction"], memory=opts.memory, runs=data.get("run"),
+                                       memory_radii=memory_fit_radii(opts))
     cv = _own_cv_rmse(scores)
     lim = ctx.limits
     q_task = result.model.inverse(np.asarray(test_traj.tip, dtype=float), q_min=lim.q_min, q_max=lim.q_max,
