@@ -537,7 +537,7 @@ class TaskSpacePI(_Feedback):
     and kept through it; a model with a memory is inverted at the history the
     commands had left on a set-point's first frame (its corrections through
     the set-point are solved as one move from there) and its tip at the
-    encoders evaluated at the history of the encoders' own path.
+    encoders evaluated at that history stepped to them, as one move too.
     A separate integral of e (``ki`` > 0) is redundant with it and, worse,
     becomes an offset that decays only at rate ki (0.45 mm against 0.1-0.2 mm
     on the virtual rig at 15 fps), so ``ki`` defaults to 0; when used it is
@@ -598,14 +598,12 @@ class TaskSpacePI(_Feedback):
             raise InputError(f"vision_std_m must be > 0 m, got {vision_std_m}")
         self.vision_std_m, self.use_sigma = float(vision_std_m), bool(use_sigma)
         self.bias_var = None        # variance of the observer's estimate per axis (m^2); None: fixed gain kp
-        self._enc_history = self._enc_q = None      # a memory's state along the encoder readings
 
     def reset(self):
         super().reset()
         self.bias[:] = 0
         self.pass_m = self.approach = self._enc_prev = None
         self.bias_var = None
-        self._enc_history = self._enc_q = None
 
     def model_sigma(self, q):
         """The model's predictive standard deviation of the tip per axis at ``q`` (m, (3,)), or None without one.
@@ -690,7 +688,7 @@ class TaskSpacePI(_Feedback):
             measured = np.asarray(measured, dtype=float)
             if q_measured is not None:
                 # at the direction the tendons last moved: the backlash side they sit on; with a memory at
-                # the history of the encoders' own path (they lag the commands)
+                # the set-point's history stepped to the encoders (as the inverse solves)
                 q_enc = np.asarray(q_measured, dtype=float)
                 r = self._across(measured - np.asarray(self.model.tip(q_enc, self._measured_history(q_enc))),
                                  measured)
@@ -715,17 +713,22 @@ class TaskSpacePI(_Feedback):
     def _measured_history(self, q_enc):
         """The history the model's tip at the encoders ``q_enc`` is evaluated at.
 
-        The backlash direction of the commands, or with a memory its state
-        along the encoder readings (homed at zero, stepped to each reading);
+        The backlash direction of the commands, or with a memory the history
+        the set-point's commands are solved at (where it began, or the run's
+        now on a set-point's first frame) stepped to the encoders as one move:
+        the observer's bias is then the model's error in the very form the
+        inverse uses, so at a fixed point (encoders on the goal) the measured
+        tip is the target. Stepped along the encoders' own path, a small
+        overshoot and return of a tendon (a reversal in the plays' dead zone)
+        would make the two disagree by the resting plays' weights times the
+        overshoot, an error the loop would hold for good (docs/closed_loop.md).
         None for a model without either.
         """
         if not self.remembers:
             return self.direction if self.hysteretic else None
-        start = self.model.start_history(np.zeros(self.model.n_tendons)) if self._enc_history is None \
-            else self._enc_history
-        prev = np.zeros_like(q_enc) if self._enc_q is None else self._enc_q
-        self._enc_history, self._enc_q = self.model.advance(start, prev, q_enc), q_enc
-        return self._enc_history
+        start = self._setpoint_history if self._keep_heading and self._setpoint_history is not None \
+            else self._history_now()
+        return self.model.advance(start, self.q, q_enc)
 
     def _through_deadband(self, goal, q_measured, seen=True):
         """The command's offset from ``goal`` (m, (n,)) that makes each actuator stop on it, not short of it.

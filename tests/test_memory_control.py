@@ -247,3 +247,19 @@ def test_the_session_fit_offers_the_memory_only_when_asked():
     offered, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d, memory=True, residual=False)
     plain, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d, residual=False)
     assert "memory" in offered.groups["groups"] and plain.groups is None
+
+
+def test_the_pi_loop_with_a_memory_not_the_plants_lands_on_target_after_an_overshoot():
+    """Regression: the observer evaluated the model at the encoders with the history of their own path,
+    the inverse at the set-point's history as one move. A tendon that overshot its goal and came back
+    (a reversal inside the model's plays) made the two models of the same pose differ by the resting plays'
+    weights times the overshoot, and the loop settled on that difference (up to 23 um off). With both at
+    the set-point's history the fixed point, encoders on the goal, is the target whatever the memory."""
+    # a model like the session's fit on the PI plant: a play of 0.2 mm at weight 0.42 where the plant's
+    # smallest is 0.1 mm, and physics a little off (zero offsets, length): the loop's corrections overshoot
+    wrong = PlayOperators([2e-4, 4.3e-4], [[0.42, 0.14]] * 3)
+    physics = BACKBONE.replace(zero=[5e-4, -3e-4, 1e-4], length=[0.215])
+    targets = BACKBONE.tip(np.random.default_rng(30).uniform(-0.008, 0.008, (8, 3)))
+    ctrl = TaskSpacePI(HybridModel(physics, memory=wrong), LIMITS, dt=DT)
+    err = np.linalg.norm(_drive(PI, ctrl, targets, hold_s=6.0) - targets, axis=1)
+    assert err.max() < 2e-6, err                   # 73 um on one target before
