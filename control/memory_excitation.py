@@ -30,15 +30,14 @@ has reversals that saturate it and reversals that leave it partial.
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 import numpy as np
 from tdcr.calib.model import CalibratedModel
 from tdcr.calib.robot import Robot
 from tdcr.control.exceptions import InputError
+from tdcr.control.trajectories import Trajectory
 
 __all__ = ["MEMORY_AMPLITUDES_M", "half_swings", "memory_radii", "bend_patterns", "memory_identification",
-           "with_memory_identification"]
+           "memory_trajectory"]
 
 #: Reversal amplitudes (m) of each tendon's back-and-forth: 3 mm halving to 0.09 mm, so that the
 #: half-swings (2.25 mm to 0.05 mm) span plays from an actuator's deadband to a few millimetres of
@@ -131,37 +130,35 @@ def memory_identification(robot: Robot, q0, amplitudes=MEMORY_AMPLITUDES_M) -> n
     return (q0[None, None, :] + signed[None, :, None] * u[:, None, :]).reshape(-1, robot.n_tendons)
 
 
-def with_memory_identification(traj, robot: Robot, hold_s: float, amplitudes=MEMORY_AMPLITUDES_M):
-    """An excitation with the memory's back-and-forths appended, around its last configuration.
+def memory_trajectory(robot: Robot, q0, common0, hold_s: float, amplitudes=MEMORY_AMPLITUDES_M):
+    """The identification run: to the operating point ``q0``, then :func:`memory_identification` around it.
 
-    Around the last sample (no travel to get there; the spiral ends at its
-    largest bend, where the tendons are loaded and the tip moves most per
-    millimetre of tendon), with that sample's common mode kept (so that a
-    back-off on a stalled actuator eases it as the rest of the excitation).
+    The first sample is the operating point itself: the move there from home is
+    larger than every radius, so it leaves each play at its edge whatever the
+    state before (the run's history is known from its first sample on).
 
     Parameters
     ----------
-    traj : Trajectory
-        The excitation (:func:`tdcr.control.trajectories.excitation_trajectory`), with ``common``.
     robot : Robot
+    q0 : array_like, shape (n,)
+        Operating point (m), bend and common mode.
+    common0 : array_like, shape (m,)
+        Its common-mode part per segment (m): kept through the run, so that a
+        back-off on a stalled actuator eases it as in the excitation.
     hold_s : float
-        Hold of each added sample (s) before :func:`tdcr.control.trajectories.settling_holds`.
+        Hold of each sample (s) before :func:`tdcr.control.trajectories.settling_holds`.
     amplitudes : sequence of float
         Decreasing amplitudes (m).
 
     Returns
     -------
     Trajectory
-        ``traj`` followed by :func:`memory_identification` around its last ``q`` (NaN arcs, the nominal
-        extensible model's tips: only recorded).
+        ``1 + n (K + 1)`` samples (NaN arcs; tips of the nominal extensible model, only recorded).
     """
-    q = memory_identification(robot, traj.q[-1], amplitudes)
+    q0 = np.asarray(q0, dtype=float)
+    q = np.vstack([q0, memory_identification(robot, q0, amplitudes)])
     k, m = len(q), len(robot.segments)
-    common = np.zeros((len(traj.t_s), m)) if traj.common is None else np.asarray(traj.common, dtype=float)
     nan = np.full((k, m), np.nan)
+    common = np.tile(np.asarray(common0, dtype=float).reshape(m), (k, 1))
     tip = CalibratedModel.nominal(robot, kind="extensible").tip(q)
-    t = traj.t_s[-1] + hold_s * np.arange(1, k + 1)
-    cat = lambda a, b: np.concatenate([np.asarray(a, dtype=float), b])    # noqa: E731
-    return replace(traj, t_s=cat(traj.t_s, t), kappa=cat(traj.kappa, nan), phi=cat(traj.phi, nan),
-                   ell=cat(traj.ell, nan), tip=cat(traj.tip, tip), q=cat(traj.q, q),
-                   common=cat(common, np.tile(common[-1], (k, 1))))
+    return Trajectory("excitation_memory", hold_s * np.arange(k), nan, nan, nan.copy(), tip, q, common)

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
-
 from tdcr.calib.robot import Robot
 from tdcr.control.exceptions import InputError
 from tdcr.control.memory_excitation import memory_radii
 from tdcr.control.session.options import SessionOptions
-from tdcr.control.session.steps import session_limits, spiral_excitation, task_round_samples, task_rounds
+from tdcr.control.session.steps import (
+    memory_excitation,
+    session_limits,
+    spiral_excitation,
+    task_round_samples,
+    task_rounds,
+)
 from tdcr.control.trajectories import quick_trajectory
 
 __all__ = ["dry_run", "STEPS", "robot_time", "plan_lines"]
@@ -42,7 +46,7 @@ def robot_time(robot: Robot, opts: SessionOptions, test_traj) -> dict:
     dict
         ``excitation_s``, ``task_round_s``, ``task_rounds`` (at most), ``test_run_s``, ``test_runs``,
         ``total_s`` (every task round run) and ``min_s`` (none run); with ``opts.memory`` also
-        ``memory_s``, the part of the excitation that identifies the memory.
+        ``memory_s``, the run that identifies the memory (in both totals).
     """
     from tdcr.control.trajectories import with_lead_in
     traj = quick_trajectory(test_traj, int(opts.quick), speed=robot.actuators.speed) if opts.quick else test_traj
@@ -55,8 +59,8 @@ def robot_time(robot: Robot, opts: SessionOptions, test_traj) -> dict:
     out = {"excitation_s": exc, "task_round_s": task, "task_rounds": rounds, "test_run_s": test,
            "test_runs": n_test, "total_s": exc + rounds * task + n_test * test, "min_s": exc + n_test * test}
     if opts.memory:
-        spiral = _run_s(with_lead_in(spiral_excitation(robot, replace(opts, memory=False)), opts.lead_in_s))
-        out["memory_s"] = exc - spiral
+        mem = _run_s(memory_excitation(robot, opts))
+        out.update(memory_s=mem, total_s=out["total_s"] + mem, min_s=out["min_s"] + mem)
     return out
 
 
@@ -78,11 +82,11 @@ def plan_lines(robot: Robot, opts: SessionOptions, test_traj, rig_kind: str = "v
     rt = robot_time(robot, opts, test_traj)
     rounds = (f", task rounds up to {rt['task_rounds']} x {rt['task_round_s']:.0f} s"
               if rt["task_rounds"] else "")
-    memory = (f" with {rt['memory_s']:.0f} s of reversals that identify the memory (--memory: play radii "
+    memory = (f", the memory's reversals {rt['memory_s']:.0f} s (--memory: play radii "
               f"{', '.join(f'{r * 1e3:.2g}' for r in memory_radii())} mm)" if "memory_s" in rt else "")
     return [f"plan: {len(STEPS)} steps on the {rig_kind} rig: " + ", ".join(f"[{k}] {n}" for k, n in
                                                                           enumerate(STEPS, 1)),
-            f"plan: robot time at most {rt['total_s']:.0f} s (excitation {rt['excitation_s']:.0f} s{memory}{rounds}, "
+            f"plan: robot time at most {rt['total_s']:.0f} s (excitation {rt['excitation_s']:.0f} s{rounds}{memory}, "
             f"{rt['test_runs']} test run(s) x {rt['test_run_s']:.0f} s: {', '.join(opts.modes)}; holds end "
             f"early once the actuators settle)"]
 

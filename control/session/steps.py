@@ -21,14 +21,18 @@ from tdcr.calib.specs import excitation_spec
 from tdcr.control.controllers import ExcitationPlayback, Limits
 from tdcr.control.exceptions import InputError, RigFault
 from tdcr.control.eyes import make_eyes
-from tdcr.control.memory_excitation import memory_radii, with_memory_identification
+from tdcr.control.memory_excitation import memory_radii, memory_trajectory
 from tdcr.control.run import SettledHolds, run_trajectory, settled_pairs
 from tdcr.control.session.options import EXCITATION_SAMPLES_PER_PARAMETER, MIN_FIT_SAMPLES, SessionOptions
 from tdcr.control.trajectories import Trajectory, excitation_trajectory, settling_holds, task_excitation, with_lead_in
 from tdcr.tracking.camera import camera_center
 
-__all__ = ["SessionContext", "RigSpec", "spiral_excitation", "spiral_samples", "memory_fit_radii", "session_limits",
-           "check_one_camera", "files_in", "cameras_step", "excitation_step", "task_step", "one_camera_center"]
+#: The recording of the memory's identification run (``--memory``), in the session folder
+MEMORY_RUN = "excitation_memory"
+
+__all__ = ["SessionContext", "RigSpec", "spiral_excitation", "memory_excitation", "MEMORY_RUN", "spiral_samples",
+           "memory_fit_radii", "session_limits", "check_one_camera", "files_in", "cameras_step", "excitation_step",
+           "task_step", "one_camera_center"]
 
 
 @dataclass(frozen=True)
@@ -179,9 +183,6 @@ def _calibrate(ctx: SessionContext) -> list:
 def spiral_excitation(robot: Robot, opts: SessionOptions) -> Trajectory:
     """The session's first excitation: the spiral of bends and common mode, each sample held until settled.
 
-    With ``opts.memory`` the spiral is followed by the moves that identify a memory
-    (:func:`tdcr.control.memory_excitation.with_memory_identification`): each tendon's decaying
-    back-and-forth around the spiral's last configuration.
 
     Parameters
     ----------
@@ -193,10 +194,28 @@ def spiral_excitation(robot: Robot, opts: SessionOptions) -> Trajectory:
     Trajectory
     """
     exc = excitation_trajectory(robot, spiral_samples(robot, opts), opts.hold_s)
-    if opts.memory:
-        # the memory is seen only on reversals of the plays' sizes, which the spiral's steps are not
-        exc = with_memory_identification(exc, robot, opts.hold_s)
     return settling_holds(exc, robot.actuators.speed, min_hold_s=opts.hold_s)
+
+
+def memory_excitation(robot: Robot, opts: SessionOptions) -> Trajectory:
+    """The run that identifies the memory (``--memory``): each tendon's decaying back-and-forth.
+
+    Around the spiral's last configuration (its largest bend, where the tendons are loaded and the tip
+    moves most per millimetre of tendon), with its common mode; a run of its own, after the task rounds
+    (:func:`tdcr.control.memory_excitation.memory_trajectory`), with its lead-in.
+
+    Parameters
+    ----------
+    robot : Robot
+    opts : SessionOptions
+
+    Returns
+    -------
+    Trajectory
+    """
+    spiral = excitation_trajectory(robot, spiral_samples(robot, opts), opts.hold_s)
+    traj = memory_trajectory(robot, spiral.q[-1], spiral.common[-1], opts.hold_s)
+    return with_lead_in(settling_holds(traj, robot.actuators.speed, min_hold_s=opts.hold_s), opts.lead_in_s)
 
 
 def memory_fit_radii(opts: SessionOptions):
@@ -364,7 +383,11 @@ def task_step(ctx: SessionContext, test_traj: Trajectory, data: dict) -> dict:
     if rounds == 0 or data["direction"] is None:
         report["stopped"] = "off (--task-rounds 0)" if rounds == 0 else "reused excitation without directions"
         ctx.report["task_excitation"] = report
-        ctx.done("task", [], {"report": report, **data})
+        files = []
+        if ctx.opts.memory and data["direction"] is not None:
+            data = _memory_run(ctx, data, report)
+            files = files_in(ctx.out / MEMORY_RUN)
+        ctx.done("task", files, {"report": report, **data})
         return data
     for r in range(1, rounds + 1):
         data, stop = _task_round(ctx, test_traj, data, r, curve, report)
@@ -378,8 +401,31 @@ def task_step(ctx: SessionContext, test_traj: Trajectory, data: dict) -> dict:
     ctx.report["task_excitation"] = report
     ctx.say(f"task excitation: {len(curve)} round(s), {report['samples']} samples; stopped: {report['stopped']}")
     files = [f for name in report["rounds"] for f in files_in(ctx.out / name)]
+    if ctx.opts.memory:
+        data = _memory_run(ctx, data, report)
+        files += files_in(ctx.out / MEMORY_RUN)
     ctx.done("task", files, {"report": report, **data})
     return data
+
+
+def _memory_run(ctx: SessionContext, data: dict, report: dict) -> dict:
+    """The run that identifies the memory (:func:`memory_excitation`), after the task rounds: its samples added.
+
+    After the rounds, so that their stopping rule compares a round's samples with a model's
+    cross-validated error on samples like them (the reversals' small moves are where a model without the
+    memory errs most). A run of its own, from home (its ``run`` the next number).
+    """
+    run, _ = _playback_run(ctx, MEMORY_RUN, memory_excitation(ctx.robot, ctx.opts))
+    q, tip, d = settled_pairs(run, return_direction=True)
+    report["memory_run"] = {"samples": int(len(q)), "fault": run.fault}
+    ctx.say(f"{MEMORY_RUN}: {len(q)} settled samples of each tendon's reversals (play radii "
+            + ", ".join(f"{r * 1e3:.2g}" for r in memory_radii()) + " mm)"
+            + (f"; {run.fault}" if run.fault else ""))
+    if len(q) == 0:
+        return data
+    runs = np.zeros(len(data["q"])) if data.get("run") is None else data["run"]
+    return {**{k: np.concatenate([data[k], v]) for k, v in (("q", q), ("tip", tip), ("direction", d))},
+            "run": np.concatenate([runs, np.full(len(q), float(runs.max()) + 1)])}
 
 
 def _own_cv_rmse(scores: dict) -> float:

@@ -53,7 +53,9 @@ def step_keys(robot, opts, test_traj, rig_kind: str) -> dict:
     keys["excitation"] = content_hash({"step": "excitation", "after": keys["cameras"]})
     traj = {"t_s": np.asarray(test_traj.t_s), "tip": np.asarray(test_traj.tip), "name": test_traj.name}
     # the task excitation plays the test trajectory's displacements: another trajectory, another excitation
-    keys["task"] = content_hash({"step": "task", "after": keys["excitation"], "trajectory": traj})
+    # --memory adds the run that identifies the memory to the task step (and the fit offers it)
+    memory = {"memory": True} if opts.memory else {}
+    keys["task"] = content_hash({"step": "task", "after": keys["excitation"], "trajectory": traj, **memory})
     keys["fit"] = content_hash({"step": "fit", "after": keys["task"]})
     for mode in opts.modes:
         ctrl = {"controller": opts.controller, "gains": opts.gains} if mode == "closed_loop" else {}
