@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 from tdcr.control.exceptions import FileFormatError, InputError
+from tdcr.control.memory_excitation import MEMORY_RUN
 from tdcr.control.metrics import completed_holds, rmse_floor, settled_errors, summarise
 from tdcr.control.recording import MODES as MODE_ORDER
 from tdcr.control.recording import read_csv_table
@@ -350,7 +351,7 @@ def mode_colour(name: str) -> str:
     str
         A ``#rrggbb`` colour.
     """
-    if name.startswith("excitation_task_"):
+    if name.startswith("excitation_task_") or name == MEMORY_RUN:
         name = "excitation_task"
     return MODE_COLOURS.get(name, "#7f7f7f")
 
@@ -734,8 +735,8 @@ def _lost_lines(modes: dict) -> list:
 
 
 def _is_excitation(name: str) -> bool:
-    """A session's excitation recordings (the spiral and the task rounds): fit data, not test runs."""
-    return name == "excitation" or name.startswith("excitation_task_")
+    """A session's excitation recordings (the spiral, the task rounds, the memory's reversals): fit data, not test runs."""
+    return name in ("excitation", MEMORY_RUN) or name.startswith("excitation_task_")
 
 
 def _task_lines(task, residual) -> list:

@@ -36,8 +36,11 @@ from tdcr.calib.robot import Robot
 from tdcr.control.exceptions import InputError
 from tdcr.control.trajectories import Trajectory
 
-__all__ = ["MEMORY_AMPLITUDES_M", "half_swings", "memory_radii", "bend_patterns", "memory_identification",
+__all__ = ["MEMORY_RUN", "MEMORY_AMPLITUDES_M", "half_swings", "memory_radii", "bend_patterns", "memory_identification",
            "memory_trajectory"]
+
+#: The identification run's name: its recording's folder in a session (fit data, like the excitation's)
+MEMORY_RUN = "excitation_memory"
 
 #: Reversal amplitudes (m) of each tendon's back-and-forth: 3 mm halving to 0.09 mm, so that the
 #: half-swings (2.25 mm to 0.05 mm) span plays from an actuator's deadband to a few millimetres of
@@ -161,4 +164,4 @@ def memory_trajectory(robot: Robot, q0, common0, hold_s: float, amplitudes=MEMOR
     nan = np.full((k, m), np.nan)
     common = np.tile(np.asarray(common0, dtype=float).reshape(m), (k, 1))
     tip = CalibratedModel.nominal(robot, kind="extensible").tip(q)
-    return Trajectory("excitation_memory", hold_s * np.arange(k), nan, nan, nan.copy(), tip, q, common)
+    return Trajectory(MEMORY_RUN, hold_s * np.arange(k), nan, nan, nan.copy(), tip, q, common)

@@ -6,6 +6,7 @@ import math
 import os
 import time
 
+from tdcr.control.memory_excitation import MEMORY_RUN
 from tdcr.control.recording import write_json_atomic, write_text_atomic
 
 __all__ = ["warnings", "verdict", "write_report", "same_m", "mm", "num", "new_report"]
@@ -190,8 +191,8 @@ def measured_robot_time(out, modes) -> dict:
     Returns
     -------
     dict
-        ``excitation``, ``task_rounds``, ``test_runs`` and ``total`` (s); a run without a recording
-        counts 0.
+        ``excitation``, ``task_rounds``, ``test_runs``, ``memory_run`` (where ``--memory`` recorded it)
+        and ``total`` (s); a run without a recording counts 0.
     """
     from pathlib import Path
 
@@ -207,6 +208,8 @@ def measured_robot_time(out, modes) -> dict:
     rounds = sorted(p.name for p in Path(out).glob("excitation_task_*") if p.is_dir())
     t = {"excitation": run_s("excitation"), "task_rounds": sum(run_s(r) for r in rounds),
          "test_runs": sum(run_s(m) for m in modes)}
+    if (Path(out) / MEMORY_RUN).is_dir():
+        t["memory_run"] = run_s(MEMORY_RUN)          # --memory's reversals
     t["total"] = sum(t.values())
     return t
 

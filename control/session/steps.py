@@ -21,14 +21,11 @@ from tdcr.calib.specs import excitation_spec
 from tdcr.control.controllers import ExcitationPlayback, Limits
 from tdcr.control.exceptions import InputError, RigFault
 from tdcr.control.eyes import make_eyes
-from tdcr.control.memory_excitation import memory_radii, memory_trajectory
+from tdcr.control.memory_excitation import MEMORY_RUN, memory_radii, memory_trajectory
 from tdcr.control.run import SettledHolds, run_trajectory, settled_pairs
 from tdcr.control.session.options import EXCITATION_SAMPLES_PER_PARAMETER, MIN_FIT_SAMPLES, SessionOptions
 from tdcr.control.trajectories import Trajectory, excitation_trajectory, settling_holds, task_excitation, with_lead_in
 from tdcr.tracking.camera import camera_center
-
-#: The recording of the memory's identification run (``--memory``), in the session folder
-MEMORY_RUN = "excitation_memory"
 
 __all__ = ["SessionContext", "RigSpec", "spiral_excitation", "memory_excitation", "MEMORY_RUN", "spiral_samples",
            "memory_fit_radii", "session_limits", "check_one_camera", "files_in", "cameras_step", "excitation_step",
@@ -411,9 +408,10 @@ def task_step(ctx: SessionContext, test_traj: Trajectory, data: dict) -> dict:
 def _memory_run(ctx: SessionContext, data: dict, report: dict) -> dict:
     """The run that identifies the memory (:func:`memory_excitation`), after the task rounds: its samples added.
 
-    After the rounds, so that their stopping rule compares a round's samples with a model's
-    cross-validated error on samples like them (the reversals' small moves are where a model without the
-    memory errs most). A run of its own, from home (its ``run`` the next number).
+    After the rounds, which are then those of a session without ``--memory``: their stopping rule compares
+    a round's samples with a model's cross-validated error on samples like them (the reversals' small
+    moves are where a model without the memory errs most). A run of its own, from home (its ``run`` the
+    next number).
     """
     run, _ = _playback_run(ctx, MEMORY_RUN, memory_excitation(ctx.robot, ctx.opts))
     q, tip, d = settled_pairs(run, return_direction=True)
@@ -450,9 +448,10 @@ def _own_cv_rmse(scores: dict) -> float:
 def _task_round(ctx: SessionContext, test_traj: Trajectory, data: dict, r: int, curve: list, report: dict):
     """One task round: predicted by the model of everything before it, then learned; (data, reason to stop)."""
     opts, center = ctx.opts, one_camera_center(ctx.cameras)
+    # the memory is offered once the run that identifies it is in (the final fit): on the spiral and the
+    # rounds alone its weights are confounded with the backlash, and a round placed by such a model is off
     result, scores = fit_session_model(ctx.robot, data["q"], data["tip"], opts.kind, seed=opts.seed, center=center,
-                                       direction=data["direction"], memory=opts.memory, runs=data.get("run"),
-                                       memory_radii=memory_fit_radii(opts))
+                                       direction=data["direction"], runs=data.get("run"))
     cv = _own_cv_rmse(scores)
     lim = ctx.limits
     q_task = result.model.inverse(np.asarray(test_traj.tip, dtype=float), q_min=lim.q_min, q_max=lim.q_max,
