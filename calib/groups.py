@@ -187,7 +187,8 @@ def workspace_blocks(q, holdout: float = 1 / 3, n_axes: int = 1) -> list:
 
 
 def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, candidates, *, direction=None,
-                  labels=None, runs=None, memory_options=None, n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
+                  labels=None, runs=None, memory_options=None, memory_only=None, memory_every_kind: bool = False,
+                  n_blocks: int = 3, n_max: int = 600, max_nfev: int = 8,
                   workspace_budget=(600, 6), margin: float = 0.005, schemes=SCHEMES, seed: int = 0):
     """Which candidate groups the data keep (the module docstring's procedure).
 
@@ -212,6 +213,14 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
         Run of each row (the memory's state starts at home at each run's first row). None: one run.
     memory_options : dict, optional
         Keywords of :func:`fit_memory` for the memory candidate (``shared``, ``alternations``).
+    memory_only : array_like of bool, shape (N,), optional
+        Rows recorded only to identify the memory (a session's reversals): only the memory candidate is
+        fitted on them, and no block is scored on them, so that the memory is kept only where it predicts
+        the other rows (the robot's ordinary moves) better than the model without them.
+    memory_every_kind : bool
+        Keep the memory only if it gains more than ``margin`` on every kind of block, not on one: it
+        replaces the backlash in every sample's prediction, and a session's test runs are the next
+        stretch of the run (what the recording-order blocks measure).
     n_blocks, n_max, max_nfev : int
         Recording-order blocks, samples per refit (at most) and evaluations per refit.
     workspace_budget : (int, int)
@@ -259,6 +268,7 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
     if not todo or not folds:
         return (), report
     rng = np.random.default_rng(seed)
+    only = np.zeros(len(q), bool) if memory_only is None else np.asarray(memory_only, bool)
     sse = {(s, g): 0.0 for s in folds for g in [None] + todo}
     n_test = dict.fromkeys(folds, 0)
     for s, blocks in folds.items():
@@ -266,13 +276,17 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
         fast = replace(spec, max_nfev=nfev, presample=0, starts=1)
         for test in blocks:
             train = np.setdiff1d(np.arange(len(q)), test)
+            test = test[~only[test]]
+            if not len(test):
+                continue
             tr = train if len(train) <= cap else np.sort(rng.choice(train, cap, replace=False))
             te = test if len(test) <= n_max else np.sort(rng.choice(test, n_max, replace=False))
+            tm, tr = tr, tr[~only[tr]]                  # the memory also learns from the memory-only rows
             b = fit(q[tr], tip[tr], robot, fast, init=base, direction=at(tr)).model
             sse[s, None] += _rmse(b, q[te], tip[te], at(te)) ** 2 * len(te)
             for g in todo:
                 if g == MEMORY:
-                    mm = fit_memory(q, tip, robot, fast, b, rows=tr, runs=runs, **(memory_options or {}))[0]
+                    mm = fit_memory(q, tip, robot, fast, b, rows=tm, runs=runs, **(memory_options or {}))[0]
                     e = mm.tip(q, mm.history_of_run(q, runs=runs))[te] - tip[te]
                     sse[s, g] += float(np.sum(e * e))
                     continue
@@ -287,7 +301,7 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
     groups = {}
     for g in todo:
         gain = {s: 1 - cv[s, g] / cv[s, None] for s in folds}
-        best = max(gain.values())
+        best = min(gain.values()) if g == MEMORY and memory_every_kind else max(gain.values())
         groups[g] = {"cv_rmse_m": overall[g], "gain_m": overall[None] - overall[g],
                      "cv_m": {s: cv[s, g] for s in folds}, "gain": gain, "score": best, "kept": best > margin}
     report["groups"] = groups

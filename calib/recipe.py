@@ -102,6 +102,8 @@ class Recipe:
     memory_radii : array_like, optional
         Its play radii (m); None: :func:`tdcr.calib.hysteresis.default_radii` of the data. A session
         gives the radii its reversals identify.
+    memory_every_kind : bool
+        The memory kept only if it gains on every kind of held-out block (``select_groups``).
     spec : FitSpec, optional
         The physics fit, given explicitly (replaces the family; its kind is used).
     center : array_like (3,), optional
@@ -126,7 +128,7 @@ class Recipe:
     def __init__(self, kind="inextensible", physics="default", *, extensions=DEFAULT_EXTENSIONS, base_known=False,
                  slack=True, loss="soft_l1", f_scale=0.02, starts=1, physical=True, candidates=CANDIDATES,
                  group_blocks=3, group_margin=0.005, group_schemes=SCHEMES, memory_shared=False,
-                 memory_alternations=1, memory_radii=None, spec=None, center=None, residual=True,
+                 memory_alternations=1, memory_radii=None, memory_every_kind=False, spec=None, center=None, residual=True,
                  uncertainty=True, physics_samples=0,
                  kind_folds=0, kind_samples=0, seed=0):
         self.kind = kind
@@ -145,6 +147,7 @@ class Recipe:
         self.memory_shared = memory_shared
         self.memory_alternations = memory_alternations
         self.memory_radii = None if memory_radii is None else tuple(float(r) for r in memory_radii)
+        self.memory_every_kind = bool(memory_every_kind)
         self.spec = spec
         self.center = center
         self.residual = residual
@@ -156,7 +159,7 @@ class Recipe:
 
     _SETTINGS = ("kind", "physics", "extensions", "base_known", "slack", "loss", "f_scale", "starts", "physical",
                  "candidates", "group_blocks", "group_margin", "group_schemes", "memory_shared",
-                 "memory_alternations", "memory_radii", "spec", "center", "residual",
+                 "memory_alternations", "memory_radii", "memory_every_kind", "spec", "center", "residual",
                  "uncertainty", "physics_samples", "kind_folds",
                  "kind_samples", "seed")
 
@@ -263,7 +266,7 @@ class Recipe:
                   "kinds": per_kind, "n_train": int(n - len(folds[0])), "n_test": int(len(folds[0]))}
         return best, fits[best].model, scores
 
-    def fit(self, q, tip, robot: Robot, *, direction=None, labels=None, runs=None) -> Recipe:
+    def fit(self, q, tip, robot: Robot, *, direction=None, labels=None, runs=None, memory_rows=None) -> Recipe:
         """Calibrate ``robot``'s model on tip data; returns this recipe, fitted.
 
         Parameters
@@ -284,6 +287,10 @@ class Recipe:
             Run (recording) of each row, rows of one run consecutive: a memory's
             state starts at home at each run's first row
             (:meth:`tdcr.calib.hysteresis.PlayOperators.sequence`). None: one run.
+        memory_rows : array_like of bool, shape (N,), optional
+            Rows recorded only to identify a memory (a session's reversals): used only by the memory
+            candidate and by the fit that keeps it; a model without the memory is fitted, chosen and
+            scored without them (``select_groups(memory_only=...)``), exactly as if they were not there.
 
         Returns
         -------
@@ -307,6 +314,10 @@ class Recipe:
         sub = np.arange(len(q))
         if residual and self.physics_samples and len(q) > 2 * self.physics_samples:
             sub = np.sort(np.random.default_rng(self.seed).permutation(len(q))[:self.physics_samples])
+        only = np.zeros(len(q), bool) if memory_rows is None else np.asarray(memory_rows, bool).reshape(-1)
+        if only.shape != (len(q),):
+            raise InputError(f"memory_rows: {only.size} entries for {len(q)} samples")
+        sub_all, sub = sub, sub[~only[sub]]
         ds = None if d is None else d[sub]
         # one BLAS thread: the fit's products are of tall, thin Jacobians, where OpenBLAS's threads cost
         # more than they give
@@ -319,19 +330,27 @@ class Recipe:
             phys = self._physics_fit(q[sub], tip[sub], robot, spec, ds, init)
             self.groups_, self.groups_report_ = (), None
             if self.candidates and self.center is None:
+                sg = sub_all if MEMORY in self.candidates else sub
                 self.groups_, self.groups_report_ = select_groups(
-                    q[sub], tip[sub], robot, spec, phys.model, self.candidates, direction=ds,
-                    labels=None if labels is None else [labels[i] for i in sub],
-                    runs=None if runs is None else np.asarray(runs)[sub], n_blocks=self.group_blocks,
+                    q[sg], tip[sg], robot, spec, phys.model, self.candidates, direction=None if d is None else d[sg],
+                    labels=None if labels is None else [labels[i] for i in sg],
+                    runs=None if runs is None else np.asarray(runs)[sg], n_blocks=self.group_blocks,
                     margin=self.group_margin, schemes=self.group_schemes, seed=self.seed,
-                    memory_options=self._memory_options())
+                    memory_options=self._memory_options(), memory_only=only[sg],
+                    memory_every_kind=self.memory_every_kind)
                 if set(self.groups_) - {MEMORY}:
                     spec = spec_with(spec, robot, [g for g in self.groups_ if g != MEMORY])
                     phys = self._physics_fit(q[sub], tip[sub], robot, spec, ds, phys.model)
             memory, qv, dv = None, q, d
+            if MEMORY not in self.groups_ and only.any():
+                # without the memory its reversals are left out: the rest of the fit as if never recorded
+                keep = ~only
+                q, qv, tip, dv = q[keep], q[keep], tip[keep], None if d is None else d[keep]
+                labels = None if labels is None else [v for v, k in zip(labels, keep) if k]
             if MEMORY in self.groups_:
                 # the memory replaces the backlash: physics, prior and residual see v along the run, no direction
-                mm, phys = fit_memory(q, tip, robot, spec, phys.model, rows=sub, runs=runs, **self._memory_options())
+                mm, phys = fit_memory(q, tip, robot, spec, phys.model, rows=sub_all, runs=runs,
+                                      **self._memory_options())
                 memory, dv = mm.memory, None
                 spec = replace(spec, free=tuple(f for f in spec.free if f.split("[")[0] != "hysteresis"))
                 qv = memory.effective(q, memory.sequence(q, runs=runs))
@@ -535,7 +554,8 @@ def _scores(model, q, tip, center=None, direction=None) -> dict:
 
 
 def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0, center=None, direction=None,
-                      residual: bool = True, memory: bool = False, runs=None, memory_radii=None):
+                      residual: bool = True, memory: bool = False, runs=None, memory_radii=None,
+                      memory_rows=None):
     """A session's calibrated model: ``Recipe(kind, physics="excitation", kind_folds=3, ...)`` fitted.
 
     Both backbone kinds (``kind="auto"``) or the one given are scored by 3-fold
@@ -575,6 +595,10 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
     memory_radii : array_like, optional
         The memory's play radii (m): a session passes those its excitation's reversals identify.
         None: from the data's range (:func:`tdcr.calib.hysteresis.default_radii`).
+    memory_rows : array_like of bool, shape (N,), optional
+        With ``memory``: the rows recorded only to identify it (:meth:`Recipe.fit`). The memory is kept
+        only if it predicts the other rows better on every kind of held-out block
+        (``Recipe(memory_every_kind=True)``); dropped, the fit is the one without these rows.
 
     Returns
     -------
@@ -589,8 +613,8 @@ def fit_session_model(robot: Robot, q, tip, kind: str = "auto", *, seed: int = 0
     # until the backlash fit's zero offsets are handed back (docs/calibration.md, "The robot's memory")
     r = Recipe(kind, "excitation", center=center, residual=residual, uncertainty=False, kind_folds=3, seed=seed,
                candidates=(MEMORY,) if memory else (), memory_shared=True, memory_alternations=3,
-               memory_radii=memory_radii)
-    r.fit(q, tip, robot, direction=direction, runs=runs)
+               memory_radii=memory_radii, memory_every_kind=True)
+    r.fit(q, tip, robot, direction=direction, runs=runs, memory_rows=memory_rows if memory else None)
     return r.result_, {**r.kind_scores_, "residual": r.residual_report_}
 
 

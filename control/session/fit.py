@@ -39,7 +39,8 @@ def fit_step(ctx: SessionContext, data: dict):
     center = one_camera_center(ctx.cameras)
     result, fit_eval = fit_session_model(ctx.robot, data["q"], data["tip"], ctx.opts.kind, seed=ctx.opts.seed,
                                          center=center, direction=data["direction"], memory=ctx.opts.memory,
-                                         runs=data.get("run"), memory_radii=memory_fit_radii(ctx.opts))
+                                         runs=data.get("run"), memory_radii=memory_fit_radii(ctx.opts),
+                                         memory_rows=_memory_rows(ctx, len(data["q"])))
     write_text_atomic(ctx.out / "fit.json", result.to_json())
     ctx.report["fit"] = {"seconds": time.perf_counter() - t0, **jsonable(fit_eval),
                          "parameters": jsonable(result.to_dict().get("parameters", {}))}
@@ -51,6 +52,14 @@ def fit_step(ctx: SessionContext, data: dict):
     if ctx.opts.memory:
         ctx.say(_memory_line(result.groups, center))
     return result.model
+
+
+def _memory_rows(ctx: SessionContext, n: int):
+    """The fit rows of the memory's reversals (--memory: the last run, after the task rounds), or None."""
+    k = int(((ctx.report.get("task_excitation") or {}).get("memory_run") or {}).get("samples", 0))
+    if not ctx.opts.memory or k == 0:
+        return None
+    return np.arange(n) >= n - k
 
 
 def _memory_line(groups, center) -> str:
