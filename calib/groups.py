@@ -44,6 +44,7 @@ from __future__ import annotations
 from dataclasses import replace
 
 import numpy as np
+from tdcr.calib.exceptions import InputError
 from tdcr.calib.fit import FitSpec, fit
 from tdcr.calib.hybrid import HybridModel, pattern_blocks, pattern_of
 from tdcr.calib.hysteresis import PlayOperators, default_radii, fit_play
@@ -282,7 +283,12 @@ def select_groups(q, tip, robot: Robot, spec: FitSpec, base: CalibratedModel, ca
             tr = train if len(train) <= cap else np.sort(rng.choice(train, cap, replace=False))
             te = test if len(test) <= n_max else np.sort(rng.choice(test, n_max, replace=False))
             tm, tr = tr, tr[~only[tr]]                  # the memory also learns from the memory-only rows
-            b = fit(q[tr], tip[tr], robot, fast, init=base, direction=at(tr)).model
+            try:
+                b = fit(q[tr], tip[tr], robot, fast, init=base, direction=at(tr)).model
+            except InputError:
+                if not only.any():
+                    raise
+                continue                                # too few ordinary rows left to train on: no score
             sse[s, None] += _rmse(b, q[te], tip[te], at(te)) ** 2 * len(te)
             for g in todo:
                 if g == MEMORY:

@@ -126,3 +126,61 @@ def test_with_the_sessions_tip_noise_the_reversals_cut_the_memorys_displacement_
     err = _weight_errors(2e-5, range(10))
     assert np.all(err[True][:, 1] < 1e-4), err[True]
     assert err[True][:, 1].mean() < 0.6 * err[False][:, 1].mean(), err
+
+
+def _session_rows(plant_tip, seed=0):
+    """A quick session's spiral then reversals' run on a plant ``plant_tip(q, runs)``, tips with 30 um noise."""
+    opts = SessionOptions(quick=8, memory=True)
+    spiral, reversals = spiral_excitation(ROBOT, opts).q, memory_excitation(ROBOT, opts).q
+    q = np.vstack([spiral, reversals])
+    runs = np.r_[np.zeros(len(spiral)), np.ones(len(reversals))]
+    tip = plant_tip(q, runs) + np.random.default_rng(seed).normal(0, 3e-5, q.shape)
+    return q, tip, runs
+
+
+def test_a_memory_the_plant_does_not_have_is_dropped_and_the_fit_is_the_one_without_the_reversals():
+    # a plant with a plain backlash (the direction model's own form): the memory gains on no kind of block
+    # of the ordinary rows, and the model is exactly the fit of those rows without --memory
+    from tdcr.calib.recipe import fit_session_model
+    truth = CalibratedModel.nominal(ROBOT, kind="extensible").replace(zero=[5e-4, -3e-4, 1e-4],
+                                                                       hysteresis=np.full(3, 2e-4))
+    direction = lambda q, runs: np.vstack([truth.history_from_sequence(q[runs == r]) for r in (0, 1)])  # noqa: E731
+    q, tip, runs = _session_rows(lambda q, runs: truth.tip(q, direction(q, runs)))
+    d, only = direction(q, runs), runs == 1
+    offered, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d, runs=runs, memory=True,
+                                   memory_radii=memory_radii(), memory_rows=only, residual=False)
+    plain, _ = fit_session_model(ROBOT, q[~only], tip[~only], "extensible", direction=d[~only], runs=runs[~only],
+                                 residual=False)
+    assert not offered.groups["groups"]["memory"]["kept"] and offered.model.memory is None
+    x = np.random.default_rng(1).uniform(-0.01, 0.01, (20, 3))
+    np.testing.assert_array_equal(offered.model.tip(x, np.sign(x)), plain.model.tip(x, np.sign(x)))
+
+
+def test_a_memory_the_plant_has_is_kept_and_predicts_a_new_run_better_than_the_backlash():
+    # a plant with a Prandtl-Ishlinskii operator of other radii than the session's (those of the virtual
+    # actuators' with_hysteresis(0)) and physics off the nominal: the memory wins on every kind of block of
+    # the ordinary rows, and on a new run from home (a walk with reversals of every size) it predicts the
+    # tips better than the fit without --memory
+    from tdcr.calib.recipe import fit_session_model
+    from tdcr.control.sim.actuators import ActuatorParams
+    p = ActuatorParams.from_robot(ROBOT).with_hysteresis(0)
+    ops = PlayOperators(p.play_radii, np.tile(p.play_weights, (3, 1)))
+    truth = CalibratedModel.nominal(ROBOT, kind="extensible").replace(zero=[5e-4, -3e-4, 1e-4])
+    plant = lambda q, runs: truth.tip(ops.effective(q, ops.sequence(q, runs=runs)))          # noqa: E731
+    q, tip, runs = _session_rows(plant)
+    only = runs == 1
+    d = np.vstack([truth.history_from_sequence(q[runs == r]) for r in (0, 1)])
+    offered, _ = fit_session_model(ROBOT, q, tip, "extensible", direction=d, runs=runs, memory=True,
+                                   memory_radii=memory_radii(), memory_rows=only, residual=False)
+    plain, _ = fit_session_model(ROBOT, q[~only], tip[~only], "extensible", direction=d[~only], runs=runs[~only],
+                                 residual=False)
+    assert offered.groups["groups"]["memory"]["kept"]
+    walk = np.clip(np.cumsum(np.random.default_rng(2).normal(0, 1e-3, (60, 3)), axis=0), -0.01, 0.01)
+    new = plant(walk, np.zeros(len(walk)))                       # from home
+    err = {}
+    for name, m in (("memory", offered.model), ("backlash", plain.model)):
+        history = m.history_of_run(walk, runs=np.zeros(len(walk))) if m.memory is not None \
+            else m.history_from_sequence(walk)
+        e = m.tip(walk, history) - new
+        err[name] = float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
+    assert err["memory"] < 0.3 * err["backlash"], err         # 36 um against 335 um when written
