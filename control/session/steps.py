@@ -186,7 +186,6 @@ def _calibrate(ctx: SessionContext) -> list:
 def spiral_excitation(robot: Robot, opts: SessionOptions) -> Trajectory:
     """The session's first excitation: the spiral of bends and common mode, each sample held until settled.
 
-
     Parameters
     ----------
     robot : Robot
