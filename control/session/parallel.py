@@ -215,7 +215,7 @@ def _run_jobs(ctx: SessionContext, jobs: list[TestJob], submitted=()) -> dict:
     installs :func:`tdcr.control.workers.signals_raise`); the executor then closes its workers.
     """
     from tdcr.control.executor import Executor, Job
-    workers = _workers(ctx, len(jobs) + len(submitted)) if submitted else _workers(ctx, len(jobs))
+    workers = _workers(ctx, len(jobs) + len(submitted))
     if workers > 1:
         # the longest first (the closed loop: its holds never end early), so the shorter two share the other worker
         named = [Job(j.mode, (j,), {}) for j in sorted(jobs, key=lambda j: _holds(j) is not None)]
