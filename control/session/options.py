@@ -266,9 +266,9 @@ class SessionOptions:
     video: bool = _opt(True, _flag("--no-video", "do not record videos", action="store_true",
                                    to_arg=lambda v: not v), to_option=lambda a: not a.no_video)
     video_runs: str = _opt("tests", _flag("--video-runs", "which runs record video: tests (default: the test "
-                                          "runs, the videos tdcr replay and compare use) or all (also the "
-                                          "excitation and the task rounds, to track the fit's data again later; "
-                                          "about 20 ms of CPU a frame more)", choices=("tests", "all")))
+                                          "runs, to replay and watch) or all (also the excitation and the task "
+                                          "rounds, to track the fit's data again later; about 20 ms of CPU a "
+                                          "frame more)", choices=("tests", "all")))
     rerun: bool = _opt(True, _flag("--no-rerun", "do not write session.rrd", action="store_true",
                                    to_arg=lambda v: not v), to_option=lambda a: not a.no_rerun)
     after_fit: tuple = _opt((), _flag("--after-fit", "change the virtual robot after the fit, before the test runs "
