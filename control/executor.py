@@ -471,24 +471,22 @@ class Executor:
             return Outcome(sub.job.name, False, error=_one_line(e), bad_input=False)
 
     def _submit_now(self, fn, job: Job, capture: bool):
-        # pure=False: the same input twice is two runs
-        return self.client.submit(run_job, fn, job, capture, True, key=f"tdcr-{job.name}-{uuid.uuid4().hex[:8]}",
-                                  pure=False)
+        """The one place a job goes to the cluster (:meth:`map`, :meth:`submit`)."""
+        with warnings.catch_warnings():
+            # a job carries its arguments by value (a session's test run: its virtual rig, about
+            # 10 MB, as the process pool before); Dask's advice to load data in the graph does not apply
+            warnings.filterwarnings("ignore", message="Sending large graph", category=UserWarning)
+            # pure=False: the same input twice is two runs; the key names the job on the dashboard
+            return self.client.submit(run_job, fn, job, capture, True,
+                                      key=f"tdcr-{job.name}-{uuid.uuid4().hex[:8]}", pure=False)
 
     def _map_dask(self, fn, jobs, capture, submitted=()) -> Iterator[Outcome]:
         from distributed import as_completed
         self._wait_started()
         self.start()
-        token = uuid.uuid4().hex[:8]
         futures = {s.future: s.job for s in submitted}
-        with warnings.catch_warnings():
-            # a job carries its arguments by value (a session's test run: its virtual rig, about
-            # 10 MB, as the process pool before); Dask's advice to load data in the graph does not apply
-            warnings.filterwarnings("ignore", message="Sending large graph", category=UserWarning)
-            for i, j in enumerate(jobs):
-                # pure=False: the same input twice is two runs; the key names the job on the dashboard
-                fut = self.client.submit(run_job, fn, j, capture, True, key=f"tdcr-{i}-{token}", pure=False)
-                futures[fut] = j
+        for j in jobs:
+            futures[self._submit_now(fn, j, capture)] = j
         try:
             for fut in as_completed(futures):
                 job = futures[fut]
